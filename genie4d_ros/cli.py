@@ -1,0 +1,51 @@
+"""The ``genie4d`` command line: one argparse sub-command per job.
+
+Each sub-command lives in its own module and registers itself through :data:`SUBCOMMANDS`
+(``name -> "module:register"``); modules are imported only when their command runs or ``--help`` is asked,
+so that a missing optional dependency breaks only the command that needs it.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+from genie4d_core import Genie4DError, __version__
+
+# name -> (help line, "module:function"); the function takes the sub-parser and sets ``func`` on it.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "doctor": ("check the installation: versions, message packages, a DDS pub/sub self-test", "genie4d_ros.doctor:register"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="genie4d",
+        description="genie4d: visual-inertial Gaussian-splatting SLAM, semantic 4D and world model on ROS 2.",
+    )
+    parser.add_argument("--version", action="version", version=f"genie4d {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (help_line, target) in SUBCOMMANDS.items():
+        module_name, func_name = target.split(":")
+        register: Callable[[argparse.ArgumentParser], None] = getattr(importlib.import_module(module_name), func_name)
+        register(sub.add_parser(name, help=help_line, description=help_line))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except Genie4DError as exc:
+        print(f"genie4d {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"genie4d {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

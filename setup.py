@@ -1,0 +1,43 @@
+"""ament_python package ``genie4d``: installs genie4d_core (ROS-free) and genie4d_ros (rclpy layer).
+
+ROS 2 packages are *not* in install_requires: on a real ROS 2 install they come from the distribution
+(rosdep, package.xml); on the pip path ``make setup`` installs the Kilted wheels from requirements/ros-pypi.txt.
+"""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "genie4d"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="Visual-inertial Gaussian-splatting SLAM, semantic 4D and world model as ROS 2 nodes",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    packages=find_packages(include=["genie4d_core", "genie4d_core.*", "genie4d_ros", "genie4d_ros.*"]),
+    package_data={"genie4d_core": ["py.typed"], "genie4d_ros": ["py.typed"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/launch", glob("launch/*.py")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+    ],
+    install_requires=[
+        "numpy>=1.24",
+        "pyyaml>=6",
+        "opencv-python-headless>=4.8",
+        "gtsam>=4.2",
+        "rosbags>=0.10",
+        "mcap>=1.1",
+        "mcap-ros2-support>=0.5",
+        "torch>=2.4",
+    ],
+    extras_require={"test": ["pytest>=7", "ruff>=0.5"]},
+    zip_safe=True,
+    entry_points={
+        "console_scripts": [
+            "genie4d = genie4d_ros.cli:main",
+        ],
+    },
+)
