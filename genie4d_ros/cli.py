@@ -15,7 +15,10 @@ from genie4d_core import Genie4DError, __version__
 
 # name -> (help line, "module:function"); the function takes the sub-parser and sets ``func`` on it.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "doctor": ("check the installation: versions, message packages, a DDS pub/sub self-test", "genie4d_ros.doctor:register"),
+    "doctor": (
+        "check the installation: versions, message packages, a DDS pub/sub self-test",
+        "genie4d_ros.doctor:register",
+    ),
 }
 
 

@@ -37,7 +37,8 @@ def installed_rmw_implementations() -> list[str]:
     for prefix in prefixes:
         index = prefix / "share" / "ament_index" / "resource_index" / "rmw_typesupport"
         if index.is_dir():
-            found.update(p.name for p in index.iterdir() if p.name.startswith("rmw_") and p.name != "rmw_implementation")
+            found.update(p.name for p in index.iterdir() if p.name.startswith("rmw_"))
+    found.discard("rmw_implementation")  # the dispatcher, not an implementation
     return sorted(found)
 
 
@@ -68,7 +69,8 @@ def check_rmw_choice() -> Check:
     installed = installed_rmw_implementations()
     wanted = os.environ.get("RMW_IMPLEMENTATION")
     if wanted is None:
-        return Check("rmw choice", True, f"default (installed: {', '.join(installed) or 'none found in the ament index'})")
+        listed = ", ".join(installed) or "none found in the ament index"
+        return Check("rmw choice", True, f"default (installed: {listed})")
     if installed and wanted not in installed:
         return Check(
             "rmw choice",

@@ -107,7 +107,8 @@ def dds_round_trip(timeout_s: float) -> tuple[bool, str]:
     if not got:
         return False, (f"no reply within {timeout_s:.0f} s from a second process "
                        f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}, discovery range "
-                       f"{os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE', 'default')}); is multicast or shared memory blocked?")
+                       f"{os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE', 'default')}); "
+                       "is multicast or shared memory blocked?")
     reply, t_recv = got[0]
     t_sent = sent_at.get(reply.horizon)
     if reply.action != (reply.horizon % 200 + 1) % 256 or t_sent is None:
