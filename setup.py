@@ -32,6 +32,8 @@ setup(
         "mcap>=1.1",
         "mcap-ros2-support>=0.5",
         "torch>=2.4",
+        "tqdm>=4.60",
+        "matplotlib>=3.7",
     ],
     extras_require={"test": ["pytest>=7", "ruff>=0.5"]},
     zip_safe=True,

@@ -111,7 +111,7 @@ def seconds_str_to_ns(text: str) -> int:
     sign = -1 if text.startswith("-") else 1
     text = text.lstrip("+-")
     if "e" in text.lower():
-        return int(round(float(text) * 1e9)) * sign
+        return round(float(text) * 1e9) * sign
     whole, _, frac = text.partition(".")
     if not (whole or frac) or not (whole or "0").isdigit() or (frac and not frac.isdigit()):
         raise ValueError(f"not a timestamp: {text!r}")

@@ -1,0 +1,169 @@
+"""The one reader interface: :class:`SensorSource`, and :func:`open_source` that detects the layout.
+
+A source yields time-ordered :class:`ImuSample`, :class:`ImageFrame` and ground-truth :class:`PoseSample`
+objects, streaming (memory does not grow with the recording's length). Problems in single messages (a NaN
+IMU sample, a stamp that goes backwards, an unknown image encoding) are dropped, counted in ``source.skips``
+and logged, unless ``strict=True`` turns them into :class:`SourceError`. Problems with the file itself
+(unreadable, truncated index, corrupt chunk) always raise a :class:`SourceError` naming the file.
+"""
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from genie4d_core.io.errors import SourceError
+from genie4d_core.types import CameraModel, GroundTruthState, ImageFrame, ImuNoise, ImuSample, PoseSample, Sample
+
+log = logging.getLogger("genie4d.io")
+
+ROLES = ("camera", "depth", "labels", "instances", "camera_info", "imu", "ground_truth", "ignored")
+
+
+@dataclass(frozen=True)
+class StreamInfo:
+    """One input stream (a bag topic or a folder's file) and what genie4d uses it for."""
+
+    topic: str
+    msgtype: str
+    role: str  # one of ROLES
+    sensor: str  # cam0, depth, labels, instances, imu, ground_truth ...
+    count: int = 0
+
+
+@dataclass
+class SourceOptions:
+    """What the caller may override. Topic overrides are exact names as listed by ``streams``."""
+
+    camera_topics: tuple[str, ...] | None = None  # images used as colour/mono cameras (first = cam0)
+    imu_topic: str | None = None
+    ground_truth_topic: str | None = None
+    calibration: str | Path | None = None  # EuRoC-style sensor.yaml for cam0 when the source has none
+    require_calibration: bool = True
+    strict: bool = False  # raise on the first bad message instead of dropping it
+    start_ns: int | None = None  # first stamp to yield (bag time)
+    stop_ns: int | None = None
+
+
+@dataclass
+class SensorSource:
+    """Base class of every reader. Subclasses fill the metadata in ``__init__`` and implement ``_samples``."""
+
+    path: Path
+    options: SourceOptions = field(default_factory=SourceOptions)
+    kind: str = "unknown"
+    cameras: dict[str, CameraModel] = field(default_factory=dict)
+    imu_noise: ImuNoise | None = None
+    imu_has_gyro: bool = True  # False for accelerometer-only IMUs (TUM's Kinect): their gyro is NaN by design
+    streams: list[StreamInfo] = field(default_factory=list)
+    skips: Counter = field(default_factory=Counter)
+
+    # --- the interface -------------------------------------------------------------------------------------
+    def __iter__(self) -> Iterator[Sample]:
+        last_ns: dict[str, int] = {}
+        for index, sample in enumerate(self._samples()):
+            key = self._stream_key(sample)
+            if not self._finite(sample):
+                self.drop("non_finite", f"non-finite values in {key}", key, index)
+                continue
+            prev = last_ns.get(key)
+            if prev is not None and sample.t_ns <= prev:
+                reason = "duplicate_stamp" if sample.t_ns == prev else "stamp_backwards"
+                self.drop(reason, f"stamp {sample.t_ns} not after {prev} in {key}", key, index)
+                continue
+            last_ns[key] = sample.t_ns
+            yield sample
+
+    def ground_truth(self) -> list[PoseSample]:
+        """All ground-truth poses of the source (a pass over the ground-truth stream only)."""
+        return [s for s in self._ground_truth_samples()]
+
+    def ground_truth_states(self) -> list[GroundTruthState] | None:
+        """Full states (pose, velocity, biases) where the source has them (EuRoC ASL), else None."""
+        return None
+
+    def close(self) -> None:
+        """Release open files (readers open lazily; calling twice is harmless)."""
+
+    def __enter__(self) -> SensorSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def describe(self) -> str:
+        lines = [f"{self.path} ({self.kind})"]
+        for s in self.streams:
+            lines.append(f"  {s.role:<12} {s.sensor:<12} {s.topic}  [{s.msgtype}] {s.count} msgs")
+        for name, cam in self.cameras.items():
+            lines.append(f"  camera {name}: {cam.width}x{cam.height} f=({cam.fx:.1f},{cam.fy:.1f}) "
+                         f"c=({cam.cx:.1f},{cam.cy:.1f}) {cam.distortion_model}")
+        return "\n".join(lines)
+
+    # --- for subclasses ------------------------------------------------------------------------------------
+    def _samples(self) -> Iterator[Sample]:
+        raise NotImplementedError
+
+    def _ground_truth_samples(self) -> Iterator[PoseSample]:
+        return (s for s in self if isinstance(s, PoseSample))
+
+    def drop(self, reason: str, detail: str, topic: str | None = None, index: int | None = None) -> None:
+        """Count (and log the first few of) a dropped message; in strict mode raise instead."""
+        if self.options.strict:
+            raise SourceError(f"{reason.replace('_', ' ')}: {detail}", path=self.path, topic=topic, index=index)
+        self.skips[reason] += 1
+        if self.skips[reason] <= 5:
+            log.warning("%s: dropped message #%s on %s: %s%s", self.path, index, topic, detail,
+                        " (further drops of this kind are only counted)" if self.skips[reason] == 5 else "")
+
+    @staticmethod
+    def _stream_key(sample: Sample) -> str:
+        if isinstance(sample, ImageFrame):
+            return f"image:{sample.sensor}"
+        if isinstance(sample, ImuSample):
+            return f"imu:{sample.frame_id}"
+        return f"pose:{sample.parent_frame}->{sample.child_frame}"
+
+    def _finite(self, sample: Sample) -> bool:
+        if isinstance(sample, ImuSample):
+            gyro_ok = not self.imu_has_gyro or bool(np.isfinite(sample.gyro_radps).all())
+            return gyro_ok and bool(np.isfinite(sample.accel_mps2).all())
+        if isinstance(sample, PoseSample):
+            return bool(np.isfinite(sample.p_parent_m).all())
+        return True
+
+
+def open_source(path: str | Path, options: SourceOptions | None = None, **overrides: object) -> SensorSource:
+    """Open any supported recording: EuRoC/TUM ROS 1 bag, EuRoC ASL folder, TUM folder, rosbag2 folder
+    (sqlite3 or MCAP), or a bare ``.mcap`` file. Keyword overrides set :class:`SourceOptions` fields."""
+    from genie4d_core.io.asl import AslSource, is_asl_folder
+    from genie4d_core.io.bag import BagSource
+    from genie4d_core.io.tum import TumFolderSource, is_tum_folder
+
+    path = Path(path)
+    opts = options or SourceOptions()
+    for key, value in overrides.items():
+        if not hasattr(opts, key):
+            raise TypeError(f"open_source() got an unknown option {key!r}")
+        setattr(opts, key, value)
+    if not path.exists():
+        raise SourceError("no such file or folder", path=path)
+    if path.is_file():
+        if path.suffix in (".bag", ".mcap", ".db3"):
+            return BagSource(path, opts)
+        raise SourceError(f"unknown file type {path.suffix!r} (expected .bag, .mcap, or a folder)", path=path)
+    if (path / "metadata.yaml").is_file():
+        return BagSource(path, opts)
+    if is_asl_folder(path):
+        return AslSource(path, opts)
+    if is_tum_folder(path):
+        return TumFolderSource(path, opts)
+    bags = sorted(path.glob("*.bag")) + sorted(path.glob("*.mcap"))
+    if len(bags) == 1:
+        return BagSource(bags[0], opts)
+    raise SourceError("not a recognised recording: expected a .bag/.mcap file, a rosbag2 folder (metadata.yaml), "
+                      "an EuRoC ASL folder (mav0/) or a TUM folder (rgb.txt)", path=path)
