@@ -1,5 +1,6 @@
 """Rotations and rigid transforms (numpy). Quaternion order is named in every function: ``xyzw`` or ``wxyz``."""
 from genie4d_core.geometry.so3 import (
+    T_inverse,
     make_T,
     matrix_to_quat_xyzw,
     quat_wxyz_to_xyzw,
@@ -7,7 +8,6 @@ from genie4d_core.geometry.so3 import (
     quat_xyzw_to_wxyz,
     so3_exp,
     so3_log,
-    T_inverse,
 )
 
 __all__ = [

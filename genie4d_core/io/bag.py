@@ -5,6 +5,7 @@ name), and can be overridden through :class:`SourceOptions`. Messages are decode
 """
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -17,6 +18,8 @@ from genie4d_core.io.images import decode_image
 from genie4d_core.io.source import SensorSource, SourceOptions, StreamInfo
 from genie4d_core.io.typestore import ros1_typestore, ros2_typestore
 from genie4d_core.types import ImageFrame, ImuSample, PoseSample, Sample
+
+log = logging.getLogger("genie4d.io")
 
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -74,12 +77,47 @@ class BagSource(SensorSource):
     # --- opening -------------------------------------------------------------------------------------------
     def _open_reader(self) -> AnyReader:
         store = ros1_typestore() if self.is_ros1 else ros2_typestore()
+        self._recovered_dir: str | None = None
         try:
-            reader = AnyReader([self.path], default_typestore=store)
+            return self._open_any(self.path, store)
+        except SourceError as first:
+            if self.path.suffix != ".mcap" or not self.options.recover:
+                hint = " (a ROS 1 bag whose recorder died needs `rosbag reindex`)" if self.is_ros1 else ""
+                raise SourceError(f"{first}{hint}") from None
+            return self._open_recovered(store, first)
+
+    def _open_any(self, path: Path, store) -> AnyReader:
+        try:
+            reader = AnyReader([path], default_typestore=store)
             reader.open()
         except Exception as exc:  # rosbags raises several types for truncated or corrupt files
             raise SourceError(f"cannot open bag: {type(exc).__name__}: {exc}", path=self.path) from None
         return reader
+
+    def _open_recovered(self, store, first: SourceError) -> AnyReader:
+        """The index is damaged (recorder died?): read what precedes the damage into a temporary copy."""
+        import tempfile
+
+        from genie4d_core.io.recover import recover_mcap
+
+        self._recovered_dir = tempfile.mkdtemp(prefix="genie4d_recover_")
+        copy = Path(self._recovered_dir) / self.path.name
+        report = recover_mcap(self.path, copy)
+        if report.messages == 0:
+            self._remove_recovered()
+            raise SourceError(f"{first}; no message could be recovered ({report.stopped_by})") from None
+        log.warning("%s: index damaged (%s); recovered %d messages up to t=%s ns, reading stopped by: %s",
+                    self.path, first, report.messages, report.last_log_time_ns, report.stopped_by)
+        self.recovery = report
+        self.kind += "-recovered"
+        return self._open_any(copy, store)
+
+    def _remove_recovered(self) -> None:
+        import shutil
+
+        if getattr(self, "_recovered_dir", None):
+            shutil.rmtree(self._recovered_dir, ignore_errors=True)
+            self._recovered_dir = None
 
     def _select_streams(self) -> None:
         conns = self._reader.connections
@@ -277,3 +315,4 @@ class BagSource(SensorSource):
         reader, self._reader = getattr(self, "_reader", None), None
         if reader is not None and reader.stack is not None:
             reader.close()
+        self._remove_recovered()

@@ -54,9 +54,9 @@ class MessageFactory:
                                                       w=float(q_xyzw[3]))
 
     def imu(self, s: ImuSample, frame_id: str, topic: str, gyro_covariance: np.ndarray | None = None):
-        gyro = np.nan_to_num(s.gyro_radps, nan=0.0)
-        gyro_cov = NO_ORIENTATION if not np.isfinite(s.gyro_radps).all() else (
-            UNKNOWN_COVARIANCE if gyro_covariance is None else gyro_covariance)
+        no_gyro = bool(np.isnan(s.gyro_radps).all())  # accelerometer-only IMU: REP-145 says so with -1
+        gyro = np.zeros(3) if no_gyro else s.gyro_radps  # a partly non-finite reading is written as it came
+        gyro_cov = NO_ORIENTATION if no_gyro else (UNKNOWN_COVARIANCE if gyro_covariance is None else gyro_covariance)
         return self.T["sensor_msgs/msg/Imu"](
             header=self.header(s.t_ns, frame_id, topic), orientation=self.quaternion([0.0, 0.0, 0.0, 1.0]),
             orientation_covariance=NO_ORIENTATION.copy(), angular_velocity=self.vector3(gyro),

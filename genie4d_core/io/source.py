@@ -45,6 +45,7 @@ class SourceOptions:
     calibration: str | Path | None = None  # EuRoC-style sensor.yaml for cam0 when the source has none
     require_calibration: bool = True
     strict: bool = False  # raise on the first bad message instead of dropping it
+    recover: bool = True  # read what precedes the damage of an MCAP without a valid index (temporary copy)
     start_ns: int | None = None  # first stamp to yield (bag time)
     stop_ns: int | None = None
 
