@@ -19,6 +19,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "check the installation: versions, message packages, a DDS pub/sub self-test",
         "genie4d_ros.doctor:register",
     ),
+    "info": (
+        "describe a recording as genie4d reads it: streams, calibration, rates, duration, dropped messages",
+        "genie4d_ros.commands.info:register",
+    ),
     "convert": (
         "convert a recording (EuRoC/TUM bag or folder, rosbag2, MCAP) to mcap, ros1, asl or tum",
         "genie4d_ros.commands.convert:register",

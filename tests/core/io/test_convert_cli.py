@@ -47,3 +47,22 @@ def test_convert_bad_input_is_a_clear_error(tmp_path) -> None:
     assert proc.returncode == 2
     assert "genie4d convert: error: cannot open bag" in proc.stderr and "junk.bag" in proc.stderr
     assert not (tmp_path / "o.mcap").exists()
+
+
+def test_info_reports_streams_rates_and_drops(tmp_path) -> None:
+    import json
+
+    cam = euroc_cam0()
+    samples = make_samples(n_imu=40, depth=False, shape=(480, 752))
+    with open_writer("mcap", tmp_path / "a.mcap", {"cam0": cam}, ImuNoise()) as w:
+        for s in samples:
+            w.write(s)
+        w.write(ImuSample(samples[-1].t_ns + 10, np.array([np.nan, 0, 0]), np.zeros(3), "imu0"))
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "info", str(tmp_path / "a.mcap"), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout)
+    assert info["streams"]["imu"]["messages"] == 40 and info["streams"]["imu"]["rate_hz"] == 200.0
+    assert info["streams"]["image:cam0"]["format"] == "752x480 mono8"
+    assert info["cameras"]["cam0"]["fx"] == cam.fx
+    assert info["dropped"] == {"non_finite": 1}
