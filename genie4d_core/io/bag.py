@@ -241,6 +241,8 @@ class BagSource(SensorSource):
         if not conns:
             return
         sensors = {id(c): s for s, c in self._image_conns.items()}
+        size_checked = {id(c): self.cameras[s] for s, c in self._image_conns.items()
+                        if s in self.cameras and image_role(c.topic)[0] == "camera"}
         index = -1
         topic = None
         messages = self._reader.messages(connections=conns, start=self.options.start_ns, stop=self.options.stop_ns)
@@ -271,12 +273,11 @@ class BagSource(SensorSource):
                     self.drop("bad_image", str(exc), topic, index)
                     continue
                 sensor = sensors[id(conn)]
-                if sensor in self.cameras and image_role(conn.topic)[0] == "camera":
-                    cam = self.cameras[sensor]
-                    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
-                        self.drop("wrong_size", f"{img.shape[1]}x{img.shape[0]} image, calibration is "
-                                  f"{cam.width}x{cam.height}", topic, index)
-                        continue
+                cam = size_checked.get(id(conn))
+                if cam is not None and (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+                    self.drop("wrong_size", f"{img.shape[1]}x{img.shape[0]} image, calibration is "
+                              f"{cam.width}x{cam.height}", topic, index)
+                    continue
                 yield ImageFrame(stamp_ns(msg.header), img, enc, sensor, strip_frame(msg.header.frame_id))
             elif conn is self._imu_conn:
                 gyro = np.array([msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z])

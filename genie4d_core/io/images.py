@@ -42,17 +42,20 @@ def decode_image(height: int, width: int, encoding: str, is_bigendian: int, step
     if step < row_bytes or buf.size < step * (height - 1) + row_bytes:
         raise SourceError(f"image data too short: {buf.size} bytes for {width}x{height} {encoding} with step {step}",
                           path=path, topic=topic, index=index)
-    rows = np.lib.stride_tricks.as_strided(buf, shape=(height, row_bytes), strides=(step, 1))
-    img = np.ascontiguousarray(rows).view(dtype).reshape(height, width, channels) if channels > 1 else \
-        np.ascontiguousarray(rows).view(dtype).reshape(height, width)
-    img = img.astype(dtype.newbyteorder("="), copy=False)
+    if step == row_bytes:  # no row padding: a view, no copy (read-only, like the message buffer)
+        flat = buf[: height * row_bytes]
+    else:
+        flat = np.ascontiguousarray(np.lib.stride_tricks.as_strided(buf, shape=(height, row_bytes), strides=(step, 1)))
+    img = flat.view(dtype).reshape((height, width, channels) if channels > 1 else (height, width))
+    if dtype.byteorder not in ("=", "|") and dtype.byteorder != ("<" if np.little_endian else ">"):
+        img = img.astype(dtype.newbyteorder("="))
     if encoding in ("bgr8", "8UC3"):
         img = img[..., ::-1]
     elif encoding == "rgba8":
         img = img[..., :3]
     elif encoding == "bgra8":
         img = img[..., 2::-1]
-    return np.ascontiguousarray(img), canonical
+    return (img if img.flags.c_contiguous else np.ascontiguousarray(img)), canonical
 
 
 def encode_image(image: np.ndarray, encoding: str) -> tuple[int, int, str, int, np.ndarray]:

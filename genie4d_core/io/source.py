@@ -9,12 +9,11 @@ and logged, unless ``strict=True`` turns them into :class:`SourceError`. Problem
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 from genie4d_core.io.errors import SourceError
 from genie4d_core.types import CameraModel, GroundTruthState, ImageFrame, ImuNoise, ImuSample, PoseSample, Sample
@@ -65,16 +64,16 @@ class SensorSource:
 
     # --- the interface -------------------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Sample]:
-        last_ns: dict[str, int] = {}
+        last_ns: dict[object, int] = {}
         for index, sample in enumerate(self._samples()):
             key = self._stream_key(sample)
             if not self._finite(sample):
-                self.drop("non_finite", f"non-finite values in {key}", key, index)
+                self.drop("non_finite", f"non-finite values in {key}", str(key), index)
                 continue
             prev = last_ns.get(key)
             if prev is not None and sample.t_ns <= prev:
                 reason = "duplicate_stamp" if sample.t_ns == prev else "stamp_backwards"
-                self.drop(reason, f"stamp {sample.t_ns} not after {prev} in {key}", key, index)
+                self.drop(reason, f"stamp {sample.t_ns} not after {prev} in {key}", str(key), index)
                 continue
             last_ns[key] = sample.t_ns
             yield sample
@@ -122,19 +121,22 @@ class SensorSource:
                         " (further drops of this kind are only counted)" if self.skips[reason] == 5 else "")
 
     @staticmethod
-    def _stream_key(sample: Sample) -> str:
-        if isinstance(sample, ImageFrame):
-            return f"image:{sample.sensor}"
-        if isinstance(sample, ImuSample):
-            return f"imu:{sample.frame_id}"
-        return f"pose:{sample.parent_frame}->{sample.child_frame}"
+    def _stream_key(sample: Sample) -> object:
+        """Stamps must increase within a stream: one per image sensor, the IMU, each ground-truth frame pair."""
+        cls = sample.__class__
+        if cls is ImageFrame:
+            return sample.sensor
+        if cls is ImuSample:
+            return "imu"
+        return (sample.parent_frame, sample.child_frame)
 
     def _finite(self, sample: Sample) -> bool:
+        # a sum is finite only if every term is (NaN and inf propagate): one reduction instead of two
         if isinstance(sample, ImuSample):
-            gyro_ok = not self.imu_has_gyro or bool(np.isfinite(sample.gyro_radps).all())
-            return gyro_ok and bool(np.isfinite(sample.accel_mps2).all())
+            gyro_ok = not self.imu_has_gyro or math.isfinite(float(sample.gyro_radps.sum()))
+            return gyro_ok and math.isfinite(float(sample.accel_mps2.sum()))
         if isinstance(sample, PoseSample):
-            return bool(np.isfinite(sample.p_parent_m).all())
+            return math.isfinite(float(sample.p_parent_m.sum()))
         return True
 
 
