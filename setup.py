@@ -40,6 +40,7 @@ setup(
     entry_points={
         "console_scripts": [
             "genie4d = genie4d_ros.cli:main",
+            "ingest = genie4d_ros.nodes.ingest:main",
         ],
     },
 )

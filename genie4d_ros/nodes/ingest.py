@@ -1,0 +1,219 @@
+"""``ingest`` node: replays any recording genie4d reads (EuRoC/TUM bags and folders, rosbag2, MCAP) as ROS 2 topics.
+
+Publishes ``camera/image_raw`` + ``camera/camera_info``, ``camera/depth/image_raw`` (when the source has depth),
+``imu/data_raw`` (REP-145 covariances), ``/clock`` (for ``use_sim_time`` consumers), ``/tf_static`` with the sensor
+mounts (``base_link -> imu_link``: identity, the body is the IMU; ``imu_link -> <camera frame>`` from calibration)
+and ``/diagnostics``. Pacing: ``rate`` x real time from the source stamps. Backpressure: IMU samples are published
+by the replay thread itself; images go through a bounded queue to a second thread, and when it falls behind the
+oldest queued image is dropped (counted) — the IMU is never held behind images.
+
+Parameters: ``source`` (``bag``), ``path``, ``rate`` (> 0), ``loop`` (restart at the end, stamps shifted forward so
+they keep increasing), ``start_offset_s``, ``publish_clock``, ``image_queue_depth``, ``exit_when_done``, frame names.
+"""
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, Imu
+from tf2_msgs.msg import TFMessage
+
+from genie4d_core.errors import Genie4DError
+from genie4d_core.io import open_source
+from genie4d_core.types import ImageFrame, ImuSample
+from genie4d_ros import conversions as conv
+
+SOURCES = ("bag",)
+
+
+class IngestNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("ingest", **kwargs)
+        p = self.declare_parameter
+        p("source", "bag", ParameterDescriptor(description=f"input kind: {', '.join(SOURCES)}"))
+        p("path", "", ParameterDescriptor(description="recording to replay (bag, .mcap, rosbag2/ASL/TUM folder)"))
+        p("rate", 1.0, ParameterDescriptor(description="replay speed (x real time)",
+                                           floating_point_range=[FloatingPointRange(from_value=0.01, to_value=100.0)]))
+        p("loop", False, ParameterDescriptor(description="restart at the end (stamps keep increasing)"))
+        p("start_offset_s", 0.0, ParameterDescriptor(description="skip this many seconds at the start"))
+        p("publish_clock", True, ParameterDescriptor(description="publish /clock from the source stamps"))
+        p("image_queue_depth", 4, ParameterDescriptor(description="images buffered before the oldest is dropped",
+                                                      integer_range=[IntegerRange(from_value=1, to_value=100)]))
+        p("exit_when_done", True, ParameterDescriptor(description="shut the node down when the replay ends"))
+        p("base_frame", "base_link", ParameterDescriptor(description="body frame"))
+        p("imu_frame", "imu_link", ParameterDescriptor(description="IMU frame (published in the Imu header)"))
+        p("camera_frame", "camera_optical_frame", ParameterDescriptor(description="camera optical frame"))
+        g = self.get_parameter
+        source_kind = g("source").value
+        if source_kind not in SOURCES:
+            raise Genie4DError(f"ingest: source {source_kind!r} is not available (available: {', '.join(SOURCES)}; "
+                               "'camera' and 'capture' arrive with the live-capture issue)")
+        path = g("path").value
+        if not path:
+            raise Genie4DError("ingest: parameter 'path' is required for source 'bag'")
+        self.rate = float(g("rate").value)
+        self.loop = bool(g("loop").value)
+        self.start_offset_ns = int(float(g("start_offset_s").value) * 1e9)
+        self.publish_clock = bool(g("publish_clock").value)
+        self.exit_when_done = bool(g("exit_when_done").value)
+        self.base_frame, self.imu_frame = g("base_frame").value, g("imu_frame").value
+        self.camera_frame = g("camera_frame").value
+        self.source = open_source(path)
+        self.camera = self.source.cameras.get("cam0")
+        self.get_logger().info(f"replaying {self.source.describe()}")
+
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_image = self.create_publisher(Image, "camera/image_raw", reliable)
+        self.pub_info = self.create_publisher(CameraInfo, "camera/camera_info", reliable)
+        self.pub_depth = self.create_publisher(Image, "camera/depth/image_raw", reliable)
+        self.pub_imu = self.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=400))
+        self.pub_clock = self.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", latched)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+        self.counts = {"images": 0, "depth": 0, "imu": 0, "images_dropped_backpressure": 0, "loops": 0}
+        self.done = threading.Event()
+        self._stop = threading.Event()
+        self._images: queue.Queue = queue.Queue(maxsize=int(g("image_queue_depth").value))
+        self._publish_static_tf()
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._image_thread = threading.Thread(target=self._image_worker, name="ingest-images", daemon=True)
+        self._replay_thread = threading.Thread(target=self._replay, name="ingest-replay", daemon=True)
+        self._image_thread.start()
+        self._replay_thread.start()
+
+    # --- publishing --------------------------------------------------------------------------------------------
+    def _publish_static_tf(self) -> None:
+        stamp_ns = self.get_clock().now().nanoseconds
+        transforms = [conv.matrix_to_transform(np.eye(4), self.base_frame, self.imu_frame, stamp_ns)]
+        if self.camera is not None:
+            transforms.append(conv.matrix_to_transform(np.asarray(self.camera.T_body_cam, float), self.imu_frame,
+                                                       self.camera_frame, stamp_ns))
+        self.pub_tf_static.publish(TFMessage(transforms=transforms))
+
+    def _image_worker(self) -> None:
+        while not self._stop.is_set():
+            try:
+                frame = self._images.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if frame is None:
+                return
+            if frame.sensor == "depth":
+                self.pub_depth.publish(conv.image_to_msg(frame, self.camera_frame))
+                self.counts["depth"] += 1
+            else:
+                self.pub_image.publish(conv.image_to_msg(frame, self.camera_frame))
+                if self.camera is not None:
+                    self.pub_info.publish(conv.camera_to_info(self.camera, frame.t_ns, self.camera_frame))
+                self.counts["images"] += 1
+
+    def _enqueue_image(self, frame: ImageFrame) -> None:
+        while True:
+            try:
+                self._images.put_nowait(frame)
+                return
+            except queue.Full:
+                try:
+                    self._images.get_nowait()  # drop the oldest image, never the IMU
+                    self.counts["images_dropped_backpressure"] += 1
+                except queue.Empty:
+                    pass
+
+    def _replay(self) -> None:
+        shift_ns = 0
+        try:
+            while not self._stop.is_set():
+                t_first = t_last = None
+                wall0 = time.monotonic()
+                for sample in self.source:
+                    if self._stop.is_set():
+                        return
+                    if t_first is None:
+                        t_first = sample.t_ns
+                    if sample.t_ns < t_first + self.start_offset_ns:
+                        continue
+                    t_first_play = t_first + self.start_offset_ns
+                    due = wall0 + (sample.t_ns - t_first_play) * 1e-9 / self.rate
+                    delay = due - time.monotonic()
+                    if delay > 0:
+                        self._stop.wait(delay)
+                    t_ns = sample.t_ns + shift_ns
+                    t_last = sample.t_ns
+                    if isinstance(sample, ImuSample):
+                        self.pub_imu.publish(conv.imu_to_msg(replace(sample, t_ns=t_ns), self.imu_frame))
+                        self.counts["imu"] += 1
+                        if self.publish_clock:
+                            self.pub_clock.publish(Clock(clock=conv.time_from_ns(t_ns)))
+                    elif isinstance(sample, ImageFrame) and sample.sensor in ("cam0", "depth"):
+                        self._enqueue_image(replace(sample, t_ns=t_ns))
+                if not self.loop or t_first is None:
+                    break
+                shift_ns += (t_last - t_first) + 50_000_000  # next loop starts after the last stamp
+                self.counts["loops"] += 1
+                self.get_logger().info(f"replay loop {self.counts['loops']} finished, restarting")
+        except Genie4DError as exc:
+            self.get_logger().error(f"replay stopped: {exc}")
+        finally:
+            self._images.put(None)
+            self._image_thread.join(timeout=5.0)
+            self.get_logger().info(f"replay finished: {self.counts}, dropped input messages: "
+                                   f"{dict(self.source.skips)}")
+            self.done.set()
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name="genie4d/ingest", hardware_id=str(self.source.path),
+                                  message="replaying" if not self.done.is_set() else "finished")
+        values = {**self.counts, **{f"input_dropped_{k}": v for k, v in self.source.skips.items()}}
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        if self.counts["images_dropped_backpressure"] or self.source.skips:
+            status.level = DiagnosticStatus.WARN
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        self._replay_thread.join(timeout=5.0)
+        self.source.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=argv if argv is not None else sys.argv)
+    node = None
+    try:
+        node = IngestNode()
+        while rclpy.ok() and not (node.exit_when_done and node.done.is_set()):
+            rclpy.spin_once(node, timeout_sec=0.1)
+        if node.done.is_set():
+            node._publish_diagnostics()
+            time.sleep(0.5)  # let reliable subscribers take the last messages
+    except Genie4DError as exc:
+        print(f"ingest: error: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

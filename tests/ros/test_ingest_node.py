@@ -1,0 +1,110 @@
+"""The ingest node replays a bag over real DDS: every image, CameraInfo, IMU sample and /clock tick arrives, with
+the source's stamps and values, REP-145 covariances, and the camera mount on /tf_static."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from genie4d_core.io import open_writer
+from genie4d_core.io.calibration import euroc_cam0
+from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
+
+pytestmark = pytest.mark.ros
+T0 = 1_403_636_579_763_555_584
+
+
+def write_bag(path, n_imu=120, bad_imu_at=None):
+    cam = replace(euroc_cam0(), width=64, height=48, fx=45.0, fy=45.0, cx=32.0, cy=24.0)
+    rng = np.random.default_rng(0)
+    imu, images = [], []
+    with open_writer("mcap", path, {"cam0": cam}, ImuNoise()) as w:
+        for i in range(n_imu):
+            t = T0 + i * 5_000_000
+            gyro = np.array([np.nan, 0, 0]) if i == bad_imu_at else rng.normal(size=3)
+            s = ImuSample(t, gyro, rng.normal(size=3), "imu0")
+            w.write(s)
+            if i != bad_imu_at:
+                imu.append(s)
+            if i % 10 == 0:
+                f = ImageFrame(t, rng.integers(0, 256, (48, 64), dtype=np.uint8), "mono8", "cam0", "cam0")
+                w.write(f)
+                w.write(ImageFrame(t, rng.uniform(1, 5, (48, 64)).astype(np.float32), "32FC1", "depth", "cam0"))
+                images.append(f)
+    return cam, imu, images
+
+
+def test_ingest_replays_every_message(ros_env, rclpy_context, tmp_path) -> None:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import CameraInfo, Image, Imu
+    from tf2_msgs.msg import TFMessage
+
+    from genie4d_ros import conversions as conv
+
+    cam, imu, images = write_bag(tmp_path / "in.mcap", bad_imu_at=7)
+    node = rclpy.create_node("ingest_test_listener", context=rclpy_context)
+    got: dict[str, list] = {k: [] for k in ("image", "info", "depth", "imu", "clock", "tf")}
+    reliable = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Image, "camera/image_raw", got["image"].append, reliable)
+    node.create_subscription(CameraInfo, "camera/camera_info", got["info"].append, reliable)
+    node.create_subscription(Image, "camera/depth/image_raw", got["depth"].append, reliable)
+    node.create_subscription(Imu, "imu/data_raw", got["imu"].append, reliable)
+    node.create_subscription(Clock, "/clock", got["clock"].append, reliable)
+    node.create_subscription(TFMessage, "/tf_static", got["tf"].append,
+                             QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                                        reliability=ReliabilityPolicy.RELIABLE))
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    # the publisher starts only once our subscriptions exist (replay start is not synchronised with discovery)
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args",
+                             "-p", f"path:={tmp_path / 'in.mcap'}", "-p", "rate:=0.5"],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while proc.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        out = proc.communicate(timeout=10)[0]
+        executor.shutdown()
+        node.destroy_node()
+    assert proc.returncode == 0, out
+    if not got["imu"] or conv.ns_from_time(got["imu"][0].header.stamp) != imu[0].t_ns:
+        pytest.fail(f"replay started before discovery matched: {len(got['imu'])} IMU messages\n{out}")
+    assert len(got["imu"]) == len(imu), out
+    assert [conv.ns_from_time(m.header.stamp) for m in got["imu"]] == [s.t_ns for s in imu]
+    back = conv.msg_to_imu(got["imu"][3])
+    assert np.allclose(back.gyro_radps, imu[3].gyro_radps) and np.allclose(back.accel_mps2, imu[3].accel_mps2)
+    assert got["imu"][0].orientation_covariance[0] == -1.0 and got["imu"][0].header.frame_id == "imu_link"
+    assert len(got["image"]) == len(images) and len(got["info"]) == len(images) and len(got["depth"]) == len(images)
+    frame = conv.msg_to_image(got["image"][2])
+    assert np.array_equal(frame.image, images[2].image) and frame.t_ns == images[2].t_ns
+    assert got["info"][0].k[0] == cam.fx and got["info"][0].header.frame_id == "camera_optical_frame"
+    assert len(got["clock"]) == len(imu)
+    tf = {t.child_frame_id: t for t in got["tf"][-1].transforms}
+    assert set(tf) == {"imu_link", "camera_optical_frame"}
+    assert np.allclose(conv.transform_to_matrix(tf["camera_optical_frame"]), cam.T_body_cam, atol=1e-9)
+    assert "non_finite" in out, "the dropped NaN sample is logged"
+
+
+def test_ingest_refuses_unknown_source_and_missing_path(ros_env) -> None:
+    for args, message in ((["-p", "source:=camera", "-p", "path:=x"], "source 'camera' is not available"),
+                          ([], "parameter 'path' is required"),
+                          (["-p", "path:=/no/such.mcap"], "no such file")):
+        proc = subprocess.run([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", *args], env=ros_env,
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
