@@ -23,6 +23,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "describe a recording as genie4d reads it: streams, calibration, rates, duration, dropped messages",
         "genie4d_ros.commands.info:register",
     ),
+    "launch": (
+        "run the node graph (config/graph.yaml) as one process per node, restarting crashed nodes",
+        "genie4d_ros.commands.launch:register",
+    ),
     "convert": (
         "convert a recording (EuRoC/TUM bag or folder, rosbag2, MCAP) to mcap, ros1, asl or tum",
         "genie4d_ros.commands.convert:register",

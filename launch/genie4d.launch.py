@@ -1,0 +1,34 @@
+"""ROS 2 launch file for full ROS installs: ``ros2 launch genie4d genie4d.launch.py [config:=euroc] [path:=BAG]``.
+
+It reads the same graph description as ``genie4d launch`` (config/graph.yaml), so there is one list of nodes.
+"""
+from __future__ import annotations
+
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+from genie4d_ros.launcher import load_graph, resolve_params_file
+from launch import LaunchDescription
+
+
+def _nodes(context, *args, **kwargs):
+    config = LaunchConfiguration("config").perform(context) or None
+    path = LaunchConfiguration("path").perform(context)
+    params_file = resolve_params_file(config)
+    nodes = []
+    for spec in load_graph():
+        parameters = [str(params_file)] if params_file else []
+        if spec.name == "ingest" and path:
+            parameters.append({"path": path})
+        nodes.append(Node(package="genie4d", executable=spec.executable, name=spec.name, parameters=parameters,
+                          output="screen", respawn=spec.max_restarts > 0))
+    return nodes
+
+
+def generate_launch_description() -> LaunchDescription:
+    return LaunchDescription([
+        DeclareLaunchArgument("config", default_value="euroc", description="preset (euroc, tum, phone) or YAML"),
+        DeclareLaunchArgument("path", default_value="", description="recording replayed by the ingest node"),
+        OpaqueFunction(function=_nodes),
+    ])

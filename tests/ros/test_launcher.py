@@ -1,0 +1,87 @@
+"""The pip-path launcher: graph description, presets, restart of a killed node, ordered shutdown."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from test_ingest_node import write_bag
+
+from genie4d_core.errors import ConfigError
+from genie4d_ros.commands.launch import parse_overrides
+from genie4d_ros.launcher import Launcher, NodeSpec, load_graph, resolve_params_file
+
+pytestmark = pytest.mark.ros
+
+
+def test_graph_and_presets() -> None:
+    specs = load_graph()
+    assert specs[0].name == "ingest" and specs[0].required
+    for preset in ("euroc", "tum", "phone"):
+        assert resolve_params_file(preset).name == f"{preset}.yaml"
+    with pytest.raises(ConfigError, match="unknown config preset 'mars'"):
+        resolve_params_file("mars")
+
+
+def test_bad_graph_is_a_config_error(tmp_path) -> None:
+    (tmp_path / "g.yaml").write_text("nodes:\n  - name: a\n")
+    with pytest.raises(ConfigError, match="invalid graph description"):
+        load_graph(tmp_path / "g.yaml")
+    (tmp_path / "h.yaml").write_text("nodes:\n  - {name: a, module: m}\n  - {name: a, module: m}\n")
+    with pytest.raises(ConfigError, match="unique"):
+        load_graph(tmp_path / "h.yaml")
+
+
+def test_parse_overrides() -> None:
+    assert parse_overrides(["ingest.rate:=2.0", "ingest.loop=true"]) == {"ingest": ["rate:=2.0", "loop:=true"]}
+    with pytest.raises(ConfigError):
+        parse_overrides(["rate:=2"])
+
+
+def test_killed_node_is_restarted_and_graph_stops_cleanly(ros_env, tmp_path) -> None:
+    write_bag(tmp_path / "in.mcap", n_imu=400)
+    spec = NodeSpec("ingest", "genie4d_ros.nodes.ingest", "ingest", max_restarts=2, window_s=60.0, required=True)
+    launcher = Launcher([spec], resolve_params_file("euroc"),
+                        {"ingest": [f"path:={tmp_path / 'in.mcap'}", "loop:=true"]}, env=ros_env,
+                        log_dir=tmp_path / "logs")
+    thread = threading.Thread(target=launcher.run, kwargs={"timeout_s": 60.0, "poll_s": 0.05}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while "ingest" not in launcher.running and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(2.0)
+    first = launcher.running["ingest"].proc
+    os.kill(first.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 20
+    while launcher.running["ingest"].proc is first and time.monotonic() < deadline:
+        time.sleep(0.05)
+    second = launcher.running["ingest"].proc
+    assert second is not first and second.poll() is None, launcher.events
+    assert any("crashed (exit -9); restarting (1/2)" in e for e in launcher.events)
+    time.sleep(1.0)
+    launcher.stop()
+    thread.join(timeout=30)
+    assert second.poll() is not None and "graph stopped" in launcher.events[-1]
+    assert "replaying" in (tmp_path / "logs" / "ingest.log").read_text()
+
+
+def test_launch_cli_refuses_unknown_nodes(ros_env) -> None:
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "launch", "--nodes", "nope"], env=ros_env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "unknown node(s) ['nope']" in proc.stderr
+
+
+def test_ros_launch_file_reads_the_same_graph() -> None:
+    pytest.importorskip("launch_ros", reason="launch_ros is not packaged on the pip path (full ROS installs only)")
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "launch" / "genie4d.launch.py"
+    spec = importlib.util.spec_from_file_location("genie4d_launch", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.generate_launch_description() is not None
