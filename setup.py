@@ -41,6 +41,7 @@ setup(
         "console_scripts": [
             "genie4d = genie4d_ros.cli:main",
             "ingest = genie4d_ros.nodes.ingest:main",
+            "recorder = genie4d_ros.nodes.recorder:main",
         ],
     },
 )

@@ -23,6 +23,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "describe a recording as genie4d reads it: streams, calibration, rates, duration, dropped messages",
         "genie4d_ros.commands.info:register",
     ),
+    "run": (
+        "main job: replay a recording through the node graph, record every topic, write a report",
+        "genie4d_ros.commands.run:register",
+    ),
     "launch": (
         "run the node graph (config/graph.yaml) as one process per node, restarting crashed nodes",
         "genie4d_ros.commands.launch:register",

@@ -48,6 +48,10 @@ class IngestNode(Node):
         p("publish_clock", True, ParameterDescriptor(description="publish /clock from the source stamps"))
         p("image_queue_depth", 4, ParameterDescriptor(description="images buffered before the oldest is dropped",
                                                       integer_range=[IntegerRange(from_value=1, to_value=100)]))
+        p("wait_for_subscribers", 0, ParameterDescriptor(
+            description="before replaying, wait until this many subscribers listen to the IMU and image topics",
+            integer_range=[IntegerRange(from_value=0, to_value=100)]))
+        p("wait_timeout_s", 10.0, ParameterDescriptor(description="give up waiting for subscribers after this"))
         p("exit_when_done", True, ParameterDescriptor(description="shut the node down when the replay ends"))
         p("base_frame", "base_link", ParameterDescriptor(description="body frame"))
         p("imu_frame", "imu_link", ParameterDescriptor(description="IMU frame (published in the Imu header)"))
@@ -65,6 +69,8 @@ class IngestNode(Node):
         self.start_offset_ns = int(float(g("start_offset_s").value) * 1e9)
         self.publish_clock = bool(g("publish_clock").value)
         self.exit_when_done = bool(g("exit_when_done").value)
+        self.wait_for_subscribers = int(g("wait_for_subscribers").value)
+        self.wait_timeout_s = float(g("wait_timeout_s").value)
         self.base_frame, self.imu_frame = g("base_frame").value, g("imu_frame").value
         self.camera_frame = g("camera_frame").value
         self.source = open_source(path)
@@ -131,8 +137,20 @@ class IngestNode(Node):
                 except queue.Empty:
                     pass
 
+    def _wait_for_subscribers(self) -> None:
+        deadline = time.monotonic() + self.wait_timeout_s
+        while not self._stop.is_set() and time.monotonic() < deadline:
+            if min(self.pub_imu.get_subscription_count(),
+                   self.pub_image.get_subscription_count()) >= self.wait_for_subscribers:
+                return
+            self._stop.wait(0.05)
+        self.get_logger().warning(f"replaying without {self.wait_for_subscribers} subscribers after "
+                                  f"{self.wait_timeout_s:.0f} s")
+
     def _replay(self) -> None:
         shift_ns = 0
+        if self.wait_for_subscribers:
+            self._wait_for_subscribers()
         try:
             while not self._stop.is_set():
                 t_first = t_last = None
