@@ -10,7 +10,10 @@ PYTEST_ARGS ?=
 SETUP_INPUTS := tools/setup.sh setup.py setup.cfg package.xml $(wildcard requirements/*.txt) \
                 $(shell find msg_defs msg_compat -type f 2>/dev/null)
 
-.PHONY: setup run test lint slow doctor clean distclean
+# The bundled samples (deterministic: the same command gives byte-identical files). Half resolution keeps them small.
+SAMPLE_OPTS := --seed 0 --resolution-scale 0.5 --no-gt-frames --quiet
+
+.PHONY: setup run test lint slow doctor bags clean distclean
 
 setup: $(STAMP)
 
@@ -20,8 +23,17 @@ $(STAMP): $(SETUP_INPUTS)
 
 run: setup
 	$(VENV)/bin/genie4d doctor
+	$(VENV)/bin/genie4d run --bag bags/euroc_synth_10s.mcap
 
-doctor: run
+doctor: setup
+	$(VENV)/bin/genie4d doctor
+
+bags: setup
+	rm -rf bags/euroc_synth_10s.mcap bags/euroc_synth_10s bags/tum_dynamic_synth_3s.mcap bags/tum_dynamic_synth_3s
+	$(VENV)/bin/genie4d synth --preset euroc --duration 10 --format mcap --out bags/euroc_synth_10s.mcap \
+		--sensors imu,cam0 $(SAMPLE_OPTS)
+	$(VENV)/bin/genie4d synth --preset tum-dynamic --duration 3 --format mcap --out bags/tum_dynamic_synth_3s.mcap \
+		--sensors imu,cam0,depth $(SAMPLE_OPTS)
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -19,6 +19,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "check the installation: versions, message packages, a DDS pub/sub self-test",
         "genie4d_ros.doctor:register",
     ),
+    "synth": (
+        "generate a synthetic sequence (euroc, tum-dynamic, phone) with full ground truth in any format",
+        "genie4d_ros.commands.synth:register",
+    ),
     "info": (
         "describe a recording as genie4d reads it: streams, calibration, rates, duration, dropped messages",
         "genie4d_ros.commands.info:register",

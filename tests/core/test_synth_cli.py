@@ -1,0 +1,89 @@
+"""`genie4d synth` writes every format with its ground truth beside it, deterministically."""
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from genie4d_core.io import open_source
+from genie4d_core.io.groundtruth import read_tum_trajectory, write_tum_trajectory
+from genie4d_core.types import ImageFrame, ImuSample, PoseSample
+
+SMALL = ["--seed", "3", "--duration", "1.0", "--resolution-scale", "0.25", "--quiet"]
+
+
+def synth(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "synth", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def digest(path: Path) -> str:
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(str(f.relative_to(path) if path.is_dir() else "").encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("fmt,name,preset", [("mcap", "e.mcap", "euroc"), ("ros1", "t.bag", "tum-dynamic"),
+                                             ("asl", "asl", "euroc"), ("tum", "tum", "tum-dynamic")])
+def test_synth_every_format(tmp_path, fmt, name, preset) -> None:
+    out = tmp_path / name
+    proc = synth("--preset", preset, "--format", fmt, "--out", str(out), *SMALL)
+    assert proc.returncode == 0, proc.stderr
+    gt = (out if fmt in ("asl", "tum") else tmp_path / Path(name).stem) / "gt"
+    for f in ("state_groundtruth.csv", "groundtruth_body_tum.txt", "groundtruth_camera_tum.txt", "actions.csv",
+              "scene.json", "tracks.npz", "README.md"):
+        assert (gt / f).is_file(), f
+    assert len(list((gt / "frames").glob("*.npz"))) > 0
+    with open_source(out) as src:
+        samples = list(src)
+        assert not src.skips
+    imu = [s for s in samples if isinstance(s, ImuSample)]
+    cam = [s for s in samples if isinstance(s, ImageFrame) and s.sensor == "cam0"]
+    rate = 30 if preset == "tum-dynamic" else 20
+    assert len(imu) >= 200 and abs(len(cam) - rate) <= 1
+    assert src.cameras["cam0"].width == cam[0].width
+    assert any(isinstance(s, PoseSample) for s in samples), "ground truth travels in the recording too"
+    if preset == "tum-dynamic" and fmt in ("ros1", "tum"):
+        assert any(isinstance(s, ImageFrame) and s.sensor == "depth" for s in samples)
+
+
+def test_synth_is_deterministic(tmp_path) -> None:
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    for out in (a, b):
+        assert synth("--preset", "euroc", "--format", "mcap", "--out", str(out), *SMALL).returncode == 0
+    assert digest(a) == digest(b) and digest(tmp_path / "a") == digest(tmp_path / "b")
+    c = tmp_path / "c.mcap"
+    assert synth("--preset", "euroc", "--format", "mcap", "--out", str(c), *SMALL[:1], "4", *SMALL[2:]).returncode == 0
+    assert digest(a) != digest(c)
+
+
+def test_synth_along_a_given_trajectory(tmp_path) -> None:
+    t = np.arange(0, 3.0, 0.01)
+    poses = [PoseSample(int(1e18) + int(x * 1e9), np.array([np.cos(x), np.sin(x), 1.5 + 0.1 * x]),
+                        np.array([0, 0, np.sin(x / 2), np.cos(x / 2)])) for x in t]
+    write_tum_trajectory(tmp_path / "traj.txt", poses)
+    out = tmp_path / "along.mcap"
+    proc = synth("--preset", "euroc", "--format", "mcap", "--out", str(out), "--trajectory", str(tmp_path / "traj.txt"),
+                 "--no-gt-frames", *SMALL)
+    assert proc.returncode == 0, proc.stderr
+    body = read_tum_trajectory(tmp_path / "along" / "gt" / "groundtruth_body_tum.txt")
+    by_t = {p.t_ns: p for p in poses}
+    hits = [b for b in body if b.t_ns in by_t]
+    assert hits, "ground truth shares stamps with the given trajectory"
+    assert max(np.linalg.norm(b.p_parent_m - by_t[b.t_ns].p_parent_m) for b in hits) < 1e-6
+
+
+def test_synth_refuses_bad_requests(tmp_path) -> None:
+    proc = synth("--preset", "euroc", "--format", "mcap", "--out", str(tmp_path / "x.bag"), *SMALL)
+    assert proc.returncode == 2 and "must end in .mcap" in proc.stderr
+    (tmp_path / "bad.txt").write_text("1.0 0 0 0 0 0 0 1\n")
+    proc = synth("--preset", "euroc", "--format", "mcap", "--out", str(tmp_path / "y.mcap"), "--trajectory",
+                 str(tmp_path / "bad.txt"), *SMALL)
+    assert proc.returncode == 2 and "--trajectory" in proc.stderr
