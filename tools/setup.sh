@@ -3,7 +3,8 @@
 #   1. .venv with Python 3.11 (PYTHON=... to choose the interpreter)
 #   2. torch==2.13.0 first (the CPU build on local disk; any other spec would fetch a CUDA build)
 #   3. ROS 2 Kilted wheels, test tools and the project (editable), all versions from requirements/constraints.txt
-#   4. genie4d_msgs (msg_defs/) built with plain CMake into the venv prefix;
+#   4. evo's published trajectory files for the evaluation tests (tools/fetch_evo_testdata.sh, pinned sdist + sha256)
+#   5. genie4d_msgs (msg_defs/) built with plain CMake into the venv prefix;
 #      tf2_msgs (msg_compat/) likewise, only when no tf2_msgs is importable
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -54,6 +55,9 @@ if ! "$PY" -c 'import tf2_msgs.msg' 2>/dev/null || [ -f "$VENV/share/tf2_msgs/ge
   touch "$VENV/share/tf2_msgs/genie4d_compat"   # marks our build so later runs keep it up to date
 fi
 build_interfaces msg_defs genie4d_msgs
+
+step "fetching evo's real trajectory files (test oracle data) into build/evo_testdata"
+PIP="$PY -m pip" bash tools/fetch_evo_testdata.sh "$ROOT/build/evo_testdata"
 
 "$PY" -c 'import genie4d_msgs.msg, tf2_msgs.msg, rclpy' || { echo "genie4d setup: message packages do not import" >&2; exit 1; }
 step "done: $VENV ($("$PY" --version))"

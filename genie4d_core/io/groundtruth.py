@@ -6,6 +6,7 @@ TUM: ``timestamp tx ty tz qx qy qz qw`` (float seconds, x y z w), ``#`` comments
 """
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -21,6 +22,23 @@ EUROC_STATE_HEADER = (
 )
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
 
+log = logging.getLogger("genie4d.io")
+DUPLICATE_POLICIES = ("keep_first", "error")
+
+
+def _check_order(path: Path, line_no: int, t_ns: int, prev_ns: int | None, on_duplicate: str) -> bool:
+    """True to keep the row. Real published files repeat a stamp now and then (TUM fr2_desk, some EuRoC
+    estimates): by default the first row of a stamp is kept and the repeat logged; stamps going back are an error."""
+    if on_duplicate not in DUPLICATE_POLICIES:
+        raise ValueError(f"on_duplicate must be one of {DUPLICATE_POLICIES}, got {on_duplicate!r}")
+    if prev_ns is None or t_ns > prev_ns:
+        return True
+    if t_ns == prev_ns and on_duplicate == "keep_first":
+        log.warning("%s line %d: repeated timestamp %d, row skipped", path, line_no, t_ns)
+        return False
+    what = "repeated" if t_ns == prev_ns else "not increasing"
+    raise SourceError(f"line {line_no}: timestamps {what} ({t_ns} after {prev_ns})", path=path)
+
 
 def _data_rows(path: Path, sep: str | None) -> list[tuple[int, list[str]]]:
     rows = []
@@ -33,8 +51,9 @@ def _data_rows(path: Path, sep: str | None) -> list[tuple[int, list[str]]]:
     return rows
 
 
-def read_euroc_state_csv(path: str | Path) -> list[GroundTruthState]:
-    """Read an EuRoC state CSV (17 columns; a pose-only CSV with 8 columns gives zero velocity and biases)."""
+def read_euroc_state_csv(path: str | Path, on_duplicate: str = "keep_first") -> list[GroundTruthState]:
+    """Read an EuRoC state CSV (17 columns; a pose-only CSV with 8 columns gives zero velocity and biases).
+    on_duplicate: ``keep_first`` (skip a repeated stamp, logged) or ``error``."""
     path = Path(path)
     states: list[GroundTruthState] = []
     for line_no, cols in _data_rows(path, ","):
@@ -47,8 +66,8 @@ def read_euroc_state_csv(path: str | Path) -> list[GroundTruthState]:
             raise SourceError(f"line {line_no}: not a number ({exc})", path=path) from None
         if len(cols) == 8:
             v = np.concatenate([v, np.zeros(9)])
-        if states and t_ns <= states[-1].t_ns:
-            raise SourceError(f"line {line_no}: timestamps not increasing ({t_ns} after {states[-1].t_ns})", path=path)
+        if not _check_order(path, line_no, t_ns, states[-1].t_ns if states else None, on_duplicate):
+            continue
         states.append(GroundTruthState(t_ns, v[0:3], v[3:7], v[7:10], v[10:13], v[13:16]))
     if not states:
         raise SourceError("no ground-truth rows", path=path)
@@ -66,8 +85,9 @@ def write_euroc_state_csv(path: str | Path, states: Iterable[GroundTruthState]) 
             f.write(f"{int(s.t_ns)}," + ",".join(f"{x:.9g}" for x in vals) + "\n")
 
 
-def read_tum_trajectory(path: str | Path, parent_frame: str = "world", child_frame: str = "camera") -> list[PoseSample]:
-    """Read a TUM trajectory (``timestamp tx ty tz qx qy qz qw``, seconds)."""
+def read_tum_trajectory(path: str | Path, parent_frame: str = "world", child_frame: str = "camera",
+                        on_duplicate: str = "keep_first") -> list[PoseSample]:
+    """Read a TUM trajectory (``timestamp tx ty tz qx qy qz qw``, seconds). on_duplicate as for the EuRoC CSV."""
     path = Path(path)
     poses: list[PoseSample] = []
     for line_no, cols in _data_rows(path, None):
@@ -79,8 +99,8 @@ def read_tum_trajectory(path: str | Path, parent_frame: str = "world", child_fra
             v = np.array([float(c) for c in cols[1:]])
         except ValueError as exc:
             raise SourceError(f"line {line_no}: not a number ({exc})", path=path) from None
-        if poses and t_ns <= poses[-1].t_ns:
-            raise SourceError(f"line {line_no}: timestamps not increasing", path=path)
+        if not _check_order(path, line_no, t_ns, poses[-1].t_ns if poses else None, on_duplicate):
+            continue
         poses.append(PoseSample(t_ns, v[0:3], v[3:7], parent_frame, child_frame))
     if not poses:
         raise SourceError("no trajectory rows", path=path)

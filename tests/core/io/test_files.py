@@ -111,3 +111,30 @@ def test_state_csv_and_tum_round_trip(tmp_path) -> None:
     back_poses = read_tum_trajectory(tmp_path / "traj.txt")
     assert [p.t_ns for p in back_poses] == [p.t_ns for p in poses]
     assert np.allclose(back_poses[4].quat_xyzw, poses[4].quat_xyzw, rtol=1e-8)
+
+
+def test_repeated_stamps_in_real_files(tmp_path) -> None:
+    from genie4d_core.io.errors import SourceError
+
+    (tmp_path / "gt.txt").write_text("# tum\n1.0 0 0 0 0 0 0 1\n1.0 9 9 9 0 0 0 1\n2.0 1 0 0 0 0 0 1\n")
+    poses = read_tum_trajectory(tmp_path / "gt.txt")
+    assert [p.t_ns for p in poses] == [1_000_000_000, 2_000_000_000] and poses[0].p_parent_m[0] == 0.0
+    with pytest.raises(SourceError, match="line 3: timestamps repeated"):
+        read_tum_trajectory(tmp_path / "gt.txt", on_duplicate="error")
+
+
+def test_reads_evo_published_files_with_repeats() -> None:
+    """The real TUM fr2_desk ground truth repeats one stamp; it must still load (first row kept)."""
+    import os
+    from pathlib import Path
+
+    data = Path(os.environ.get("GENIE4D_EVO_TESTDATA", Path(__file__).resolve().parents[3] / "build" / "evo_testdata"))
+    if not (data / "fr2_desk_groundtruth.txt").is_file():
+        if os.environ.get("CI"):
+            pytest.fail(f"evo test data missing in {data} (make setup fetches it)")
+        pytest.skip(f"evo test data missing in {data}: run tools/fetch_evo_testdata.sh")
+    poses = read_tum_trajectory(data / "fr2_desk_groundtruth.txt")
+    stamps = [p.t_ns for p in poses]
+    assert len(poses) > 20000 and stamps == sorted(set(stamps))
+    states = read_euroc_state_csv(data / "V102_groundtruth.csv")
+    assert len(states) > 1000
