@@ -138,3 +138,30 @@ def test_reads_evo_published_files_with_repeats() -> None:
     assert len(poses) > 20000 and stamps == sorted(set(stamps))
     states = read_euroc_state_csv(data / "V102_groundtruth.csv")
     assert len(states) > 1000
+
+
+def test_reads_a_real_ros1_bag_from_evo() -> None:
+    """evo's test data include a real ROS 1 bag (PoseStamped ground truth and two SLAM estimates)."""
+    import os
+    from pathlib import Path
+
+    from rosbags.highlevel import AnyReader
+
+    from genie4d_core.io import open_source
+
+    data = Path(os.environ.get("GENIE4D_EVO_TESTDATA", Path(__file__).resolve().parents[3] / "build" / "evo_testdata"))
+    bag = data / "ROS_example.bag"
+    if not bag.is_file():
+        if os.environ.get("CI"):
+            pytest.fail(f"{bag} missing (make setup fetches it)")
+        pytest.skip(f"{bag} missing: run tools/fetch_evo_testdata.sh")
+    with open_source(bag, require_calibration=False, ground_truth_topic="ORB-SLAM") as src:
+        ours = src.ground_truth()
+    with AnyReader([bag]) as reader:
+        conn = next(c for c in reader.connections if c.topic == "ORB-SLAM")
+        ref = [reader.deserialize(raw, conn.msgtype) for _, _, raw in reader.messages([conn])]
+    assert len(ours) == len(ref) == 8362
+    last = ref[-1].pose
+    assert np.allclose(ours[-1].p_parent_m, [last.position.x, last.position.y, last.position.z])
+    assert np.allclose(ours[-1].quat_xyzw, [last.orientation.x, last.orientation.y, last.orientation.z,
+                                            last.orientation.w])
