@@ -29,11 +29,11 @@ doctor: setup
 	$(VENV)/bin/genie4d doctor
 
 bags: setup
-	rm -rf bags/euroc_synth_10s.mcap bags/euroc_synth_10s bags/tum_dynamic_synth_3s.mcap bags/tum_dynamic_synth_3s
+	rm -rf bags/euroc_synth_10s.mcap bags/euroc_synth_10s bags/tum_dynamic_synth_2s.mcap bags/tum_dynamic_synth_2s
 	$(VENV)/bin/genie4d synth --preset euroc --duration 10 --format mcap --out bags/euroc_synth_10s.mcap \
 		--sensors imu,cam0 $(SAMPLE_OPTS)
-	$(VENV)/bin/genie4d synth --preset tum-dynamic --duration 3 --format mcap --out bags/tum_dynamic_synth_3s.mcap \
-		--sensors imu,cam0,depth $(SAMPLE_OPTS)
+	$(VENV)/bin/genie4d synth --preset tum-dynamic --duration 2 --format mcap --out bags/tum_dynamic_synth_2s.mcap \
+		--sensors imu,cam0,depth --depth-encoding 16UC1 $(SAMPLE_OPTS)
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -13,7 +13,7 @@ _SMALL = 1e-6
 def hat(v: np.ndarray) -> np.ndarray:
     """(..., 3) -> (..., 3, 3) skew-symmetric matrix with ``hat(a) @ b == cross(a, b)``."""
     v = np.asarray(v, dtype=float)
-    W = np.zeros(v.shape[:-1] + (3, 3))
+    W = np.zeros((*v.shape[:-1], 3, 3))
     W[..., 0, 1], W[..., 0, 2] = -v[..., 2], v[..., 1]
     W[..., 1, 0], W[..., 1, 2] = v[..., 2], -v[..., 0]
     W[..., 2, 0], W[..., 2, 1] = -v[..., 1], v[..., 0]
@@ -99,14 +99,14 @@ def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
                                (r[:, 1, 0] - r[:, 0, 1]) / s], axis=-1)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     q = np.where(q[:, 3:4] < 0, -q, q)
-    return q.reshape(R.shape[:-2] + (4,))
+    return q.reshape((*R.shape[:-2], 4))
 
 
 def rot_x(a: np.ndarray) -> np.ndarray:
     """(...,) angle [rad] -> (..., 3, 3) rotation about x."""
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
+    R = np.zeros((*a.shape, 3, 3))
     R[..., 0, 0] = 1.0
     R[..., 1, 1], R[..., 1, 2], R[..., 2, 1], R[..., 2, 2] = c, -s, s, c
     return R
@@ -116,7 +116,7 @@ def rot_y(a: np.ndarray) -> np.ndarray:
     """(...,) angle [rad] -> (..., 3, 3) rotation about y."""
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
+    R = np.zeros((*a.shape, 3, 3))
     R[..., 1, 1] = 1.0
     R[..., 0, 0], R[..., 0, 2], R[..., 2, 0], R[..., 2, 2] = c, s, -s, c
     return R
@@ -126,7 +126,7 @@ def rot_z(a: np.ndarray) -> np.ndarray:
     """(...,) angle [rad] -> (..., 3, 3) rotation about z."""
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
+    R = np.zeros((*a.shape, 3, 3))
     R[..., 2, 2] = 1.0
     R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1] = c, -s, s, c
     return R

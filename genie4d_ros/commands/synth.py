@@ -45,6 +45,12 @@ def trajectory_from_file(path: Path):
         raise ConfigError(f"--trajectory {path}: {exc}") from None
 
 
+def depth_m_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """32FC1 metres -> 16UC1 millimetres (0 = no data, as RGB-D drivers publish it; compresses far better)."""
+    mm = np.nan_to_num(depth_m, nan=0.0, posinf=0.0) * 1000.0
+    return np.clip(np.round(mm), 0, 65535).astype(np.uint16)
+
+
 def ground_truth_dir(out: Path, fmt: str) -> Path:
     return out if fmt in ("asl", "tum") else out.parent / out.stem
 
@@ -81,6 +87,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
                     writer.write(next_pose)
                 next_pose = next(pending, None)
             if isinstance(sample, ImageFrame):
+                if sample.sensor == "depth" and args.depth_encoding == "16UC1":
+                    sample = replace(sample, image=depth_m_to_mm(sample.image), encoding="16UC1")
                 if sample.sensor == image_sensor:
                     sample = replace(sample, sensor="cam0")
                     bar.update(1)
@@ -107,6 +115,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                                           "imu,cam0,depth,labels,instances)")
     parser.add_argument("--gt-frames", action=argparse.BooleanOptionalAction, default=True,
                         help="write per-frame depth/labels/instances to gt/frames (default: yes)")
+    parser.add_argument("--depth-encoding", choices=("32FC1", "16UC1"), default="32FC1",
+                        help="depth images in metres (float) or millimetres (uint16) in the recording")
     parser.add_argument("--gt-rate-hz", type=float, default=100.0, help="rate of the ground-truth poses in the bag")
     parser.add_argument("--distort", action=argparse.BooleanOptionalAction, default=None, help="radtan lens")
     parser.add_argument("--motion-blur", action=argparse.BooleanOptionalAction, default=None)

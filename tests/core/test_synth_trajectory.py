@@ -1,0 +1,108 @@
+"""Trajectories: spline interpolation is exact at its knots, analytic derivatives match finite differences."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from genie4d_core.synth import SmoothTrajectory, SplineTrajectory, Trajectory
+from genie4d_core.synth._so3 import log
+from genie4d_core.synth.trajectory import look_mount
+
+
+def _smooth() -> SmoothTrajectory:
+    return SmoothTrajectory.random(3, center_m=(0.0, -3.0, 1.5), amplitude_m=(2.0, 0.8, 0.5),
+                                   angle_mean_rad=(1.5, 0.1, 0.0), angle_amplitude_rad=(0.6, 0.2, 0.15),
+                                   period_range_s=(2.0, 6.0), R_look_body=look_mount(np.eye(3)), still_s=0.3,
+                                   ramp_s=0.7)
+
+
+def _check_derivatives(traj: Trajectory, t: np.ndarray, h: float, rtol_scale: float) -> None:
+    st, sp, sm = traj.evaluate(t), traj.evaluate(t + h), traj.evaluate(t - h)
+    v_fd = (sp.p_world_m - sm.p_world_m) / (2 * h)
+    a_fd = (sp.v_world_mps - sm.v_world_mps) / (2 * h)
+    w_fd = log(np.swapaxes(sm.R_world_body, -1, -2) @ sp.R_world_body) / (2 * h)
+    np.testing.assert_allclose(st.v_world_mps, v_fd, atol=rtol_scale * (1 + np.abs(v_fd).max()))
+    np.testing.assert_allclose(st.a_world_mps2, a_fd, atol=rtol_scale * (1 + np.abs(a_fd).max()))
+    np.testing.assert_allclose(st.omega_body_radps, w_fd, atol=rtol_scale * (1 + np.abs(w_fd).max()))
+
+
+def test_smooth_trajectory_derivatives_match_finite_differences() -> None:
+    traj = _smooth()
+    t = np.linspace(0.05, 9.0, 57)
+    _check_derivatives(traj, t, 1e-5, 1e-6)
+    st = traj.evaluate(np.array([0.0, 0.2]))  # still phase: at rest
+    np.testing.assert_allclose(st.v_world_mps, 0.0, atol=1e-12)
+    np.testing.assert_allclose(st.omega_body_radps, 0.0, atol=1e-12)
+
+
+def test_smooth_trajectory_stays_in_bounds_and_excites_the_imu() -> None:
+    traj = _smooth()
+    st = traj.evaluate(np.linspace(0.0, 60.0, 6001))
+    assert np.all(np.abs(st.p_world_m - [0.0, -3.0, 1.5]) <= np.array([2.0, 0.8, 0.5]) + 1e-9)
+    assert np.abs(st.a_world_mps2).max() > 1.0
+    assert np.abs(st.omega_body_radps).max() > 0.3
+
+
+@pytest.mark.parametrize("irregular", [False, True])
+def test_spline_passes_through_its_poses(irregular: bool) -> None:
+    src = _smooth()
+    rng = np.random.default_rng(0)
+    t_ns = 1_403_636_579_763_555_584 + np.arange(0, 6_000_000_000, 20_000_000, dtype=np.int64)
+    if irregular:
+        t_ns = t_ns + rng.integers(-4_000_000, 4_000_000, size=len(t_ns))
+    st = src.evaluate((t_ns - t_ns[0]) * 1e-9)
+    spline = SplineTrajectory.from_poses(t_ns, st.p_world_m, st.quat_world_body_xyzw)
+    assert spline.t0_ns == int(t_ns[0])
+    assert spline.duration_s == pytest.approx((t_ns[-1] - t_ns[0]) * 1e-9)
+    at = spline.evaluate((t_ns - t_ns[0]) * 1e-9)
+    np.testing.assert_allclose(at.p_world_m, st.p_world_m, atol=1e-12)
+    np.testing.assert_allclose(at.R_world_body, st.R_world_body, atol=1e-12)
+    # Between the knots it stays close to the smooth source, derivatives included (after the source's fade-in,
+    # whose jerk is discontinuous at 1.0 s).
+    mid = 0.5 * ((t_ns[1:] - t_ns[0]) + (t_ns[:-1] - t_ns[0])) * 1e-9
+    mid = mid[(mid > 1.2) & (mid < mid[-5])]
+    sm, ss = spline.evaluate(mid), src.evaluate(mid)
+    assert np.abs(sm.p_world_m - ss.p_world_m).max() < 1e-4
+    assert np.abs(sm.v_world_mps - ss.v_world_mps).max() < 5e-3
+    assert np.abs(sm.a_world_mps2 - ss.a_world_mps2).max() < 0.1
+    assert np.abs(sm.omega_body_radps - ss.omega_body_radps).max() < 5e-3
+
+
+def test_spline_derivatives_match_finite_differences_and_are_continuous() -> None:
+    src = _smooth()
+    t_ns = np.arange(0, 4_000_000_000, 50_000_000, dtype=np.int64)
+    st = src.evaluate(t_ns * 1e-9)
+    spline = SplineTrajectory.from_poses(t_ns, st.p_world_m, st.quat_world_body_xyzw)
+    rng = np.random.default_rng(1)
+    t = np.sort(rng.uniform(0.1, 3.8, size=80))
+    _check_derivatives(spline, t, 1e-6, 1e-5)
+    knots = t_ns[1:-1] * 1e-9
+    left, right = spline.evaluate(knots - 1e-10), spline.evaluate(knots + 1e-10)
+    np.testing.assert_allclose(left.v_world_mps, right.v_world_mps, atol=1e-7)
+    np.testing.assert_allclose(left.a_world_mps2, right.a_world_mps2, atol=1e-6)
+    np.testing.assert_allclose(left.omega_body_radps, right.omega_body_radps, atol=1e-7)
+
+
+def test_spline_from_camera_pose_samples_recovers_the_body() -> None:
+    from genie4d_core.types import PoseSample
+
+    src = _smooth()
+    T_body_cam = np.eye(4)
+    T_body_cam[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    T_body_cam[:3, 3] = [0.1, -0.05, 0.02]
+    t_ns = np.arange(0, 2_000_000_000, 100_000_000, dtype=np.int64)
+    st = src.evaluate(t_ns * 1e-9)
+    T_wc = st.T_world_body @ T_body_cam
+    from genie4d_core.synth._so3 import matrix_to_quat_xyzw
+
+    q = matrix_to_quat_xyzw(T_wc[:, :3, :3])
+    poses = [PoseSample(int(t), T_wc[k, :3, 3], q[k], "world", "camera") for k, t in enumerate(t_ns)]
+    spline = SplineTrajectory.from_pose_samples(poses, T_body_child=T_body_cam)
+    np.testing.assert_allclose(spline.T_world_body(t_ns * 1e-9), st.T_world_body, atol=1e-12)
+
+
+def test_spline_rejects_bad_input() -> None:
+    with pytest.raises(ValueError, match="increasing"):
+        SplineTrajectory.from_poses([0, 0], np.zeros((2, 3)), np.tile([0, 0, 0, 1.0], (2, 1)))
+    with pytest.raises(ValueError, match="n >= 2"):
+        SplineTrajectory.from_poses([0], np.zeros((1, 3)), np.array([[0, 0, 0, 1.0]]))
