@@ -1,0 +1,390 @@
+"""Keyframe sliding-window visual-inertial smoother (GTSAM fixed-lag smoother).
+
+States per keyframe k: ``X(k)`` Pose3 = T_world_body, ``V(k)`` velocity v_world_mps, ``B(k)`` imuBias.ConstantBias.
+Between consecutive keyframes one ``CombinedImuFactor``; landmarks ``L(track_id)`` are explicit Point3 in the world
+with one ``GenericProjectionFactorCal3_S2`` (Huber) per keyframe observation, ``body_P_sensor = T_body_cam``.
+Measurements arrive as undistorted normalised coordinates and are scaled by the mean focal length onto a distortion-free
+``Cal3_S2(f, f, 0, 0, 0)`` so the noise stays in pixels. The graph only ever grows by new factors (no smart factors
+to re-create), which is what lets the fixed-lag smoother marginalise old keyframes and landmarks correctly.
+
+The estimator takes external feature tracks (``add_keyframe(t_ns, ids, norm)``): the image front-end and the
+real-data check (GTSAM's EqVIO file with its own tracks) feed the same entry point.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from enum import Enum
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, L, V, X
+
+from genie4d_core.slam.imu import ImuConfig, ImuIntegrator, ImuPropagator, make_preintegration_params
+from genie4d_core.types import ImuNoise, ImuSample
+
+log = logging.getLogger("genie4d.slam")
+
+
+class Status(str, Enum):
+    INITIALISING = "INITIALISING"
+    TRACKING = "TRACKING"
+    LOST = "LOST"
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Back-end settings."""
+
+    lag_s: float = 2.0
+    """Fixed-lag window [s]: keyframes and landmarks older than this are marginalised."""
+    smoother: str = "isam2"
+    """``batch`` (BatchFixedLagSmoother, LM over the window) or ``isam2`` (IncrementalFixedLagSmoother)."""
+    lm_max_iterations: int = 6
+    """LM iterations per update (batch smoother)."""
+    pixel_sigma_px: float = 1.0
+    """Reprojection noise [px]."""
+    huber_k: float = 1.5
+    """Huber threshold in units of sigma."""
+    min_observations: int = 3
+    """Keyframe observations a track needs before its landmark is triangulated."""
+    min_parallax_deg: float = 1.0
+    """Smallest ray angle between the extreme observations for triangulation [deg]."""
+    min_depth_m: float = 0.1
+    """Closest valid landmark depth [m]."""
+    max_depth_m: float = 60.0
+    """Farthest valid landmark depth [m]."""
+    max_triangulation_error_px: float = 3.0
+    """Largest reprojection error of a freshly triangulated landmark in any observing keyframe [px]."""
+    gate_px: float = 12.0
+    """A new observation of an existing landmark is rejected when it reprojects farther than this from the
+    IMU-predicted position [px]."""
+    prior_rot_sigma_rad: float = 0.01
+    """Initial-state prior: attitude [rad]."""
+    prior_pos_sigma_m: float = 0.001
+    """Initial-state prior: position [m] (gauge)."""
+    prior_vel_sigma_mps: float = 0.05
+    """Initial-state prior: velocity [m/s] (static start; moving starts pass their own)."""
+    prior_accel_bias_sigma_mps2: float = 0.1
+    """Initial-state prior: accelerometer bias [m/s²]."""
+    prior_gyro_bias_sigma_radps: float = 0.01
+    """Initial-state prior: gyro bias [rad/s]."""
+    max_speed_mps: float = 15.0
+    """A faster estimate is a divergence (status LOST)."""
+    zupt_vel_sigma_mps: float = 0.01
+    """Zero-velocity update: velocity prior on a keyframe flagged stationary [m/s]."""
+    zupt_pose_sigma: float = 0.002
+    """Zero-velocity update: no-motion (identity between-pose) sigma to the previous keyframe [rad, m]."""
+    max_vision_gap_s: float = 1.5
+    """Keyframes without any landmark observation for longer than this, after landmarks existed, mean LOST."""
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    """Preintegration settings."""
+
+
+@dataclass(frozen=True)
+class KeyframeState:
+    """Optimised state of one keyframe."""
+
+    t_ns: int
+    index: int
+    T_world_body: np.ndarray  # (4, 4)
+    v_world_mps: np.ndarray  # (3,)
+    accel_bias_mps2: np.ndarray  # (3,)
+    gyro_bias_radps: np.ndarray  # (3,)
+    landmarks_observed: int
+    landmarks_in_window: int
+
+
+def _triangulate(T_world_cams: list[np.ndarray], norms: list[np.ndarray]) -> np.ndarray:
+    """Linear (DLT) triangulation from normalised coordinates; returns the world point (3,)."""
+    A = []
+    for T, n in zip(T_world_cams, norms, strict=True):
+        R_cw = T[:3, :3].T
+        t_cw = -R_cw @ T[:3, 3]
+        P = np.hstack([R_cw, t_cw[:, None]])
+        A.append(n[0] * P[2] - P[0])
+        A.append(n[1] * P[2] - P[1])
+    _, _, Vt = np.linalg.svd(np.asarray(A))
+    Xh = Vt[-1]
+    return Xh[:3] / Xh[3] if abs(Xh[3]) > 1e-12 else np.full(3, np.nan)
+
+
+class SlidingWindowEstimator:
+    """Fixed-lag VIO back-end over keyframes with external feature tracks."""
+
+    def __init__(self, T_body_cam: np.ndarray, focal_px: float, imu_noise: ImuNoise,
+                 config: EstimatorConfig | None = None) -> None:
+        self.config = config or EstimatorConfig()
+        self.T_body_cam = np.asarray(T_body_cam, float)
+        self.body_P_cam = gtsam.Pose3(self.T_body_cam)
+        self.focal_px = float(focal_px)
+        self.cal = gtsam.Cal3_S2(self.focal_px, self.focal_px, 0.0, 0.0, 0.0)
+        self.params = make_preintegration_params(imu_noise, self.config.imu)
+        self.pixel_noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(self.config.huber_k),
+            gtsam.noiseModel.Isotropic.Sigma(2, self.config.pixel_sigma_px))
+        self.propagator = ImuPropagator(self.params, self.config.imu.max_dt_s)
+        self._next_index = 0  # keyframe keys are unique across re-initialisations
+        self._last_imu: ImuSample | None = None
+        self.counts = {"keyframes": 0, "landmarks": 0, "gated": 0, "optimiser_failures": 0}
+        self._clear()
+
+    # --- lifecycle -----------------------------------------------------------------------------------------------
+    def _clear(self) -> None:
+        self.status = Status.INITIALISING
+        self.reason = "waiting for initialisation"
+        self.initialised = False
+        self._smoother: gtsam.FixedLagSmoother | None = None
+        self._integrator: ImuIntegrator | None = None
+        self._kf: list[tuple[int, int]] = []  # (index, t_ns) of keyframes still in the window
+        self._kf_pose: dict[int, np.ndarray] = {}  # index -> T_world_cam (latest estimate)
+        self._pending: dict[int, list[tuple[int, np.ndarray]]] = {}  # track id -> [(kf index, norm)]
+        self._landmarks: dict[int, np.ndarray] = {}  # track id -> p_world (latest estimate)
+        self._last: KeyframeState | None = None
+        self._last_vision_t_ns: int | None = None
+        self._had_landmarks = False
+
+    def reset(self) -> None:
+        self._clear()
+
+    def initialise(self, t_ns: int, T_world_body: np.ndarray, v_world_mps: np.ndarray,
+                   accel_bias_mps2: np.ndarray, gyro_bias_radps: np.ndarray,
+                   vel_sigma_mps: float | None = None, rot_sigma_rad: float | None = None,
+                   accel_bias_sigma_mps2: float | None = None, gyro_bias_sigma_radps: float | None = None,
+                   held_imu: ImuSample | None = None) -> None:
+        """Start a segment with a prior on the first keyframe's state at ``t_ns`` (a camera stamp).
+
+        held_imu: the IMU reading in force at ``t_ns`` when initialising in the past (replaying a window);
+        default the latest sample."""
+        self._clear()
+        if held_imu is not None:
+            self._last_imu = held_imu
+        cfg = self.config
+        rs = cfg.prior_rot_sigma_rad if rot_sigma_rad is None else rot_sigma_rad
+        vs = cfg.prior_vel_sigma_mps if vel_sigma_mps is None else vel_sigma_mps
+        abs_ = cfg.prior_accel_bias_sigma_mps2 if accel_bias_sigma_mps2 is None else accel_bias_sigma_mps2
+        gbs = cfg.prior_gyro_bias_sigma_radps if gyro_bias_sigma_radps is None else gyro_bias_sigma_radps
+        if cfg.smoother == "isam2":
+            p = gtsam.ISAM2Params()
+            p.setRelinearizeThreshold(0.05)
+            p.relinearizeSkip = 1
+            self._smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, p)
+        else:
+            lm = gtsam.LevenbergMarquardtParams()
+            lm.setMaxIterations(cfg.lm_max_iterations)
+            lm.setRelativeErrorTol(1e-4)
+            self._smoother = gtsam.BatchFixedLagSmoother(cfg.lag_s, lm)
+        k = self._new_index()
+        pose = gtsam.Pose3(np.asarray(T_world_body, float))
+        vel = np.asarray(v_world_mps, float)
+        bias = gtsam.imuBias.ConstantBias(np.asarray(accel_bias_mps2, float), np.asarray(gyro_bias_radps, float))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([rs, rs, rs, cfg.prior_pos_sigma_m, cfg.prior_pos_sigma_m, cfg.prior_pos_sigma_m]))))
+        graph.add(gtsam.PriorFactorVector(V(k), vel, gtsam.noiseModel.Isotropic.Sigma(3, vs)))
+        graph.add(gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([abs_] * 3 + [gbs] * 3))))
+        values = gtsam.Values()
+        values.insert(X(k), pose)
+        values.insert(V(k), vel)
+        values.insert(B(k), bias)
+        ts = self._t_s(t_ns)
+        self._smoother.update(graph, values, {X(k): ts, V(k): ts, B(k): ts})
+        self._kf = [(k, t_ns)]
+        self._kf_pose[k] = pose.matrix() @ self.T_body_cam
+        self._integrator = ImuIntegrator(self.params, bias, t_ns, self._last_imu, cfg.imu.max_dt_s)
+        self.propagator.reset(gtsam.NavState(pose, vel), bias, t_ns, self._last_imu)
+        self._last = KeyframeState(t_ns, k, pose.matrix(), vel, bias.accelerometer(), bias.gyroscope(), 0, 0)
+        self.initialised = True
+        self.status = Status.TRACKING
+        self.reason = "initialised"
+        self._last_vision_t_ns = t_ns
+
+    def _new_index(self) -> int:
+        k = self._next_index
+        self._next_index += 1
+        return k
+
+    def _t_s(self, t_ns: int) -> float:
+        return t_ns * 1e-9
+
+    # --- inputs --------------------------------------------------------------------------------------------------
+    def add_imu(self, sample: ImuSample) -> None:
+        """Feed every (validated, time-ordered) IMU sample."""
+        self._last_imu = sample
+        if self._integrator is not None:
+            self._integrator.add(sample)
+        self.propagator.add(sample)
+
+    def predict(self, t_ns: int | None = None) -> gtsam.NavState | None:
+        """IMU-propagated state at ``t_ns`` (default: the latest IMU stamp) from the last optimised keyframe."""
+        return self.propagator.predict(t_ns)
+
+    def add_keyframe(self, t_ns: int, ids: np.ndarray, norm: np.ndarray,
+                     stationary: bool = False) -> KeyframeState | None:
+        """Add a keyframe with its tracks (ids (N,), undistorted normalised coordinates (N, 2)) and optimise.
+
+        stationary: the caller saw no image motion and a still IMU since the previous keyframe; the keyframe then
+        gets a zero-velocity prior and a no-motion constraint (keeps IMU drift at zero while parked).
+
+        Returns the optimised state, or None when not initialised or after a failure (status LOST, reason set)."""
+        if not self.initialised or self._smoother is None or self._integrator is None:
+            return None
+        if t_ns <= self._kf[-1][1]:
+            return self._last
+        cfg = self.config
+        k_prev, _ = self._kf[-1]
+        k = self._new_index()
+        self._integrator.integrate_until(t_ns)
+        pim = self._integrator.pim
+        prev = self._last
+        assert prev is not None
+        prev_bias = gtsam.imuBias.ConstantBias(prev.accel_bias_mps2, prev.gyro_bias_radps)
+        pred = pim.predict(gtsam.NavState(gtsam.Pose3(prev.T_world_body), prev.v_world_mps), prev_bias)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.CombinedImuFactor(X(k_prev), V(k_prev), X(k), V(k), B(k_prev), B(k), pim))
+        if stationary:
+            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
+                3, cfg.zupt_vel_sigma_mps)))
+            graph.add(gtsam.BetweenFactorPose3(X(k_prev), X(k), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(
+                6, cfg.zupt_pose_sigma)))
+            self.counts["zupt"] = self.counts.get("zupt", 0) + 1
+        values = gtsam.Values()
+        values.insert(X(k), pred.pose())
+        values.insert(V(k), pred.velocity())
+        values.insert(B(k), prev_bias)
+        ts = self._t_s(t_ns)
+        stamps = {X(k): ts, V(k): ts, B(k): ts}
+        T_world_cam_pred = pred.pose().matrix() @ self.T_body_cam
+        self._kf_pose[k] = T_world_cam_pred
+        self._kf.append((k, t_ns))
+        active = {i for i, _ in self._kf}
+
+        ids = np.asarray(ids, dtype=np.int64)
+        norm = np.asarray(norm, dtype=float).reshape(-1, 2)
+        observed = 0
+        seen = set()
+        for tid, n in zip(ids.tolist(), norm, strict=True):
+            seen.add(tid)
+            if tid in self._landmarks:
+                if self._gate(self._landmarks[tid], T_world_cam_pred, n):
+                    self._add_projection(graph, k, tid, n)
+                    stamps[L(tid)] = ts
+                    observed += 1
+                else:
+                    self.counts["gated"] += 1
+            else:
+                obs = [o for o in self._pending.get(tid, []) if o[0] in active]
+                obs.append((k, n))
+                self._pending[tid] = obs
+        # Tracks that ended before reaching a landmark are forgotten; new landmarks from the pending ones.
+        self._pending = {tid: obs for tid, obs in self._pending.items() if tid in seen}
+        for tid in list(self._pending):
+            obs = self._pending[tid]
+            if len(obs) < cfg.min_observations:
+                continue
+            p = self._try_triangulate(obs)
+            if p is None:
+                if len(obs) > 3 * cfg.min_observations:  # never triangulable (far / no parallax): stop retrying
+                    obs.pop(0)
+                continue
+            del self._pending[tid]
+            values.insert(L(tid), gtsam.Point3(p))
+            stamps[L(tid)] = ts
+            for ki, n in obs:
+                self._add_projection(graph, ki, tid, n)
+            self._landmarks[tid] = p
+            self.counts["landmarks"] += 1
+            observed += 1
+
+        try:
+            self._smoother.update(graph, values, stamps)
+            est = self._smoother.calculateEstimate()
+        except RuntimeError as exc:  # IndeterminantLinearSystem and friends
+            self.counts["optimiser_failures"] += 1
+            self._fail(f"optimiser failure: {str(exc).splitlines()[0][:120]}")
+            return None
+        return self._read_back(est, k, t_ns, observed)
+
+    # --- internals -----------------------------------------------------------------------------------------------
+    def _add_projection(self, graph: gtsam.NonlinearFactorGraph, k: int, tid: int, n: np.ndarray) -> None:
+        graph.add(gtsam.GenericProjectionFactorCal3_S2(
+            np.asarray(n, float) * self.focal_px, self.pixel_noise, X(k), L(tid), self.cal, False, False,
+            self.body_P_cam))
+
+    def _gate(self, p_world: np.ndarray, T_world_cam: np.ndarray, n: np.ndarray) -> bool:
+        R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+        pc = R.T @ (p_world - t)
+        if pc[2] < self.config.min_depth_m:
+            return False
+        err = np.linalg.norm(pc[:2] / pc[2] - n) * self.focal_px
+        return bool(err < self.config.gate_px)
+
+    def _try_triangulate(self, obs: list[tuple[int, np.ndarray]]) -> np.ndarray | None:
+        cfg = self.config
+        Ts = [self._kf_pose[ki] for ki, _ in obs]
+        ns = [n for _, n in obs]
+        # Parallax between the extreme rays (world frame).
+        r0 = Ts[0][:3, :3] @ np.array([ns[0][0], ns[0][1], 1.0])
+        r1 = Ts[-1][:3, :3] @ np.array([ns[-1][0], ns[-1][1], 1.0])
+        cosang = r0 @ r1 / (np.linalg.norm(r0) * np.linalg.norm(r1))
+        if np.degrees(np.arccos(np.clip(cosang, -1, 1))) < cfg.min_parallax_deg:
+            return None
+        p = _triangulate(Ts, ns)
+        if not np.all(np.isfinite(p)):
+            return None
+        for T, n in zip(Ts, ns, strict=True):
+            pc = T[:3, :3].T @ (p - T[:3, 3])
+            if not (cfg.min_depth_m <= pc[2] <= cfg.max_depth_m):
+                return None
+            if np.linalg.norm(pc[:2] / pc[2] - n) * self.focal_px > cfg.max_triangulation_error_px:
+                return None
+        return p
+
+    def _read_back(self, est: gtsam.Values, k: int, t_ns: int, observed: int) -> KeyframeState | None:
+        cfg = self.config
+        pose = est.atPose3(X(k))
+        vel = est.atVector(V(k))
+        bias = est.atConstantBias(B(k))
+        T = pose.matrix()
+        if not (np.all(np.isfinite(T)) and np.all(np.isfinite(vel))):
+            self._fail("non-finite estimate")
+            return None
+        if np.linalg.norm(vel) > cfg.max_speed_mps:
+            self._fail(f"divergence: speed {np.linalg.norm(vel):.1f} m/s")
+            return None
+        # Refresh the window's poses and landmarks; forget what the smoother marginalised.
+        self._kf = [(i, t) for i, t in self._kf if est.exists(X(i))]
+        self._kf_pose = {i: est.atPose3(X(i)).matrix() @ self.T_body_cam for i, _ in self._kf}
+        self._landmarks = {tid: est.atPoint3(L(tid)) for tid in self._landmarks if est.exists(L(tid))}
+        if observed > 0:
+            self._last_vision_t_ns = t_ns
+            self._had_landmarks = True
+        elif self._had_landmarks and self._last_vision_t_ns is not None and \
+                (t_ns - self._last_vision_t_ns) * 1e-9 > cfg.max_vision_gap_s:
+            self._fail(f"no landmark observed for {(t_ns - self._last_vision_t_ns) * 1e-9:.1f} s")
+            return None
+        self._integrator = ImuIntegrator(self.params, bias, t_ns, self._integrator.last_sample if self._integrator
+                                         else self._last_imu, cfg.imu.max_dt_s)
+        self.propagator.reset(gtsam.NavState(pose, vel), bias, t_ns, self._last_imu)
+        self._last = KeyframeState(t_ns, k, T, np.asarray(vel), bias.accelerometer(), bias.gyroscope(), observed,
+                                   len(self._landmarks))
+        self.counts["keyframes"] += 1
+        self.status = Status.TRACKING
+        self.reason = "tracking" if observed else "IMU only (no landmark observed)"
+        return self._last
+
+    def _fail(self, reason: str) -> None:
+        log.warning("VIO lost: %s", reason)
+        self._clear()
+        self.status = Status.LOST
+        self.reason = reason
+
+    @property
+    def last_state(self) -> KeyframeState | None:
+        return self._last
+
+    @property
+    def landmarks_world(self) -> np.ndarray:
+        """(M, 3) landmark positions in the window."""
+        return np.array(list(self._landmarks.values())).reshape(-1, 3)

@@ -1,0 +1,37 @@
+"""Shared helpers of the slam tests: run a pipeline on a LandmarkWorld and score it."""
+from __future__ import annotations
+
+import numpy as np
+
+from genie4d_core.geometry.so3 import quat_wxyz_to_xyzw
+from genie4d_core.slam.simulation import LandmarkWorld
+from genie4d_core.slam.vio import VioConfig, VioOutput, VioPipeline
+from genie4d_core.types import ImuSample, PoseSample
+
+
+def gt_poses(world: LandmarkWorld) -> list[PoseSample]:
+    return [PoseSample(g.t_ns, g.p_world_m, quat_wxyz_to_xyzw(g.quat_world_body_wxyz)) for g in world.states()]
+
+
+def run_tracks(world: LandmarkWorld, config: VioConfig | None = None, imu: list[ImuSample] | None = None,
+               frames: list | None = None) -> tuple[VioPipeline, list[VioOutput]]:
+    vio = VioPipeline(world.camera, world.imu_noise, config or VioConfig())
+    imu = world.imu() if imu is None else imu
+    frames = world.tracks() if frames is None else frames
+    outs = []
+    i = 0
+    for f in frames:
+        while i < len(imu) and imu[i].t_ns <= f[0]:
+            vio.add_imu(imu[i])
+            i += 1
+        o = vio.add_tracks(*f)
+        if o is not None:
+            outs.append(o)
+    return vio, outs
+
+
+def assert_finite(outs: list[VioOutput]) -> None:
+    for o in outs:
+        for a in (o.T_world_body, o.v_world_mps, o.accel_bias_mps2, o.gyro_bias_radps):
+            if a is not None:
+                assert np.all(np.isfinite(a))

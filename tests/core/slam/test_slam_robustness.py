@@ -1,0 +1,80 @@
+"""Bad input: NaN IMU, out-of-order stamps, an IMU gap, a camera gap — no exception, no NaN, counts reported."""
+from __future__ import annotations
+
+import numpy as np
+from slam_helpers import assert_finite, gt_poses, run_tracks
+
+from genie4d_core.eval.trajectory import ate
+from genie4d_core.slam.estimator import Status
+from genie4d_core.slam.simulation import LandmarkWorld, LandmarkWorldConfig
+from genie4d_core.slam.vio import VioConfig, VioPipeline, outputs_to_pose_samples
+from genie4d_core.types import ImuSample
+
+
+def _world(duration_s: float = 12.0) -> LandmarkWorld:
+    return LandmarkWorld(LandmarkWorldConfig(duration_s=duration_s, still_s=1.5, seed=2))
+
+
+def test_nan_and_out_of_order_imu_are_dropped_and_counted():
+    world = _world(8.0)
+    imu = world.imu()
+    bad = list(imu)
+    nan_at = list(range(500, 1500, 97))
+    for k in nan_at:
+        s = bad[k]
+        bad[k] = ImuSample(s.t_ns, np.array([np.nan, 0, 0]), s.accel_mps2)
+    bad.insert(800, ImuSample(bad[700].t_ns, bad[700].gyro_radps, bad[700].accel_mps2))  # stamp goes back
+    bad.insert(900, ImuSample(bad[900].t_ns, bad[900].gyro_radps, np.array([np.inf, 0, 0])))
+    vio, outs = run_tracks(world, imu=bad)
+    assert vio.counts["imu_non_finite"] == len(nan_at) + 1
+    assert vio.counts["imu_out_of_order"] >= 1
+    assert_finite(outs)
+    assert ate(outputs_to_pose_samples(outs), gt_poses(world), "se3").rmse_m < 0.1
+
+
+def test_imu_gap_of_half_a_second_does_not_diverge():
+    world = _world(8.0)
+    imu = [s for s in world.imu() if not (4.0e9 <= s.t_ns < 4.5e9)]
+    vio, outs = run_tracks(world, imu=imu)
+    assert vio.counts["imu_gaps"] == 1
+    assert_finite(outs)
+    tracked = [o for o in outs if o.T_world_body is not None]
+    assert len(tracked) > 0.8 * len(outs)
+    assert max(np.linalg.norm(o.v_world_mps) for o in tracked) < 5.0
+    assert ate(outputs_to_pose_samples(outs), gt_poses(world), "se3").rmse_m < 0.2
+
+
+def test_camera_gap_of_two_seconds_starts_a_new_segment():
+    world = _world(12.0)
+    frames = [f for f in world.tracks() if not (5.0e9 <= f[0] < 7.0e9)]
+    vio, outs = run_tracks(world, frames=frames)
+    assert vio.counts["camera_gaps"] == 1
+    assert vio.counts["lost_segments"] == 1
+    assert_finite(outs)
+    segments = vio.report()["segments"]
+    assert len(segments) == 2 and segments[0]["end_reason"].startswith("camera gap")
+    after = [o for o in outs if o.t_ns > 7.0e9]
+    assert after[0].status == Status.LOST and after[0].T_world_body is None  # no pose until re-initialised
+    assert after[-1].status == Status.TRACKING  # re-initialised (moving start) and tracking again
+    # The new segment continues from the last pose: no jump beyond what the gap's motion explains.
+    before = [o for o in outs if o.t_ns < 5.0e9 and o.T_world_body is not None][-1]
+    resumed = next(o for o in after if o.T_world_body is not None)
+    true_motion = np.linalg.norm(world.position(np.array(resumed.t_ns * 1e-9)) -
+                                 world.position(np.array(before.t_ns * 1e-9)))
+    jump = np.linalg.norm(resumed.T_world_body[:3, 3] - before.T_world_body[:3, 3])
+    assert jump < true_motion + 1.0
+
+
+def test_out_of_order_and_foreign_images_are_ignored():
+    world = _world(3.0)
+    vio = VioPipeline(world.camera, world.imu_noise, VioConfig())
+    frames = world.tracks()
+    assert vio.add_tracks(*frames[5]) is not None
+    assert vio.add_tracks(*frames[4]) is None
+    assert vio.counts["image_out_of_order"] == 1
+    from genie4d_core.types import ImageFrame
+
+    depth = ImageFrame(frames[6][0], np.zeros((4, 4), np.float32), "32FC1", sensor="depth")
+    assert vio.add_image(depth) is None
+    vio.reset()
+    assert vio.counts["frames"] == 0 and vio.status == Status.INITIALISING
