@@ -23,6 +23,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "generate a synthetic sequence (euroc, tum-dynamic, phone) with full ground truth in any format",
         "genie4d_ros.commands.synth:register",
     ),
+    "eval": (
+        "evaluation commands that print and save figures: vio (odometry accuracy and speed)",
+        "genie4d_ros.commands.eval:register",
+    ),
     "info": (
         "describe a recording as genie4d reads it: streams, calibration, rates, duration, dropped messages",
         "genie4d_ros.commands.info:register",

@@ -1,0 +1,105 @@
+"""One evaluation of the odometry on one recording: the VIO, IMU-only dead reckoning and vision-only monocular VO
+on the same samples, scored against the ground truth (ATE SE(3)/Sim(3), Sim(3) scale, RPE per metre, real-time
+factor). Used by ``genie4d eval vio`` and ``benchmarks/bench_vio.py``.
+
+Ground truth may be the body (IMU) pose (EuRoC, genie4d synthetic) or the camera pose (TUM's ``kinect``): the
+estimates are expressed in the same frame before scoring (``T_world_cam = T_world_body @ T_body_cam``).
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+
+from genie4d_core.eval.errors import EvalError
+from genie4d_core.eval.plot import plot_trajectories
+from genie4d_core.eval.trajectory import ate, rpe
+from genie4d_core.geometry import make_T, matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from genie4d_core.slam.baselines import MonoVo, imu_dead_reckoning
+from genie4d_core.slam.vio import VioConfig, VioPipeline, outputs_to_pose_samples
+from genie4d_core.types import CameraModel, ImageFrame, ImuNoise, ImuSample, PoseSample
+
+CAMERA_GT_FRAMES = ("kinect", "camera", "camera_optical_frame", "cam0", "openni_rgb_optical_frame")
+
+
+def to_camera_frame(poses: list[PoseSample], T_body_cam: np.ndarray) -> list[PoseSample]:
+    """T_world_body poses -> T_world_cam poses."""
+    out = []
+    for p in poses:
+        T = make_T(quat_xyzw_to_matrix(p.quat_xyzw), p.p_parent_m) @ T_body_cam
+        out.append(PoseSample(p.t_ns, T[:3, 3], matrix_to_quat_xyzw(T[:3, :3]), p.parent_frame, "camera"))
+    return out
+
+
+def score(est: list[PoseSample], gt: list[PoseSample], wall_s: float, duration_s: float, metric: bool) -> dict:
+    """Metrics of one estimate; ``metric`` says whether SE(3) alignment is meaningful (scale known)."""
+    base = {"poses": len(est), "realtime_factor": duration_s / wall_s if wall_s > 0 else None}
+    try:
+        se3, sim3 = ate(est, gt, "se3"), ate(est, gt, "sim3")
+    except EvalError as exc:
+        return {**base, "ate_rmse_se3_m": None, "ate_rmse_sim3_m": None, "sim3_scale": None,
+                "rpe_trans_m_per_m": None, "error": str(exc)}
+    try:
+        rpe_m = rpe(est, gt, delta=1.0, unit="m", alignment="none" if metric else "sim3").trans_m_per_m
+    except EvalError:  # path shorter than 1 m
+        rpe_m = None
+    return {**base, "ate_rmse_se3_m": se3.rmse_m, "ate_rmse_sim3_m": sim3.rmse_m, "sim3_scale": sim3.scale,
+            "rpe_trans_m_per_m": rpe_m, "_ate": se3 if metric else sim3}
+
+
+def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], camera: CameraModel,
+                      imu_noise: ImuNoise, gt: list[PoseSample], duration_s: float, out_png: Path | None = None,
+                      title: str = "", config: VioConfig | None = None, baselines: bool = True) -> dict:
+    """Run the VIO (and the baselines) over ``samples()`` (called once per method, so a bag streams each time).
+
+    Returns a JSON-ready dict: ``vio``, ``imu_only``, ``mono_vo`` metrics (see :func:`score`) plus frames,
+    keyframes, lost_segments; writes a trajectory-vs-ground-truth PNG when ``out_png`` is given."""
+    if len(gt) < 3:
+        raise EvalError("the recording has no ground truth (at least 3 poses are needed to score the odometry)")
+    camera_gt = gt[0].child_frame in CAMERA_GT_FRAMES
+    T_body_cam = np.asarray(camera.T_body_cam, float)
+    express = (lambda poses: to_camera_frame(poses, T_body_cam)) if camera_gt else (lambda poses: poses)
+
+    vio = VioPipeline(camera, imu_noise, config or VioConfig())
+    outs, imu = [], []
+    t0 = time.perf_counter()
+    for s in samples():
+        if isinstance(s, ImuSample):
+            vio.add_imu(s)
+            if baselines:
+                imu.append(s)
+        elif s.sensor == "cam0":
+            out = vio.add_image(s)
+            if out is not None:
+                outs.append(out)
+    wall = time.perf_counter() - t0
+    est = outputs_to_pose_samples(outs)
+    rep = vio.report()
+    m = score(express(est), gt, wall, duration_s, metric=True)
+    counts = rep["counts"]
+    result = {"vio": {**{k: v for k, v in m.items() if not k.startswith("_")},
+                      "frames": counts.get("frames", 0), "tracked_frames": counts.get("tracked_frames", 0),
+                      "keyframes": rep["estimator"].get("keyframes", 0),
+                      "lost_segments": counts.get("lost_segments", 0), "counts": counts},
+              "camera_frame_ground_truth": camera_gt}
+    if baselines:
+        first = next((o for o in outs if o.T_world_body is not None), None)
+        if first is not None:
+            t0 = time.perf_counter()
+            dr = imu_dead_reckoning(imu, first.t_ns, first.T_world_body, first.v_world_mps, first.accel_bias_mps2,
+                                    first.gyro_bias_radps, [o.t_ns for o in outs if o.t_ns >= first.t_ns], imu_noise)
+            md = score(express(dr), gt, time.perf_counter() - t0, duration_s, metric=True)
+            result["imu_only"] = {k: v for k, v in md.items() if not k.startswith("_")}
+        vo = MonoVo(camera)
+        t0 = time.perf_counter()
+        for s in samples():
+            if isinstance(s, ImageFrame) and s.sensor == "cam0":
+                vo.add_image(s)
+        mv = score(express(vo.poses), gt, time.perf_counter() - t0, duration_s, metric=False)
+        result["mono_vo"] = {**{k: v for k, v in mv.items() if not k.startswith("_")}, "lost_segments": vo.segments}
+    if out_png is not None and "_ate" in m:
+        plot_trajectories(out_png, gt, m["_ate"], title=title)
+        result["plot"] = str(out_png)
+    return result

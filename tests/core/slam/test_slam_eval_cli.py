@@ -1,0 +1,52 @@
+"""`genie4d eval vio` on a generated preset and on a recording; JSON with the figures, a PNG, clear errors."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from genie4d_core.io import open_writer
+from genie4d_core.io.calibration import euroc_cam0
+from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
+
+
+def eval_vio(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "eval", "vio", *args], capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_eval_vio_on_a_preset(tmp_path) -> None:
+    proc = eval_vio("--source", "euroc", "--seed", "1", "--duration", "6", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads((tmp_path / "vio.json").read_text())
+    v = result["vio"]
+    for key in ("ate_rmse_se3_m", "ate_rmse_sim3_m", "sim3_scale", "rpe_trans_m_per_m", "realtime_factor", "frames",
+                "keyframes", "lost_segments"):
+        assert key in v, key
+    assert v["frames"] == 121 and v["lost_segments"] == 0
+    assert v["ate_rmse_se3_m"] < 0.2, "loose bound: catches breakage, not the benchmark target"
+    assert abs(v["sim3_scale"] - 1) < 0.1
+    assert result["imu_only"]["ate_rmse_se3_m"] is not None and result["mono_vo"]["poses"] > 0
+    assert (tmp_path / "vio_trajectory.png").stat().st_size > 10_000
+    assert "VIO      ATE se3" in proc.stdout
+
+
+def test_eval_vio_on_a_recording_and_without_ground_truth(tmp_path) -> None:
+    bag = tmp_path / "s.mcap"
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "synth", "--preset", "euroc", "--duration", "4",
+                           "--format", "mcap", "--out", str(bag), "--sensors", "imu,cam0", "--no-gt-frames",
+                           "--resolution-scale", "0.5", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    proc = eval_vio("--source", str(bag), "--out", str(tmp_path / "ev"), "--no-baselines")
+    assert proc.returncode == 0, proc.stderr
+    v = json.loads((tmp_path / "ev" / "vio.json").read_text())["vio"]
+    assert v["frames"] == 81 and v["ate_rmse_se3_m"] is not None and v["ate_rmse_se3_m"] < 0.2
+    nogt = tmp_path / "nogt.mcap"
+    with open_writer("mcap", nogt, {"cam0": euroc_cam0()}, ImuNoise()) as w:
+        for i in range(10):
+            w.write(ImuSample(1000 + i * 5_000_000, np.zeros(3), np.array([9.81, 0, 0])))
+            w.write(ImageFrame(1000 + i * 5_000_000, np.zeros((480, 752), np.uint8), "mono8", "cam0", "cam0"))
+    proc = eval_vio("--source", str(nogt), "--out", str(tmp_path / "ev2"))
+    assert proc.returncode == 2 and "no ground truth" in proc.stderr
