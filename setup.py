@@ -42,6 +42,7 @@ setup(
             "genie4d = genie4d_ros.cli:main",
             "ingest = genie4d_ros.nodes.ingest:main",
             "recorder = genie4d_ros.nodes.recorder:main",
+            "vigs_slam = genie4d_ros.nodes.vigs_slam:main",
         ],
     },
 )

@@ -6,6 +6,10 @@
 #   restart:     max_restarts within window_s after a crash (non-zero exit); 0 = never restart
 #   required:    when a required node exits cleanly, the graph is shut down (the replay finished)
 nodes:
+  - name: vigs_slam
+    module: genie4d_ros.nodes.vigs_slam
+    executable: vigs_slam
+    restart: {max_restarts: 3, window_s: 60.0}
   - name: ingest
     module: genie4d_ros.nodes.ingest
     executable: ingest

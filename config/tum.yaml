@@ -5,3 +5,10 @@ ingest:
     image_queue_depth: 6   # 30 Hz colour + depth
     camera_frame: camera_optical_frame
     imu_frame: imu_link
+vigs_slam:
+  ros__parameters:
+    gyro_noise_density: 5.0e-4        # rad/s/sqrt(Hz), consumer MEMS (the tum-dynamic synthetic preset)
+    gyro_random_walk: 2.0e-5          # rad/s^2/sqrt(Hz)
+    accel_noise_density: 4.0e-3       # m/s^2/sqrt(Hz)
+    accel_random_walk: 2.0e-4         # m/s^3/sqrt(Hz)
+    imu_rate_hz: 200.0

@@ -19,7 +19,7 @@ def quat_xyzw_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
     q = np.asarray(q_xyzw, dtype=float)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
+    R = np.empty((*q.shape[:-1], 3, 3))
     R[..., 0, 0] = 1 - 2 * (y * y + z * z)
     R[..., 0, 1] = 2 * (x * y - z * w)
     R[..., 0, 2] = 2 * (x * z + y * w)
@@ -54,7 +54,7 @@ def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
         q = np.asarray(q)
         q /= np.linalg.norm(q)
         out[i] = q if q[3] >= 0 else -q
-    return out.reshape(R.shape[:-2] + (4,))
+    return out.reshape((*R.shape[:-2], 4))
 
 
 def so3_exp(omega_rad: np.ndarray) -> np.ndarray:

@@ -6,6 +6,7 @@ name), and can be overridden through :class:`SourceOptions`. Messages are decode
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,6 +28,7 @@ IMU = "sensor_msgs/msg/Imu"
 GT_TYPES = ("geometry_msgs/msg/TransformStamped", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PointStamped",
             "nav_msgs/msg/Odometry")
 TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
+GT_NAME = re.compile(r"ground|truth|vicon|leica|mocap|(^|/)gt(/|_|$)", re.IGNORECASE)
 IMAGE_SUFFIXES = ("image_raw", "image_color", "image_rect_color", "image_rect", "image_mono", "image")
 
 
@@ -158,7 +160,8 @@ class BagSource(SensorSource):
                 raise SourceError(f"no IMU topic {o.imu_topic!r}", path=self.path)
         if imus:
             self._imu_conn = imus[0]
-        gts = [c for c in conns if c.msgtype in GT_TYPES]
+        # by default only topics whose name says ground truth (an Odometry topic may be an estimate)
+        gts = [c for c in conns if c.msgtype in GT_TYPES and GT_NAME.search(c.topic)]
         if o.ground_truth_topic is not None:
             gts = [c for c in conns if c.topic == o.ground_truth_topic]
             if not gts:

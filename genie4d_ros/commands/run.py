@@ -46,6 +46,31 @@ def recording_stats(path: Path) -> dict:
     return dict(sorted(topics.items()))
 
 
+def odometry_vs_ground_truth(recording: Path, bag: Path, png: Path) -> dict | None:
+    """ATE of ``genie4d/odometry`` (read back from the recording) against the input's own ground truth."""
+    from genie4d_core.eval.errors import EvalError
+    from genie4d_core.eval.plot import plot_trajectories
+    from genie4d_core.eval.trajectory import ate
+    from genie4d_core.io import open_source
+
+    with open_source(bag, require_calibration=False) as src:
+        gt = src.ground_truth()
+    with open_source(recording, require_calibration=False, ground_truth_topic="/genie4d/odometry") as src:
+        est = src.ground_truth()
+    result: dict = {"poses": len(est), "ground_truth_poses": len(gt)}
+    if len(est) < 3 or len(gt) < 3:
+        result["note"] = "no odometry or no ground truth in the recording"
+        return result
+    try:
+        se3, sim3 = ate(est, gt, "se3"), ate(est, gt, "sim3")
+    except EvalError as exc:
+        result["note"] = str(exc)
+        return result
+    plot_trajectories(png, gt, se3, title=f"genie4d run: genie4d/odometry on {bag.name}")
+    return {**result, "ate_rmse_se3_m": se3.rmse_m, "ate_rmse_sim3_m": sim3.rmse_m, "sim3_scale": sim3.scale,
+            "alignment": "SE(3) Umeyama over poses associated within 10 ms", "plot": png.name}
+
+
 def write_report(out: Path, summary: dict) -> None:
     rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v.get('type', ''))}</td><td>{v['messages']}</td>"
                    f"<td>{v['rate_hz'] if v['rate_hz'] is not None else '-'}</td></tr>"
@@ -69,13 +94,22 @@ def write_report(out: Path, summary: dict) -> None:
     except ImportError:
         pass
     events = "".join(f"<li>{html.escape(e)}</li>" for e in summary["launcher_events"])
+    odo = summary.get("odometry") or {}
+    if "ate_rmse_se3_m" in odo:
+        odo_html = (f"<h2>odometry</h2><p>ATE RMSE {odo['ate_rmse_se3_m']:.4f} m (SE(3)), "
+                    f"{odo['ate_rmse_sim3_m']:.4f} m (Sim(3), scale {odo['sim3_scale']:.4f}) over {odo['poses']} "
+                    f"poses of genie4d/odometry against the input's ground truth.</p>"
+                    f"<img src=\"{odo['plot']}\" alt=\"trajectory\">")
+    else:
+        odo_html = f"<h2>odometry</h2><p>{html.escape(odo.get('note', 'not run'))}</p>"
     (out / "report.html").write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>genie4d run</title>
 <style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 10px;text-align:left}}</style></head><body>
 <h1>genie4d run</h1><p>input <code>{html.escape(summary['input'])}</code> ({summary['input_kind']},
 {summary['input_duration_s']} s) replayed at {summary['rate']}x in {summary['wall_s']} s
 on {html.escape(summary['machine'])}; nodes: {', '.join(summary['nodes'])}. Recording: <code>recording.mcap</code>.
 Command: <code>{html.escape(summary['command'])}</code></p>
-<table><tr><th>topic</th><th>type</th><th>messages</th><th>rate [Hz]</th></tr>{rows}</table>{png}
+{odo_html}
+<h2>topics</h2><table><tr><th>topic</th><th>type</th><th>messages</th><th>rate [Hz]</th></tr>{rows}</table>{png}
 <h2>launcher</h2><ul>{events}</ul></body></html>""", encoding="utf-8")
 
 
@@ -99,7 +133,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     graph = load_graph(args.graph)
     recorder = NodeSpec("recorder", "genie4d_ros.nodes.recorder", "recorder", max_restarts=0, window_s=60.0)
     overrides = {"recorder": [f"output:={out / 'recording.mcap'}"],
-                 "ingest": [f"path:={bag}", f"rate:={args.rate}", "wait_for_subscribers:=1"]}
+                 # the recorder and every consumer node must be listening before the replay starts
+                 "ingest": [f"path:={bag}", f"rate:={args.rate}", f"wait_for_subscribers:={len(graph)}"],
+                 "vigs_slam": [f"trajectory_path:={out / 'trajectory_tum.txt'}"]}
     launcher = Launcher([recorder, *graph], resolve_params_file(args.config), overrides, log_dir=out / "logs")
     t0 = time.monotonic()
     runner = threading.Thread(target=launcher.run, kwargs={"timeout_s": duration_s / args.rate + 60.0}, daemon=True)
@@ -111,16 +147,20 @@ def cmd_run(args: argparse.Namespace) -> int:
             bar.refresh()
     wall_s = time.monotonic() - t0
     topics = recording_stats(out / "recording.mcap")
+    odometry = odometry_vs_ground_truth(out / "recording.mcap", bag, out / "trajectory.png")
     summary = {
         "input": str(bag), "input_kind": kind, "input_duration_s": round(duration_s, 3), "rate": args.rate,
         "wall_s": round(wall_s, 2), "machine": f"{os.cpu_count()} cores", "nodes": [s.name for s in graph],
         "command": " ".join(["genie4d run", f"--bag {bag}", f"--rate {args.rate}", f"--out {out}"]),
-        "topics": topics, "launcher_events": launcher.events,
+        "odometry": odometry, "topics": topics, "launcher_events": launcher.events,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out, summary)
     print(f"recording {out / 'recording.mcap'}: {sum(t['messages'] for t in topics.values())} messages on "
           f"{len(topics)} topics; report {out / 'report.html'}")
+    if odometry and "ate_rmse_se3_m" in odometry:
+        print(f"odometry: {odometry['poses']} poses, ATE {odometry['ate_rmse_se3_m']:.4f} m (SE(3)), "
+              f"Sim(3) scale {odometry['sim3_scale']:.4f}")
     return 0
 
 

@@ -1,6 +1,7 @@
 """``ingest`` node: replays any recording genie4d reads (EuRoC/TUM bags and folders, rosbag2, MCAP) as ROS 2 topics.
 
 Publishes ``camera/image_raw`` + ``camera/camera_info``, ``camera/depth/image_raw`` (when the source has depth),
+``ground_truth/transform`` (TransformStamped ``<parent> -> <child>_gt``, when the source has ground truth),
 ``imu/data_raw`` (REP-145 covariances), ``/clock`` (for ``use_sim_time`` consumers), ``/tf_static`` with the sensor
 mounts (``base_link -> imu_link``: identity, the body is the IMU; ``imu_link -> <camera frame>`` from calibration)
 and ``/diagnostics``. Pacing: ``rate`` x real time from the source stamps. Backpressure: IMU samples are published
@@ -20,6 +21,7 @@ from dataclasses import replace
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TransformStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -28,9 +30,11 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 from tf2_msgs.msg import TFMessage
 
 from genie4d_core.errors import Genie4DError
+from genie4d_core.geometry import make_T, quat_xyzw_to_matrix
 from genie4d_core.io import open_source
-from genie4d_core.types import ImageFrame, ImuSample
+from genie4d_core.types import ImageFrame, ImuSample, PoseSample
 from genie4d_ros import conversions as conv
+from genie4d_ros.nodes._main import run_node
 
 SOURCES = ("bag",)
 
@@ -87,8 +91,12 @@ class IngestNode(Node):
                              reliability=ReliabilityPolicy.RELIABLE)
         self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", latched)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # ground truth of the recording, on its own topic (never /tf: it must not become a second parent of the
+        # body frame once odometry publishes odom -> base_link)
+        self.pub_gt = self.create_publisher(TransformStamped, "ground_truth/transform", reliable)
 
-        self.counts = {"images": 0, "depth": 0, "imu": 0, "images_dropped_backpressure": 0, "loops": 0}
+        self.counts = {"images": 0, "depth": 0, "imu": 0, "ground_truth": 0, "images_dropped_backpressure": 0,
+                       "loops": 0}
         self.done = threading.Event()
         self._stop = threading.Event()
         self._images: queue.Queue = queue.Queue(maxsize=int(g("image_queue_depth").value))
@@ -176,6 +184,11 @@ class IngestNode(Node):
                             self.pub_clock.publish(Clock(clock=conv.time_from_ns(t_ns)))
                     elif isinstance(sample, ImageFrame) and sample.sensor in ("cam0", "depth"):
                         self._enqueue_image(replace(sample, t_ns=t_ns))
+                    elif isinstance(sample, PoseSample) and np.isfinite(sample.quat_xyzw).all():
+                        T = make_T(quat_xyzw_to_matrix(sample.quat_xyzw), sample.p_parent_m)
+                        self.pub_gt.publish(conv.matrix_to_transform(T, sample.parent_frame,
+                                                                     f"{sample.child_frame}_gt", t_ns))
+                        self.counts["ground_truth"] += 1
                 if not self.loop or t_first is None:
                     break
                 shift_ns += (t_last - t_first) + 50_000_000  # next loop starts after the last stamp
@@ -201,36 +214,24 @@ class IngestNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
 
-    def shutdown(self) -> None:
+    def close(self) -> None:
         self._stop.set()
         self._replay_thread.join(timeout=5.0)
         self.source.close()
 
 
-def main(argv: list[str] | None = None) -> int:
+def _spin_until_done(node: IngestNode) -> None:
     import rclpy
-    from rclpy.executors import ExternalShutdownException
 
-    rclpy.init(args=argv if argv is not None else sys.argv)
-    node = None
-    try:
-        node = IngestNode()
-        while rclpy.ok() and not (node.exit_when_done and node.done.is_set()):
-            rclpy.spin_once(node, timeout_sec=0.1)
-        if node.done.is_set():
-            node._publish_diagnostics()
-            time.sleep(0.5)  # let reliable subscribers take the last messages
-    except Genie4DError as exc:
-        print(f"ingest: error: {exc}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.shutdown()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    while rclpy.ok() and not (node.exit_when_done and node.done.is_set()):
+        rclpy.spin_once(node, timeout_sec=0.1)
+    if node.done.is_set():
+        node._publish_diagnostics()
+        time.sleep(0.5)  # let reliable subscribers take the last messages
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node("ingest", IngestNode, argv, spin=_spin_until_done)
 
 
 if __name__ == "__main__":

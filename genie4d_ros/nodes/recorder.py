@@ -24,6 +24,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from genie4d_core.errors import Genie4DError
 from genie4d_core.io.typestore import ros2_typestore
+from genie4d_ros.nodes._main import run_node
 
 DEFAULT_EXCLUDE = ("/rosout", "/parameter_events")
 
@@ -148,25 +149,7 @@ class RecorderNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-
-    rclpy.init(args=argv if argv is not None else sys.argv)
-    node = None
-    try:
-        node = RecorderNode()
-        rclpy.spin(node)
-    except Genie4DError as exc:
-        print(f"recorder: error: {exc}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("recorder", RecorderNode, argv)
 
 
 if __name__ == "__main__":

@@ -31,13 +31,13 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 
-from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry import matrix_to_quat_xyzw
 from genie4d_core.io.errors import SourceError
 from genie4d_core.io.groundtruth import write_tum_trajectory
 from genie4d_core.slam.vio import VioPipeline, outputs_to_pose_samples
 from genie4d_core.types import ImuNoise, PoseSample
 from genie4d_ros import conversions as conv
+from genie4d_ros.nodes._main import run_node
 
 
 def _pose_fields(msg_pose, T: np.ndarray) -> None:
@@ -279,25 +279,7 @@ class VigsSlamNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-
-    rclpy.init(args=argv if argv is not None else sys.argv)
-    node = None
-    try:
-        node = VigsSlamNode()
-        rclpy.spin(node)
-    except Genie4DError as exc:
-        print(f"vigs_slam: error: {exc}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("vigs_slam", VigsSlamNode, argv)
 
 
 if __name__ == "__main__":

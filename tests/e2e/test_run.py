@@ -66,3 +66,21 @@ def test_recorder_refuses_bad_output(ros_env, output, message) -> None:
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.nodes.recorder", "--ros-args", "-p",
                            f"output:={output}"], env=ros_env, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+
+
+def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, tmp_path) -> None:
+    bag = Path(__file__).resolve().parents[2] / "bags" / "euroc_synth_10s.mcap"
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(bag), "--out", str(out),
+                           "--quiet"], env=ros_env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    odo, topics = summary["odometry"], summary["topics"]
+    assert topics["/imu/data_raw"]["messages"] == 2001 and topics["/camera/image_raw"]["messages"] == 201
+    assert topics["/ground_truth/transform"]["messages"] > 900
+    assert odo["poses"] > 100, summary["launcher_events"]
+    assert odo["ate_rmse_se3_m"] < 0.1, "loose bound: the benchmark figures are in the README"
+    assert abs(odo["sim3_scale"] - 1.0) < 0.05
+    for topic in ("/genie4d/pose", "/genie4d/path", "/tf", "/genie4d/keyframe", "/diagnostics"):
+        assert topics[topic]["messages"] > 0, topic
+    assert (out / "trajectory.png").is_file() and (out / "trajectory_tum.txt").is_file()

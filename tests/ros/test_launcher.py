@@ -19,8 +19,9 @@ pytestmark = pytest.mark.ros
 
 
 def test_graph_and_presets() -> None:
-    specs = load_graph()
-    assert specs[0].name == "ingest" and specs[0].required
+    specs = {s.name: s for s in load_graph()}
+    assert specs["ingest"].required and not specs["vigs_slam"].required
+    assert list(specs).index("vigs_slam") < list(specs).index("ingest"), "consumers start before the replay"
     for preset in ("euroc", "tum", "phone"):
         assert resolve_params_file(preset).name == f"{preset}.yaml"
     with pytest.raises(ConfigError, match="unknown config preset 'mars'"):

@@ -1,0 +1,80 @@
+"""The vigs_slam node alone with a bag replay: odometry, pose, TF and keyframes with the expected types and frames,
+diagnostics with the status, and the ~/save_map and ~/reset services."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+BAG = Path(__file__).resolve().parents[2] / "bags" / "euroc_synth_10s.mcap"
+
+
+def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from genie4d_msgs.msg import Keyframe
+    from genie4d_msgs.srv import SaveMap
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from std_srvs.srv import Trigger
+    from tf2_msgs.msg import TFMessage
+
+    node = rclpy.create_node("vigs_slam_test", context=rclpy_context)
+    got: dict[str, list] = {"odom": [], "kf": [], "tf": [], "diag": []}
+    node.create_subscription(Odometry, "genie4d/odometry", got["odom"].append, 100)
+    node.create_subscription(Keyframe, "genie4d/keyframe", got["kf"].append, 50)
+    node.create_subscription(TFMessage, "/tf", got["tf"].append, 100)
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: got["diag"].extend(s for s in m.status if s.name == "genie4d/vigs_slam"), 10)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam"], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ingest = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p",
+                               f"path:={BAG}", "-p", "rate:=1.0", "-p", "wait_for_subscribers:=1"],
+                              env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while ingest.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        save = node.create_client(SaveMap, "/vigs_slam/save_map")
+        reset = node.create_client(Trigger, "/vigs_slam/reset")
+        assert save.wait_for_service(timeout_sec=10) and reset.wait_for_service(timeout_sec=10)
+        future = save.call_async(SaveMap.Request(path=str(tmp_path / "map.txt")))
+        executor.spin_until_future_complete(future, timeout_sec=20)
+        saved = future.result()
+        future = reset.call_async(Trigger.Request())
+        executor.spin_until_future_complete(future, timeout_sec=20)
+        was_reset = future.result()
+    finally:
+        for p in (ingest, slam):
+            if p.poll() is None:
+                p.terminate()
+        slam_out = slam.communicate(timeout=20)[0]
+        ingest.communicate(timeout=20)
+        executor.shutdown()
+        node.destroy_node()
+    assert slam.returncode == 0, slam_out
+    assert len(got["odom"]) > 50, slam_out
+    odom = got["odom"][-1]
+    assert odom.header.frame_id == "odom" and odom.child_frame_id == "base_link"
+    assert np.isfinite([odom.pose.pose.position.x, odom.pose.pose.orientation.w]).all()
+    assert any(t.header.frame_id == "odom" and t.child_frame_id == "base_link" for m in got["tf"] for t in m.transforms)
+    stamps = [(o.header.stamp.sec, o.header.stamp.nanosec) for o in got["odom"]]
+    assert stamps == sorted(stamps) and stamps[0][0] == 1403636580, "TF/odometry carry the sensor stamps"
+    assert len(got["kf"]) > 5 and got["kf"][0].image.width == 376 and got["kf"][0].camera_info.k[0] > 0
+    assert [k.keyframe_id for k in got["kf"]] == list(range(len(got["kf"])))
+    assert any(d.message.startswith("TRACKING") for d in got["diag"])
+    assert saved.success and Path(saved.saved_path).is_file()
+    assert len(Path(saved.saved_path).read_text().splitlines()) > 50
+    assert (tmp_path / "map_keyframes.txt").is_file()
+    assert was_reset.success
