@@ -1,4 +1,5 @@
-"""Fixtures for tests that use real rclpy over real DDS.
+"""Shared fixtures. For tests that use real rclpy over real DDS (tests/ros, tests/e2e): no import of rclpy here,
+so tests/core runs without ROS.
 
 Every test gets its own ROS_DOMAIN_ID and localhost-only discovery, so parallel runs on one machine never
 see each other's traffic.
