@@ -1,0 +1,73 @@
+"""Faults with real processes on real DDS: kill -9 a node mid-replay. The launcher restarts it, the VIO
+re-initialises and says so in /diagnostics, and the recording made so far stays readable — also when the
+recorder itself is the one killed (its MCAP is recovered up to the last complete chunk)."""
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from genie4d_core.io import open_source
+from genie4d_ros.launcher import Launcher, NodeSpec, resolve_params_file
+
+pytestmark = pytest.mark.ros
+
+BAG = Path(__file__).resolve().parents[2] / "bags" / "euroc_synth_10s.mcap"
+
+
+def graph(out: Path, env: dict, recorder_restarts: int = 0) -> Launcher:
+    specs = [NodeSpec("recorder", "genie4d_ros.nodes.recorder", "recorder", max_restarts=recorder_restarts),
+             NodeSpec("vigs_slam", "genie4d_ros.nodes.vigs_slam", "vigs_slam", max_restarts=2),
+             NodeSpec("ingest", "genie4d_ros.nodes.ingest", "ingest", max_restarts=2, required=True)]
+    overrides = {"recorder": [f"output:={out / 'recording.mcap'}", "chunk_size:=65536"],
+                 "ingest": [f"path:={BAG}", "rate:=1.0", "wait_for_subscribers:=2"]}
+    return Launcher(specs, resolve_params_file("euroc"), overrides, env=env, log_dir=out / "logs")
+
+
+def start(launcher: Launcher) -> threading.Thread:
+    thread = threading.Thread(target=launcher.run, kwargs={"timeout_s": 120.0, "poll_s": 0.05}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while len(launcher.running) < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return thread
+
+
+def test_kill_vio_mid_replay(ros_env, tmp_path) -> None:
+    launcher = graph(tmp_path, ros_env)
+    thread = start(launcher)
+    time.sleep(6.0)  # the VIO is tracking by now (static start takes ~1 s of data)
+    victim = launcher.running["vigs_slam"].proc
+    os.kill(victim.pid, signal.SIGKILL)
+    thread.join(timeout=120)
+    assert any("vigs_slam crashed (exit -9); restarting (1/2)" in e for e in launcher.events), launcher.events
+    with open_source(tmp_path / "recording.mcap", require_calibration=False,
+                     ground_truth_topic="/genie4d/odometry") as src:
+        odometry = src.ground_truth()
+    assert odometry, "odometry before the kill is in the recording"
+    # the restarted node initialises again and publishes again (stamps are sensor stamps, so compare counts)
+    log = (tmp_path / "logs" / "vigs_slam.log").read_text()
+    assert log.count("VIO started") == 2, log[-2000:]
+    stamps = [p.t_ns for p in odometry]
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    assert max(gaps) > 200_000_000, "the kill leaves a gap in the odometry"
+    assert stamps[-1] > stamps[0] + 5_000_000_000, "and the restarted VIO tracked again afterwards"
+
+
+def test_kill_recorder_leaves_a_readable_recording(ros_env, tmp_path) -> None:
+    launcher = graph(tmp_path, ros_env)
+    thread = start(launcher)
+    time.sleep(5.0)
+    os.kill(launcher.running["recorder"].proc.pid, signal.SIGKILL)
+    thread.join(timeout=120)
+    assert any("recorder crashed (exit -9)" in e for e in launcher.events)
+    assert any("ingest exited cleanly" in e for e in launcher.events), "the graph kept running without it"
+    with open_source(tmp_path / "recording.mcap", require_calibration=False) as src:
+        assert src.kind.endswith("-recovered")
+        samples = list(src)
+    assert len(samples) > 100, "what was recorded before the kill is kept"
