@@ -78,9 +78,17 @@ class SensorSource:
             last_ns[key] = sample.t_ns
             yield sample
 
-    def ground_truth(self) -> list[PoseSample]:
-        """All ground-truth poses of the source (a pass over the ground-truth stream only)."""
-        return [s for s in self._ground_truth_samples()]
+    def ground_truth(self, stop_at_damage: bool = False) -> list[PoseSample]:
+        """All ground-truth poses of the source (a pass over the ground-truth stream only). With
+        ``stop_at_damage`` a corrupt or truncated part ends the list (logged) instead of raising."""
+        poses: list[PoseSample] = []
+        try:
+            poses.extend(self._ground_truth_samples())
+        except SourceError as exc:
+            if not stop_at_damage:
+                raise
+            log.warning("%s; using the %d ground-truth poses before the damage", exc, len(poses))
+        return poses
 
     def ground_truth_states(self) -> list[GroundTruthState] | None:
         """Full states (pose, velocity, biases) where the source has them (EuRoC ASL), else None."""

@@ -71,6 +71,8 @@ class EstimatorConfig:
     """Initial-state prior: gyro bias [rad/s]."""
     max_speed_mps: float = 15.0
     """A faster estimate is a divergence (status LOST)."""
+    imu_gap_velocity_sigma_mps: float = 1.0
+    """Across an IMU dropout: sigma of the velocity change between the two keyframes [m/s]."""
     zupt_vel_sigma_mps: float = 0.01
     """Zero-velocity update: velocity prior on a keyframe flagged stationary [m/s]."""
     zupt_pose_sigma: float = 0.002
@@ -242,7 +244,21 @@ class SlidingWindowEstimator:
         prev_bias = gtsam.imuBias.ConstantBias(prev.accel_bias_mps2, prev.gyro_bias_radps)
         pred = pim.predict(gtsam.NavState(gtsam.Pose3(prev.T_world_body), prev.v_world_mps), prev_bias)
         graph = gtsam.NonlinearFactorGraph()
-        graph.add(gtsam.CombinedImuFactor(X(k_prev), V(k_prev), X(k), V(k), B(k_prev), B(k), pim))
+        imu_gap = self._integrator.max_hold_s > cfg.imu.max_gap_s
+        if imu_gap:
+            # An IMU dropout inside this interval: the held-reading preintegration is wrong by much more than its
+            # covariance says. Keep velocity and bias continuous (loosely), predict at constant velocity and let
+            # the landmarks place the keyframe.
+            dt_s = (t_ns - self._kf[-1][1]) * 1e-9
+            graph.add(gtsam.BetweenFactorVector(V(k_prev), V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
+                3, cfg.imu_gap_velocity_sigma_mps)))
+            graph.add(gtsam.BetweenFactorConstantBias(B(k_prev), B(k), gtsam.imuBias.ConstantBias(),
+                                                      gtsam.noiseModel.Isotropic.Sigma(6, 1e-2)))
+            pred = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(prev.T_world_body[:3, :3]),
+                                              prev.T_world_body[:3, 3] + prev.v_world_mps * dt_s), prev.v_world_mps)
+            self.counts["imu_gap_keyframes"] = self.counts.get("imu_gap_keyframes", 0) + 1
+        else:
+            graph.add(gtsam.CombinedImuFactor(X(k_prev), V(k_prev), X(k), V(k), B(k_prev), B(k), pim))
         if stationary:
             graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
                 3, cfg.zupt_vel_sigma_mps)))
@@ -267,7 +283,7 @@ class SlidingWindowEstimator:
         for tid, n in zip(ids.tolist(), norm, strict=True):
             seen.add(tid)
             if tid in self._landmarks:
-                if self._gate(self._landmarks[tid], T_world_cam_pred, n):
+                if imu_gap or self._gate(self._landmarks[tid], T_world_cam_pred, n):  # no trusted prediction
                     self._add_projection(graph, k, tid, n)
                     stamps[L(tid)] = ts
                     observed += 1

@@ -30,6 +30,10 @@ class ImuConfig:
     max_dt_s: float = 0.05
     """Longest interval one sample is integrated over; a longer gap is integrated in steps of this size with the
     last reading held (the covariance grows accordingly instead of one huge, unmodelled step)."""
+    max_gap_s: float = 0.1
+    """An interval without readings longer than this (an IMU dropout) makes the held-reading preintegration across
+    it untrustworthy: the estimator then replaces that keyframe's IMU factor by loose velocity and bias continuity
+    and leaves the pose to the visual factors."""
 
 
 def make_preintegration_params(noise: ImuNoise, config: ImuConfig | None = None) -> gtsam.PreintegrationCombinedParams:
@@ -63,6 +67,7 @@ class ImuIntegrator:
         self.start_t_ns = int(start_t_ns)
         self.t_ns = int(start_t_ns)
         self.max_dt_s = max_dt_s
+        self.max_hold_s = 0.0  # longest interval integrated on one held reading (an IMU dropout shows here)
         self._last: ImuSample | None = last_sample
 
     @property
@@ -74,6 +79,7 @@ class ImuIntegrator:
             self.t_ns = max(self.t_ns, until_ns)
             return
         dt_total = (until_ns - self.t_ns) * 1e-9
+        self.max_hold_s = max(self.max_hold_s, dt_total)
         steps = max(1, int(np.ceil(dt_total / self.max_dt_s - 1e-9)))
         dt = dt_total / steps
         for _ in range(steps):

@@ -18,7 +18,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from genie4d_core.errors import ConfigError
-from genie4d_core.io import open_source
+from genie4d_core.io import SourceError, open_source
 from genie4d_ros.launcher import Launcher, NodeSpec, load_graph, resolve_params_file
 
 log = logging.getLogger("genie4d.run")
@@ -54,7 +54,7 @@ def odometry_vs_ground_truth(recording: Path, bag: Path, png: Path) -> dict | No
     from genie4d_core.io import open_source
 
     with open_source(bag, require_calibration=False) as src:
-        gt = src.ground_truth()
+        gt = src.ground_truth(stop_at_damage=True)
     with open_source(recording, require_calibration=False, ground_truth_topic="/genie4d/odometry") as src:
         est = src.ground_truth()
     result: dict = {"poses": len(est), "ground_truth_poses": len(gt)}
@@ -121,9 +121,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError(f"no recording at {bag}{hint}")
     with open_source(bag) as source:
         first = last = None
-        for s in source:  # one streaming pass for the duration (the bundled samples are small)
-            first = s.t_ns if first is None else first
-            last = s.t_ns
+        try:
+            for s in source:  # one streaming pass for the duration (the bundled samples are small)
+                first = s.t_ns if first is None else first
+                last = s.t_ns
+        except SourceError as exc:  # replay what precedes the damage; the ingest node reports it too
+            log.warning("%s; replaying the readable part", exc)
         kind, duration_s = source.kind, (last - first) * 1e-9 if first is not None else 0.0
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     out = Path(args.out) if args.out else REPO / "out" / f"run_{stamp}"
