@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from genie4d_core.synth import _so3
+from genie4d_core.geometry import so3_batch as _so3
 from genie4d_core.synth.textures import TEXTURE_SIZE, TextureAtlas, build_texture_atlas
 
 

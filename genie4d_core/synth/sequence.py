@@ -163,7 +163,7 @@ class SyntheticSequence:
 
     def camera_poses(self) -> list[PoseSample]:
         """Camera optical frame poses in the world at the frame stamps (quat x y z w)."""
-        from genie4d_core.synth._so3 import matrix_to_quat_xyzw
+        from genie4d_core.geometry.so3_batch import matrix_to_quat_xyzw
 
         t = self.frame_times_ns()
         T = self.T_world_cam(t)

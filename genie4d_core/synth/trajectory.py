@@ -18,8 +18,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from genie4d_core.geometry import so3_batch as _so3
 from genie4d_core.geometry.so3 import T_inverse, quat_xyzw_to_matrix
-from genie4d_core.synth import _so3
 
 GRAVITY_WORLD_MPS2 = np.array([0.0, 0.0, -9.81])
 """Gravity in the z-up world frame [m/s²]."""

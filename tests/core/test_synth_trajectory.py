@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from genie4d_core.geometry.so3_batch import log
 from genie4d_core.synth import SmoothTrajectory, SplineTrajectory, Trajectory
-from genie4d_core.synth._so3 import log
 from genie4d_core.synth.trajectory import look_mount
 
 
@@ -93,7 +93,7 @@ def test_spline_from_camera_pose_samples_recovers_the_body() -> None:
     t_ns = np.arange(0, 2_000_000_000, 100_000_000, dtype=np.int64)
     st = src.evaluate(t_ns * 1e-9)
     T_wc = st.T_world_body @ T_body_cam
-    from genie4d_core.synth._so3 import matrix_to_quat_xyzw
+    from genie4d_core.geometry.so3_batch import matrix_to_quat_xyzw
 
     q = matrix_to_quat_xyzw(T_wc[:, :3, :3])
     poses = [PoseSample(int(t), T_wc[k, :3, 3], q[k], "world", "camera") for k, t in enumerate(t_ns)]

@@ -1,7 +1,6 @@
-"""Batched SO(3) helpers for synthesis (private): every function takes ``(..., 3)`` vectors / ``(..., 3, 3)`` matrices.
-
-``genie4d_core.geometry.so3`` holds the single-pose helpers; these are the vectorised forms the trajectories and the
-IMU synthesis need (exp / log / right Jacobian and its inverse), with series expansions near zero angle.
+"""Batched SO(3): every function takes ``(..., 3)`` vectors / ``(..., 3, 3)`` matrices (exp / log / hat, the right
+Jacobian and its inverse, quaternions x y z w), with series expansions near zero angle. The single-pose helpers of
+:mod:`genie4d_core.geometry.so3` are these on one element.
 """
 from __future__ import annotations
 
