@@ -16,7 +16,7 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.10",
     packages=find_packages(include=["genie4d_core", "genie4d_core.*", "genie4d_ros", "genie4d_ros.*"]),
-    package_data={"genie4d_core": ["py.typed"], "genie4d_ros": ["py.typed"]},
+    package_data={"genie4d_core": ["py.typed"], "genie4d_ros": ["py.typed", "web/*.html", "web/*.js", "web/*.css"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -34,8 +34,12 @@ setup(
         "torch>=2.4",
         "tqdm>=4.60",
         "matplotlib>=3.7",
+        "pillow>=10",
+        "websockets>=12",
+        "cryptography>=41",
+        "foxglove-sdk>=0.30",
     ],
-    extras_require={"test": ["pytest>=7", "ruff>=0.5"]},
+    extras_require={"test": ["pytest>=7", "ruff>=0.5", "hypothesis>=6"]},
     zip_safe=True,
     entry_points={
         "console_scripts": [

@@ -24,8 +24,24 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "genie4d_ros.commands.synth:register",
     ),
     "eval": (
-        "evaluation commands that print and save figures: vio (odometry accuracy and speed)",
+        "evaluation commands that print and save figures: vio (odometry), all (report.html of every evaluation)",
         "genie4d_ros.commands.eval:register",
+    ),
+    "viz": (
+        "qualitative figures of a recording: key-frames, dense flow, motion magnitude, corner trajectories, video",
+        "genie4d_ros.commands.viz:register",
+    ),
+    "view": (
+        "serve the running graph's topics to Foxglove over a local WebSocket (foxglove-sdk)",
+        "genie4d_ros.commands.view:register",
+    ),
+    "capture-server": (
+        "live capture server: phones/desktop clients stream camera + IMU over WebSocket, published as ROS topics",
+        "genie4d_ros.commands.capture_server:register",
+    ),
+    "capture": (
+        "desktop capture client: stream --camera N, --video FILE or --bag FILE to a capture server",
+        "genie4d_ros.commands.capture:register",
     ),
     "info": (
         "describe a recording as genie4d reads it: streams, calibration, rates, duration, dropped messages",

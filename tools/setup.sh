@@ -3,8 +3,9 @@
 #   1. .venv with Python 3.11 (PYTHON=... to choose the interpreter)
 #   2. torch==2.13.0 first (the CPU build on local disk; any other spec would fetch a CUDA build)
 #   3. ROS 2 Kilted wheels, test tools and the project (editable), all versions from requirements/constraints.txt
-#   4. evo's published trajectory files for the evaluation tests (tools/fetch_evo_testdata.sh, pinned sdist + sha256)
-#   5. genie4d_msgs (msg_defs/) built with plain CMake into the venv prefix;
+#   4. Debian packages for some tests (chromium, opencv-data), when missing and root
+#   5. evo's published trajectory files for the evaluation tests (tools/fetch_evo_testdata.sh, pinned sdist + sha256)
+#   6. genie4d_msgs (msg_defs/) built with plain CMake into the venv prefix;
 #      tf2_msgs (msg_compat/) likewise, only when no tf2_msgs is importable
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -55,6 +56,23 @@ if ! "$PY" -c 'import tf2_msgs.msg' 2>/dev/null || [ -f "$VENV/share/tf2_msgs/ge
   touch "$VENV/share/tf2_msgs/genie4d_compat"   # marks our build so later runs keep it up to date
 fi
 build_interfaces msg_defs genie4d_msgs
+
+# Debian packages some tests use: headless Chromium (the phone web client in a real browser) and opencv-data
+# (OpenCV's Haar cascade for face blurring: opencv-python 5 ships none). Installed when missing and we are root;
+# without them those tests skip with a reason. GENIE4D_SKIP_APT=1 skips this step.
+APT_PKGS=(chromium opencv-data)
+mkdir -p "$ROOT/build"
+missing=()
+for pkg in "${APT_PKGS[@]}"; do dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg"); done
+if [ "${#missing[@]}" -gt 0 ] && [ "${GENIE4D_SKIP_APT:-0}" != 1 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    step "installing Debian packages: ${missing[*]}"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+       "${missing[@]}") >"$ROOT/build/apt.log" 2>&1 || echo "genie4d setup: apt-get failed (see build/apt.log); the browser and face-blur tests will skip" >&2
+  else
+    echo "genie4d setup: not root: install ${missing[*]} yourself for the browser and face-blur tests" >&2
+  fi
+fi
 
 step "fetching evo's real trajectory files (test oracle data) into build/evo_testdata"
 PIP="$PY -m pip" bash tools/fetch_evo_testdata.sh "$ROOT/build/evo_testdata"

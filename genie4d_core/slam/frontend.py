@@ -19,7 +19,7 @@ from genie4d_core.types import CameraModel
 class FrontendConfig:
     """Feature detection, tracking and keyframe settings."""
 
-    max_features: int = 150
+    max_features: int = 200
     """Target number of tracked features per frame."""
     grid_cols: int = 6
     """Bucketing grid columns: new corners are detected per cell so tracks cover the image."""

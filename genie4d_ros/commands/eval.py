@@ -4,6 +4,10 @@
 dead reckoning and vision-only mono VO on a recording (any format genie4d reads, with ground truth) or on a freshly
 generated synthetic preset, and reports ATE SE(3)/Sim(3), Sim(3) scale, RPE per metre, real-time factor, frames,
 keyframes and lost segments.
+
+``genie4d eval all [--out DIR] [--presets euroc] [--seeds 2] [--duration 20]`` runs every evaluation that exists on
+the held-out synthetic benchmark (generator seeds from 1000 up) and writes ``report.html``, ``results.json`` and the
+PNGs; tables whose issue has not landed appear as "not available" sections.
 """
 from __future__ import annotations
 
@@ -24,6 +28,20 @@ def _fmt(x, spec: str = ".4f") -> str:
     return "-" if x is None else format(x, spec)
 
 
+def print_odometry(result: dict) -> None:
+    """The lines ``genie4d eval vio`` prints (``eval all`` prints the same per sequence)."""
+    v = result["vio"]
+    print(f"VIO      ATE se3 {_fmt(v['ate_rmse_se3_m'])} m  sim3 {_fmt(v['ate_rmse_sim3_m'])} m  scale "
+          f"{_fmt(v['sim3_scale'])}  RPE {_fmt(v['rpe_trans_m_per_m'])} m/m  "
+          f"realtime x{_fmt(v['realtime_factor'], '.1f')}  frames {v['frames']} keyframes {v['keyframes']} "
+          f"lost {v['lost_segments']}")
+    for key, label in (("imu_only", "IMU-only"), ("mono_vo", "mono VO")):
+        if key in result:
+            b = result[key]
+            print(f"{label:<8} ATE se3 {_fmt(b['ate_rmse_se3_m'])} m  sim3 {_fmt(b['ate_rmse_sim3_m'])} m  scale "
+                  f"{_fmt(b['sim3_scale'])}")
+
+
 def eval_vio(args: argparse.Namespace) -> int:
     from genie4d_core.slam.evaluate import evaluate_odometry
     from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
@@ -32,19 +50,13 @@ def eval_vio(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.source in PRESETS:
-        from genie4d_core.geometry import quat_wxyz_to_xyzw
-        from genie4d_core.synth import generate
-        from genie4d_core.types import PoseSample
+        from genie4d_core.eval.suite import synthetic_odometry_inputs
 
-        seq = generate(args.source, args.seed, args.duration)
         print(f"rendering {args.source} seed {args.seed}, {args.duration:.0f} s ...", file=sys.stderr)
-        cached = [s for s in seq.iter_samples(["imu", seq.preset.image_sensor])]
-        cached = [s if not (isinstance(s, ImageFrame) and s.sensor == seq.preset.image_sensor) else
-                  ImageFrame(s.t_ns, s.image, s.encoding, "cam0", s.frame_id) for s in cached]
-        gt = [PoseSample(g.t_ns, g.p_world_m, quat_wxyz_to_xyzw(g.quat_world_body_wxyz)) for g in seq.states()]
-        camera, noise, duration = seq.camera, seq.imu_noise, seq.duration_s
-        samples = lambda: cached  # noqa: E731
-        name = f"{args.source} seed {args.seed}"
+        inp = synthetic_odometry_inputs(args.source, args.seed, args.duration)
+        camera, noise, gt, duration = inp.camera, inp.imu_noise, inp.gt, inp.duration_s
+        samples = lambda: inp.samples  # noqa: E731
+        name = inp.name
     else:
         from genie4d_core.io import open_source
 
@@ -67,19 +79,59 @@ def eval_vio(args: argparse.Namespace) -> int:
     result.update({"source": args.source, "seed": args.seed if args.source in PRESETS else None,
                    "duration_s": duration, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                    "command": "genie4d eval vio " + " ".join(sys.argv[3:])})
-    v = result["vio"]
-    print(f"VIO      ATE se3 {_fmt(v['ate_rmse_se3_m'])} m  sim3 {_fmt(v['ate_rmse_sim3_m'])} m  scale "
-          f"{_fmt(v['sim3_scale'])}  RPE {_fmt(v['rpe_trans_m_per_m'])} m/m  "
-          f"realtime x{_fmt(v['realtime_factor'], '.1f')}  frames {v['frames']} keyframes {v['keyframes']} "
-          f"lost {v['lost_segments']}")
-    for key, label in (("imu_only", "IMU-only"), ("mono_vo", "mono VO")):
-        if key in result:
-            b = result[key]
-            print(f"{label:<8} ATE se3 {_fmt(b['ate_rmse_se3_m'])} m  sim3 {_fmt(b['ate_rmse_sim3_m'])} m  scale "
-                  f"{_fmt(b['sim3_scale'])}")
+    print_odometry(result)
     json_path = Path(args.json) if args.json else out / "vio.json"
     json_path.write_text(json.dumps(result, indent=2, default=str))
     print(f"wrote {json_path} and {out / 'vio_trajectory.png'}")
+    return 0
+
+
+def eval_all(args: argparse.Namespace) -> int:
+    from genie4d_core.eval.report import write_report
+    from genie4d_core.eval.suite import HELDOUT_SEED_BASE, STAGES, SuiteContext, machine_description, run_suite
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    presets = tuple(p.strip() for p in args.presets.split(",") if p.strip())
+    for p in presets:
+        if p not in PRESETS:
+            raise ConfigError(f"unknown preset {p!r}; choose from {', '.join(PRESETS)}")
+    if args.seed_list:
+        seeds = tuple(int(x) for x in args.seed_list.split(","))
+    else:
+        seeds = tuple(range(args.first_seed, args.first_seed + args.seeds))
+    if not seeds or args.duration <= 0:
+        raise ConfigError("eval all needs at least one seed and a positive --duration")
+    only = None
+    if args.only:
+        only = tuple(x.strip() for x in args.only.split(","))
+        unknown = set(only) - {s.key for s in STAGES}
+        if unknown:
+            raise ConfigError(f"unknown stage(s) {', '.join(sorted(unknown))}; stages: "
+                              f"{', '.join(s.key for s in STAGES)}")
+    out = Path(args.out)
+    command = "genie4d eval all " + " ".join(sys.argv[3:]) if sys.argv[1:3] == ["eval", "all"] else \
+        "genie4d eval all " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+                                       if k in ("out", "presets", "seeds", "duration") and v is not None)
+    ctx = SuiteContext(out_dir=out, presets=presets, seeds=seeds, duration_s=args.duration, command=command.strip(),
+                       machine=machine_description())
+    if any(s < HELDOUT_SEED_BASE for s in seeds):
+        print(f"warning: seeds below {HELDOUT_SEED_BASE} are not the held-out benchmark", file=sys.stderr)
+    tables = run_suite(ctx, only, progress=lambda msg: print(msg, file=sys.stderr))
+    for name, res in ctx.cache.get("ate_runs", {}).items():
+        print(f"== {name}")
+        print_odometry(res)
+    for t in tables:
+        if t.status != "ok":
+            print(f"{t.key:<12} {t.reason}")
+        elif t.key == "runtime":
+            for row in t.rows:
+                print(f"runtime      {row[0]:<58} {t.cell('ms per frame', row[2]):>8} ms/frame")
+    runs = {name: {k: v for k, v in r.items() if k != "plot"} for name, r in ctx.cache.get("ate_runs", {}).items()}
+    html_path, json_path = write_report(out, tables, {"command": ctx.command, "machine": ctx.machine,
+                                                      "data": ctx.data_text(), "presets": list(presets),
+                                                      "seeds": list(seeds), "duration_s": args.duration},
+                                        {"odometry_runs": runs})
+    print(f"wrote {html_path}, {json_path} and {len([p for p in out.glob('*.png')])} PNGs in {out}")
     return 0
 
 
@@ -95,3 +147,13 @@ def register(parser: argparse.ArgumentParser) -> None:
     vio.add_argument("--out", default="out/eval_vio", help="folder for the JSON and the PNG")
     vio.add_argument("--no-baselines", action="store_true", help="skip IMU-only and mono VO")
     vio.set_defaults(func=eval_vio)
+    every = sub.add_parser("all", help="every evaluation on the held-out synthetic benchmark: report.html + JSON + PNG",
+                           description="genie4d eval all: " + (__doc__ or "").split("\n\n")[2])
+    every.add_argument("--out", default="out/eval_all", help="folder for report.html, results.json and the PNGs")
+    every.add_argument("--presets", default="euroc", help=f"comma-separated presets ({', '.join(PRESETS)})")
+    every.add_argument("--seeds", type=int, default=2, help="number of held-out seeds per preset")
+    every.add_argument("--first-seed", type=int, default=1000, help="first held-out seed")
+    every.add_argument("--seed-list", help="explicit comma-separated seeds (overrides --seeds/--first-seed)")
+    every.add_argument("--duration", type=float, default=20.0, help="length of each generated sequence [s]")
+    every.add_argument("--only", help="comma-separated stage keys to run (default: all)")
+    every.set_defaults(func=eval_all)

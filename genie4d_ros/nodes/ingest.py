@@ -8,8 +8,15 @@ and ``/diagnostics``. Pacing: ``rate`` x real time from the source stamps. Backp
 by the replay thread itself; images go through a bounded queue to a second thread, and when it falls behind the
 oldest queued image is dropped (counted) — the IMU is never held behind images.
 
-Parameters: ``source`` (``bag``), ``path``, ``rate`` (> 0), ``loop`` (restart at the end, stamps shifted forward so
-they keep increasing), ``start_offset_s``, ``publish_clock``, ``image_queue_depth``, ``exit_when_done``, frame names.
+Source ``capture`` runs the live capture server instead (:mod:`genie4d_ros.capture_server`): phones (web client on
+``/``) and desktop clients (``genie4d capture``) stream over WebSocket (``/ws``, ``docs/capture_protocol.md``); the
+same topics are published, CameraInfo from the locked intrinsics of each session's hello, stamps on the host clock
+(``capture_stamps:=host``, aligned device->host) or the device's own (``device``). Private by default: binds
+127.0.0.1, needs the pairing token it prints, records nothing unless ``capture_record_dir`` is set.
+
+Parameters: ``source`` (``bag`` | ``capture``), ``path``, ``rate`` (> 0), ``loop`` (restart at the end, stamps
+shifted forward so they keep increasing), ``start_offset_s``, ``publish_clock``, ``image_queue_depth``,
+``exit_when_done``, frame names, and the ``capture_*`` parameters of the capture server.
 """
 from __future__ import annotations
 
@@ -36,7 +43,7 @@ from genie4d_core.types import ImageFrame, ImuSample, PoseSample
 from genie4d_ros import conversions as conv
 from genie4d_ros.nodes._main import run_node
 
-SOURCES = ("bag",)
+SOURCES = ("bag", "capture")
 
 
 class IngestNode(Node):
@@ -60,11 +67,38 @@ class IngestNode(Node):
         p("base_frame", "base_link", ParameterDescriptor(description="body frame"))
         p("imu_frame", "imu_link", ParameterDescriptor(description="IMU frame (published in the Imu header)"))
         p("camera_frame", "camera_optical_frame", ParameterDescriptor(description="camera optical frame"))
+        p("capture_host", "127.0.0.1", ParameterDescriptor(
+            description="capture: interface to bind (0.0.0.0 exposes the server to the network)"))
+        p("capture_port", 8765, ParameterDescriptor(description="capture: TCP port (0 = any free port)"))
+        p("capture_token", "", ParameterDescriptor(description="capture: pairing token (empty = random, printed)"))
+        p("capture_tls", False, ParameterDescriptor(description="capture: serve https/wss (needed by phones)"))
+        p("capture_cert", "", ParameterDescriptor(description="capture: PEM certificate (empty = self-signed)"))
+        p("capture_key", "", ParameterDescriptor(description="capture: PEM key of capture_cert"))
+        p("capture_tls_dir", "out/capture_tls", ParameterDescriptor(description="capture: where a self-signed "
+                                                                                "certificate is written"))
+        p("capture_max_sessions", 1, ParameterDescriptor(description="capture: concurrent sessions"))
+        p("capture_max_frame_bytes", 8 * 1024 * 1024, ParameterDescriptor(description="capture: largest message"))
+        p("capture_stamps", "host", ParameterDescriptor(description="capture: 'host' (aligned) or 'device' stamps"))
+        p("capture_blur_faces", False, ParameterDescriptor(description="capture: blur faces before publishing"))
+        p("capture_record_dir", "", ParameterDescriptor(description="capture: record sessions to MCAP here "
+                                                                    "(empty = store nothing)"))
+        p("capture_retention_max_age_s", 7 * 24 * 3600.0, ParameterDescriptor(
+            description="capture: delete recordings older than this (0 = no limit)"))
+        p("capture_retention_max_bytes", 10 * 1024**3, ParameterDescriptor(
+            description="capture: keep at most this many bytes of recordings, oldest deleted first (0 = no limit)"))
+        p("capture_exit_after_sessions", 0, ParameterDescriptor(
+            description="capture: shut down after this many sessions ended (0 = serve forever)"))
         g = self.get_parameter
         source_kind = g("source").value
         if source_kind not in SOURCES:
             raise Genie4DError(f"ingest: source {source_kind!r} is not available (available: {', '.join(SOURCES)}; "
-                               "'camera' and 'capture' arrive with the live-capture issue)")
+                               "'camera' is served by 'genie4d capture --camera N' streaming into source 'capture')")
+        self.source_kind = source_kind
+        self.base_frame, self.imu_frame = g("base_frame").value, g("imu_frame").value
+        self.camera_frame = g("camera_frame").value
+        if source_kind == "capture":
+            self._init_capture()
+            return
         path = g("path").value
         if not path:
             raise Genie4DError("ingest: parameter 'path' is required for source 'bag'")
@@ -75,8 +109,6 @@ class IngestNode(Node):
         self.exit_when_done = bool(g("exit_when_done").value)
         self.wait_for_subscribers = int(g("wait_for_subscribers").value)
         self.wait_timeout_s = float(g("wait_timeout_s").value)
-        self.base_frame, self.imu_frame = g("base_frame").value, g("imu_frame").value
-        self.camera_frame = g("camera_frame").value
         self.source = open_source(path)
         self.camera = self.source.cameras.get("cam0")
         self.get_logger().info(f"replaying {self.source.describe()}")
@@ -106,6 +138,45 @@ class IngestNode(Node):
         self._replay_thread = threading.Thread(target=self._replay, name="ingest-replay", daemon=True)
         self._image_thread.start()
         self._replay_thread.start()
+
+    def _init_capture(self) -> None:
+        from genie4d_core.capture.server import CaptureServer
+        from genie4d_ros.capture_server import RosCaptureSink, capture_config_from_params
+
+        g = self.get_parameter
+        self.exit_when_done = True
+        self.exit_after_sessions = int(g("capture_exit_after_sessions").value)
+        stamps = g("capture_stamps").value
+        if stamps not in ("host", "device"):
+            raise Genie4DError(f"ingest: capture_stamps must be 'host' or 'device', got {stamps!r}")
+        config = capture_config_from_params(lambda name: g(name).value)
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_image = self.create_publisher(Image, "camera/image_raw", reliable)
+        self.pub_info = self.create_publisher(CameraInfo, "camera/camera_info", reliable)
+        self.pub_imu = self.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=400))
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", latched)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        pub_clock = None
+        if stamps == "device" and bool(g("publish_clock").value):
+            pub_clock = self.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+        self.counts = {"images": 0, "imu": 0, "sessions": 0}
+        self.done = threading.Event()
+        self._stop = threading.Event()
+        self.capture_sink = RosCaptureSink(self, self.pub_image, self.pub_info, self.pub_imu, self.pub_tf_static,
+                                           base_frame=self.base_frame, imu_frame=self.imu_frame,
+                                           camera_frame=self.camera_frame, pub_clock=pub_clock)
+        self.capture = CaptureServer(config, self.capture_sink, stamp_mode=stamps,
+                                     imu_frame=self.imu_frame, camera_frame=self.camera_frame)
+        self.capture.start()
+        self.get_logger().info(f"capture server on {self.capture.ws_url}; pair with {self.capture.url}")
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(0.1, self._capture_session_ended)
+
+    def _capture_session_ended(self) -> None:
+        if self.exit_after_sessions and len(self.capture.finished) >= self.exit_after_sessions:
+            self.done.set()
 
     # --- publishing --------------------------------------------------------------------------------------------
     def _publish_static_tf(self) -> None:
@@ -204,6 +275,9 @@ class IngestNode(Node):
             self.done.set()
 
     def _publish_diagnostics(self) -> None:
+        if self.source_kind == "capture":
+            self._publish_capture_diagnostics()
+            return
         status = DiagnosticStatus(level=DiagnosticStatus.OK, name="genie4d/ingest", hardware_id=str(self.source.path),
                                   message="replaying" if not self.done.is_set() else "finished")
         values = {**self.counts, **{f"input_dropped_{k}": v for k, v in self.source.skips.items()}}
@@ -214,10 +288,31 @@ class IngestNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
 
+    def _publish_capture_diagnostics(self) -> None:
+        active = {sid: s.snapshot() for sid, s in list(self.capture.sessions.items()) if s is not None}
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name="genie4d/ingest", hardware_id=self.capture.ws_url,
+                                  message=f"capture: {len(active)} session(s) streaming")
+        values = {**self.counts, "sessions_ended": len(self.capture.finished),
+                  **{f"rejected_{k}": v for k, v in self.capture.rejected.items()}}
+        for sid, snap in active.items():
+            values.update({f"{sid}.{k}": v for k, v in snap.items()})
+            if sid in self.capture_sink.vision_only_sessions:
+                values[f"{sid}.vision_only"] = True
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        if any(snap.get("frames_dropped_backpressure") for snap in active.values()):
+            status.level = DiagnosticStatus.WARN
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
+
     def close(self) -> None:
         self._stop.set()
+        if self.source_kind == "capture":
+            self.capture.stop()
+            return
         self._replay_thread.join(timeout=5.0)
         self.source.close()
+
 
 
 def _spin_until_done(node: IngestNode) -> None:

@@ -1,0 +1,47 @@
+"""Live capture (ROS-free): wire protocol, strict parser, clock alignment, sessions with bounded queues, the
+WebSocket server, the desktop client, MCAP recording under a retention policy and optional face blurring."""
+from genie4d_core.capture.auth import check_token, generate_token, pairing_url
+from genie4d_core.capture.clock import ClockAligner, ClockEstimate
+from genie4d_core.capture.config import CaptureConfig, RecordingConfig, RetentionPolicy, TlsConfig
+from genie4d_core.capture.protocol import (
+    PROTOCOL_VERSION,
+    Bye,
+    CameraIntrinsics,
+    Frame,
+    Hello,
+    ImuBatch,
+    Kind,
+    ProtocolError,
+    parse_client_message,
+    parse_server_message,
+)
+from genie4d_core.capture.retention import RetentionResult, apply_retention
+from genie4d_core.capture.session import CaptureSession, CaptureSink, CollectingSink, SessionInfo
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "Bye",
+    "CameraIntrinsics",
+    "CaptureConfig",
+    "CaptureSession",
+    "CaptureSink",
+    "ClockAligner",
+    "ClockEstimate",
+    "CollectingSink",
+    "Frame",
+    "Hello",
+    "ImuBatch",
+    "Kind",
+    "ProtocolError",
+    "RecordingConfig",
+    "RetentionPolicy",
+    "RetentionResult",
+    "SessionInfo",
+    "TlsConfig",
+    "apply_retention",
+    "check_token",
+    "generate_token",
+    "pairing_url",
+    "parse_client_message",
+    "parse_server_message",
+]

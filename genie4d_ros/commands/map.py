@@ -1,0 +1,211 @@
+"""``genie4d map --source PATH_OR_PRESET --out DIR``: build a Gaussian-splatting map from a sequence.
+
+Runs the VIO (``genie4d_core.slam.vio``) for metric keyframe poses, the dense BA for per-keyframe depth + confidence
+(or the recording's depth stream with ``--depth sensor``), and the incremental Gaussian mapper; writes ``map.ply``
+(standard 3DGS layout), renders of held-out (non-keyframe) frames at their VIO pose beside the real image
+(``renders/*.png``) and ``map.json`` with ``psnr_db``, ``depth_abs_rel`` (null without ground-truth depth),
+``num_gaussians``, ``seconds_per_keyframe`` and the keyframe interval. Distorted (radtan) cameras are undistorted to
+a pinhole with the same K first.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PRESETS = ("euroc", "tum-dynamic", "phone")
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--source", required=True, help="a recording genie4d reads, or a synthetic preset name")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--seed", type=int, default=0, help="seed of a synthetic preset")
+    parser.add_argument("--duration", type=float, default=30.0, help="seconds of a synthetic preset")
+    parser.add_argument("--depth", choices=("dense_ba", "sensor"), default="dense_ba",
+                        help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
+    parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
+    parser.add_argument("--iters", type=int, default=4, help="mapper optimisation steps per keyframe")
+    parser.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes at the end")
+    parser.add_argument("--holdout-every", type=int, default=20, help="evaluate every N-th non-keyframe frame")
+    parser.add_argument("--max-keyframes", type=int, default=0, help="stop after this many keyframes (0 = all)")
+    parser.set_defaults(func=run_map)
+
+
+def _undistorter(camera):
+    import cv2
+
+    if camera.distortion_model != "radtan":
+        return camera, (lambda img, nearest=False: img)
+    K = camera.K
+    mx, my = cv2.initUndistortRectifyMap(K, np.array(camera.distortion, float), None, K,
+                                         (camera.width, camera.height), cv2.CV_32FC1)
+    pin = dataclasses.replace(camera, distortion_model="none", distortion=())
+
+    def undistort(img, nearest=False):
+        return cv2.remap(img, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
+
+    return pin, undistort
+
+
+def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> dict:
+    """Run VIO → dense BA → mapper over ``samples`` (an iterable of ImuSample / ImageFrame)."""
+    import cv2
+
+    from genie4d_core.errors import Genie4DError
+    from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig
+    from genie4d_core.slam.gaussians import GaussianMapper, MapperConfig, psnr
+    from genie4d_core.slam.gaussians.mapper import to_rgb_float
+    from genie4d_core.slam.vio import VioPipeline
+    from genie4d_core.types import ImageFrame, ImuSample
+
+    pin, undistort = _undistorter(camera)
+    vio = VioPipeline(camera, imu_noise)
+    ba = DenseBA(pin, DenseBAConfig())
+    mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters))
+    T_bc = np.asarray(camera.T_body_cam, float)
+    depth_by_t: dict[int, np.ndarray] = {}
+    pending: list[tuple[int, np.ndarray, np.ndarray]] = []
+    holdout: list[tuple[int, np.ndarray, np.ndarray]] = []
+    t_ba = t_map = 0.0
+    n_kf = n_frames = 0
+    rejected = 0
+    first_t = last_t = None
+    count = 0
+
+    def feed(t_ns, img, T_wc, depth, conf):
+        nonlocal t_map, rejected
+        t0 = time.perf_counter()
+        try:
+            mapper.add_keyframe(t_ns, img, T_wc, depth, conf)
+        except Genie4DError as exc:
+            rejected += 1
+            print(f"keyframe {t_ns} skipped: {exc}", file=sys.stderr)
+        t_map += time.perf_counter() - t0
+
+    for s in samples:
+        if isinstance(s, ImuSample):
+            vio.add_imu(s)
+            continue
+        if not isinstance(s, ImageFrame):
+            continue
+        if s.sensor == "depth":
+            depth_by_t[s.t_ns] = s.image
+            continue
+        if s.sensor != image_sensor:
+            continue
+        out = vio.add_image(ImageFrame(s.t_ns, s.image, s.encoding, "cam0", s.frame_id))
+        n_frames += 1
+        if out is None or out.T_world_body is None:
+            continue
+        first_t = first_t if first_t is not None else s.t_ns
+        last_t = s.t_ns
+        T_wc = out.T_world_body @ T_bc
+        img = undistort(s.image)
+        if not out.is_keyframe:
+            count += 1
+            if count % args.holdout_every == 0:
+                holdout.append((s.t_ns, img, T_wc))
+            continue
+        n_kf += 1
+        if args.depth == "sensor":
+            d = depth_by_t.get(s.t_ns)
+            if d is None:
+                raise Genie4DError("--depth sensor: the recording has no 'depth' stream at the keyframe stamps")
+            feed(s.t_ns, img, T_wc, undistort(d, nearest=True), None)
+        else:
+            t0 = time.perf_counter()
+            res = ba.add_keyframe(s.t_ns, img, T_wc)
+            t_ba += time.perf_counter() - t0
+            pending.append((s.t_ns, img, T_wc))
+            if res is not None and len(pending) >= 2:
+                # Map the keyframe one behind the newest: it is observed from both sides, so its depth is better.
+                t_k, im_k, _ = pending.pop(0)
+                idx = int(np.searchsorted(res.t_ns, t_k))
+                if idx < len(res.t_ns) and res.t_ns[idx] == t_k:
+                    feed(t_k, im_k, res.T_world_cam[idx], res.depth_m[idx], res.confidence[idx])
+        if args.max_keyframes and n_kf >= args.max_keyframes:
+            break
+    if args.depth == "dense_ba" and pending and ba._frames:
+        res = ba.solve()
+        for t_k, im_k, _ in pending:
+            idx = int(np.searchsorted(res.t_ns, t_k))
+            if idx < len(res.t_ns) and res.t_ns[idx] == t_k:
+                feed(t_k, im_k, res.T_world_cam[idx], res.depth_m[idx], res.confidence[idx])
+    if len(mapper.model) == 0:
+        raise Genie4DError("no keyframe could be mapped (VIO never tracked, or every depth map was empty)")
+    t0 = time.perf_counter()
+    mapper.refine(args.refine)
+    t_refine = time.perf_counter() - t0
+    # Held-out evaluation at the VIO pose of each non-keyframe frame.
+    psnrs, rels, renders = [], [], []
+    for t_ns, img, T_wc in holdout:
+        r = mapper.render(T_wc)
+        tgt = cv2.resize(to_rgb_float(img), (mapper.width, mapper.height), interpolation=cv2.INTER_AREA)
+        pred = r.color.clamp(0, 1).numpy()
+        psnrs.append(psnr(pred, tgt))
+        if t_ns in depth_by_t:
+            gd = cv2.resize(undistort(depth_by_t[t_ns], nearest=True), (mapper.width, mapper.height),
+                            interpolation=cv2.INTER_NEAREST)
+            ok = (gd > 0) & (r.alpha.numpy() > 0.5)
+            if ok.any():
+                rels.append(float(np.mean(np.abs(r.depth.numpy()[ok] - gd[ok]) / gd[ok])))
+        renders.append((t_ns, pred, tgt))
+    duration = (last_t - first_t) * 1e-9 if first_t is not None else 0.0
+    return {"mapper": mapper, "renders": renders, "psnr_db": float(np.mean(psnrs)) if psnrs else None,
+            "depth_abs_rel": float(np.mean(rels)) if rels else None, "num_gaussians": len(mapper.model),
+            "keyframes": n_kf, "keyframes_mapped": len(mapper.keyframes), "keyframes_rejected": rejected,
+            "frames": n_frames, "holdout_frames": len(holdout),
+            "seconds_per_keyframe": (t_ba + t_map) / max(1, n_kf),
+            "seconds_per_keyframe_dense_ba": t_ba / max(1, n_kf),
+            "seconds_per_keyframe_mapper": t_map / max(1, len(mapper.keyframes)),
+            "keyframe_interval_s": duration / max(1, n_kf), "refine_seconds": t_refine,
+            "map_resolution": [mapper.width, mapper.height], "depth_source": args.depth}
+
+
+def run_map(args: argparse.Namespace) -> int:
+    import cv2
+
+    from genie4d_core.errors import ConfigError
+    from genie4d_core.slam.gaussians import write_ply
+    from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.source in PRESETS:
+        from genie4d_core.synth import generate
+
+        seq = generate(args.source, args.seed, args.duration)
+        camera, noise, sensor = seq.camera, seq.imu_noise, seq.preset.image_sensor
+        samples = seq.iter_samples(["imu", sensor, "depth"])
+    else:
+        from genie4d_core.io import open_source
+
+        path = Path(args.source)
+        src = open_source(path)
+        camera, noise, sensor = src.cameras.get("cam0"), src.imu_noise, "cam0"
+        if camera is None:
+            raise ConfigError(f"{path} has no camera calibration for cam0")
+        samples = (x for x in src if isinstance(x, ImuSample | ImageFrame))
+    t0 = time.perf_counter()
+    res = build_map(samples, camera, noise or ImuNoise(), args, image_sensor=sensor)
+    wall = time.perf_counter() - t0
+    write_ply(res.pop("mapper").model, out / "map.ply")
+    (out / "renders").mkdir(exist_ok=True)
+    for t_ns, pred, tgt in res.pop("renders"):
+        both = (np.concatenate([tgt, pred], 1) * 255).astype(np.uint8)
+        cv2.imwrite(str(out / "renders" / f"{t_ns}.png"), cv2.cvtColor(both, cv2.COLOR_RGB2BGR))
+    res.update({"source": args.source, "wall_s": wall, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+                "command": "genie4d map " + " ".join(sys.argv[2:])})
+    (out / "map.json").write_text(json.dumps(res, indent=2))
+    fmt = lambda x, s: "-" if x is None else format(x, s)  # noqa: E731
+    print(f"map: {res['num_gaussians']} Gaussians from {res['keyframes_mapped']}/{res['keyframes']} keyframes; "
+          f"held-out PSNR {fmt(res['psnr_db'], '.2f')} dB, depth AbsRel {fmt(res['depth_abs_rel'], '.3f')}; "
+          f"{res['seconds_per_keyframe']:.2f} s/keyframe vs interval {res['keyframe_interval_s']:.2f} s -> {out}")
+    return 0
