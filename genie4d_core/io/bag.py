@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
+from genie4d_core.errors import Genie4DError
 from genie4d_core.io import calibration as calib
 from genie4d_core.io.errors import CalibrationError, SourceError, UnsupportedEncodingError
 from genie4d_core.io.images import decode_image
@@ -72,6 +73,13 @@ class BagSource(SensorSource):
         try:
             self._select_streams()
             self._load_calibration()
+        except Genie4DError:
+            self.close()
+            raise
+        except Exception as exc:  # a damaged chunk met while reading CameraInfo or /tf_static
+            self.close()
+            raise SourceError(f"cannot read calibration messages: {type(exc).__name__}: {exc}",
+                              path=self.path) from None
         except BaseException:
             self.close()
             raise
