@@ -5,37 +5,12 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
-
-from genie4d_core.io import open_writer
-from genie4d_core.io.calibration import euroc_cam0
-from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
+from bag_helpers import write_bag
 
 pytestmark = pytest.mark.ros
-T0 = 1_403_636_579_763_555_584
-
-
-def write_bag(path, n_imu=120, bad_imu_at=None):
-    cam = replace(euroc_cam0(), width=64, height=48, fx=45.0, fy=45.0, cx=32.0, cy=24.0)
-    rng = np.random.default_rng(0)
-    imu, images = [], []
-    with open_writer("mcap", path, {"cam0": cam}, ImuNoise()) as w:
-        for i in range(n_imu):
-            t = T0 + i * 5_000_000
-            gyro = np.array([np.nan, 0, 0]) if i == bad_imu_at else rng.normal(size=3)
-            s = ImuSample(t, gyro, rng.normal(size=3), "imu0")
-            w.write(s)
-            if i != bad_imu_at:
-                imu.append(s)
-            if i % 10 == 0:
-                f = ImageFrame(t, rng.integers(0, 256, (48, 64), dtype=np.uint8), "mono8", "cam0", "cam0")
-                w.write(f)
-                w.write(ImageFrame(t, rng.uniform(1, 5, (48, 64)).astype(np.float32), "32FC1", "depth", "cam0"))
-                images.append(f)
-    return cam, imu, images
 
 
 def test_ingest_replays_every_message(ros_env, rclpy_context, tmp_path) -> None:

@@ -9,7 +9,7 @@ import threading
 import time
 
 import pytest
-from test_ingest_node import write_bag
+from bag_helpers import write_bag
 
 from genie4d_core.errors import ConfigError
 from genie4d_ros.commands.launch import parse_overrides

@@ -1,0 +1,97 @@
+"""Mapper on synthetic frames with ground-truth poses and depth; export round trips; bad input rejected."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from genie4d_core.errors import Genie4DError
+from genie4d_core.slam.gaussians import (
+    GaussianMapper,
+    MapperConfig,
+    MapperError,
+    psnr,
+    read_ply,
+    to_pointcloud_array,
+    write_ply,
+)
+from genie4d_core.synth import generate
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return generate("euroc", 0, 3.0, distort=False, resolution_scale=0.25, motion_blur=False, noise_sigma_dn=0.0)
+
+
+def _mapper(seq, **kw):
+    return GaussianMapper(seq.camera, MapperConfig(downscale=2, **kw))
+
+
+def test_fit_improves_psnr_monotonically(seq):
+    m = _mapper(seq, iters_per_keyframe=0, densify_every=0)
+    f = seq.render_frame(30)
+    m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+    kf = m.keyframes[-1]
+    scores = []
+    for n in (0, 10, 10, 20):
+        for _ in range(n):
+            m.step(kf)
+        scores.append(psnr(m.render(f.T_world_cam).color.clamp(0, 1), kf.rgb))
+    assert all(b >= a - 0.05 for a, b in itertools.pairwise(scores)), scores
+    assert scores[-1] > scores[0] + 1.0, scores
+
+
+def test_incremental_mapping_renders_held_out_view(seq):
+    m = _mapper(seq, iters_per_keyframe=6)
+    for k in range(20, 60, 5):
+        f = seq.render_frame(k)
+        info = m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+        assert info["gaussians"] == len(m.model) > 0
+    f = seq.render_frame(42)  # not a keyframe
+    r = m.render(f.T_world_cam)
+    import cv2
+
+    gd = cv2.resize(f.depth_m, (m.width, m.height), interpolation=cv2.INTER_NEAREST)
+    ok = (gd > 0) & (r.alpha.numpy() > 0.5)
+    assert ok.mean() > 0.5
+    assert np.median(np.abs(r.depth.numpy()[ok] - gd[ok]) / gd[ok]) < 0.1
+
+
+def test_ply_and_pointcloud_round_trip(seq, tmp_path):
+    m = _mapper(seq, iters_per_keyframe=2)
+    f = seq.render_frame(30)
+    m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+    path = write_ply(m.model, tmp_path / "map.ply")
+    back = read_ply(path)
+    for a, b in zip(m.model.params(), back.params(), strict=True):
+        torch.testing.assert_close(a.detach().float(), b.detach())
+    header = path.read_bytes()[:1000].decode("ascii", "replace")
+    assert "property float f_dc_0" in header and "property float rot_3" in header
+    arr = to_pointcloud_array(m.model)
+    assert arr.dtype.names[:5] == ("x", "y", "z", "rgb", "opacity") and len(arr) == len(m.model)
+    assert np.all((arr["opacity"] > 0) & (arr["opacity"] < 1))
+    np.testing.assert_allclose(arr["rot_w"] ** 2 + arr["rot_x"] ** 2 + arr["rot_y"] ** 2 + arr["rot_z"] ** 2, 1,
+                               atol=1e-5)
+
+
+def test_nan_pose_and_empty_depth_rejected(seq):
+    m = _mapper(seq, iters_per_keyframe=1)
+    f = seq.render_frame(30)
+    m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+    before = [p.detach().clone() for p in m.model.params()]
+    bad = f.T_world_cam.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(MapperError, match="NaN"):
+        m.add_keyframe(f.t_ns + 1, f.image, bad, f.depth_m)
+    with pytest.raises(MapperError, match="empty"):
+        m.add_keyframe(f.t_ns + 2, f.image, f.T_world_cam, np.zeros_like(f.depth_m))
+    with pytest.raises(Genie4DError, match="rigid"):
+        m.add_keyframe(f.t_ns + 3, f.image, f.T_world_cam * 2, f.depth_m)
+    assert len(m.keyframes) == 1
+    for a, b in zip(before, m.model.params(), strict=True):
+        assert torch.equal(a, b.detach())
+    fresh = _mapper(seq)
+    with pytest.raises(MapperError, match="first keyframe needs a depth"):
+        fresh.add_keyframe(f.t_ns, f.image, f.T_world_cam, None)
