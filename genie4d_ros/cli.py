@@ -27,6 +27,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "evaluation commands that print and save figures: vio (odometry), all (report.html of every evaluation)",
         "genie4d_ros.commands.eval:register",
     ),
+    "map": (
+        "build a Gaussian-splatting map from a sequence (VIO poses + dense BA depth)",
+        "genie4d_ros.commands.map:register",
+    ),
     "viz": (
         "qualitative figures of a recording: key-frames, dense flow, motion magnitude, corner trajectories, video",
         "genie4d_ros.commands.viz:register",

@@ -1,0 +1,367 @@
+"""DROID-style dense bundle adjustment over a keyframe window (numpy, vectorised).
+
+Structure (as the dense BA layer of DROID-SLAM, Teed & Deng 2021, with classical flow in place of the learned update):
+
+* a window of keyframes with a **co-visibility graph**: an edge i→j when enough of frame i's pixels, back-projected with
+  the current depth and poses, land inside frame j (plus all pairs within ``frame_gap`` in keyframe order);
+* **dense correspondence** per edge from OpenCV DIS optical flow at ``1/flow_downscale`` resolution, resampled to the
+  BA grid (``1/downscale``), with a forward–backward consistency weight (the "confidence" of the flow);
+* **Gauss–Newton** over the keyframe poses (6 DoF each, left perturbation of ``T_cam_world``) and one inverse depth per
+  BA pixel and keyframe, minimising the robust (Huber) reprojection error against the flow targets; the pose block is
+  solved through the **Schur complement on the depths** (the depth block is diagonal), then depths are back-substituted;
+* the **VIO poses as priors** (information from ``prior_sigma_*``) keep metric scale and fix the gauge.
+
+Output: refined poses and, per keyframe, depth [m] and a confidence in [0, 1] from the marginal inverse-depth
+information (``1 / (1 + (σ_ρ / ρ / conf_rel_std)²)``, 0 where no edge observes the pixel).
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from genie4d_core.errors import Genie4DError
+from genie4d_core.geometry.so3 import so3_exp, so3_log
+from genie4d_core.types import CameraModel
+
+
+class DenseBAError(Genie4DError):
+    """Bad input to the dense BA (non-finite pose, wrong image size, too few keyframes)."""
+
+
+@dataclass(frozen=True)
+class DenseBAConfig:
+    """Dense bundle-adjustment settings."""
+
+    downscale: int = 8
+    """BA grid = image resolution / downscale (one inverse depth per grid pixel)."""
+    flow_downscale: int = 4
+    """Optical flow is computed at image resolution / flow_downscale."""
+    dis_preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM
+    """OpenCV DIS preset (ULTRAFAST / FAST / MEDIUM)."""
+    window: int = 6
+    """Keyframes kept in the sliding window."""
+    frame_gap: int = 2
+    """Keyframes within this distance in keyframe order are always connected."""
+    min_overlap: float = 0.4
+    """Co-visibility: fraction of frame i's grid landing in frame j (and in front of it) needed for an edge."""
+    iterations: int = 6
+    """Gauss–Newton iterations per solve."""
+    huber_px: float = 1.0
+    """Huber threshold of the reprojection residual [BA-grid px]."""
+    flow_fb_px: float = 1.0
+    """Forward–backward flow inconsistency at which the flow weight is 1/e [BA-grid px]; 3x this rejects."""
+    flow_sigma_px: float = 2.0
+    """Std. dev. of one flow measurement [BA-grid px] (dense flow errors are correlated: keep it pessimistic so that
+    the VIO priors are not swamped by thousands of pixels)."""
+    prior_sigma_rot_rad: float = 0.005
+    """Std. dev. of the VIO rotation prior [rad]."""
+    prior_sigma_trans_m: float = 0.01
+    """Std. dev. of the VIO translation prior [m]."""
+    init_depth_m: float = 3.0
+    """Initial depth of pixels never estimated before [m] (DROID initialises to a constant too)."""
+    depth_prior_weight: float = 1e-3
+    """Weight of a weak prior pulling inverse depth to its initial value (defines unobserved pixels)."""
+    min_depth_m: float = 0.1
+    """Inverse depths are clamped to [1/max_depth_m, 1/min_depth_m]."""
+    max_depth_m: float = 100.0
+    """See ``min_depth_m``."""
+    damping: float = 1e-4
+    """Levenberg damping added to the diagonal of the pose Schur complement and the depth block (relative)."""
+    conf_rel_std: float = 0.1
+    """Relative depth std. dev. at which the confidence is 0.5."""
+    min_confidence: float = 0.05
+    """Depth pixels with a confidence below this are returned as 0 (unknown)."""
+
+
+@dataclass(frozen=True)
+class DenseBAResult:
+    """Result over the n keyframes of one window (BA grid h × w)."""
+
+    t_ns: np.ndarray
+    """(n,) keyframe stamps."""
+    T_world_cam: np.ndarray
+    """(n, 4, 4) refined camera poses."""
+    depth_m: np.ndarray
+    """(n, h, w) float32 depth z [m]; 0 where the confidence is below ``min_confidence``."""
+    confidence: np.ndarray
+    """(n, h, w) float32 in [0, 1]."""
+    edges: np.ndarray
+    """(E, 2) int co-visibility edges (i, j) used (window indices)."""
+    cost_history: list[float]
+    """Robust cost before the first and after every Gauss–Newton iteration."""
+    K: np.ndarray
+    """(3, 3) intrinsics of the BA grid."""
+
+
+def scaled_K(camera: CameraModel, width: int, height: int) -> np.ndarray:
+    """(3, 3) intrinsics of ``camera`` resampled to width × height (pixel centres at integers)."""
+    sx, sy = width / camera.width, height / camera.height
+    return np.array([[camera.fx * sx, 0, (camera.cx + 0.5) * sx - 0.5],
+                     [0, camera.fy * sy, (camera.cy + 0.5) * sy - 0.5], [0, 0, 1.0]])
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    if img.dtype != np.uint8:
+        img = np.clip(img * (255.0 if img.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    return img
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([z, -w, y, w, z, -x, -y, x, z], -1).reshape((*v.shape[:-1], 3, 3))
+
+
+def _se3_left_update(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """exp(ξ) · T for ξ = (v, ω) (first-order translation part; steps are small)."""
+    out = np.eye(4)
+    R = so3_exp(xi[3:])
+    out[:3, :3] = R @ T[:3, :3]
+    out[:3, 3] = R @ T[:3, 3] + xi[:3]
+    return out
+
+
+def _pose_log(T: np.ndarray) -> np.ndarray:
+    """(v, ω) with T ≈ exp((v, ω)) in the left-update convention of :func:`_se3_left_update`."""
+    return np.concatenate([T[:3, 3], so3_log(T[:3, :3])])
+
+
+class DenseBA:
+    """Sliding-window dense BA. Feed keyframes with :meth:`add_keyframe`; each call re-solves the window and returns
+    the window's :class:`DenseBAResult` (None until two keyframes are in)."""
+
+    def __init__(self, camera: CameraModel, config: DenseBAConfig | None = None) -> None:
+        self.config = config or DenseBAConfig()
+        c = self.config
+        if c.downscale < 1 or c.flow_downscale < 1 or c.window < 2 or c.iterations < 0:
+            raise DenseBAError(f"invalid DenseBAConfig: {c}")
+        self.camera = camera
+        self.w = max(4, round(camera.width / c.downscale))
+        self.h = max(4, round(camera.height / c.downscale))
+        self.fw = max(8, round(camera.width / c.flow_downscale))
+        self.fh = max(8, round(camera.height / c.flow_downscale))
+        self.K = scaled_K(camera, self.w, self.h)
+        self._dis = cv2.DISOpticalFlow_create(c.dis_preset)
+        self._frames: deque[dict] = deque(maxlen=c.window)
+        self._flow_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        v, u = np.mgrid[0:self.h, 0:self.w].astype(np.float64)
+        self._uv = np.stack([u.ravel(), v.ravel()], -1)  # (P, 2)
+        Kinv = np.linalg.inv(self.K)
+        self._rays = np.c_[self._uv, np.ones(len(self._uv))] @ Kinv.T  # (P, 3), z = 1
+
+    # ------------------------------------------------------------------ input
+    def add_keyframe(self, t_ns: int, image: np.ndarray, T_world_cam_prior: np.ndarray,
+                     depth_init_m: np.ndarray | None = None) -> DenseBAResult | None:
+        """Add a keyframe (image at the camera's size, (4, 4) prior pose from the VIO) and solve the window.
+
+        depth_init_m: optional (h', w') initial depth (any size; 0 = unknown), e.g. from sparse VIO landmarks."""
+        T = np.asarray(T_world_cam_prior, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise DenseBAError(f"keyframe {t_ns}: prior pose must be a finite (4, 4) matrix")
+        img = np.asarray(image)
+        if img.shape[:2] != (self.camera.height, self.camera.width):
+            raise DenseBAError(f"keyframe {t_ns}: image is {img.shape[1]}x{img.shape[0]}, the camera is "
+                               f"{self.camera.width}x{self.camera.height}")
+        g = cv2.resize(_gray(img), (self.fw, self.fh), interpolation=cv2.INTER_AREA)
+        if self._frames:
+            prev = self._frames[-1]
+            # Warm start: the previous keyframe's depth, rendered as a median (cheap and robust).
+            d_prev = 1.0 / prev["rho"]
+            rho0 = np.full(self.h * self.w, 1.0 / float(np.median(d_prev)))
+        else:
+            rho0 = np.full(self.h * self.w, 1.0 / self.config.init_depth_m)
+        if depth_init_m is not None:
+            d = cv2.resize(np.asarray(depth_init_m, np.float32), (self.w, self.h), interpolation=cv2.INTER_NEAREST)
+            ok = np.isfinite(d.ravel()) & (d.ravel() > 0)
+            rho0[ok] = 1.0 / d.ravel()[ok]
+        self._frames.append({"t_ns": int(t_ns), "gray": g, "T_cw": np.linalg.inv(T), "T_cw_prior": np.linalg.inv(T),
+                             "rho": rho0, "rho_prior": rho0.copy()})
+        live = {id(f) for f in self._frames}
+        self._flow_cache = {k: v for k, v in self._flow_cache.items() if k[0] in live and k[1] in live}
+        if len(self._frames) < 2:
+            return None
+        return self.solve()
+
+    # ------------------------------------------------------------------ graph and flow
+    def _flow(self, fi: dict, fj: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Flow i→j on the BA grid (P, 2) [grid px] and its forward–backward weight (P,)."""
+        key = (id(fi), id(fj))
+        if key in self._flow_cache:
+            return self._flow_cache[key]
+        f_ij = self._dis.calc(fi["gray"], fj["gray"], None)
+        f_ji = self._dis.calc(fj["gray"], fi["gray"], None)
+        s = self.w / self.fw
+        # Resample to the grid: grid pixel (u, v) sits at flow-res ((u + 0.5)/s - 0.5, ...).
+        mx = ((self._uv[:, 0] + 0.5) / s - 0.5).astype(np.float32).reshape(self.h, self.w)
+        my = ((self._uv[:, 1] + 0.5) / s - 0.5).astype(np.float32).reshape(self.h, self.w)
+        fij = cv2.remap(f_ij, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 2)
+        tx, ty = mx.ravel() + fij[:, 0], my.ravel() + fij[:, 1]
+        fji = cv2.remap(f_ji, tx.reshape(self.h, self.w).astype(np.float32),
+                        ty.reshape(self.h, self.w).astype(np.float32), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3)).reshape(-1, 2)
+        fb = np.linalg.norm(fij + fji, axis=1) * s  # in grid px
+        inside = (tx >= 0) & (tx <= self.fw - 1) & (ty >= 0) & (ty <= self.fh - 1)
+        sig = self.config.flow_fb_px
+        wgt = np.exp(-(fb / sig) ** 2) * (fb < 3 * sig) * inside
+        out = (fij.astype(np.float64) * s, wgt)
+        self._flow_cache[key] = out
+        return out
+
+    def _edges(self) -> np.ndarray:
+        c = self.config
+        n = len(self._frames)
+        edges = []
+        for i in range(n):
+            for j in range(n):
+                if i == j:
+                    continue
+                if abs(i - j) <= c.frame_gap:
+                    edges.append((i, j))
+                    continue
+                fi, fj = self._frames[i], self._frames[j]
+                T_ji = fj["T_cw"] @ np.linalg.inv(fi["T_cw"])
+                X = self._rays[::7] / fi["rho"][::7, None]
+                Xj = X @ T_ji[:3, :3].T + T_ji[:3, 3]
+                z = Xj[:, 2]
+                p = Xj[:, :2] / np.maximum(z, 1e-6)[:, None] * self.K[[0, 1], [0, 1]] + self.K[:2, 2]
+                ok = (z > 0.05) & (p[:, 0] > 0) & (p[:, 0] < self.w - 1) & (p[:, 1] > 0) & (p[:, 1] < self.h - 1)
+                if ok.mean() >= c.min_overlap:
+                    edges.append((i, j))
+        return np.array(edges, dtype=int).reshape(-1, 2)
+
+    # ------------------------------------------------------------------ solver
+    def _linearise(self, edges: np.ndarray, targets: np.ndarray, wflow: np.ndarray, T_cw: np.ndarray,
+                   rho: np.ndarray) -> tuple:
+        """Residuals and Jacobians of every edge × pixel. Returns r (E, P, 2), w (E, P), Ji, Jj (E, P, 2, 6),
+        Jr (E, P, 2)."""
+        K = self.K
+        fx, fy = K[0, 0], K[1, 1]
+        i, j = edges[:, 0], edges[:, 1]
+        T_ji = T_cw[j] @ np.linalg.inv(T_cw[i])  # (E, 4, 4)
+        R_ji, t_ji = T_ji[:, :3, :3], T_ji[:, :3, 3]
+        Xi = self._rays[None] / rho[i][:, :, None]  # (E, P, 3)
+        Xj = np.einsum("eab,epb->epa", R_ji, Xi) + t_ji[:, None]
+        z = Xj[..., 2]
+        front = z > 0.05
+        zs = np.where(front, z, 1.0)
+        x, y = Xj[..., 0], Xj[..., 1]
+        proj = np.stack([fx * x / zs + K[0, 2], fy * y / zs + K[1, 2]], -1)
+        r = proj - targets
+        Jp = np.zeros((*z.shape, 2, 3))
+        Jp[..., 0, 0] = fx / zs
+        Jp[..., 0, 2] = -fx * x / zs ** 2
+        Jp[..., 1, 1] = fy / zs
+        Jp[..., 1, 2] = -fy * y / zs ** 2
+        eye = np.broadcast_to(np.eye(3), (*Xj.shape[:-1], 3, 3))
+        dXj_dxij = np.concatenate([eye, -_skew(Xj)], -1)  # (E, P, 3, 6)
+        dXj_dxii = -np.einsum("eab,epbc->epac", R_ji, np.concatenate([eye, -_skew(Xi)], -1))
+        Jj = Jp @ dXj_dxij
+        Ji = Jp @ dXj_dxii
+        dXj_drho = np.einsum("eab,epb->epa", R_ji, -Xi / rho[i][:, :, None])
+        Jr = np.einsum("epab,epb->epa", Jp, dXj_drho)
+        # Huber IRLS weight x flow weight.
+        nr = np.linalg.norm(r, axis=-1)
+        hub = np.where(nr <= self.config.huber_px, 1.0, self.config.huber_px / np.maximum(nr, 1e-12))
+        w = wflow * hub * front / self.config.flow_sigma_px ** 2
+        return r, w, Ji, Jj, Jr, nr
+
+    def _cost(self, nr: np.ndarray, wflow: np.ndarray, front_ok: np.ndarray | None = None) -> float:
+        k = self.config.huber_px
+        rho_h = np.where(nr <= k, 0.5 * nr ** 2, k * (nr - 0.5 * k))
+        return float((wflow * rho_h).sum()) / self.config.flow_sigma_px ** 2
+
+    def solve(self) -> DenseBAResult:
+        """Gauss–Newton on the current window; updates the stored poses and depths and returns the result."""
+        c = self.config
+        frames = list(self._frames)
+        n, P = len(frames), self.h * self.w
+        edges = self._edges()
+        flows = [self._flow(frames[a], frames[b]) for a, b in edges]
+        targets = np.stack([self._uv + f for f, _ in flows])  # (E, P, 2)
+        wflow = np.stack([wt for _, wt in flows])  # (E, P)
+        T_cw = np.stack([f["T_cw"] for f in frames])
+        T_prior = np.stack([f["T_cw_prior"] for f in frames])
+        rho = np.stack([f["rho"] for f in frames])  # (n, P)
+        rho_prior = np.stack([f["rho_prior"] for f in frames])
+        lo, hi = 1.0 / c.max_depth_m, 1.0 / c.min_depth_m
+        Lam = np.diag([1 / c.prior_sigma_trans_m ** 2] * 3 + [1 / c.prior_sigma_rot_rad ** 2] * 3)
+        costs: list[float] = []
+        Hrr_data = np.zeros(n * P)
+        for it in range(c.iterations + 1):
+            r, w, Ji, Jj, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho)
+            prior_res = np.stack([_pose_log(T_cw[k] @ np.linalg.inv(T_prior[k])) for k in range(n)])
+            cost = self._cost(nr, wflow) + 0.5 * float(np.einsum("ka,ab,kb->", prior_res, Lam, prior_res)) + \
+                0.5 * c.depth_prior_weight * float(((rho - rho_prior) ** 2).sum())
+            costs.append(cost)
+            # Depth information of the data term (used for confidence even after the last iteration).
+            Hrr_data = np.zeros(n * P)
+            didx = (edges[:, 0][:, None] * P + np.arange(P)[None]).ravel()  # (E*P,) depth index of each measurement
+            np.add.at(Hrr_data, didx, (w * (Jr ** 2).sum(-1)).ravel())
+            if it == c.iterations:
+                break
+            # ---- normal equations
+            Hpp = np.zeros((6 * n, 6 * n))
+            bp = np.zeros(6 * n)
+            wJi, wJj = w[..., None, None] * Ji, w[..., None, None] * Jj
+            blocks = {
+                "ii": np.einsum("epab,epac->ebc", wJi, Ji), "ij": np.einsum("epab,epac->ebc", wJi, Jj),
+                "jj": np.einsum("epab,epac->ebc", wJj, Jj),
+            }
+            bi = np.einsum("epab,epa->eb", wJi, r)
+            bj = np.einsum("epab,epa->eb", wJj, r)
+            for e, (a, b) in enumerate(edges):
+                sa, sb = slice(6 * a, 6 * a + 6), slice(6 * b, 6 * b + 6)
+                Hpp[sa, sa] += blocks["ii"][e]
+                Hpp[sb, sb] += blocks["jj"][e]
+                Hpp[sa, sb] += blocks["ij"][e]
+                Hpp[sb, sa] += blocks["ij"][e].T
+                bp[sa] += bi[e]
+                bp[sb] += bj[e]
+            for k in range(n):
+                s = slice(6 * k, 6 * k + 6)
+                Hpp[s, s] += Lam
+                bp[s] += Lam @ prior_res[k]
+            Hrr = Hrr_data + c.depth_prior_weight
+            br = np.zeros(n * P)
+            np.add.at(br, didx, (w * (Jr * r).sum(-1)).ravel())
+            br += c.depth_prior_weight * (rho - rho_prior).ravel()
+            Hrr = Hrr * (1 + c.damping)
+            # H_pρ: (6n, nP) dense — small for a window (6n ≤ 60 rows).
+            Hpr = np.zeros((6 * n, n * P))
+            ci = np.einsum("epab,epa->epb", wJi, Jr)  # (E, P, 6)
+            cj = np.einsum("epab,epa->epb", wJj, Jr)
+            for e, (a, b) in enumerate(edges):
+                cols = a * P + np.arange(P)
+                Hpr[6 * a:6 * a + 6, cols] += ci[e].T
+                Hpr[6 * b:6 * b + 6, cols] += cj[e].T
+            # Schur complement on the (diagonal) depth block.
+            HprD = Hpr / Hrr[None]
+            S = Hpp - HprD @ Hpr.T
+            rhs = bp - HprD @ br
+            S[np.diag_indices_from(S)] *= 1 + c.damping
+            S[np.diag_indices_from(S)] += 1e-9
+            dxi = np.linalg.solve(S, -rhs)
+            drho = -(br + Hpr.T @ dxi) / Hrr
+            for k in range(n):
+                T_cw[k] = _se3_left_update(T_cw[k], dxi[6 * k:6 * k + 6])
+            rho = np.clip(rho + drho.reshape(n, P), lo, hi)
+        for k, f in enumerate(frames):
+            f["T_cw"], f["rho"] = T_cw[k], rho[k]
+        sigma_rho = 1.0 / np.sqrt(Hrr_data + c.depth_prior_weight)
+        rel = (sigma_rho / rho.ravel()).reshape(n, P)
+        conf = 1.0 / (1.0 + (rel / c.conf_rel_std) ** 2)
+        conf[Hrr_data.reshape(n, P) <= 0] = 0.0
+        depth = np.where(conf >= c.min_confidence, 1.0 / rho, 0.0)
+        return DenseBAResult(
+            t_ns=np.array([f["t_ns"] for f in frames], np.int64),
+            T_world_cam=np.stack([np.linalg.inv(T) for T in T_cw]),
+            depth_m=depth.reshape(n, self.h, self.w).astype(np.float32),
+            confidence=conf.reshape(n, self.h, self.w).astype(np.float32),
+            edges=edges, cost_history=costs, K=self.K.copy())
