@@ -14,7 +14,7 @@ def test_two_domains_do_not_cross_talk(ros_env, rclpy_context, tmp_path) -> None
     import rclpy
     from bag_helpers import write_bag
     from rclpy.executors import SingleThreadedExecutor
-    from sensor_msgs.msg import Imu
+    from sensor_msgs.msg import Image, Imu
 
     write_bag(tmp_path / "in.mcap", n_imu=200)
     mine = int(ros_env["ROS_DOMAIN_ID"])
@@ -22,6 +22,7 @@ def test_two_domains_do_not_cross_talk(ros_env, rclpy_context, tmp_path) -> None
     node = rclpy.create_node("isolation_listener", context=rclpy_context)
     got: list = []
     node.create_subscription(Imu, "imu/data_raw", got.append, 500)
+    node.create_subscription(Image, "camera/image_raw", lambda m: None, 10)  # ingest waits for both kinds
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
     args = [sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p", f"path:={tmp_path / 'in.mcap'}",
