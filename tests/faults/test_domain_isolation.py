@@ -12,7 +12,7 @@ pytestmark = pytest.mark.ros
 
 def test_two_domains_do_not_cross_talk(ros_env, rclpy_context, tmp_path) -> None:
     import rclpy
-    from bag_helpers import write_bag
+    from helpers import write_bag
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image, Imu
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import spin_while_running
 
 from genie4d_core.capture.client import (
     CaptureClient,
@@ -99,12 +100,7 @@ def test_capture_server_publishes_the_streamed_bag(ros_env, rclpy_context, tmp_p
         stream_samples(client, samples, rate=4.0)
         result = client.close()
         assert result.summary is not None, "the server sends a summary after delivering everything"
-        deadline = time.monotonic() + 30.0
-        while proc.poll() is None and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+        spin_while_running(executor, proc, 30.0, linger_s=1.0)
     finally:
         if proc.poll() is None:
             proc.terminate()

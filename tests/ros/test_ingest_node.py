@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from bag_helpers import write_bag
+from helpers import spin_while_running, write_bag
 
 pytestmark = pytest.mark.ros
 
@@ -45,12 +45,7 @@ def test_ingest_replays_every_message(ros_env, rclpy_context, tmp_path) -> None:
                              "-p", f"path:={tmp_path / 'in.mcap'}", "-p", "rate:=0.5"],
                             env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 60.0
-        while proc.poll() is None and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+        spin_while_running(executor, proc, 60.0, linger_s=1.0)
     finally:
         if proc.poll() is None:
             proc.terminate()

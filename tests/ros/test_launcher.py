@@ -9,7 +9,7 @@ import threading
 import time
 
 import pytest
-from bag_helpers import write_bag
+from helpers import write_bag
 
 from genie4d_core.errors import ConfigError
 from genie4d_ros.commands.launch import parse_overrides

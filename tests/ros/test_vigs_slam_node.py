@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import spin_while_running
 
 pytestmark = pytest.mark.ros
 
@@ -40,12 +40,7 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
                                f"path:={BAG}", "-p", "rate:=1.0", "-p", "wait_for_subscribers:=1"],
                               env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 90
-        while ingest.poll() is None and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        end = time.monotonic() + 2.0
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+        spin_while_running(executor, ingest, 90, linger_s=2.0)
         save = node.create_client(SaveMap, "/vigs_slam/save_map")
         reset = node.create_client(Trigger, "/vigs_slam/reset")
         assert save.wait_for_service(timeout_sec=10) and reset.wait_for_service(timeout_sec=10)
@@ -70,7 +65,8 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
     assert np.isfinite([odom.pose.pose.position.x, odom.pose.pose.orientation.w]).all()
     assert any(t.header.frame_id == "odom" and t.child_frame_id == "base_link" for m in got["tf"] for t in m.transforms)
     stamps = [(o.header.stamp.sec, o.header.stamp.nanosec) for o in got["odom"]]
-    assert stamps == sorted(stamps) and stamps[0][0] == 1403636580, "TF/odometry carry the sensor stamps"
+    # the bag spans 1403636579.76 .. 1403636589.76 s: odometry carries those sensor stamps, never now()
+    assert stamps == sorted(stamps) and all(1403636579 <= sec <= 1403636590 for sec, _ in stamps)
     assert len(got["kf"]) > 5 and got["kf"][0].image.width == 376 and got["kf"][0].camera_info.k[0] > 0
     assert [k.keyframe_id for k in got["kf"]] == list(range(len(got["kf"])))
     assert any(d.message.startswith("TRACKING") for d in got["diag"])

@@ -1,4 +1,4 @@
-"""Small recordings shared by the ROS, end-to-end and fault tests."""
+"""Helpers shared by the ROS, end-to-end and fault tests: small recordings, spinning beside a child process."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -30,3 +30,16 @@ def write_bag(path, n_imu=120, bad_imu_at=None):
                 w.write(ImageFrame(t, rng.uniform(1, 5, (48, 64)).astype(np.float32), "32FC1", "depth", "cam0"))
                 images.append(f)
     return cam, imu, images
+
+
+def spin_while_running(executor, proc, timeout_s: float, linger_s: float = 1.0) -> None:
+    """Spin ``executor`` until the child process ``proc`` exits (or ``timeout_s``), then ``linger_s`` more so that
+    the last messages it sent are taken."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    end = time.monotonic() + linger_s
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
