@@ -52,8 +52,13 @@ def eval_vio(args: argparse.Namespace) -> int:
     if args.source in PRESETS:
         from genie4d_core.eval.suite import synthetic_odometry_inputs
 
+        trajectory = None
+        if args.trajectory:
+            from genie4d_ros.commands.synth import trajectory_from_file
+
+            trajectory = trajectory_from_file(Path(args.trajectory), place_in_preset=args.source)
         print(f"rendering {args.source} seed {args.seed}, {args.duration:.0f} s ...", file=sys.stderr)
-        inp = synthetic_odometry_inputs(args.source, args.seed, args.duration)
+        inp = synthetic_odometry_inputs(args.source, args.seed, args.duration, trajectory)
         camera, noise, gt, duration = inp.camera, inp.imu_noise, inp.gt, inp.duration_s
         samples = lambda: inp.samples  # noqa: E731
         name = inp.name
@@ -77,6 +82,7 @@ def eval_vio(args: argparse.Namespace) -> int:
                                duration, out_png=out / "vio_trajectory.png", title=f"VIO on {name}",
                                baselines=not args.no_baselines)
     result.update({"source": args.source, "seed": args.seed if args.source in PRESETS else None,
+                   "trajectory": getattr(args, "trajectory", None),
                    "duration_s": duration, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                    "command": "genie4d eval vio " + " ".join(sys.argv[3:])})
     print_odometry(result)
@@ -143,6 +149,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     vio.add_argument("--source", required=True, help=f"recording with ground truth, or a preset: {', '.join(PRESETS)}")
     vio.add_argument("--seed", type=int, default=0, help="seed of a generated preset")
     vio.add_argument("--duration", type=float, default=60.0, help="length of a generated preset [s]")
+    vio.add_argument("--trajectory", help="with a preset: follow this recorded EuRoC CSV / TUM trajectory, placed in "
+                                          "the street (rigid yaw + translation)")
     vio.add_argument("--json", help="where to write the JSON (default: OUT/vio.json)")
     vio.add_argument("--out", default="out/eval_vio", help="folder for the JSON and the PNG")
     vio.add_argument("--no-baselines", action="store_true", help="skip IMU-only and mono VO")

@@ -25,9 +25,11 @@ from genie4d_core.types import ImageFrame, PoseSample
 OVERRIDABLE = ("distort", "motion_blur", "exposure_variation", "noise_sigma_dn", "resolution_scale")
 
 
-def trajectory_from_file(path: Path):
-    """A SplineTrajectory through the poses of an EuRoC state CSV (body) or a TUM trajectory file."""
-    from genie4d_core.synth import SplineTrajectory
+def trajectory_from_file(path: Path, place_in_preset: str | None = None):
+    """A SplineTrajectory through the poses of an EuRoC state CSV (body) or a TUM trajectory file; with
+    ``place_in_preset`` the motion is first moved into that preset's street (rigid yaw + translation)."""
+    from genie4d_core.synth import SplineTrajectory, get_preset
+    from genie4d_core.synth.placement import place_in_scene
 
     if path.suffix == ".csv":
         states = read_euroc_state_csv(path)
@@ -39,6 +41,8 @@ def trajectory_from_file(path: Path):
         t = np.array([s.t_ns for s in poses], np.int64)
         p = np.array([s.p_parent_m for s in poses])
         q = np.array([s.quat_xyzw for s in poses])
+    if place_in_preset is not None:
+        p, q, _ = place_in_scene(p, q, get_preset(place_in_preset))
     try:
         return SplineTrajectory.from_poses(t, p, q)
     except ValueError as exc:
@@ -61,7 +65,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     overrides = {k: v for k, v in ((k, getattr(args, k)) for k in OVERRIDABLE) if v is not None}
-    trajectory = trajectory_from_file(Path(args.trajectory)) if args.trajectory else None
+    trajectory = (trajectory_from_file(Path(args.trajectory), args.preset if args.place_in_scene else None)
+                  if args.trajectory else None)
     seq = generate(args.preset, args.seed, args.duration, trajectory, **overrides)
     gt_root = ground_truth_dir(out, args.format)
     if (gt_root / "gt").exists():
@@ -108,6 +113,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="same seed -> byte-identical output")
     parser.add_argument("--duration", type=float, default=10.0, help="sequence length [s]")
     parser.add_argument("--trajectory", help="EuRoC state CSV or TUM trajectory to follow (smooth spline)")
+    parser.add_argument("--place-in-scene", action="store_true",
+                        help="move the --trajectory into the street (rigid yaw + translation; the motion is unchanged)")
     parser.add_argument("--format", required=True, choices=FORMATS)
     parser.add_argument("--layout", choices=("euroc", "tum"), help="ros1 topic layout (default: from the preset)")
     parser.add_argument("--out", required=True, help=".mcap / .bag file, or a new folder for asl / tum")

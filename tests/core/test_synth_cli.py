@@ -87,3 +87,23 @@ def test_synth_refuses_bad_requests(tmp_path) -> None:
     proc = synth("--preset", "euroc", "--format", "mcap", "--out", str(tmp_path / "y.mcap"), "--trajectory",
                  str(tmp_path / "bad.txt"), *SMALL)
     assert proc.returncode == 2 and "--trajectory" in proc.stderr
+
+
+def test_place_in_scene_keeps_the_motion() -> None:
+    from genie4d_core.geometry import quat_xyzw_to_matrix
+    from genie4d_core.synth import get_preset
+    from genie4d_core.synth.placement import place_in_scene
+
+    rng = np.random.default_rng(0)
+    p = np.cumsum(rng.normal(0, 0.05, (200, 3)), axis=0) + np.array([10.0, -4.0, 1.0])
+    q = rng.normal(size=(200, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    preset = get_preset("euroc")
+    p2, q2, T = place_in_scene(p, q, preset)
+    assert np.allclose(p2.mean(axis=0), preset.traj_center_m)
+    assert np.allclose(T[:3, :3] @ [0, 0, 1], [0, 0, 1]), "a yaw only: gravity (and so the IMU) is unchanged"
+    assert np.allclose(np.linalg.norm(np.diff(p2, axis=0), axis=1), np.linalg.norm(np.diff(p, axis=0), axis=1))
+    R1, R2 = quat_xyzw_to_matrix(q), quat_xyzw_to_matrix(q2)
+    rel1 = np.einsum("nji,njk->nik", R1[:-1], R1[1:])
+    rel2 = np.einsum("nji,njk->nik", R2[:-1], R2[1:])
+    assert np.allclose(rel1, rel2, atol=1e-9), "body-frame rotations between poses are unchanged"
