@@ -41,7 +41,11 @@ def start(launcher: Launcher) -> threading.Thread:
 def test_kill_vio_mid_replay(ros_env, tmp_path) -> None:
     launcher = graph(tmp_path, ros_env)
     thread = start(launcher)
-    time.sleep(6.0)  # the VIO is tracking by now (static start takes ~1 s of data)
+    log_path = tmp_path / "logs" / "vigs_slam.log"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and "VIO started" not in (log_path.read_text() if log_path.exists() else ""):
+        time.sleep(0.1)
+    time.sleep(3.0)  # the VIO is tracking by now (the sample starts with 1 s still: static start)
     victim = launcher.running["vigs_slam"].proc
     os.kill(victim.pid, signal.SIGKILL)
     thread.join(timeout=120)
@@ -51,7 +55,7 @@ def test_kill_vio_mid_replay(ros_env, tmp_path) -> None:
         odometry = src.ground_truth()
     assert odometry, "odometry before the kill is in the recording"
     # the restarted node initialises again and publishes again (stamps are sensor stamps, so compare counts)
-    log = (tmp_path / "logs" / "vigs_slam.log").read_text()
+    log = log_path.read_text()
     assert log.count("VIO started") == 2, log[-2000:]
     stamps = [p.t_ns for p in odometry]
     gaps = [b - a for a, b in itertools.pairwise(stamps)]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -37,12 +36,10 @@ def test_ingest_replays_every_message(ros_env, rclpy_context, tmp_path) -> None:
                                         reliability=ReliabilityPolicy.RELIABLE))
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
-    # the publisher starts only once our subscriptions exist (replay start is not synchronised with discovery)
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.05)
+    # wait_for_subscribers: the replay starts once discovery has matched our IMU and image subscriptions
     proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args",
-                             "-p", f"path:={tmp_path / 'in.mcap'}", "-p", "rate:=0.5"],
+                             "-p", f"path:={tmp_path / 'in.mcap'}", "-p", "rate:=0.5",
+                             "-p", "wait_for_subscribers:=1"],
                             env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         spin_while_running(executor, proc, 60.0, linger_s=1.0)
