@@ -103,7 +103,8 @@ def write_report(out: Path, summary: dict) -> None:
     else:
         odo_html = f"<h2>odometry</h2><p>{html.escape(odo.get('note', 'not run'))}</p>"
     (out / "report.html").write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>genie4d run</title>
-<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 10px;text-align:left}}img{{max-width:100%}}</style></head><body>
+<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 10px;text-align:left}}img{{max-width:100%}}
+</style></head><body>
 <h1>genie4d run</h1><p>input <code>{html.escape(summary['input'])}</code> ({summary['input_kind']},
 {summary['input_duration_s']} s) replayed at {summary['rate']}x in {summary['wall_s']} s
 on {html.escape(summary['machine'])}; nodes: {', '.join(summary['nodes'])}. Recording: <code>recording.mcap</code>.
