@@ -24,8 +24,12 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "genie4d_ros.commands.synth:register",
     ),
     "eval": (
-        "evaluation commands that print and save figures: vio (odometry), all (report.html of every evaluation)",
+        "evaluation commands that print and save figures: vio, semantic4d, all (report.html of every evaluation)",
         "genie4d_ros.commands.eval:register",
+    ),
+    "train": (
+        "train learned modules: semantic4d (pairwise 4D model + Semantic Injection Adapter)",
+        "genie4d_ros.commands.train:register",
     ),
     "map": (
         "build a Gaussian-splatting map from a sequence (VIO poses + dense BA depth)",

@@ -122,8 +122,9 @@ def test_report_json_and_eval_vio_agree_on_a_short_sequence(tmp_path) -> None:
     for key, t in results["tables"].items():
         for field in ("machine", "data", "alignment", "command"):
             assert t["meta"].get(field), (key, field)
-    for key, issue in (("apd", "#7"), ("chamfer", "#7"), ("ablation", "#8"), ("latency", "#7"),
-                       ("world_model", "#9")):
+    for key in ("apd", "chamfer", "ablation", "latency"):  # landed with issue #7
+        assert results["tables"][key]["status"] == "ok", (key, results["tables"][key].get("reason"))
+    for key, issue in (("world_model", "#9"),):
         assert results["tables"][key]["status"] == "not_available"
         assert f"issue {issue}" in results["tables"][key]["reason"] or issue in results["tables"][key]["reason"]
         assert "not landed" in cells.na[key]

@@ -1,0 +1,246 @@
+"""A small St4RTrack-style pairwise 4D model with the Semantic Injection Adapter (seed §3.2-3.3).
+
+Frame i is the reference, frame j the target. Both frames go through one shared (siamese) ViT encoder over
+``patch x patch`` patches; optionally the **Semantic Injection Adapter** fuses each frame's geometric tokens with the
+frozen semantic features of the same frame, ``F_fused = CrossAttn(Q=F_geo, K=F_sem, V=F_sem) + F_geo`` followed by a
+residual MLP (8 heads; the attention-output and MLP-output projections are zero-initialised, so at initialisation the
+model is exactly the backbone without the adapter). Two decoders (one per frame) alternate self-attention with
+cross-attention to the other frame's tokens. Heads (linear per token, unpatchified):
+
+* tracking head on the frame-i decoder -> ``X_track`` = ^iX^i_j: where frame i's pixels are at time j, [B, 3, H, W]
+  in frame i's camera frame, with confidence ``conf_track`` [B, H, W] (> 1);
+* reconstruction head on the frame-j decoder -> ``X_recon`` = ^iX^j_j: frame j's geometry in frame i's camera
+  frame, [B, 3, H, W], with ``conf_recon`` [B, H, W].
+
+A clip of T frames is processed as T pairs (reference, j): cost O(T), no attention across the whole clip.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from genie4d_core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the pairwise model."""
+
+    patch_size: int = 8
+    """Side of a square image patch [px]; H and W must be multiples of it."""
+    dim: int = 64
+    """Token width of encoder, adapter and decoders (divisible by ``heads`` and ``adapter_heads``)."""
+    enc_depth: int = 2
+    """Transformer blocks in the shared encoder."""
+    dec_depth: int = 2
+    """Blocks in each of the two cross-attention decoders."""
+    heads: int = 4
+    """Attention heads in encoder and decoders."""
+    mlp_ratio: float = 2.0
+    """MLP hidden width / dim."""
+    use_adapter: bool = True
+    """Insert the Semantic Injection Adapter after the encoder (False = the St4RTrack-style baseline)."""
+    adapter_heads: int = 8
+    """Heads of the adapter's cross-attention (the seed uses 8)."""
+    sem_channels: int = 40
+    """Channels C of the frozen semantic features the adapter attends to (40 for EfficientNet-Lite0 stride 8)."""
+
+
+def sincos_2d(h: int, w: int, dim: int, device: torch.device | None = None) -> torch.Tensor:
+    """[h*w, dim] fixed 2D sine-cosine position embedding (dim divisible by 4)."""
+    if dim % 4:
+        raise ConfigError(f"position embedding needs dim divisible by 4, got {dim}")
+    q = dim // 4
+    freq = 1.0 / (10000 ** (torch.arange(q, device=device, dtype=torch.float32) / q))
+    yy, xx = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32),
+                            torch.arange(w, device=device, dtype=torch.float32), indexing="ij")
+    ay, ax = yy.reshape(-1, 1) * freq, xx.reshape(-1, 1) * freq
+    return torch.cat([ay.sin(), ay.cos(), ax.sin(), ax.cos()], dim=1)
+
+
+class Mlp(nn.Sequential):
+    def __init__(self, dim: int, ratio: float) -> None:
+        hidden = int(dim * ratio)
+        super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+
+class SelfBlock(nn.Module):
+    """Pre-norm transformer block: x + SA(LN x); x + MLP(LN x). Tokens [B, N, D]."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float) -> None:
+        super().__init__()
+        self.n1, self.n2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.mlp = Mlp(dim, mlp_ratio)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.n1(x)
+        x = x + self.attn(h, h, h, need_weights=False)[0]
+        return x + self.mlp(self.n2(x))
+
+
+class DecoderBlock(nn.Module):
+    """x + SA(LN x); x + CA(LN x, LN other); x + MLP(LN x). x [B, N, D], other [B, M, D]."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float) -> None:
+        super().__init__()
+        self.n1, self.n2, self.n_other, self.n3 = (nn.LayerNorm(dim) for _ in range(4))
+        self.self_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.mlp = Mlp(dim, mlp_ratio)
+
+    def forward(self, x: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+        h = self.n1(x)
+        x = x + self.self_attn(h, h, h, need_weights=False)[0]
+        o = self.n_other(other)
+        x = x + self.cross_attn(self.n2(x), o, o, need_weights=False)[0]
+        return x + self.mlp(self.n3(x))
+
+
+class SemanticInjectionAdapter(nn.Module):
+    """F_fused = CrossAttn(Q=F_geo, K=F_sem, V=F_sem) + F_geo; then + MLP. Output projections zero-initialised.
+
+    geo: [B, N, D] geometric tokens; sem: [B, C, h, w] frozen semantic features (any grid; a sine-cosine position
+    embedding of their own grid is added after projecting C -> D). Returns [B, N, D].
+    """
+
+    def __init__(self, dim: int, sem_channels: int, heads: int = 8, mlp_ratio: float = 2.0) -> None:
+        super().__init__()
+        if dim % heads:
+            raise ConfigError(f"adapter: dim {dim} is not divisible by adapter_heads {heads}")
+        self.sem_proj = nn.Linear(sem_channels, dim)
+        self.n_q, self.n_kv, self.n_mlp = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.mlp = Mlp(dim, mlp_ratio)
+        nn.init.zeros_(self.attn.out_proj.weight)
+        nn.init.zeros_(self.attn.out_proj.bias)
+        nn.init.zeros_(self.mlp[2].weight)
+        nn.init.zeros_(self.mlp[2].bias)
+
+    def forward(self, geo: torch.Tensor, sem: torch.Tensor) -> torch.Tensor:
+        h, w = sem.shape[-2:]
+        kv = self.sem_proj(sem.flatten(2).transpose(1, 2)) + sincos_2d(h, w, geo.shape[-1], sem.device)
+        kv = self.n_kv(kv)
+        x = geo + self.attn(self.n_q(geo), kv, kv, need_weights=False)[0]
+        return x + self.mlp(self.n_mlp(x))
+
+
+class PointHead(nn.Module):
+    """Linear per token -> patch x patch x (3 + 1), unpatchified to points [B,3,H,W] and confidence [B,H,W] = 1+exp."""
+
+    def __init__(self, dim: int, patch: int) -> None:
+        super().__init__()
+        self.patch = patch
+        self.proj = nn.Linear(dim, 4 * patch * patch)
+
+    def forward(self, x: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+        B, p = x.shape[0], self.patch
+        y = self.proj(x).view(B, h, w, 4, p, p).permute(0, 3, 1, 4, 2, 5).reshape(B, 4, h * p, w * p)
+        return y[:, :3], 1.0 + torch.exp(y[:, 3].clamp(max=20.0))
+
+
+@dataclass
+class PairOutput:
+    """Outputs of one (reference i, target j) pair."""
+
+    X_track: torch.Tensor
+    """[B, 3, H, W] ^iX^i_j: frame i's pixels at time j, frame i's camera frame [m, up to scale]."""
+    conf_track: torch.Tensor
+    """[B, H, W] confidence (> 1) of X_track."""
+    X_recon: torch.Tensor
+    """[B, 3, H, W] ^iX^j_j: frame j's geometry in frame i's camera frame."""
+    conf_recon: torch.Tensor
+    """[B, H, W] confidence (> 1) of X_recon."""
+
+
+class PairwiseModel(nn.Module):
+    """St4RTrack-style pairwise model (+ optional Semantic Injection Adapter). See the module docstring."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        if cfg.dim % cfg.heads:
+            raise ConfigError(f"model: dim {cfg.dim} is not divisible by heads {cfg.heads}")
+        self.cfg = cfg
+        p, d = cfg.patch_size, cfg.dim
+        self.patch_embed = nn.Conv2d(3, d, p, stride=p)
+        self.frame_embed = nn.Parameter(torch.zeros(2, d))  # which branch: reference / target
+        self.encoder = nn.ModuleList(SelfBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.enc_depth))
+        self.enc_norm = nn.LayerNorm(d)
+        self.adapter = (SemanticInjectionAdapter(d, cfg.sem_channels, cfg.adapter_heads, cfg.mlp_ratio)
+                        if cfg.use_adapter else None)
+        self.dec_i = nn.ModuleList(DecoderBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.dec_depth))
+        self.dec_j = nn.ModuleList(DecoderBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.dec_depth))
+        self.norm_i, self.norm_j = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.head_track = PointHead(d, p)
+        self.head_recon = PointHead(d, p)
+        nn.init.normal_(self.frame_embed, std=0.02)
+
+    def encode_frame(self, image: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+        """image [B, 3, H, W] in 0..1 -> tokens [B, h*w, D], h, w (shared encoder, no frame embedding)."""
+        _, C, H, W = image.shape
+        p = self.cfg.patch_size
+        if C != 3 or H % p or W % p:
+            raise ConfigError(f"model: images must be [B, 3, H, W] with H, W multiples of {p}, "
+                              f"got {tuple(image.shape)}")
+        x = self.patch_embed(image * 2.0 - 1.0)
+        h, w = x.shape[-2:]
+        x = x.flatten(2).transpose(1, 2) + sincos_2d(h, w, self.cfg.dim, image.device)
+        for blk in self.encoder:
+            x = blk(x)
+        return self.enc_norm(x), h, w
+
+    def inject(self, tokens: torch.Tensor, sem: torch.Tensor | None) -> torch.Tensor:
+        """Apply the adapter (identity when the model has none)."""
+        if self.adapter is None:
+            return tokens
+        if sem is None:
+            raise ConfigError("model: this model has a Semantic Injection Adapter; pass sem_i and sem_j features")
+        if sem.shape[1] != self.cfg.sem_channels:
+            raise ConfigError(f"model: semantic features have {sem.shape[1]} channels, the adapter expects "
+                              f"{self.cfg.sem_channels} (ModelConfig.sem_channels)")
+        return self.adapter(tokens, sem)
+
+    def decode(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int) -> PairOutput:
+        xi, xj = ti + self.frame_embed[0], tj + self.frame_embed[1]
+        for bi, bj in zip(self.dec_i, self.dec_j, strict=True):
+            xi, xj = bi(xi, xj), bj(xj, xi)
+        X_t, c_t = self.head_track(self.norm_i(xi), h, w)
+        X_r, c_r = self.head_recon(self.norm_j(xj), h, w)
+        return PairOutput(X_t, c_t, X_r, c_r)
+
+    def forward(self, img_i: torch.Tensor, img_j: torch.Tensor, sem_i: torch.Tensor | None = None,
+                sem_j: torch.Tensor | None = None) -> PairOutput:
+        """img_i, img_j: [B, 3, H, W] in 0..1; sem_i, sem_j: [B, C, h', w'] frozen features (adapter only)."""
+        ti, h, w = self.encode_frame(img_i)
+        tj, _, _ = self.encode_frame(img_j)
+        return self.decode(self.inject(ti, sem_i), self.inject(tj, sem_j), h, w)
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Trainable parameters per module: encoder (patch embed + blocks), adapter, decoders, heads, total."""
+        def n(*mods: nn.Module | nn.Parameter | None) -> int:
+            total = 0
+            for m in mods:
+                if m is None:
+                    continue
+                total += m.numel() if isinstance(m, nn.Parameter) else sum(p.numel() for p in m.parameters())
+            return total
+
+        counts = {"encoder": n(self.patch_embed, self.encoder, self.enc_norm),
+                  "adapter": n(self.adapter),
+                  "decoders": n(self.frame_embed, self.dec_i, self.dec_j, self.norm_i, self.norm_j),
+                  "heads": n(self.head_track, self.head_recon)}
+        counts["total"] = sum(counts.values())
+        return counts
+
+
+def load_baseline_into_adapter(adapter_model: PairwiseModel, baseline_state: dict) -> None:
+    """Copy a baseline (no-adapter) state dict into an adapter model; the adapter keeps its (zero-init) weights."""
+    missing, unexpected = adapter_model.load_state_dict(baseline_state, strict=False)
+    if unexpected or any(not k.startswith("adapter.") for k in missing):
+        raise ConfigError(f"baseline state does not match the model: missing {missing}, unexpected {unexpected}")
+
+
+def count_to_text(n: int) -> str:
+    return f"{n / 1e6:.2f} M" if n >= 1e5 else f"{n / 1e3:.1f} k"

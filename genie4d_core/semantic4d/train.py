@@ -1,0 +1,274 @@
+"""Training loop of the pairwise semantic-4D model (``genie4d train semantic4d``).
+
+AdamW (lr 5e-5 default), batch 1, gradient clipping, optional bf16 autocast, deterministic seeding, checkpoints
+holding the model + optimizer state, the full config and the git hash, resume from a checkpoint, a tqdm progress
+bar with the loss terms and a metrics log (``metrics.csv`` + ``metrics.json``) beside the checkpoint.
+
+Variants (the seed's ablation): ``baseline`` (no adapter, no L_sem), ``adapter`` (+ Semantic Injection Adapter),
+``adapter_semloss`` (+ semantic-consistency loss).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import random
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from genie4d_core.errors import ConfigError
+from genie4d_core.semantic4d.data import DataConfig, PairSampler, collate
+from genie4d_core.semantic4d.encoders import EncoderConfig, FeatureCache, build_encoder
+from genie4d_core.semantic4d.losses import LossConfig, pair_loss
+from genie4d_core.semantic4d.model import ModelConfig, PairwiseModel
+
+VARIANTS = ("baseline", "adapter", "adapter_semloss")
+SEM_CHANNELS = {"efficientnet-lite0": {8: 40, 16: 112}}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run depends on (stored in every checkpoint)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Model sizes (``use_adapter`` distinguishes baseline and adapter variants)."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """Loss weights (``lambda_sem`` > 0 for the semantic-loss variant)."""
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    """Frozen semantic encoder (used by the adapter and by L_sem)."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """Training sequences and clip sampling."""
+    steps: int = 2000
+    """Optimiser steps (batch 1 pair each)."""
+    lr: float = 5e-5
+    """AdamW learning rate."""
+    weight_decay: float = 0.05
+    """AdamW weight decay."""
+    grad_clip: float = 1.0
+    """Max global gradient norm."""
+    bf16: bool = False
+    """bf16 autocast for the forward pass (CPU autocast; off by default)."""
+    seed: int = 0
+    """Seed of torch / numpy / python RNGs and of the pair sampler."""
+    log_every: int = 10
+    """Steps between metrics-log rows."""
+    ckpt_every: int = 500
+    """Steps between checkpoints (the final step is always saved)."""
+    threads: int = 1
+    """torch intra-op threads (1 is fastest for this small model on a shared 2-core CPU)."""
+
+
+def preset_config(name: str = "default", variant: str = "adapter_semloss", **overrides: object) -> TrainConfig:
+    """``tiny`` (tests: 64x48 random-conv features, 2 tiny seeds) or ``default`` (160x120 tum-dynamic,
+    EfficientNet-Lite0 stride 8); ``variant`` in VARIANTS; overrides replace TrainConfig fields."""
+    if variant not in VARIANTS:
+        raise ConfigError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    if name == "tiny":
+        enc = EncoderConfig(name="random-conv", random_conv_channels=16)
+        model = ModelConfig(patch_size=8, dim=32, enc_depth=1, dec_depth=1, heads=4, mlp_ratio=2.0,
+                            adapter_heads=8, sem_channels=16)
+        data = DataConfig(seeds=(0,), duration_s=1.0, resolution_scale=0.1, clip_len=4, strides=(1, 2),
+                          multiple=8)
+        cfg = TrainConfig(model=model, encoder=enc, data=data, steps=20, lr=1e-3, log_every=1, ckpt_every=10)
+    elif name == "default":
+        enc = EncoderConfig(name="efficientnet-lite0", efficientnet_stride=8)
+        cfg = TrainConfig(model=ModelConfig(sem_channels=40), encoder=enc)
+    else:
+        raise ConfigError(f"unknown config {name!r}; expected tiny or default")
+    cfg = replace(cfg, model=replace(cfg.model, use_adapter=variant != "baseline"),
+                  loss=replace(cfg.loss, lambda_sem=0.1 if variant == "adapter_semloss" else 0.0))
+    return replace(cfg, **overrides) if overrides else cfg
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Inverse of ``dataclasses.asdict`` for TrainConfig (tuples restored)."""
+    data = dict(d["data"])
+    data["seeds"], data["strides"] = tuple(data["seeds"]), tuple(data["strides"])
+    top = {k: v for k, v in d.items() if k not in ("model", "loss", "encoder", "data")}
+    return TrainConfig(model=ModelConfig(**d["model"]), loss=LossConfig(**d["loss"]),
+                       encoder=EncoderConfig(**d["encoder"]), data=DataConfig(**data), **top)
+
+
+def git_hash() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def variant_of(cfg: TrainConfig) -> str:
+    if not cfg.model.use_adapter:
+        return "baseline"
+    return "adapter_semloss" if cfg.loss.lambda_sem > 0 else "adapter"
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path
+    rows: list[dict]
+    wall_s: float
+    parameters: dict[str, int]
+
+
+def save_checkpoint(path: Path, model: PairwiseModel, opt: torch.optim.Optimizer, cfg: TrainConfig, step: int,
+                    sampler_state: dict, wall_s: float, with_optimizer: bool = True) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {"model": model.state_dict(), "config": asdict(cfg), "step": step, "git": git_hash(),
+            "variant": variant_of(cfg), "torch_rng": torch.get_rng_state(), "sampler_rng": sampler_state,
+            "wall_s": wall_s, "parameters": model.parameter_counts()}
+    if with_optimizer:
+        blob["optimizer"] = opt.state_dict()
+    tmp = path.with_suffix(".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> tuple[PairwiseModel, TrainConfig, dict]:
+    """(model in eval mode, config, raw checkpoint dict). ConfigError if the file is missing or not ours."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"checkpoint {p} does not exist")
+    blob = torch.load(p, map_location="cpu", weights_only=False)
+    if not isinstance(blob, dict) or "config" not in blob or "model" not in blob:
+        raise ConfigError(f"{p} is not a genie4d semantic4d checkpoint (no config/model)")
+    cfg = config_from_dict(blob["config"])
+    model = PairwiseModel(cfg.model)
+    model.load_state_dict(blob["model"])
+    return model.eval(), cfg, blob
+
+
+class SemanticFeatures:
+    """Frozen encoder + per-(sequence, frame) feature cache for a batch of pairs."""
+
+    def __init__(self, cfg: EncoderConfig) -> None:
+        self.encoder = build_encoder(cfg)
+        self.cache = FeatureCache(self.encoder, max_items=512)
+
+    def pair(self, seq_key: int, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features [B, C, h, w] of frames i and j of a batch (B pairs from sequence seq_key)."""
+        fi = [self.cache.get((seq_key, int(i)), img) for i, img in zip(batch["i"], batch["img_i"], strict=True)]
+        fj = [self.cache.get((seq_key, int(j)), img) for j, img in zip(batch["j"], batch["img_j"], strict=True)]
+        return torch.stack(fi), torch.stack(fj)
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = None,
+          init_from: str | Path | None = None, progress: bool = True,
+          on_step: Callable[[int, dict], None] | None = None) -> TrainResult:
+    """Train ``cfg.steps`` steps; writes out_dir/{checkpoint.pt, metrics.csv, metrics.json}.
+
+    resume: a checkpoint of THIS run (model, optimizer, RNG states, step) to continue from.
+    init_from: a checkpoint whose weights initialise the model (e.g. a baseline for the adapter variants: the
+    zero-initialised adapter then starts exactly at the baseline); step counting starts at 0.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, cfg.threads))
+    seed_everything(cfg.seed)
+    model = PairwiseModel(cfg.model)
+    sampler = PairSampler(cfg.data, seed=cfg.seed)
+    needs_sem = cfg.model.use_adapter or cfg.loss.lambda_sem > 0
+    feats = SemanticFeatures(cfg.encoder) if needs_sem else None
+    if feats is not None and cfg.model.use_adapter and feats.encoder.out_channels != cfg.model.sem_channels:
+        raise ConfigError(f"encoder {cfg.encoder.name} gives {feats.encoder.out_channels} channels but "
+                          f"ModelConfig.sem_channels is {cfg.model.sem_channels}")
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
+    step0, rows, wall0 = 0, [], 0.0
+    if init_from is not None:
+        src = torch.load(init_from, map_location="cpu", weights_only=False)["model"]
+        missing, unexpected = model.load_state_dict(src, strict=False)
+        if unexpected or any(not k.startswith("adapter.") for k in missing):
+            raise ConfigError(f"init_from {init_from}: weights do not fit this model (missing {missing[:4]}, "
+                              f"unexpected {unexpected[:4]})")
+    if resume is not None:
+        blob = torch.load(resume, map_location="cpu", weights_only=False)
+        model.load_state_dict(blob["model"])
+        if "optimizer" in blob:
+            opt.load_state_dict(blob["optimizer"])
+        torch.set_rng_state(blob["torch_rng"])
+        sampler.rng.bit_generator.state = blob["sampler_rng"]
+        step0, wall0 = int(blob["step"]), float(blob.get("wall_s", 0.0))
+        mpath = out / "metrics.json"
+        if mpath.is_file():
+            rows = [r for r in json.loads(mpath.read_text())["rows"] if r["step"] <= step0]
+    ckpt = out / "checkpoint.pt"
+    model.train()
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.steps, initial=step0, desc=f"train semantic4d ({variant_of(cfg)})", unit="step")
+    for step in range(step0 + 1, cfg.steps + 1):
+        q, pair = sampler.sample()
+        batch = collate([pair])
+        F_i = F_j = None
+        if feats is not None:
+            F_i, F_j = feats.pair(q, batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            o = model(batch["img_i"], batch["img_j"], F_i if cfg.model.use_adapter else None,
+                      F_j if cfg.model.use_adapter else None)
+        o.X_track, o.X_recon = o.X_track.float(), o.X_recon.float()
+        o.conf_track, o.conf_recon = o.conf_track.float(), o.conf_recon.float()
+        terms = pair_loss(o, batch, cfg.loss, F_i, F_j)
+        opt.zero_grad(set_to_none=True)
+        terms.total.backward()
+        gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+        opt.step()
+        d = terms.as_dict()
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rows.append({"step": step, **{k: round(v, 6) for k, v in d.items()}, "grad_norm": round(gnorm, 4),
+                         "wall_s": round(wall0 + time.perf_counter() - t0, 2)})
+        if on_step is not None:
+            on_step(step, d)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{d['loss']:.3f}", track=f"{d['track']:.3f}", recon=f"{d['recon']:.3f}",
+                            sem=f"{d['sem']:.3f}")
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            save_checkpoint(ckpt, model, opt, cfg, step, sampler.rng.bit_generator.state,
+                            wall0 + time.perf_counter() - t0)
+            write_metrics(out, rows, cfg)
+    if bar is not None:
+        bar.close()
+    write_metrics(out, rows, cfg)
+    return TrainResult(ckpt, rows, wall0 + time.perf_counter() - t0, model.parameter_counts())
+
+
+def write_metrics(out: Path, rows: list[dict], cfg: TrainConfig) -> None:
+    if not rows:
+        return
+    with open(out / "metrics.csv", "w", newline="") as fh:
+        names = list(dict.fromkeys(k for r in rows for k in r))  # union, in first-seen order
+        w = csv.DictWriter(fh, fieldnames=names, restval="")
+        w.writeheader()
+        w.writerows(rows)
+    (out / "metrics.json").write_text(json.dumps({"config": asdict(cfg), "variant": variant_of(cfg),
+                                                  "git": git_hash(), "rows": rows}, indent=1))
+
+
+def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Path:
+    """Copy a checkpoint without the optimizer state, weights stored as float16 when ``half`` (what ships in the
+    repository; ``load_checkpoint`` casts them back to float32)."""
+    blob = torch.load(src, map_location="cpu", weights_only=False)
+    blob.pop("optimizer", None)
+    if half:
+        blob["model"] = {k: v.half() if v.is_floating_point() else v for k, v in blob["model"].items()}
+        blob["stored_dtype"] = "float16"
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(blob, dst)
+    return dst

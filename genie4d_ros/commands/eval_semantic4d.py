@@ -1,0 +1,51 @@
+"""``genie4d eval semantic4d``: APD / EPE / Chamfer of the semantic-4D variants and the classical KLT baseline.
+
+    genie4d eval semantic4d --source tum-dynamic --seed 1000 --seed 1001 --json out/semantic4d.json
+    genie4d eval semantic4d --checkpoint adapter_semloss=runs/s4d/checkpoint.pt
+
+Without ``--checkpoint`` the variants shipped in ``genie4d_core/semantic4d/checkpoints/`` are evaluated. Only
+synthetic presets are supported as ``--source`` (dense ground truth is needed); a path is rejected.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
+    from genie4d_core.errors import ConfigError
+    from genie4d_core.semantic4d.evaluate import EvalConfig, evaluate_semantic4d, shipped_checkpoints, write_json
+
+    if args.source not in ("tum-dynamic", "euroc"):
+        raise ConfigError(f"--source {args.source!r}: only the synthetic presets tum-dynamic and euroc have the dense "
+                          "ground truth this evaluation needs")
+    ckpts = shipped_checkpoints()
+    for item in args.checkpoint or []:
+        name, sep, path = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--checkpoint {item!r}: expected VARIANT=PATH (variant baseline, adapter, "
+                              "adapter_semloss)")
+        ckpts[name] = path
+    if args.checkpoint and args.only_given:
+        ckpts = {k: v for k, v in ckpts.items() if any(c.startswith(k + "=") for c in args.checkpoint)}
+    seeds = tuple(args.seed) if args.seed else EvalConfig().seeds
+    res = evaluate_semantic4d(ckpts, EvalConfig(preset=args.source, seeds=seeds), with_classical=not args.no_classical)
+    cols = ("apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic", "chamfer_cm")
+    print(f"{'variant':<18}" + "".join(f"{c:>17}" for c in cols))
+    for name, m in res["variants"].items():
+        print(f"{name:<18}" + "".join(f"{m.get(c, float('nan')):>17.3f}" for c in cols))
+    if args.json:
+        print(f"wrote {write_json(res, args.json)}")
+    else:
+        print(json.dumps(res["runtime"], indent=1))
+    return 0
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--source", default="tum-dynamic", help="synthetic preset (tum-dynamic or euroc)")
+    parser.add_argument("--seed", type=int, action="append", help="held-out seed (repeatable; default 1000 1001)")
+    parser.add_argument("--checkpoint", action="append", help="VARIANT=PATH (repeatable); default: shipped ones")
+    parser.add_argument("--only-given", action="store_true", help="evaluate only the --checkpoint variants")
+    parser.add_argument("--no-classical", action="store_true", help="skip the KLT baseline")
+    parser.add_argument("--json", help="write the result JSON here")
+    parser.set_defaults(func=cmd_eval_semantic4d)

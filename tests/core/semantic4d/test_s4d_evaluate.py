@@ -1,0 +1,116 @@
+"""APD / EPE / Chamfer on hand-made cases with known answers; the KLT baseline on a real clip."""
+import numpy as np
+import pytest
+
+from genie4d_core.errors import ConfigError
+from genie4d_core.geometry import so3_exp
+from genie4d_core.semantic4d.data import SequenceFrames, clip_frames
+from genie4d_core.semantic4d.evaluate import (
+    apd_metrics,
+    chamfer,
+    ground_truth_clip,
+    klt_tracks,
+    query_pixels,
+    sample_at,
+)
+
+
+def test_apd_known_fractions_without_alignment():
+    gt = np.zeros((2, 4, 3))
+    gt[:, :, 0] = np.arange(4)
+    pred = gt.copy()
+    pred[0, 0, 1] += 0.05  # within 0.1
+    pred[0, 1, 1] += 0.2  # within 0.3
+    pred[1, 2, 1] += 0.4  # within 0.5
+    pred[1, 3, 1] += 2.0  # beyond 1.0
+    m = apd_metrics(pred, gt, align="none")
+    # 8 points: errors 0.05, 0.2, 0, 0, 0, 0, 0.4, 2.0
+    assert m["apd_0.1"] == pytest.approx(100 * 5 / 8)
+    assert m["apd_0.3"] == pytest.approx(100 * 6 / 8)
+    assert m["apd_0.5"] == pytest.approx(100 * 7 / 8)
+    assert m["apd_1.0"] == pytest.approx(100 * 7 / 8)
+    assert m["apd_mean"] == pytest.approx(100 * (5 + 6 + 7 + 7) / 32)
+    assert m["epe_m"] == pytest.approx((0.05 + 0.2 + 0.4 + 2.0) / 8)
+    assert m["n_dynamic_tracks"] == 0
+
+
+def test_apd_sim3_alignment_removes_a_similarity_and_dynamic_subset():
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(5, 30, 3)) * 3
+    gt[:, :10] = gt[0, :10]  # tracks 10.. move, 0..9 are static
+    R = so3_exp(np.array([0.3, -0.2, 0.5]))
+    pred = 0.37 * gt @ R.T + np.array([1.0, -2.0, 0.5])
+    m = apd_metrics(pred, gt)
+    assert m["apd_0.1"] == pytest.approx(100.0) and m["epe_m"] < 1e-9
+    assert m["scale"] == pytest.approx(1 / 0.37)
+    assert m["n_dynamic_tracks"] == 20 and m["apd_0.3_dynamic"] == pytest.approx(100.0)
+    assert apd_metrics(pred, gt, align="none")["apd_1.0"] < 50
+    with pytest.raises(ConfigError):
+        apd_metrics(pred[:, :, :2], gt)
+
+
+def test_chamfer_known_answer_with_clip():
+    gt = np.array([[0.0, 0, 0], [1, 0, 0]])
+    pred = np.array([[0.0, 0, 0.1], [1, 0, 0], [5, 0, 0]])
+    c = chamfer(pred, gt)
+    assert c["accuracy_m"] == pytest.approx((0.1 + 0 + 0.5) / 3)  # the 4 m outlier is clipped at 0.5
+    assert c["completion_m"] == pytest.approx(0.05)
+    assert c["chamfer_m"] == pytest.approx(0.5 * ((0.6 / 3) + 0.05))
+    assert chamfer(gt, gt)["chamfer_m"] == 0.0
+
+
+def test_klt_baseline_tracks_a_short_clip():
+    frames = SequenceFrames("tum-dynamic", 1000, 1.0, resolution_scale=0.25)
+    clip = clip_frames(frames.n_frames, 0, 2, 8)
+    gt = ground_truth_clip(frames, clip)
+    uv = query_pixels(gt["valid_ref"], 8)
+    g = sample_at(gt["track"], uv)
+    assert g.shape == (8, len(uv), 3)
+    m = apd_metrics(klt_tracks(frames, clip, uv), g)
+    assert m["apd_0.5"] > 70.0  # ground-truth depth and poses: mostly right over a short clip
+    np.testing.assert_allclose(klt_tracks(frames, clip[:1], uv)[0], g[0], atol=1e-4)
+
+
+def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
+    import argparse
+    import json
+
+    from genie4d_core.semantic4d.evaluate import EvalConfig, evaluate_semantic4d, measure_scaling
+    from genie4d_core.semantic4d.train import preset_config, train
+    from genie4d_ros.commands.eval_semantic4d import register
+
+    ck = {v: train(preset_config("tiny", v, steps=1), tmp_path / v, progress=False).checkpoint
+          for v in ("baseline", "adapter_semloss")}
+    cfg = EvalConfig(seeds=(1000,), duration_s=1.0, resolution_scale=0.1, clip_len=4, clips=((0, 2),), query_step=8)
+    res = evaluate_semantic4d(ck, cfg)
+    assert set(res["variants"]) == {"classical", "baseline", "adapter_semloss"}  # absent variants are absent
+    for m in res["variants"].values():
+        for k in ("apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic"):
+            assert k in m
+    assert "chamfer_cm" in res["variants"]["baseline"] and "chamfer_cm" not in res["variants"]["classical"]
+    assert res["runtime"]["adapter_semloss"]["parameters"]["adapter"] > 0
+    json.dumps(res)
+    p = argparse.ArgumentParser()
+    register(p)
+    a = p.parse_args(["--seed", "1000", "--checkpoint", f"baseline={ck['baseline']}", "--json", "x.json"])
+    assert a.seed == [1000] and a.func
+    s = measure_scaling(lengths=(2, 4), global_lengths=(2,), hw=(48, 64))
+    assert set(s["pairwise_ms_per_frame"]) == {"2", "4"} and "2" in s["global_ms_per_frame"]
+
+
+def test_shipped_checkpoints_and_suite_tables(tmp_path):
+    from genie4d_core.eval.suite import SuiteContext, Table
+    from genie4d_core.semantic4d import evaluate as ev
+
+    ck = ev.shipped_checkpoints()
+    assert set(ck) == {"baseline", "adapter", "adapter_semloss"}
+    assert sum(p.stat().st_size for p in ck.values()) < 5e6
+    cfg = ev.EvalConfig(seeds=(1000,), clip_len=4, clips=((0, 3),), query_step=16)
+    ctx = SuiteContext(out_dir=tmp_path)
+    ctx.cache["semantic4d_eval"] = ev.evaluate_semantic4d(ck, cfg)
+    for fn in (ev.evaluate_tracking, ev.evaluate_reconstruction, ev.evaluate_ablation):
+        t = fn(ctx)
+        assert isinstance(t, Table) and t.status == "ok" and t.rows
+        assert all(len(r) == len(t.columns) for r in t.rows)
+    m = ctx.cache["semantic4d_eval"]["variants"]["adapter_semloss"]
+    assert 0.0 <= m["apd_0.3"] <= 100.0 and m["chamfer_cm"] > 0

@@ -1,0 +1,64 @@
+"""Confidence-weighted regression and the semantic-consistency loss."""
+import itertools
+
+import torch
+
+from genie4d_core.semantic4d.losses import conf_regression, semantic_consistency
+
+
+def _setup(H=32, W=48, h=8, w=12, C=6, z=4.0):
+    K = torch.tensor([[[40.0, 0, (W - 1) / 2], [0, 40.0, (H - 1) / 2], [0, 0, 1]]])
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32),
+                          indexing="ij")
+    X = torch.stack([(u - K[0, 0, 2]) / 40 * z, (v - K[0, 1, 2]) / 40 * z, torch.full_like(u, z)])[None]
+    torch.manual_seed(0)
+    F = torch.nn.functional.interpolate(torch.randn(1, C, h // 2, w // 2), size=(h, w), mode="bilinear",
+                                        align_corners=False)
+    return K, X, F
+
+
+def test_semantic_loss_zero_for_identical_features_and_identity_motion():
+    K, X, F = _setup()
+    loss = semantic_consistency(F, F.clone(), X, torch.eye(4)[None], K, (32, 48))
+    assert float(loss) < 1e-5
+
+
+def test_semantic_loss_grows_with_drift():
+    K, X, F = _setup()
+    losses = []
+    for drift_m in (0.0, 0.2, 0.5, 1.0):
+        Xd = X.clone()
+        Xd[:, 0] += drift_m  # the predicted track drifts sideways: it lands on other features of frame j
+        losses.append(float(semantic_consistency(F, F, Xd, torch.eye(4)[None], K, (32, 48))))
+    assert losses[0] < 1e-5
+    assert all(b > a for a, b in itertools.pairwise(losses)), losses
+
+
+def test_semantic_loss_has_gradient_wrt_track():
+    K, X, F = _setup()
+    Xd = (X + torch.tensor([0.3, 0.0, 0.0]).view(1, 3, 1, 1)).requires_grad_(True)
+    semantic_consistency(F, F, Xd, torch.eye(4)[None], K, (32, 48)).backward()
+    assert Xd.grad.abs().sum() > 0
+
+
+def test_conf_regression_known_values():
+    X = torch.zeros(1, 3, 2, 2)
+    G = torch.zeros(1, 3, 2, 2)
+    G[0, 0] = 1.0  # every error is 1 m
+    c = torch.full((1, 2, 2), 2.0)
+    valid = torch.tensor([[[True, True], [False, False]]])
+    val = conf_regression(X, c, G, valid, alpha=0.5)
+    assert abs(float(val) - (2.0 * 1.0 - 0.5 * torch.log(torch.tensor(2.0)))) < 1e-6
+    assert float(conf_regression(G, torch.ones(1, 2, 2), G, valid, alpha=0.5)) == 0.0
+
+
+def test_reprojection_loss_zero_for_consistent_geometry_and_grows_with_error():
+    from genie4d_core.semantic4d.losses import reprojection_loss
+
+    K, X_j, _ = _setup()  # frame j's geometry in its own camera
+    T_j_i = torch.eye(4)[None]
+    T_j_i[0, :3, 3] = torch.tensor([0.3, -0.1, 0.2])  # camera i -> camera j
+    X_in_i = X_j - T_j_i[0, :3, 3].view(1, 3, 1, 1)  # the same points in camera i
+    assert float(reprojection_loss(X_in_i, T_j_i, K)) < 1e-8
+    errs = [float(reprojection_loss(X_in_i * s, T_j_i, K)) for s in (1.0, 1.05, 1.2)]
+    assert errs[0] < errs[1] < errs[2]

@@ -1,0 +1,64 @@
+"""Pairwise model: shapes, zero-init equivalence of the Semantic Injection Adapter, parameter counts."""
+import pytest
+import torch
+
+from genie4d_core.errors import ConfigError
+from genie4d_core.semantic4d.model import (
+    ModelConfig,
+    PairwiseModel,
+    SemanticInjectionAdapter,
+    load_baseline_into_adapter,
+)
+
+CFG = ModelConfig(patch_size=8, dim=32, enc_depth=1, dec_depth=1, heads=4, adapter_heads=8, sem_channels=12)
+
+
+def test_shapes_and_confidence():
+    torch.manual_seed(0)
+    m = PairwiseModel(CFG)
+    x = torch.rand(2, 3, 32, 48)
+    sem = torch.rand(2, 12, 4, 6)
+    o = m(x, x.flip(0), sem, sem)
+    assert o.X_track.shape == o.X_recon.shape == (2, 3, 32, 48)
+    assert o.conf_track.shape == o.conf_recon.shape == (2, 32, 48)
+    assert (o.conf_track > 1).all() and (o.conf_recon > 1).all()
+    with pytest.raises(ConfigError, match="multiples"):
+        m(torch.rand(1, 3, 30, 48), torch.rand(1, 3, 30, 48), sem[:1], sem[:1])
+    with pytest.raises(ConfigError, match="sem_i"):
+        m(x, x)
+
+
+def test_zero_init_adapter_equals_baseline_exactly():
+    torch.manual_seed(0)
+    base = PairwiseModel(ModelConfig(**{**CFG.__dict__, "use_adapter": False})).eval()
+    torch.manual_seed(1)
+    ad = PairwiseModel(CFG).eval()
+    load_baseline_into_adapter(ad, base.state_dict())
+    xi, xj = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
+    si, sj = torch.randn(1, 12, 5, 7), torch.randn(1, 12, 5, 7)
+    with torch.no_grad():
+        ob, oa = base(xi, xj), ad(xi, xj, si, sj)
+    for f in ("X_track", "conf_track", "X_recon", "conf_recon"):
+        assert torch.equal(getattr(ob, f), getattr(oa, f)), f
+    # the adapter alone is the identity at init, but not once its output projections move
+    geo = torch.randn(1, 24, 32)
+    a = SemanticInjectionAdapter(32, 12, heads=8)
+    assert torch.equal(a(geo, si), geo)
+    with torch.no_grad():
+        a.attn.out_proj.weight.normal_()
+    assert not torch.allclose(a(geo, si), geo)
+    # the zero-init projections still get gradients (so the adapter can learn)
+    ad.train()
+    out = ad(xi, xj, si, sj)
+    (out.X_track.square().mean() + out.X_recon.square().mean()).backward()
+    assert ad.adapter.attn.out_proj.weight.grad.abs().sum() > 0
+
+
+def test_parameter_counts_per_module():
+    c = PairwiseModel(CFG).parameter_counts()
+    b = PairwiseModel(ModelConfig(**{**CFG.__dict__, "use_adapter": False})).parameter_counts()
+    assert set(c) == {"encoder", "adapter", "decoders", "heads", "total"}
+    assert c["total"] == sum(v for k, v in c.items() if k != "total")
+    assert b["adapter"] == 0 and c["adapter"] > 0 and c["encoder"] == b["encoder"]
+    with pytest.raises(ConfigError):
+        SemanticInjectionAdapter(36, 12, heads=8)

@@ -1,0 +1,54 @@
+"""A few training steps on the tiny config reduce the loss; checkpoints, resume, metrics log, CLI module."""
+import argparse
+import json
+
+import torch
+
+from genie4d_core.semantic4d.train import load_checkpoint, preset_config, train
+from genie4d_ros.commands.train import register
+
+
+def test_tiny_training_reduces_loss_and_checkpoints(tmp_path):
+    cfg = preset_config("tiny", "adapter_semloss", steps=16, ckpt_every=8)
+    res = train(cfg, tmp_path / "run", progress=False)
+    losses = [r["loss"] for r in res.rows]
+    assert len(losses) == 16
+    assert sum(losses[-4:]) / 4 < 0.8 * sum(losses[:4]) / 4, losses
+    model, cfg2, blob = load_checkpoint(res.checkpoint)
+    assert cfg2 == cfg and blob["step"] == 16 and blob["git"] and blob["variant"] == "adapter_semloss"
+    assert "optimizer" in blob and model.adapter is not None
+    assert (tmp_path / "run" / "metrics.csv").read_text().startswith("step,loss,track,recon,sem")
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["rows"][-1]["step"] == 16
+
+
+def test_deterministic_and_resume_matches_straight_run(tmp_path):
+    cfg = preset_config("tiny", "baseline", steps=6, ckpt_every=3)
+    a = train(cfg, tmp_path / "a", progress=False)
+    b = train(cfg, tmp_path / "b", progress=False)
+    assert [r["loss"] for r in a.rows] == [r["loss"] for r in b.rows]
+    half = train(preset_config("tiny", "baseline", steps=3, ckpt_every=3), tmp_path / "c", progress=False)
+    resumed = train(cfg, tmp_path / "c", resume=half.checkpoint, progress=False)
+    assert [r["step"] for r in resumed.rows] == list(range(1, 7))
+    sa = torch.load(a.checkpoint, weights_only=False)["model"]
+    sc = torch.load(resumed.checkpoint, weights_only=False)["model"]
+    for k in sa:
+        torch.testing.assert_close(sa[k], sc[k], rtol=1e-5, atol=1e-6)
+
+
+def test_adapter_initialised_from_baseline(tmp_path):
+    base = train(preset_config("tiny", "baseline", steps=2), tmp_path / "base", progress=False)
+    ad = train(preset_config("tiny", "adapter", steps=1, lr=0.0), tmp_path / "ad", init_from=base.checkpoint,
+               progress=False)
+    mb, _, _ = load_checkpoint(base.checkpoint)
+    ma, _, _ = load_checkpoint(ad.checkpoint)
+    x = torch.rand(1, 3, 48, 64)
+    s = torch.rand(1, 16, 6, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(mb(x, x).X_track, ma(x, x, s, s).X_track)
+
+
+def test_command_module_parses():
+    p = argparse.ArgumentParser()
+    register(p)
+    a = p.parse_args(["semantic4d", "--steps", "3", "--out", "x", "--config", "tiny", "--seed", "2"])
+    assert a.steps == 3 and a.config == "tiny" and a.seed == 2 and a.variant == "adapter_semloss" and a.func
