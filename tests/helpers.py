@@ -1,6 +1,9 @@
 """Helpers shared by the ROS, end-to-end and fault tests: small recordings, spinning beside a child process."""
 from __future__ import annotations
 
+import json
+import shutil
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -43,3 +46,87 @@ def spin_while_running(executor, proc, timeout_s: float, linger_s: float = 1.0) 
     end = time.monotonic() + linger_s
     while time.monotonic() < end:
         executor.spin_once(timeout_sec=0.05)
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+class Cdp:
+    def __init__(self, ws_url: str):
+        from websockets.sync.client import connect
+
+        self.ws = connect(ws_url, proxy=None, max_size=None, legacy=True)
+        self.n = 0
+
+    def call(self, method: str, **params):
+        self.n += 1
+        self.ws.send(json.dumps({"id": self.n, "method": method, "params": params}))
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            msg = json.loads(self.ws.recv(timeout=20))
+            if msg.get("id") == self.n:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return msg.get("result", {})
+        raise TimeoutError(method)
+
+    def js(self, expr: str):
+        r = self.call("Runtime.evaluate", expression=expr, awaitPromise=True, returnByValue=True, userGesture=True)
+        if "exceptionDetails" in r:
+            raise RuntimeError(f"{expr}: {r['exceptionDetails']}")
+        return r["result"].get("value")
+
+
+def open_capture_page(server_port: int, token: str):
+    """Headless Chromium (fake camera) on the capture server's web client; returns (process, profile dir, Cdp)."""
+    import subprocess
+    import tempfile
+    import urllib.request
+    from pathlib import Path
+
+    profile = tempfile.mkdtemp(prefix="g4d-chromium-")
+    proc = subprocess.Popen([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
+                             "--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
+                             "--disable-background-networking", "--disable-component-update", "--no-first-run",
+                             "--remote-debugging-port=0", "--remote-debugging-address=127.0.0.1",
+                             f"--user-data-dir={profile}", "about:blank"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    port_file = Path(profile) / "DevToolsActivePort"
+    deadline = time.monotonic() + 30
+    while not (port_file.exists() and port_file.read_text().strip()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    port = int(port_file.read_text().split()[0])
+    pages = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10).read())
+    cdp = Cdp(next(p for p in pages if p["type"] == "page")["webSocketDebuggerUrl"])
+    cdp.call("Page.enable")
+    cdp.call("Page.navigate", url=f"http://127.0.0.1:{server_port}/#token={token}")
+    deadline = time.monotonic() + 15
+    while cdp.js("document.readyState + (window.genie4dCapture ? '1' : '0')") != "complete1":
+        assert time.monotonic() < deadline, "page did not load"
+        time.sleep(0.1)
+    return proc, profile, cdp
+
+
+def start_phone_stream(cdp) -> None:
+    """Inject DeviceMotion at 100 Hz (accel y 9.7 m/s², rates 10/20/30 deg/s), press start, wait, lock intrinsics."""
+    cdp.js("""window.__motion = setInterval(() => window.dispatchEvent(new DeviceMotionEvent('devicemotion', {
+                accelerationIncludingGravity: {x: 0.1, y: 9.7, z: 0.3}, rotationRate: {alpha: 10, beta: 20,
+                gamma: 30}, interval: 10})), 10); true""")
+    cdp.js("document.getElementById('start').click(); true")
+    deadline = time.monotonic() + 15
+    while cdp.js("document.getElementById('intrinsics').disabled"):
+        assert time.monotonic() < deadline, cdp.js("document.getElementById('error').textContent")
+        time.sleep(0.1)
+    assert float(cdp.js("document.getElementById('fx').value")) > 0
+    cdp.js("document.getElementById('lock').click(); true")
+
+
+def close_browser(proc, profile: str) -> None:
+    import subprocess
+
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    shutil.rmtree(profile, ignore_errors=True)
