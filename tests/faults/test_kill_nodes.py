@@ -3,7 +3,6 @@ re-initialises and says so in /diagnostics, and the recording made so far stays 
 recorder itself is the one killed (its MCAP is recovered up to the last complete chunk)."""
 from __future__ import annotations
 
-import itertools
 import os
 import signal
 import threading
@@ -48,19 +47,18 @@ def test_kill_vio_mid_replay(ros_env, tmp_path) -> None:
     time.sleep(3.0)  # the VIO is tracking by now (the sample starts with 1 s still: static start)
     victim = launcher.running["vigs_slam"].proc
     os.kill(victim.pid, signal.SIGKILL)
+    killed_ns = time.time_ns()
     thread.join(timeout=120)
     assert any("vigs_slam crashed (exit -9); restarting (1/2)" in e for e in launcher.events), launcher.events
-    with open_source(tmp_path / "recording.mcap", require_calibration=False,
-                     ground_truth_topic="/genie4d/odometry") as src:
-        odometry = src.ground_truth()
-    assert odometry, "odometry before the kill is in the recording"
-    # the restarted node initialises again and publishes again (stamps are sensor stamps, so compare counts)
     log = log_path.read_text()
-    assert log.count("VIO started") == 2, log[-2000:]
-    stamps = [p.t_ns for p in odometry]
-    gaps = [b - a for a, b in itertools.pairwise(stamps)]
-    assert max(gaps) > 200_000_000, "the kill leaves a gap in the odometry"
-    assert stamps[-1] > stamps[0] + 5_000_000_000, "and the restarted VIO tracked again afterwards"
+    assert log.count("VIO started") == 2, log[-2000:]  # the restarted node initialises again
+    # odometry was recorded (receive time) before the kill and again after the restart
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "recording.mcap", "rb") as f:
+        received = [m.log_time for _, ch, m in make_reader(f).iter_messages(topics=["/genie4d/odometry"])]
+    assert any(t < killed_ns for t in received), "odometry before the kill"
+    assert any(t > killed_ns + 500_000_000 for t in received), "odometry from the restarted node"
 
 
 def test_kill_recorder_leaves_a_readable_recording(ros_env, tmp_path) -> None:

@@ -68,7 +68,8 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
     # the bag spans 1403636579.76 .. 1403636589.76 s: odometry carries those sensor stamps, never now()
     assert stamps == sorted(stamps) and all(1403636579 <= sec <= 1403636590 for sec, _ in stamps)
     assert len(got["kf"]) > 5 and got["kf"][0].image.width == 376 and got["kf"][0].camera_info.k[0] > 0
-    assert [k.keyframe_id for k in got["kf"]] == list(range(len(got["kf"])))
+    ids = [k.keyframe_id for k in got["kf"]]  # the first ones may precede our subscription's discovery
+    assert ids == list(range(ids[0], ids[0] + len(ids))), "consecutive keyframe ids"
     assert any(d.message.startswith("TRACKING") for d in got["diag"])
     assert saved.success and Path(saved.saved_path).is_file()
     assert len(Path(saved.saved_path).read_text().splitlines()) > 50
