@@ -237,6 +237,12 @@ class BagSource(SensorSource):
                     f"no CameraInfo for camera {sensor!r} ({self._image_conns[sensor].topic}) and the bag is not a "
                     "recognised dataset; pass calibration=<sensor.yaml> (CLI: --calibration)", path=self.path)
 
+    def time_span_ns(self) -> tuple[int, int] | None:
+        """(first, last) bag (receive) time from the bag's index: no message is read."""
+        if self._reader.message_count == 0:
+            return None
+        return int(self._reader.start_time), int(self._reader.end_time) - 1  # rosbags' end_time is exclusive
+
     # --- reading -------------------------------------------------------------------------------------------
     def _connections(self) -> list:
         return [c for c in [*self._image_conns.values(), self._imu_conn, self._gt_conn, self._tf_conn] if c is not None]

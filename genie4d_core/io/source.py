@@ -90,6 +90,15 @@ class SensorSource:
             log.warning("%s; using the %d ground-truth poses before the damage", exc, len(poses))
         return poses
 
+    def time_span_ns(self) -> tuple[int, int] | None:
+        """(first, last) stamp of the recording, None when it is empty. Here a streaming pass; readers with an
+        index (bags) answer from it without reading the messages."""
+        first = last = None
+        for sample in self:
+            first = sample.t_ns if first is None else first
+            last = sample.t_ns
+        return None if first is None else (first, last)
+
     def ground_truth_states(self) -> list[GroundTruthState] | None:
         """Full states (pose, velocity, biases) where the source has them (EuRoC ASL), else None."""
         return None

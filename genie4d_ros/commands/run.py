@@ -121,14 +121,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         hint = " (make bags regenerates the bundled samples)" if bag == DEFAULT_BAG else ""
         raise ConfigError(f"no recording at {bag}{hint}")
     with open_source(bag) as source:
-        first = last = None
         try:
-            for s in source:  # one streaming pass for the duration (the bundled samples are small)
-                first = s.t_ns if first is None else first
-                last = s.t_ns
+            span = source.time_span_ns()  # from the index for bags: no pass over a multi-GB file
         except SourceError as exc:  # replay what precedes the damage; the ingest node reports it too
             log.warning("%s; replaying the readable part", exc)
-        kind, duration_s = source.kind, (last - first) * 1e-9 if first is not None else 0.0
+            span = None
+        kind, duration_s = source.kind, (span[1] - span[0]) * 1e-9 if span else 0.0
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     out = Path(args.out) if args.out else REPO / "out" / f"run_{stamp}"
     if out.exists() and any(out.iterdir()):

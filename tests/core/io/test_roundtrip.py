@@ -128,3 +128,14 @@ def test_writers_refuse_to_overwrite(tmp_path, small_camera) -> None:
         open_writer("mcap", tmp_path / "r.mcap", {"cam0": small_camera})
     with pytest.raises(ConfigError, match="unknown output format"):
         open_writer("zip", tmp_path / "x", {})
+
+
+@pytest.mark.parametrize("fmt,name,layout", [("mcap", "rec.mcap", None), ("ros1", "tum.bag", "tum"),
+                                             ("asl", "asl", None), ("tum", "tum_folder", None)])
+def test_time_span_matches_the_samples(tmp_path, small_camera, fmt, name, layout) -> None:
+    """Bags answer from their index, folders with a pass: both give the first and last stamp."""
+    samples = make_samples(color=fmt == "tum" or layout == "tum", shape=(small_camera.height, small_camera.width))
+    write_all(fmt, tmp_path / name, layout, samples, {"cam0": small_camera})
+    with open_source(tmp_path / name) as src:
+        stamps = [s.t_ns for s in src]
+        assert src.time_span_ns() == (min(stamps), max(stamps))
