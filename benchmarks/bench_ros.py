@@ -4,7 +4,8 @@
 
 1. Conversions: a 640x480 rgb8 Image and a 300k-point PointCloud2 (x y z t track_id label confidence rgb) packed and
    unpacked by genie4d_ros.conversions, against a naive per-point Python loop and a plain numpy copy of the same
-   bytes (the memory-bandwidth limit).
+   bytes (the memory-bandwidth limit). Also the former path (``msg.data = array.tobytes()`` on a message built
+   without ``check_fields``: the setter copies the bytes a second time into a new array.array) for comparison.
 2. Latency: ingest + vigs_slam as separate processes on real DDS (localhost, private domain); this process
    subscribes to camera/image_raw and genie4d/odometry and matches them by stamp: latency = receive time of the
    pose - receive time of its image (p50/p99), plus the achieved replay rate.
@@ -65,19 +66,30 @@ def bench_conversions() -> dict:
         return bytes(buf)
 
     raw = pts.view(np.uint8)  # the same bytes as a flat buffer: what a memcpy of the payload costs
-    pack_s = best_of(lambda: conv.structured_to_cloud(pts, "odom", 0))
-    copy_s = best_of(lambda: raw.copy())
+
+    def bytes_path() -> object:  # the former packing: tobytes() + the default setter's array.array('B', bytes) copy
+        from sensor_msgs.msg import PointCloud2
+
+        m = PointCloud2(height=1, width=n, point_step=pts.dtype.itemsize, row_step=pts.nbytes)
+        m.data = np.ascontiguousarray(pts).tobytes()
+        return m
+
+    pack_s = best_of(lambda: conv.structured_to_cloud(pts, "odom", 0), repeats=20)
+    copy_s = best_of(lambda: raw.copy(), repeats=20)
+    bytes_path_s = best_of(bytes_path, repeats=20)
     out["pointcloud2_300k"] = {
         "bytes": nbytes,
         "pack_ms": 1e3 * pack_s, "unpack_ms": 1e3 * best_of(lambda: conv.cloud_to_structured(cloud)),
         "naive_python_loop_pack_ms": 1e3 * best_of(naive, repeats=1),
         "numpy_copy_ms": 1e3 * copy_s,
         "pack_bandwidth_fraction_of_copy": copy_s / pack_s,
+        "former_bytes_setter_pack_ms": 1e3 * bytes_path_s,
+        "former_bandwidth_fraction_of_copy": copy_s / bytes_path_s,
     }
     return out
 
 
-def bench_latency(bag: Path, rate: float) -> dict:
+def bench_latency(bag: Path, rate: float, slam_args: list[str] | None = None) -> dict:
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.context import Context
@@ -101,7 +113,8 @@ def bench_latency(bag: Path, rate: float) -> dict:
                                                           time.monotonic()), 100)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam"], env=env,
+    slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam", "--ros-args", *(slam_args or [])],
+                            env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.monotonic()
     ingest = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p", f"path:={bag}",
@@ -139,12 +152,14 @@ def main() -> int:
     parser.add_argument("--bag", default=str(REPO / "bags" / "euroc_synth_10s.mcap"))
     parser.add_argument("--rate", type=float, default=1.0)
     parser.add_argument("--out", default="out/bench_ros")
+    parser.add_argument("--no-map", action="store_true", help="run vigs_slam with map.enable:=false")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = {"machine": f"{os.cpu_count()} cores", "conversions": bench_conversions()}
     print(json.dumps(results["conversions"], indent=2))
-    latency = bench_latency(Path(args.bag), args.rate)
+    latency = bench_latency(Path(args.bag), args.rate, ["-p", "map.enable:=false"] if args.no_map else [])
+    latency["map_enabled"] = not args.no_map
     lat = latency.pop("_latencies_ms")
     results["latency_image_to_pose"] = latency
     results["target_p99_below_camera_period_ms"] = 50.0

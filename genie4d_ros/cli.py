@@ -28,7 +28,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "genie4d_ros.commands.eval:register",
     ),
     "train": (
-        "train learned modules: semantic4d (pairwise 4D model + Semantic Injection Adapter)",
+        "train learned modules: semantic4d (pairwise 4D model + Semantic Injection Adapter), refiner (diffusion "
+        "refiner, backbone frozen), world-model (latent actions + JEPA dynamics, perception frozen)",
         "genie4d_ros.commands.train:register",
     ),
     "map": (

@@ -5,6 +5,8 @@ offline pipeline see identical arrays. Reading is zero-copy where the layout all
 """
 from __future__ import annotations
 
+import array
+
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Quaternion, TransformStamped, Vector3
@@ -31,11 +33,22 @@ def ns_from_time(stamp: Time) -> int:
 # --- images ----------------------------------------------------------------------------------------------------
 def image_to_msg(frame: ImageFrame, frame_id: str | None = None) -> Image:
     height, width, encoding, step, data = encode_image(frame.image, frame.encoding)
-    msg = Image(height=height, width=width, encoding=encoding, is_bigendian=0, step=step)
+    msg = Image(height=int(height), width=int(width), encoding=str(encoding), is_bigendian=0, step=int(step),
+                check_fields=True)
     msg.header.stamp = time_from_ns(frame.t_ns)
     msg.header.frame_id = frame.frame_id if frame_id is None else frame_id
-    msg.data = data.tobytes()
+    msg.data = byte_array(data)
     return msg
+
+
+def byte_array(data: np.ndarray) -> array.array:
+    """The bytes of ``data`` (any contiguous or strided array) as an ``array.array('B')``, copied once.
+
+    The generated ``uint8[]`` setters of rclpy messages built with ``check_fields=True`` keep an ``array.array('B')``
+    as is; ``bytes`` (or any message built without it) get copied into a new array, a second full copy."""
+    out = array.array("B")
+    out.frombytes(np.ascontiguousarray(data).reshape(-1).view(np.uint8))
+    return out
 
 
 def msg_to_image(msg: Image, sensor: str = "cam0", topic: str | None = None, index: int | None = None) -> ImageFrame:
@@ -82,6 +95,25 @@ def msg_to_imu(msg: Imu) -> ImuSample:
     return ImuSample(ns_from_time(msg.header.stamp), gyro, np.array([a.x, a.y, a.z]), msg.header.frame_id)
 
 
+# --- covariances ------------------------------------------------------------------------------------------------
+UNKNOWN_ODOMETRY_COVARIANCE = [-1.0 if i % 7 == 0 else 0.0 for i in range(36)]
+"""Odometry pose/twist covariance when none is known: -1 on the diagonal (a variance no estimate can have, as the
+REP-145 'not provided' marker of sensor_msgs/Imu), zeros elsewhere."""
+
+
+def covariance6_to_msg(P: np.ndarray | None) -> list[float]:
+    """(6, 6) covariance in the ROS order (x y z rot_x rot_y rot_z) -> the row-major 36 floats of nav_msgs; None or a
+    non-finite / asymmetric / not positive-semidefinite matrix -> :data:`UNKNOWN_ODOMETRY_COVARIANCE`."""
+    if P is None:
+        return list(UNKNOWN_ODOMETRY_COVARIANCE)
+    P = np.asarray(P, dtype=float)
+    if P.shape != (6, 6) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T, rtol=1e-6, atol=1e-12):
+        return list(UNKNOWN_ODOMETRY_COVARIANCE)
+    if np.linalg.eigvalsh(0.5 * (P + P.T)).min() < -1e-12 * max(1.0, float(np.abs(P).max())):
+        return list(UNKNOWN_ODOMETRY_COVARIANCE)
+    return (0.5 * (P + P.T)).reshape(-1).tolist()
+
+
 # --- transforms ------------------------------------------------------------------------------------------------
 def matrix_to_transform(T_parent_child: np.ndarray, parent: str, child: str, t_ns: int) -> TransformStamped:
     q = matrix_to_quat_xyzw(T_parent_child[:3, :3])
@@ -108,7 +140,8 @@ _FIELD_TO_NP = {v: k for k, v in _NP_TO_FIELD.items()}
 
 
 def structured_to_cloud(points: np.ndarray, frame_id: str, t_ns: int) -> PointCloud2:
-    """(N,) structured array (any scalar fields, any offsets/padding) -> PointCloud2, one copy of the bytes."""
+    """(N,) structured array (any scalar fields, any offsets/padding) -> PointCloud2, one copy of the bytes
+    (:func:`byte_array`)."""
     if points.dtype.names is None:
         raise ValueError("structured_to_cloud needs a structured array (dtype with named fields)")
     fields = []
@@ -120,11 +153,14 @@ def structured_to_cloud(points: np.ndarray, frame_id: str, t_ns: int) -> PointCl
         count = int(np.prod(dt.shape)) if dt.shape else 1
         fields.append(PointField(name=name, offset=offset, datatype=_NP_TO_FIELD[base.newbyteorder("=")],
                                  count=count))
+    # check_fields=True: the generated setter then keeps an array.array('B') as is, where the default mode copies
+    # it again (array.array('B', value)); the other fields are scalars and 8-odd PointFields, cheap to check.
     msg = PointCloud2(height=1, width=len(points), fields=fields, is_bigendian=False,
-                      point_step=points.dtype.itemsize, row_step=points.dtype.itemsize * len(points), is_dense=True)
+                      point_step=points.dtype.itemsize, row_step=points.dtype.itemsize * len(points), is_dense=True,
+                      check_fields=True)
     msg.header.stamp = time_from_ns(t_ns)
     msg.header.frame_id = frame_id
-    msg.data = np.ascontiguousarray(points).tobytes()
+    msg.data = byte_array(points)
     return msg
 
 

@@ -68,12 +68,20 @@ def resolve_params_file(config: str | None) -> Path | None:
     if candidate.suffix in (".yaml", ".yml"):
         if not candidate.is_file():
             raise ConfigError(f"no config file {candidate}")
-        return candidate
+        return _validated(candidate)
     preset = config_dir() / f"{config}.yaml"
     if not preset.is_file():
         known = sorted(p.stem for p in config_dir().glob("*.yaml") if p.stem != "graph")
         raise ConfigError(f"unknown config preset {config!r} (presets: {', '.join(known)}; or a .yaml path)")
-    return preset
+    return _validated(preset)
+
+
+def _validated(path: Path) -> Path:
+    """Check a parameter file against the typed schema before anything is launched (ConfigError naming the key)."""
+    from genie4d_core.config import load_params_file
+
+    load_params_file(path)
+    return path
 
 
 @dataclass

@@ -285,6 +285,8 @@ STAGES: tuple[Stage, ...] = (
           "genie4d_core.semantic4d.evaluate:evaluate_reconstruction"),
     Stage("ablation", "Ablation (semantic encoder, Semantic Injection Adapter, semantic loss, diffusion refiner)",
           "#7 and #8", "genie4d_core.semantic4d.evaluate:evaluate_ablation"),
+    Stage("refiner", "Diffusion refiner: accuracy and latency vs K", "#8",
+          "genie4d_core.semantic4d.evaluate:evaluate_refiner"),
     Stage("runtime", "Runtime per module (this machine, this run)", "#4", "genie4d_core.slam.vio:VioPipeline",
           run_runtime),
     Stage("latency", "Latency vs sequence length T (pairwise vs global attention)", "#7",

@@ -102,23 +102,42 @@ class ClipPrediction:
     recon: np.ndarray
     """(T, 3, H, W) ^0X^j_j."""
     latency_s: float
-    """Mean wall time per frame (pair): semantic features (once per new frame, cached) + model forward; the
-    ground-truth rendering is not timed."""
+    """Mean wall time per frame (pair): semantic features (once per new frame, cached) + model forward (+ the
+    refiner when one is used); the ground-truth rendering is not timed."""
+    refiner_latency_s: float = 0.0
+    """Of ``latency_s``: the refiner's share per frame (0 without a refiner)."""
 
 
 class ModelRunner:
-    """Pairwise inference of a trained model over a clip (reference = the clip's first frame): O(T)."""
+    """Pairwise inference of a trained model over a clip (reference = the clip's first frame): O(T).
 
-    def __init__(self, model, cfg) -> None:
+    refiner: a ``refiner.Refiner`` applied to every pair's output (``refiner_steps`` = K, None = its default), or
+    None for the coarse backbone output."""
+
+    def __init__(self, model, cfg, refiner=None, refiner_steps: int | None = None) -> None:
         from genie4d_core.semantic4d.encoders import FeatureCache, build_encoder
 
         self.model, self.cfg = model.eval(), cfg
         self.feats = FeatureCache(build_encoder(cfg.encoder)) if cfg.model.use_adapter else None
+        self.refiner, self.refiner_steps = refiner, refiner_steps
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, refiner: str | Path | None = None, no_refiner: bool = False,
+                        refiner_steps: int | None = None) -> ModelRunner:
+        """Runner of a backbone checkpoint with the refiner ON when one is present: ``refiner`` None = the shipped
+        ``checkpoints/refiner.pt`` if it exists and was trained on this backbone (else off); an explicit path must
+        fit the backbone (ConfigError otherwise); ``no_refiner`` turns it off."""
+        from genie4d_core.semantic4d.train import load_checkpoint
+
+        model, mcfg, _ = load_checkpoint(path)
+        ref = None if no_refiner else resolve_refiner(model, refiner)[0]
+        return cls(model, mcfg, ref, refiner_steps)
 
     @torch.no_grad()
-    def predict(self, frames: SequenceFrames, clip: list[int]) -> ClipPrediction:
+    def coarse(self, frames: SequenceFrames, clip: list[int]) -> tuple[list, float]:
+        """(backbone PairOutputs of every (reference, j) pair of the clip, mean backbone seconds per frame)."""
         ref = clip[0]
-        tr, rc = [], []
+        outs = []
         busy = 0.0
         for j in clip:
             b = collate([frames.pair(ref, j)])
@@ -127,11 +146,48 @@ class ModelRunner:
             if self.feats is not None:
                 si = self.feats.get((frames.seed, ref), b["img_i"][0])[None]
                 sj = self.feats.get((frames.seed, j), b["img_j"][0])[None]
-            o = self.model(b["img_i"], b["img_j"], si, sj)
+            outs.append(self.model(b["img_i"], b["img_j"], si, sj))
             busy += time.perf_counter() - t0
-            tr.append(o.X_track[0].numpy())
-            rc.append(o.X_recon[0].numpy())
-        return ClipPrediction(np.stack(tr), np.stack(rc), busy / len(clip))
+        return outs, busy / len(clip)
+
+    @torch.no_grad()
+    def refine(self, outs: list, steps: int | None = None) -> tuple[list, float]:
+        """(refined PairOutputs, mean refiner seconds per frame); the outputs unchanged without a refiner."""
+        if self.refiner is None:
+            return outs, 0.0
+        k = self.refiner_steps if steps is None else steps
+        t0 = time.perf_counter()
+        res = [self.refiner.refine_outputs(o, steps=k) for o in outs]
+        return res, (time.perf_counter() - t0) / max(len(outs), 1)
+
+    @torch.no_grad()
+    def predict(self, frames: SequenceFrames, clip: list[int]) -> ClipPrediction:
+        outs, busy = self.coarse(frames, clip)
+        outs, ref_s = self.refine(outs)
+        return to_clip_prediction(outs, busy + ref_s, ref_s)
+
+
+def to_clip_prediction(outs: list, latency_s: float, refiner_latency_s: float = 0.0) -> ClipPrediction:
+    return ClipPrediction(np.stack([o.X_track[0].numpy() for o in outs]),
+                          np.stack([o.X_recon[0].numpy() for o in outs]), latency_s, refiner_latency_s)
+
+
+def resolve_refiner(backbone, refiner: str | Path | None = None):
+    """(Refiner or None, note). refiner None: the shipped checkpoint when present AND trained on this backbone
+    (``refiner.backbone_fingerprint``); otherwise None with the reason in the note. An explicit path that does not
+    fit the backbone raises ConfigError."""
+    from genie4d_core.semantic4d.refiner import DEFAULT_CHECKPOINT, load_refiner
+
+    ref = load_refiner(refiner)
+    if ref is None:
+        return None, f"no refiner checkpoint at {DEFAULT_CHECKPOINT}"
+    try:
+        ref.check_backbone(backbone)
+    except ConfigError as exc:
+        if refiner is not None:
+            raise
+        return None, f"shipped refiner not used: {exc}"
+    return ref, f"refiner {ref.path}"
 
 
 def ground_truth_clip(frames: SequenceFrames, clip: list[int]) -> dict[str, np.ndarray]:
@@ -233,12 +289,25 @@ def _merge(ms: list[dict[str, float]]) -> dict[str, float]:
     return {k: float(np.nanmean([m[k] for m in ms])) for k in keys}
 
 
+REFINER_STEPS = (1, 2, 5, 10)
+FULL_BASE = "adapter_semloss"
+
+
 def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | None = None,
-                        with_classical: bool = True) -> dict:
+                        with_classical: bool = True, *, no_refiner: bool = False,
+                        refiner: str | Path | None = None, refiner_steps: tuple[int, ...] = REFINER_STEPS,
+                        full_base: str = FULL_BASE) -> dict:
     """Evaluate every variant checkpoint (``{"baseline": path, "adapter": path, "adapter_semloss": path}``, any
     subset) and the classical KLT baseline on the held-out clips. Returns the issue's JSON layout:
-    ``{"variants": {name: M}, "runtime": {...}, "benchmark": {...}}`` with M holding apd_0.1, apd_0.3, apd_0.5,
-    apd_1, apd_mean, epe_m, apd_0.3_dynamic, epe_m_dynamic, chamfer_cm (model variants), averaged over clips."""
+    ``{"variants": {name: M}, "runtime": {...}, "benchmark": {...}, "refiner": {...}}`` with M holding apd_0.1,
+    apd_0.3, apd_0.5, apd_1, apd_mean, epe_m, apd_0.3_dynamic, epe_m_dynamic, chamfer_cm (model variants), averaged
+    over clips.
+
+    Diffusion refiner (issue #8): unless ``no_refiner``, the refiner (``refiner`` path, None = the shipped one if it
+    fits the ``full_base`` backbone) refines the ``full_base`` variant's backbone outputs (the same forward pass,
+    not a second one) into the variant ``"full"`` at its default K, and ``result["refiner"]["curve"]`` holds the
+    accuracy and the refiner's latency per frame at each K of ``refiner_steps``."""
+    from genie4d_core.semantic4d.refiner import check_steps
     from genie4d_core.semantic4d.train import load_checkpoint
 
     cfg = cfg or EvalConfig()
@@ -248,8 +317,27 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
         model, mcfg, _ = load_checkpoint(path)
         runners[name] = ModelRunner(model, mcfg)
         params[name] = model.parameter_counts()
+    ref, note = (None, "disabled (no_refiner)") if no_refiner else (None, f"no {full_base} variant to refine")
+    if not no_refiner and full_base in runners:
+        ref, note = resolve_refiner(runners[full_base].model, refiner)
+        runners[full_base].refiner = ref
+    ks = sorted({check_steps(k) for k in refiner_steps} | ({ref.cfg.sample_steps} if ref is not None else set()))
     per: dict[str, list[dict]] = {n: [] for n in [*(["classical"] if with_classical else []), *runners]}
     lat: dict[str, list[float]] = {n: [] for n in runners}
+    curve: dict[int, list[dict]] = {k: [] for k in ks} if ref is not None else {}
+    curve_lat: dict[int, list[float]] = {k: [] for k in curve}
+    if ref is not None:
+        per["full"], lat["full"], params["full"] = [], [], dict(params[full_base], refiner=ref.parameter_count())
+    base_lat: list[float] = []
+
+    def metrics(pr: ClipPrediction, gt: dict, uv: np.ndarray, g: np.ndarray) -> dict[str, float]:
+        m = apd_metrics(sample_at(pr.track, uv), g)
+        ch = recon_chamfer(pr.recon, gt["recon"], gt["valid_j"])
+        m["chamfer_cm"] = 100.0 * ch["chamfer_m"]
+        m["chamfer_accuracy_cm"] = 100.0 * ch["accuracy_m"]
+        m["chamfer_completion_cm"] = 100.0 * ch["completion_m"]
+        return m
+
     for seed in cfg.seeds:
         frames = SequenceFrames(cfg.preset, seed, cfg.duration_s, cfg.resolution_scale)
         for start, stride in cfg.clips:
@@ -260,23 +348,92 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
             if with_classical:
                 per["classical"].append(apd_metrics(klt_tracks(frames, clip, uv), g))
             for name, r in runners.items():
-                pr = r.predict(frames, clip)
-                m = apd_metrics(sample_at(pr.track, uv), g)
-                ch = recon_chamfer(pr.recon, gt["recon"], gt["valid_j"])
-                m["chamfer_cm"] = 100.0 * ch["chamfer_m"]
-                m["chamfer_accuracy_cm"] = 100.0 * ch["accuracy_m"]
-                m["chamfer_completion_cm"] = 100.0 * ch["completion_m"]
-                per[name].append(m)
-                lat[name].append(pr.latency_s)
+                outs, busy = r.coarse(frames, clip)
+                per[name].append(metrics(to_clip_prediction(outs, busy), gt, uv, g))
+                lat[name].append(busy)
+                if name != full_base or r.refiner is None:
+                    continue
+                base_lat.append(busy)
+                for k in ks:
+                    refined, ref_s = r.refine(outs, steps=k)
+                    pr = to_clip_prediction(refined, busy + ref_s, ref_s)
+                    m = metrics(pr, gt, uv, g)
+                    curve[k].append(m)
+                    curve_lat[k].append(ref_s)
+                    if k == ref.cfg.sample_steps:
+                        per["full"].append(m)
+                        lat["full"].append(busy + ref_s)
     variants = {n: _merge(ms) for n, ms in per.items() if ms}
-    return {"variants": variants,
-            "runtime": {n: {"ms_per_frame": 1000.0 * float(np.mean(v)), "parameters": params[n]}
-                        for n, v in lat.items()},
+    runtime = {n: {"ms_per_frame": 1000.0 * float(np.mean(v)), "parameters": params[n]} for n, v in lat.items() if v}
+    refiner_info: dict = {"used": ref is not None, "note": note}
+    if ref is not None:
+        backbone_ms = 1000.0 * float(np.mean(base_lat))
+        pts = []
+        for k in ks:
+            mk = _merge(curve[k])
+            ms = 1000.0 * float(np.mean(curve_lat[k]))
+            pts.append({"K": k, "refiner_ms_per_frame": ms, "ratio_to_backbone": ms / backbone_ms,
+                        **{f: mk[f] for f in ("chamfer_cm", "chamfer_accuracy_cm", "chamfer_completion_cm",
+                                              "apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m",
+                                              "apd_0.3_dynamic")}})
+        K0 = ref.cfg.sample_steps
+        runtime["full"]["refiner_ms_per_frame"] = next(p["refiner_ms_per_frame"] for p in pts if p["K"] == K0)
+        w, f = variants[full_base], variants["full"]
+        refiner_info.update({
+            "checkpoint": str(ref.path), "base_variant": full_base, "default_steps": K0,
+            "eta": ref.cfg.eta, "parameters": ref.parameter_count(), "backbone_ms_per_frame": backbone_ms,
+            "curve": pts,
+            "chamfer_cm": {"w/o Diffusion": w["chamfer_cm"], "Full": f["chamfer_cm"],
+                           "change_percent": 100.0 * (f["chamfer_cm"] / w["chamfer_cm"] - 1.0)},
+            "apd_0.3": {"w/o Diffusion": w["apd_0.3"], "Full": f["apd_0.3"]},
+            "apd_mean": {"w/o Diffusion": w["apd_mean"], "Full": f["apd_mean"]}})
+    return {"variants": variants, "runtime": runtime, "refiner": refiner_info,
             "benchmark": {"preset": cfg.preset, "seeds": list(cfg.seeds), "clips": [list(c) for c in cfg.clips],
                           "clip_len": cfg.clip_len, "query_step": cfg.query_step,
                           "resolution_scale": cfg.resolution_scale, "alignment": "Sim(3) Umeyama over all T*N",
                           "apd_unit": "percent", "classical": "KLT (OpenCV pyramidal LK, chained) lifted with "
                                                               "ground-truth depth and poses"}}
+
+
+def refiner_curve_figure(result: dict, path: str | Path) -> Path | None:
+    """PNG: Chamfer [cm] and APD@0.3 [%] vs K (left axes) and refiner ms per frame vs K (right), with the
+    w/o-Diffusion level dashed. None when the result has no refiner curve."""
+    info = result.get("refiner", {})
+    if not info.get("used"):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = info["curve"]
+    K = [p["K"] for p in pts]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
+    a1.plot(K, [p["chamfer_cm"] for p in pts], "o-", label="Full (refined)")
+    a1.axhline(info["chamfer_cm"]["w/o Diffusion"], ls="--", c="gray", label="w/o Diffusion")
+    a1.set_xlabel("refiner steps K")
+    a1.set_ylabel("Chamfer distance [cm]")
+    a1.set_xscale("log")
+    a1.set_xticks(K, [str(k) for k in K])
+    a1.legend()
+    a1b = a1.twinx()
+    a1b.plot(K, [p["apd_0.3"] for p in pts], "s:", c="tab:green")
+    a1b.set_ylabel("APD@0.3 [%]", color="tab:green")
+    a2.plot(K, [p["refiner_ms_per_frame"] for p in pts], "o-", c="tab:red", label="refiner")
+    a2.axhline(info["backbone_ms_per_frame"], ls="--", c="gray", label="backbone (features + forward)")
+    a2.axhline(0.25 * info["backbone_ms_per_frame"], ls=":", c="gray", label="25 % of backbone")
+    a2.set_xlabel("refiner steps K")
+    a2.set_ylabel("ms per frame")
+    a2.set_xscale("log")
+    a2.set_xticks(K, [str(k) for k in K])
+    a2.legend(fontsize=8)
+    fig.suptitle("Diffusion refiner: accuracy and latency vs K (held-out synthetic clips)")
+    fig.tight_layout()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
 
 
 def write_json(result: dict, path: str | Path) -> Path:
@@ -291,13 +448,16 @@ CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 VARIANT_ROWS = (("classical", "classical: KLT + ground-truth depth and poses"),
                 ("baseline", "baseline (St4RTrack-style pairwise, no adapter)"),
                 ("adapter", "+ Semantic Injection Adapter (EfficientNet-Lite0 features)"),
-                ("adapter_semloss", "+ semantic-consistency loss"))
+                ("adapter_semloss", "+ semantic-consistency loss"),
+                ("full", "+ Diffusion refine (Full)"))
+CHECKPOINT_VARIANTS = ("baseline", "adapter", "adapter_semloss")
+"""Variants with their own backbone checkpoint (``full`` = adapter_semloss + ``checkpoints/refiner.pt``)."""
 
 
 def shipped_checkpoints(directory: str | Path = CHECKPOINT_DIR) -> dict[str, Path]:
     """The variant checkpoints present in ``directory`` (``<variant>.pt``); absent variants are left out."""
     d = Path(directory)
-    return {v: d / f"{v}.pt" for v, _ in VARIANT_ROWS[1:] if (d / f"{v}.pt").is_file()}
+    return {v: d / f"{v}.pt" for v in CHECKPOINT_VARIANTS if (d / f"{v}.pt").is_file()}
 
 
 def _suite_result(ctx) -> dict:
@@ -308,12 +468,14 @@ def _suite_result(ctx) -> dict:
     return ctx.cache[key]
 
 
-def _table(ctx, key: str, title: str, columns: list[str], fields: list[str], formats: dict[str, str]):
+def _table(ctx, key: str, title: str, columns: list[str], fields: list[str], formats: dict[str, str],
+           labels: dict[str, str] | None = None):
     from genie4d_core.eval.suite import Table
 
     res = _suite_result(ctx)
     rows = []
     for v, label in VARIANT_ROWS:
+        label = (labels or {}).get(v, label)
         m = res["variants"].get(v)
         if m is not None:
             rows.append([label, *[m.get(f) for f in fields]])
@@ -324,7 +486,16 @@ def _table(ctx, key: str, title: str, columns: list[str], fields: list[str], for
     return Table(key, title, columns, rows, formats=formats,
                  meta={"machine": ctx.machine, "data": data, "alignment": b["alignment"], "command": ctx.command,
                        "notes": "APD in percent. " + b["classical"] + ". Checkpoints: "
-                                + ", ".join(str(p.name) for p in shipped_checkpoints().values())})
+                                + ", ".join(str(p.name) for p in shipped_checkpoints().values())
+                                + _refiner_note(res)})
+
+
+def _refiner_note(res: dict) -> str:
+    info = res.get("refiner", {})
+    if not info.get("used"):
+        return f". Diffusion refiner: {info.get('note', 'not evaluated')}"
+    return (f". Full = {info['base_variant']} + diffusion refiner ({Path(info['checkpoint']).name}, "
+            f"K = {info['default_steps']} DDIM steps, eta = {info['eta']})")
 
 
 def evaluate_tracking(ctx):
@@ -343,14 +514,16 @@ def evaluate_reconstruction(ctx):
     t = _table(ctx, "chamfer", "Dense reconstruction Chamfer distance",
                ["variant", "accuracy cm", "completion cm", "CD cm"],
                ["chamfer_accuracy_cm", "chamfer_completion_cm", "chamfer_cm"],
-               {"accuracy cm": ".2f", "completion cm": ".2f", "CD cm": ".2f"})
+               {"accuracy cm": ".2f", "completion cm": ".2f", "CD cm": ".2f"},
+               labels={"adapter_semloss": "w/o Diffusion (+ semantic-consistency loss)",
+                       "full": "Full (+ Diffusion refine)"})
     t.rows = [r for r in t.rows if r[1] is not None]
     return t if t.rows else Table(t.key, t.title, status="not_available", reason="no model checkpoint")
 
 
 def evaluate_ablation(ctx):
-    """Suite stage ``ablation``: baseline -> + adapter -> + semantic loss (APD@0.3, CD)."""
-    t = _table(ctx, "ablation", "Ablation (Semantic Injection Adapter, semantic loss; refiner: issue #8)",
+    """Suite stage ``ablation``: baseline -> + adapter -> + semantic loss -> + diffusion refine (APD@0.3, CD)."""
+    t = _table(ctx, "ablation", "Ablation (Semantic Injection Adapter, semantic loss, diffusion refiner)",
                ["variant", "APD@0.3 %", "CD cm"], ["apd_0.3", "chamfer_cm"],
                {"APD@0.3 %": ".1f", "CD cm": ".2f"})
     t.meta["notes"] += (". One training seed per variant; differences of about 1.5 points APD@0.3 are within the "
@@ -406,3 +579,31 @@ def evaluate_latency(ctx):
                        "alignment": "n/a", "command": ctx.command,
                        "notes": "global attention: encoder per frame + ONE self-attention block over all T frames' "
                                 "tokens (not measured at T = 384: minutes per block on this CPU)"})
+
+
+def evaluate_refiner(ctx):
+    """Suite stage ``refiner``: accuracy and refiner latency per frame vs the number of steps K (+ PNG curve)."""
+    from genie4d_core.eval.suite import Table
+
+    res = _suite_result(ctx)
+    info = res.get("refiner", {})
+    if not info.get("used"):
+        return Table("refiner", "Diffusion refiner: accuracy and latency vs K", status="not_available",
+                     reason=info.get("note", "no refiner"))
+    png = "refiner_vs_steps.png"
+    refiner_curve_figure(res, Path(ctx.out_dir) / png)
+    rows = [[p["K"], p["chamfer_cm"], p["apd_0.3"], p["apd_mean"], p["refiner_ms_per_frame"],
+             100.0 * p["ratio_to_backbone"]] for p in info["curve"]]
+    rows.insert(0, ["0 (w/o Diffusion)", info["chamfer_cm"]["w/o Diffusion"], info["apd_0.3"]["w/o Diffusion"],
+                    info["apd_mean"]["w/o Diffusion"], 0.0, 0.0])
+    b = res["benchmark"]
+    return Table("refiner", "Diffusion refiner: accuracy and latency vs K",
+                 ["K steps", "CD cm", "APD@0.3 %", "APD mean %", "refiner ms/frame", "% of backbone"], rows,
+                 formats={"CD cm": ".2f", "APD@0.3 %": ".1f", "APD mean %": ".1f", "refiner ms/frame": ".2f",
+                          "% of backbone": ".1f"},
+                 meta={"machine": ctx.machine, "command": ctx.command, "alignment": b["alignment"],
+                       "data": f"genie4d synthetic {b['preset']} seeds {', '.join(map(str, b['seeds']))}",
+                       "notes": f"backbone = {info['base_variant']} (features + forward) "
+                                f"{info['backbone_ms_per_frame']:.1f} ms/frame in the same run; deterministic DDIM "
+                                f"(eta = {info['eta']}); the shipped default is K = {info['default_steps']}"},
+                 figures=[png])

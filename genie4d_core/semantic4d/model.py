@@ -153,6 +153,11 @@ class PairOutput:
     """[B, 3, H, W] ^iX^j_j: frame j's geometry in frame i's camera frame."""
     conf_recon: torch.Tensor
     """[B, H, W] confidence (> 1) of X_recon."""
+    F_fused_i: torch.Tensor | None = None
+    """[B, h*w, D] frame i's tokens after the adapter (= encoder tokens without one), h = H / patch_size; set by
+    ``PairwiseModel.forward`` for the diffusion refiner's conditioning (None when built elsewhere)."""
+    F_fused_j: torch.Tensor | None = None
+    """[B, h*w, D] frame j's fused tokens (same layout as ``F_fused_i``)."""
 
 
 class PairwiseModel(nn.Module):
@@ -215,7 +220,10 @@ class PairwiseModel(nn.Module):
         """img_i, img_j: [B, 3, H, W] in 0..1; sem_i, sem_j: [B, C, h', w'] frozen features (adapter only)."""
         ti, h, w = self.encode_frame(img_i)
         tj, _, _ = self.encode_frame(img_j)
-        return self.decode(self.inject(ti, sem_i), self.inject(tj, sem_j), h, w)
+        fi, fj = self.inject(ti, sem_i), self.inject(tj, sem_j)
+        out = self.decode(fi, fj, h, w)
+        out.F_fused_i, out.F_fused_j = fi, fj
+        return out
 
     def parameter_counts(self) -> dict[str, int]:
         """Trainable parameters per module: encoder (patch embed + blocks), adapter, decoders, heads, total."""

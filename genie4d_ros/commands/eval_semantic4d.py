@@ -2,6 +2,8 @@
 
     genie4d eval semantic4d --source tum-dynamic --seed 1000 --seed 1001 --json out/semantic4d.json
     genie4d eval semantic4d --checkpoint adapter_semloss=runs/s4d/checkpoint.pt
+    genie4d eval semantic4d --no-refiner                 # without the diffusion refiner (no "full" variant)
+    genie4d eval semantic4d --refiner runs/refiner/checkpoint.pt --refiner-steps 1 2 5 10 --png out/refiner.png
 
 Without ``--checkpoint`` the variants shipped in ``genie4d_core/semantic4d/checkpoints/`` are evaluated. Only
 synthetic presets are supported as ``--source`` (dense ground truth is needed); a path is rejected.
@@ -29,11 +31,30 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
     if args.checkpoint and args.only_given:
         ckpts = {k: v for k, v in ckpts.items() if any(c.startswith(k + "=") for c in args.checkpoint)}
     seeds = tuple(args.seed) if args.seed else EvalConfig().seeds
-    res = evaluate_semantic4d(ckpts, EvalConfig(preset=args.source, seeds=seeds), with_classical=not args.no_classical)
+    res = evaluate_semantic4d(ckpts, EvalConfig(preset=args.source, seeds=seeds), with_classical=not args.no_classical,
+                              no_refiner=args.no_refiner, refiner=args.refiner,
+                              refiner_steps=tuple(args.refiner_steps))
     cols = ("apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic", "chamfer_cm")
     print(f"{'variant':<18}" + "".join(f"{c:>17}" for c in cols))
     for name, m in res["variants"].items():
         print(f"{name:<18}" + "".join(f"{m.get(c, float('nan')):>17.3f}" for c in cols))
+    info = res["refiner"]
+    if info["used"]:
+        print(f"diffusion refiner on {info['base_variant']} ({info['checkpoint']}); backbone "
+              f"{info['backbone_ms_per_frame']:.1f} ms/frame")
+        print(f"{'K':>4}{'CD cm':>10}{'APD@0.3':>10}{'APD mean':>10}{'refiner ms':>12}{'% backbone':>12}")
+        for pt in info["curve"]:
+            print(f"{pt['K']:>4}{pt['chamfer_cm']:>10.2f}{pt['apd_0.3']:>10.1f}{pt['apd_mean']:>10.1f}"
+                  f"{pt['refiner_ms_per_frame']:>12.2f}{100 * pt['ratio_to_backbone']:>12.1f}")
+        c = info["chamfer_cm"]
+        print(f"Chamfer w/o Diffusion {c['w/o Diffusion']:.2f} cm -> Full {c['Full']:.2f} cm "
+              f"({c['change_percent']:+.1f} %)")
+        if args.png:
+            from genie4d_core.semantic4d.evaluate import refiner_curve_figure
+
+            print(f"wrote {refiner_curve_figure(res, args.png)}")
+    else:
+        print(f"diffusion refiner: {info['note']}")
     if args.json:
         print(f"wrote {write_json(res, args.json)}")
     else:
@@ -48,4 +69,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only-given", action="store_true", help="evaluate only the --checkpoint variants")
     parser.add_argument("--no-classical", action="store_true", help="skip the KLT baseline")
     parser.add_argument("--json", help="write the result JSON here")
+    parser.add_argument("--no-refiner", action="store_true",
+                        help="evaluate without the diffusion refiner (no 'full' variant)")
+    parser.add_argument("--refiner", help="refiner checkpoint (default: the shipped checkpoints/refiner.pt if present)")
+    parser.add_argument("--refiner-steps", type=int, nargs="+", default=[1, 2, 5, 10], metavar="K",
+                        help="refiner step counts of the accuracy/latency curve (default 1 2 5 10)")
+    parser.add_argument("--png", help="save the refiner accuracy/latency-vs-K curve here")
     parser.set_defaults(func=cmd_eval_semantic4d)

@@ -3,8 +3,10 @@
     genie4d train semantic4d --config default --variant adapter_semloss --steps 3000 --out runs/s4d
     genie4d train semantic4d --config default --variant adapter --init-from runs/base/checkpoint.pt --out runs/ad
     genie4d train semantic4d --out runs/s4d --resume runs/s4d/checkpoint.pt --steps 6000
+    genie4d train refiner --out runs/refiner --steps 6000 --export runs/refiner/refiner.pt
 
-Writes OUT/checkpoint.pt (model, optimizer, config, git hash, RNG states), OUT/metrics.csv and OUT/metrics.json.
+Writes OUT/checkpoint.pt (model, optimizer, config, git hash, RNG states), OUT/metrics.csv and OUT/metrics.json
+(the refiner also OUT/cache.pt: the frozen backbone's outputs on the training pairs, reused by later runs).
 """
 from __future__ import annotations
 
@@ -36,6 +38,24 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_refiner(args: argparse.Namespace) -> int:
+    from genie4d_core.semantic4d.refiner_train import DEFAULT_BACKBONE, preset_refiner_config, train_refiner
+
+    over: dict = {"seed": args.seed}
+    for name in ("steps", "lr", "pairs", "batch"):
+        if getattr(args, name) is not None:
+            over[name] = getattr(args, name)
+    cfg = preset_refiner_config(args.config, **over)
+    if args.init_noise_scale is not None:
+        cfg = replace(cfg, refiner=replace(cfg.refiner, init_noise_scale=args.init_noise_scale))
+    res = train_refiner(cfg, args.out, backbone=args.backbone or DEFAULT_BACKBONE, resume=args.resume,
+                        export=args.export, progress=not args.quiet)
+    last = res.rows[-1] if res.rows else {}
+    print(f"checkpoint: {res.checkpoint}  steps: {cfg.steps}  wall: {res.wall_s:.1f} s (+ cache {res.cache_s:.1f} s)  "
+          f"parameters: {res.parameters}  last: {last}" + (f"  exported: {res.exported}" if res.exported else ""))
+    return 0
+
+
 def register(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="target", metavar="TARGET")
     sub.required = True
@@ -54,3 +74,21 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_semantic4d)
+
+    r = sub.add_parser("refiner", help="diffusion refiner of the pointmaps (backbone frozen)",
+                       description="train the conditional diffusion refiner on the frozen semantic-4D backbone's "
+                                   "outputs over synthetic tum-dynamic training pairs")
+    r.add_argument("--out", required=True, help="output folder (checkpoint.pt, cache.pt, metrics.csv, metrics.json)")
+    r.add_argument("--config", choices=("tiny", "default"), default="default", help="refiner/data size preset")
+    r.add_argument("--steps", type=int, help="optimiser steps (default: the config's)")
+    r.add_argument("--backbone", help="frozen backbone checkpoint (default: the shipped adapter_semloss.pt)")
+    r.add_argument("--lr", type=float, help="peak AdamW learning rate (default 1e-3)")
+    r.add_argument("--pairs", type=int, help="training pairs in the frozen-backbone cache (default 2400)")
+    r.add_argument("--batch", type=int, help="pairs per step (default 8)")
+    r.add_argument("--seed", type=int, default=0, help="seed of all RNGs, the pair sampler and the batch sampler")
+    r.add_argument("--resume", help="continue this run from its checkpoint")
+    r.add_argument("--export", help="also write a float16 copy without optimizer state here (what ships)")
+    r.add_argument("--init-noise-scale", type=float,
+                   help="default temperature of the initial sampling noise stored in the checkpoint (default 1)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_train_refiner)

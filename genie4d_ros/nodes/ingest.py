@@ -14,9 +14,10 @@ same topics are published, CameraInfo from the locked intrinsics of each session
 (``capture_stamps:=host``, aligned device->host) or the device's own (``device``). Private by default: binds
 127.0.0.1, needs the pairing token it prints, records nothing unless ``capture_record_dir`` is set.
 
-Parameters: ``source`` (``bag`` | ``capture``), ``path``, ``rate`` (> 0), ``loop`` (restart at the end, stamps
-shifted forward so they keep increasing), ``start_offset_s``, ``publish_clock``, ``image_queue_depth``,
-``exit_when_done``, frame names, and the ``capture_*`` parameters of the capture server.
+Parameters (declared from :class:`genie4d_core.config.IngestSettings`, with descriptions and ranges): ``source``
+(``bag`` | ``capture``), ``path``, ``rate`` (> 0), ``loop`` (restart at the end, stamps shifted forward so they keep
+increasing), ``start_offset_s``, ``publish_clock``, ``image_queue_depth``, ``exit_when_done``, frame names, and the
+``capture_*`` parameters of the capture server.
 """
 from __future__ import annotations
 
@@ -29,19 +30,20 @@ from dataclasses import replace
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import TransformStamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, Imu
 from tf2_msgs.msg import TFMessage
 
+from genie4d_core.config import IngestSettings
 from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry import make_T, quat_xyzw_to_matrix
 from genie4d_core.io import open_source
 from genie4d_core.types import ImageFrame, ImuSample, PoseSample
 from genie4d_ros import conversions as conv
 from genie4d_ros.nodes._main import run_node
+from genie4d_ros.params import declare_settings
 
 SOURCES = ("bag", "capture")
 
@@ -49,50 +51,10 @@ SOURCES = ("bag", "capture")
 class IngestNode(Node):
     def __init__(self, **kwargs):
         super().__init__("ingest", **kwargs)
-        p = self.declare_parameter
-        p("source", "bag", ParameterDescriptor(description=f"input kind: {', '.join(SOURCES)}"))
-        p("path", "", ParameterDescriptor(description="recording to replay (bag, .mcap, rosbag2/ASL/TUM folder)"))
-        p("rate", 1.0, ParameterDescriptor(description="replay speed (x real time)",
-                                           floating_point_range=[FloatingPointRange(from_value=0.01, to_value=100.0)]))
-        p("loop", False, ParameterDescriptor(description="restart at the end (stamps keep increasing)"))
-        p("start_offset_s", 0.0, ParameterDescriptor(description="skip this many seconds at the start"))
-        p("publish_clock", True, ParameterDescriptor(description="publish /clock from the source stamps"))
-        p("image_queue_depth", 4, ParameterDescriptor(description="images buffered before the oldest is dropped",
-                                                      integer_range=[IntegerRange(from_value=1, to_value=100)]))
-        p("wait_for_subscribers", 0, ParameterDescriptor(
-            description="before replaying, wait until this many subscribers listen to the IMU and image topics",
-            integer_range=[IntegerRange(from_value=0, to_value=100)]))
-        p("wait_timeout_s", 10.0, ParameterDescriptor(description="give up waiting for subscribers after this"))
-        p("exit_when_done", True, ParameterDescriptor(description="shut the node down when the replay ends"))
-        p("base_frame", "base_link", ParameterDescriptor(description="body frame"))
-        p("imu_frame", "imu_link", ParameterDescriptor(description="IMU frame (published in the Imu header)"))
-        p("camera_frame", "camera_optical_frame", ParameterDescriptor(description="camera optical frame"))
-        p("capture_host", "127.0.0.1", ParameterDescriptor(
-            description="capture: interface to bind (0.0.0.0 exposes the server to the network)"))
-        p("capture_port", 8765, ParameterDescriptor(description="capture: TCP port (0 = any free port)"))
-        p("capture_token", "", ParameterDescriptor(description="capture: pairing token (empty = random, printed)"))
-        p("capture_tls", False, ParameterDescriptor(description="capture: serve https/wss (needed by phones)"))
-        p("capture_cert", "", ParameterDescriptor(description="capture: PEM certificate (empty = self-signed)"))
-        p("capture_key", "", ParameterDescriptor(description="capture: PEM key of capture_cert"))
-        p("capture_tls_dir", "out/capture_tls", ParameterDescriptor(description="capture: where a self-signed "
-                                                                                "certificate is written"))
-        p("capture_max_sessions", 1, ParameterDescriptor(description="capture: concurrent sessions"))
-        p("capture_max_frame_bytes", 8 * 1024 * 1024, ParameterDescriptor(description="capture: largest message"))
-        p("capture_stamps", "host", ParameterDescriptor(description="capture: 'host' (aligned) or 'device' stamps"))
-        p("capture_blur_faces", False, ParameterDescriptor(description="capture: blur faces before publishing"))
-        p("capture_record_dir", "", ParameterDescriptor(description="capture: record sessions to MCAP here "
-                                                                    "(empty = store nothing)"))
-        p("capture_retention_max_age_s", 7 * 24 * 3600.0, ParameterDescriptor(
-            description="capture: delete recordings older than this (0 = no limit)"))
-        p("capture_retention_max_bytes", 10 * 1024**3, ParameterDescriptor(
-            description="capture: keep at most this many bytes of recordings, oldest deleted first (0 = no limit)"))
-        p("capture_exit_after_sessions", 0, ParameterDescriptor(
-            description="capture: shut down after this many sessions ended (0 = serve forever)"))
+        # every parameter, its descriptor and range come from the one schema (genie4d_core.config.IngestSettings)
+        self.settings = declare_settings(self, IngestSettings)
         g = self.get_parameter
-        source_kind = g("source").value
-        if source_kind not in SOURCES:
-            raise Genie4DError(f"ingest: source {source_kind!r} is not available (available: {', '.join(SOURCES)}; "
-                               "'camera' is served by 'genie4d capture --camera N' streaming into source 'capture')")
+        source_kind = self.settings.source  # one of SOURCES (the schema's choices)
         self.source_kind = source_kind
         self.base_frame, self.imu_frame = g("base_frame").value, g("imu_frame").value
         self.camera_frame = g("camera_frame").value

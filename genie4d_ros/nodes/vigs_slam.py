@@ -6,9 +6,33 @@ warning if none arrives within ``mount_timeout_s``). Publishes ``genie4d/odometr
 ``genie4d/pose`` (PoseStamped), ``genie4d/path`` (Path), TF ``odom -> base_link`` stamped with the image stamp,
 ``genie4d/keyframe`` (genie4d_msgs/Keyframe with ``T_odom_camera``), optionally ``genie4d/odometry_imu`` at IMU
 rate, and ``/diagnostics`` (status INITIALISING / TRACKING / LOST with its reason, counts). Services ``~/reset``
-(std_srvs/Trigger) and ``~/save_map`` (genie4d_msgs/SaveMap: writes the trajectory and keyframe poses as TUM files
-— the Gaussian map joins them when the mapping issue lands). An image is processed once IMU samples up to its
-stamp have arrived (or after ``imu_wait_s``), so preintegration always spans the frame interval.
+(std_srvs/Trigger) and ``~/save_map`` (genie4d_msgs/SaveMap: writes the trajectory and keyframe poses as TUM files,
+and ``<stem>.ply`` — the Gaussian map in the 3DGS layout — when a map exists). An image is processed once IMU samples
+up to its stamp have arrived (or after ``imu_wait_s``), so preintegration always spans the frame interval.
+
+Parameters are declared from :class:`genie4d_core.config.VigsSlamSettings` (descriptions, units, ranges).
+
+Odometry covariance (``odometry_covariance``): at every ``covariance_keyframe_stride``-th keyframe, the fixed-lag
+smoother's marginals of the keyframe pose (GTSAM tangent: rotation then translation, both in the body frame), velocity
+(world) and gyro bias; from there they are propagated to each image stamp with the IMU preintegration covariance of
+the interval (first order, pose-velocity cross terms of the marginal ignored; keyframes between two marginals get
+the IMU-only propagation, an over-statement of their uncertainty). Published in the nav_msgs convention: pose
+covariance over (x y z rot_x rot_y rot_z) in the parent frame ``odom_frame``, twist covariance over
+(vx vy vz wx wy wz) in the child frame ``base_frame``; the angular twist is the bias-corrected gyro at the image and
+its variance the discrete gyro noise plus the bias marginal. Unknown (not tracking, the batch smoother, a failed
+marginal) -> -1 on the diagonal (:data:`genie4d_ros.conversions.UNKNOWN_ODOMETRY_COVARIANCE`).
+
+Gaussian map (``map.*``): every ``map.keyframe_stride``-th keyframe with ``map.min_landmarks`` VIO landmarks in view
+(image, camera pose in ``odom_frame``, the landmarks in the camera frame) goes into a bounded queue (oldest dropped
+and counted when full: odometry never waits). One background thread feeds it, a keyframe at a time, to a niced child
+process (spawned at start-up; its own interpreter, so the mapping never holds the VIO's GIL) that undistorts the
+image and runs the incremental :class:`~genie4d_core.slam.gaussians.GaussianMapper`, then sends back the ready
+PointCloud2 array and the raw parameters. Depth (``map.depth``): by default the landmarks projected into the keyframe
+(sparse and cheap, ~0.2 s per keyframe at 1/8 resolution on the shared 2-core machine: the map exists after one
+keyframe); ``dense_ba`` runs the DROID-style dense BA first (denser, ~2.5 s per keyframe; a keyframe without
+confident dense depth falls back to the landmarks). ``genie4d/map`` (PointCloud2 ``x y z rgb opacity scale_x scale_y
+scale_z rot_w rot_x rot_y rot_z``, frame ``odom_frame``, transient local, depth 1) is republished every
+``map.publish_period_s`` when it changed. Counts (queued, dropped, mapped, rejected) are in ``/diagnostics``.
 """
 from __future__ import annotations
 
@@ -24,20 +48,25 @@ from genie4d_msgs.srv import SaveMap
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import CameraInfo, Image, Imu
+from sensor_msgs.msg import CameraInfo, Image, Imu, PointCloud2
 from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 
+from genie4d_core.config import MapSettings, VigsSlamSettings
+from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry import matrix_to_quat_xyzw
+from genie4d_core.geometry.so3_batch import hat
 from genie4d_core.io.errors import SourceError
 from genie4d_core.io.groundtruth import write_tum_trajectory
-from genie4d_core.slam.vio import VioPipeline, outputs_to_pose_samples
-from genie4d_core.types import ImuNoise, PoseSample
+from genie4d_core.slam.estimator import Status
+from genie4d_core.slam.imu import ImuIntegrator
+from genie4d_core.slam.vio import VioOutput, VioPipeline, outputs_to_pose_samples
+from genie4d_core.types import CameraModel, ImuNoise, ImuSample, PoseSample
 from genie4d_ros import conversions as conv
 from genie4d_ros.nodes._main import run_node
+from genie4d_ros.params import declare_settings, settings_summary
 
 
 def _pose_fields(msg_pose, T: np.ndarray) -> None:
@@ -47,32 +76,378 @@ def _pose_fields(msg_pose, T: np.ndarray) -> None:
         float(x) for x in q)
 
 
+class OdometryCovariance:
+    """Covariance of the published odometry from the VIO's fixed-lag smoother (see the module docstring).
+
+    Call :meth:`add_imu` with every IMU sample the VIO gets and :meth:`for_output` with every tracked output;
+    returns ``(pose_cov, twist_cov)`` as (6, 6) arrays in the ROS order and frames, or None when unknown."""
+
+    def __init__(self, vio: VioPipeline, noise: ImuNoise, keyframe_stride: int = 1) -> None:
+        self.vio = vio
+        self.keyframe_stride = max(1, int(keyframe_stride))
+        self._keyframes_since_anchor = 0
+        # Discrete per-sample gyro variance [rad²/s²]: a single reading's noise (continuous density² · rate).
+        self.gyro_var = noise.gyro_noise_density ** 2 * noise.rate_hz
+        self.counts = {"marginals": 0, "marginal_failures": 0, "unknown": 0}
+        self.last_error = ""
+        self._buffer: deque[ImuSample] = deque(maxlen=8000)  # samples after the anchor
+        self._anchor: tuple | None = None  # (t_ns, index, P9 [rot_b, t_b, v_w], gyro bias cov (3, 3))
+        self._anchor_segment = -1
+        self._seen_index = -1
+        self._integrator: ImuIntegrator | None = None
+
+    def add_imu(self, sample: ImuSample) -> None:
+        if np.all(np.isfinite(sample.gyro_radps)) and np.all(np.isfinite(sample.accel_mps2)):
+            self._buffer.append(sample)
+
+    def _marginals(self, index: int):
+        from gtsam.symbol_shorthand import B, V, X
+
+        smoother = getattr(self.vio.estimator, "_smoother", None)  # the VIO's own GTSAM fixed-lag smoother
+        if smoother is None or not hasattr(smoother, "marginalCovariance"):  # batch smoother: no marginals
+            return None
+        try:
+            P_pose = np.asarray(smoother.marginalCovariance(X(index)))  # (6, 6) [rot_b, t_b]
+            P_vel = np.asarray(smoother.marginalCovariance(V(index)))  # (3, 3) world
+            P_bias = np.asarray(smoother.marginalCovariance(B(index)))  # (6, 6) [accel, gyro]
+        except (RuntimeError, IndexError, ValueError) as exc:  # e.g. a key not in the BayesTree
+            self.counts["marginal_failures"] += 1
+            self.last_error = f"{type(exc).__name__}: {exc} (keyframe {index})"
+            return None
+        P9 = np.zeros((9, 9))
+        P9[:6, :6], P9[6:, 6:] = P_pose, P_vel
+        return P9, P_bias[3:, 3:]
+
+    def _anchor_at(self, t_ns: int, index: int) -> bool:
+        m = self._marginals(index)
+        if m is None:
+            self._anchor = None
+            return False
+        self.counts["marginals"] += 1
+        held = None
+        while self._buffer and self._buffer[0].t_ns <= t_ns:
+            held = self._buffer.popleft()
+        st = self.vio.estimator.last_state
+        from genie4d_core.slam.imu import bias_from_arrays
+
+        bias = bias_from_arrays(st.accel_bias_mps2, st.gyro_bias_radps)
+        self._integrator = ImuIntegrator(self.vio.estimator.params, bias, t_ns, held or self._integrator_last(),
+                                         self.vio.estimator.config.imu.max_dt_s)
+        self._anchor = (t_ns, index, m[0], m[1])
+        return True
+
+    def _integrator_last(self) -> ImuSample | None:
+        return None if self._integrator is None else self._integrator.last_sample
+
+    def _propagate(self, t_ns: int, T_world_body: np.ndarray) -> np.ndarray:
+        """(9, 9) [rot_b, t_b, v_w] at ``t_ns`` from the anchor's marginal and the preintegration covariance."""
+        _, _, P9_a, _ = self._anchor
+        integ = self._integrator
+        while self._buffer and self._buffer[0].t_ns <= t_ns:
+            integ.add(self._buffer.popleft())
+        integ.integrate_until(t_ns)
+        if integ.dt_s <= 0:
+            return P9_a
+        pim = integ.pim
+        dR = np.asarray(pim.deltaRij().matrix())
+        dp = np.asarray(pim.deltaPij())
+        dv = np.asarray(pim.deltaVij())
+        Sigma = np.asarray(pim.preintMeasCov())[:9, :9]  # [rot, pos, vel] of the preintegrated delta (frame i)
+        R_j = np.asarray(T_world_body[:3, :3])
+        R_i = R_j @ dR.T
+        dt = integ.dt_s
+        # state_j = F · state_i + G · delta_noise (right perturbations, see the module docstring)
+        F = np.zeros((9, 9))
+        F[:3, :3] = dR.T
+        F[3:6, 3:6] = R_j.T @ R_i
+        F[3:6, :3] = -R_j.T @ R_i @ hat(dp)
+        F[3:6, 6:] = R_j.T * dt
+        F[6:, :3] = -R_i @ hat(dv)
+        F[6:, 6:] = np.eye(3)
+        G = np.zeros((9, 9))
+        G[:3, :3] = np.eye(3)
+        G[3:6, 3:6] = R_j.T @ R_i
+        G[6:, 6:] = R_i
+        return F @ P9_a @ F.T + G @ Sigma @ G.T
+
+    def for_output(self, out: VioOutput, gyro_radps: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """Pose and twist covariance (ROS order and frames) of a tracked output, None when unknown."""
+        st = self.vio.estimator.last_state
+        if out.status != Status.TRACKING or out.T_world_body is None or st is None:
+            self._anchor = None
+            self.counts["unknown"] += 1
+            return None
+        if st.index != self._seen_index:
+            self._seen_index = st.index
+            self._keyframes_since_anchor += 1
+        if self._anchor is None or self._anchor[1] != st.index:
+            # A marginal costs tens of ms (GTSAM Bayes-tree marginal of the newest pose): with a stride > 1 the
+            # keyframes in between are IMU-propagated from the last marginal (vision ignored: conservative).
+            stale = self._anchor is None or self._keyframes_since_anchor >= self.keyframe_stride or \
+                self._anchor_segment != out.segment
+            if stale:
+                if st.t_ns > out.t_ns or not self._anchor_at(st.t_ns, st.index):
+                    self.counts["unknown"] += 1
+                    return None
+                self._keyframes_since_anchor = 0
+                self._anchor_segment = out.segment
+        P9 = self._propagate(out.t_ns, out.T_world_body)
+        R = np.asarray(out.T_world_body[:3, :3])
+        # pose: position in the parent frame (δp = R δt_b), rotation about the parent's axes (δθ = R δθ_b)
+        J = np.zeros((6, 9))
+        J[:3, 3:6] = R
+        J[3:, :3] = R
+        pose = J @ P9 @ J.T
+        # twist in the child frame: v_b = Rᵀ v_w -> δv_b = Rᵀ δv_w + [v_b]× δθ_b ; ω_b = gyro − b_g
+        v_b = R.T @ np.asarray(out.v_world_mps if out.v_world_mps is not None else np.zeros(3))
+        Jv = np.zeros((3, 9))
+        Jv[:, 6:] = R.T
+        Jv[:, :3] = hat(v_b)
+        twist = np.zeros((6, 6))
+        twist[:3, :3] = Jv @ P9 @ Jv.T
+        twist[3:, 3:] = self.gyro_var * np.eye(3) + self._anchor[3]
+        if gyro_radps is None:
+            twist[3:, 3:] = -np.eye(3)  # no gyro reading: angular part unknown
+        return pose, twist
+
+
+def _mapping_process(settings: MapSettings, requests, results) -> None:
+    """Child process of :class:`MapWorker`: dense BA -> Gaussian mapper on each keyframe it is sent.
+
+    Imports torch and the mapper first (seconds, while the node waits for its calibration), then takes the
+    CameraModel as the first request. Sends back ``("ready", None)`` once set up, then per keyframe
+    ``("mapped", payload)``, ``("pending", None)``
+    (waiting for a second keyframe), ``("rejected", message)`` or ``("error", message)``."""
+    import os
+    import time
+
+    try:
+        os.nice(10)  # the VIO keeps priority on a busy machine (19 starves the mapper under load)
+    except OSError:
+        pass
+    try:
+        import torch
+
+        from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig
+        from genie4d_core.slam.gaussians import GaussianMapper, MapperConfig, to_pointcloud_array
+        from genie4d_ros.commands.map import _undistorter
+
+        torch.set_num_threads(settings.threads)
+        camera = requests.get()
+        if camera is None:
+            return
+        pinhole, undistort = _undistorter(camera)
+        ba = DenseBA(pinhole, DenseBAConfig()) if settings.depth == "dense_ba" else None
+        mapper = GaussianMapper(pinhole, MapperConfig(downscale=settings.downscale,
+                                                      iters_per_keyframe=settings.iters_per_keyframe,
+                                                      max_gaussians=settings.max_gaussians))
+    except Exception as exc:
+        results.put(("error", f"cannot start the mapper: {type(exc).__name__}: {exc}"))
+        return
+    results.put(("ready", None))
+    def sparse_depth(p_cam_m: np.ndarray) -> np.ndarray:
+        """(N, 3) VIO landmarks in the camera frame -> (h, w) depth at the mapping resolution (0 = unknown)."""
+        K = mapper.K.numpy().astype(float)
+        d = np.zeros((mapper.height, mapper.width), np.float32)
+        p = p_cam_m[p_cam_m[:, 2] > 0.1] if len(p_cam_m) else p_cam_m
+        if len(p):
+            u = np.round(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(int)
+            v = np.round(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(int)
+            order = np.argsort(-p[:, 2])  # nearest written last (per block offset): it wins the pixel
+            for du in (0, 1):  # a 2x2 block per landmark, so every landmark meets the mapper's seeding grid
+                for dv in (0, 1):
+                    uu, vv = u[order] + du, v[order] + dv
+                    ok = (uu >= 0) & (uu < mapper.width) & (vv >= 0) & (vv < mapper.height)
+                    d[vv[ok], uu[ok]] = p[order, 2][ok]
+        return d
+
+    pending: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+    while True:
+        item = requests.get()
+        if item is None:
+            return
+        t_ns, image, T_wc, p_cam_m = item
+        t0 = time.perf_counter()
+        try:
+            img = undistort(image)
+            if ba is None:  # map.depth = landmarks
+                mapper.add_keyframe(t_ns, img, T_wc, sparse_depth(p_cam_m), None)
+                raw = {k: v.numpy().copy() for k, v in mapper.model.detached().items()}
+                results.put(("mapped", (t_ns, to_pointcloud_array(mapper.model), raw, time.perf_counter() - t0)))
+                continue
+            res = ba.add_keyframe(t_ns, img, T_wc)
+            pending.append((t_ns, img, T_wc, p_cam_m))
+            todo = []
+            if res is None and len(mapper.model) == 0:
+                # the window's first keyframe has no dense depth yet: seed the map from the VIO landmarks, so the map
+                # exists after one keyframe (the dense BA costs seconds per keyframe on a small machine)
+                todo.append((*pending.pop(), None, None))
+            elif res is not None:
+                # map the keyframe one behind the newest (seen from both sides: better depth), as `genie4d map`
+                # does; where the dense BA has no confident depth yet, the VIO landmarks seed it
+                while len(pending) > 1:
+                    t_k, im_k, T_k, p_k = pending.pop(0)
+                    idx = int(np.searchsorted(res.t_ns, t_k))
+                    if idx < len(res.t_ns) and res.t_ns[idx] == t_k and np.any(res.depth_m[idx] > 0):
+                        todo.append((t_k, im_k, res.T_world_cam[idx], None, res.depth_m[idx], res.confidence[idx]))
+                    else:
+                        todo.append((t_k, im_k, T_k, p_k, None, None))
+            mapped_t = None
+            for t_k, im_k, T_k, p_k, depth, conf in todo:
+                if depth is None:
+                    depth = sparse_depth(p_k)
+                mapper.add_keyframe(t_k, im_k, T_k, depth, conf)
+                mapped_t = t_k
+            if mapped_t is None:
+                results.put(("pending", None))
+                continue
+            raw = {k: v.numpy().copy() for k, v in mapper.model.detached().items()}
+            results.put(("mapped", (mapped_t, to_pointcloud_array(mapper.model), raw, time.perf_counter() - t0)))
+        except Genie4DError as exc:
+            results.put(("rejected", f"keyframe {t_ns}: {exc}"))
+        except Exception as exc:  # keep mapping later keyframes; reported, counted
+            results.put(("error", f"keyframe {t_ns}: {type(exc).__name__}: {exc}"))
+
+
+class MapWorker:
+    """Background Gaussian mapping: a bounded keyframe queue in this process, drained by one thread into a child
+    process ([dense BA ->] mapper; its own interpreter, so no GIL shared with the VIO, and niced) one keyframe at a
+    time; the child sends back the ready PointCloud2 array and the raw parameters for the PLY.
+
+    :meth:`start` gets the VIO camera; radtan distortion is removed in the child first (as ``genie4d map`` does)."""
+
+    def __init__(self, settings: MapSettings, logger) -> None:
+        import multiprocessing
+
+        self.settings = settings
+        self.logger = logger
+        self.counts = {"queued": 0, "dropped_queue_full": 0, "skipped_few_landmarks": 0, "mapped": 0, "rejected": 0,
+                       "errors": 0}
+        self.seconds: list[float] = []
+        self.version = 0
+        self.snapshot: tuple[int, np.ndarray, int] | None = None  # (version, POINTCLOUD_DTYPE array, t_ns)
+        self.raw_snapshot: dict[str, np.ndarray] | None = None  # GaussianModel parameters for save_map
+        self._queue: deque = deque(maxlen=settings.queue_depth)
+        self._cv = threading.Condition()
+        self._stop = False
+        ctx = multiprocessing.get_context("spawn")  # never fork a process with DDS threads
+        self._requests, self._results = ctx.Queue(), ctx.Queue()
+        self._proc = ctx.Process(target=_mapping_process, args=(settings, self._requests, self._results),
+                                 name="vigs-slam-mapping", daemon=True)
+        self._proc.start()
+        self._thread: threading.Thread | None = None
+
+    def start(self, camera: CameraModel) -> None:
+        """Hand the camera to the mapping process and start feeding it keyframes."""
+        self._requests.put(camera)
+        self._thread = threading.Thread(target=self._pump, name="vigs-slam-mapping", daemon=True)
+        self._thread.start()
+
+    def put(self, t_ns: int, image: np.ndarray, T_world_cam: np.ndarray, p_cam_m: np.ndarray) -> None:
+        """Queue a keyframe (image, camera pose, (N, 3) VIO landmarks in the camera frame [m]); never blocks (a full
+        queue drops its oldest keyframe, counted)."""
+        with self._cv:
+            if len(self._queue) == self._queue.maxlen:
+                self.counts["dropped_queue_full"] += 1
+            self._queue.append((int(t_ns), np.ascontiguousarray(image), np.array(T_world_cam, float),
+                                np.asarray(p_cam_m, float).reshape(-1, 3)))
+            self.counts["queued"] += 1
+            self._cv.notify()
+
+    def _result(self) -> tuple[str, object] | None:
+        import queue
+
+        while not self._stop:
+            try:
+                return self._results.get(timeout=0.2)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    return ("error", f"mapping process exited (code {self._proc.exitcode})")
+        return None
+
+    def _pump(self) -> None:
+        first = self._result()
+        if first is None or first[0] != "ready":
+            if first is not None:
+                self.counts["errors"] += 1
+                self.logger.error(f"map: {first[1]}; mapping disabled")
+            return
+        while True:
+            with self._cv:
+                while not self._queue and not self._stop:
+                    self._cv.wait(0.5)
+                if self._stop:
+                    return
+                item = self._queue.popleft()
+            self._requests.put(item)
+            reply = self._result()
+            if reply is None:
+                return
+            kind, payload = reply
+            if kind == "mapped":
+                t_k, arr, raw, seconds = payload
+                self.counts["mapped"] += 1
+                self.seconds.append(seconds)
+                self.raw_snapshot = raw
+                self.version += 1
+                self.snapshot = (self.version, arr, t_k)
+            elif kind == "rejected":
+                self.counts["rejected"] += 1
+                self.logger.warning(f"map: {payload}", throttle_duration_sec=5.0)
+            elif kind == "error":
+                self.counts["errors"] += 1
+                self.logger.error(f"map: {payload}", throttle_duration_sec=5.0)
+                if not self._proc.is_alive():
+                    return
+
+    def model(self):
+        """The latest map as a GaussianModel (None before the first mapped keyframe)."""
+        raw = self.raw_snapshot
+        if raw is None:
+            return None
+        import torch
+
+        from genie4d_core.slam.gaussians import GaussianModel
+
+        t = {k: torch.from_numpy(v) for k, v in raw.items()}
+        return GaussianModel(t["means"], t["quats_wxyz"], t["log_scales"], t["opacity_logits"], t["f_dc"])
+
+    def close(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        try:
+            self._requests.put(None)
+        except (OSError, ValueError):
+            pass
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._proc.join(timeout=3.0)  # a keyframe being mapped may still finish
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=2.0)
+        for q in (self._requests, self._results):
+            q.cancel_join_thread()
+            q.close()
+
+
 class VigsSlamNode(Node):
     def __init__(self, **kwargs):
         super().__init__("vigs_slam", **kwargs)
-        d = ParameterDescriptor
-        self.declare_parameter("odom_frame", "odom", d(description="fixed frame of the odometry"))
-        self.declare_parameter("base_frame", "base_link", d(description="body frame (the IMU frame)"))
-        self.declare_parameter("imu_frame", "imu_link", d(description="IMU frame of the camera mount in /tf_static"))
-        self.declare_parameter("gyro_noise_density", ImuNoise().gyro_noise_density, d(description="rad/s/sqrt(Hz)"))
-        self.declare_parameter("gyro_random_walk", ImuNoise().gyro_random_walk, d(description="rad/s^2/sqrt(Hz)"))
-        self.declare_parameter("accel_noise_density", ImuNoise().accel_noise_density, d(description="m/s^2/sqrt(Hz)"))
-        self.declare_parameter("accel_random_walk", ImuNoise().accel_random_walk, d(description="m/s^3/sqrt(Hz)"))
-        self.declare_parameter("imu_rate_hz", 200.0, d(description="IMU rate [Hz]"))
-        self.declare_parameter("path_length", 2000, d(description="poses kept in genie4d/path"))
-        self.declare_parameter("imu_rate_odometry", False, d(description="also publish genie4d/odometry_imu"))
-        self.declare_parameter("imu_wait_s", 0.2, d(description="max wait for IMU covering an image [s]"))
-        self.declare_parameter("mount_timeout_s", 3.0, d(description="wait for the camera mount on /tf_static [s]"))
-        self.declare_parameter("trajectory_path", "", d(description="write the TUM trajectory here on shutdown"))
-        g = lambda name: self.get_parameter(name).value  # noqa: E731
-        self.odom_frame, self.base_frame, self.imu_frame = g("odom_frame"), g("base_frame"), g("imu_frame")
-        self.imu_noise = ImuNoise(g("gyro_noise_density"), g("gyro_random_walk"), g("accel_noise_density"),
-                                  g("accel_random_walk"), g("imu_rate_hz"))
-        self.path_length, self.imu_wait_ns = int(g("path_length")), int(float(g("imu_wait_s")) * 1e9)
-        self.imu_rate_odometry, self.mount_timeout_s = bool(g("imu_rate_odometry")), float(g("mount_timeout_s"))
-        self.trajectory_path = g("trajectory_path")
+        cfg = self.settings = declare_settings(self, VigsSlamSettings)
+        self.odom_frame, self.base_frame, self.imu_frame = cfg.odom_frame, cfg.base_frame, cfg.imu_frame
+        self.imu_noise = ImuNoise(cfg.gyro_noise_density, cfg.gyro_random_walk, cfg.accel_noise_density,
+                                  cfg.accel_random_walk, cfg.imu_rate_hz)
+        self.path_length, self.imu_wait_ns = cfg.path_length, int(cfg.imu_wait_s * 1e9)
+        self.imu_rate_odometry, self.mount_timeout_s = cfg.imu_rate_odometry, cfg.mount_timeout_s
+        self.trajectory_path = cfg.trajectory_path
+        self.get_logger().info(f"parameters: {settings_summary(cfg)}")
 
         self.vio: VioPipeline | None = None
+        self.covariance: OdometryCovariance | None = None
+        self.mapping: MapWorker | None = None
+        self._map_published = 0
+        self._last_gyro: np.ndarray | None = None
         self.info: CameraInfo | None = None
         self.mounts: dict[str, np.ndarray] = {}
         self.started_ns = self.get_clock().now().nanoseconds
@@ -100,6 +475,11 @@ class VigsSlamNode(Node):
         self.pub_tf = self.create_publisher(TFMessage, "/tf", 50)
         self.pub_keyframe = self.create_publisher(Keyframe, "genie4d/keyframe", 5)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_map = self.create_publisher(PointCloud2, "genie4d/map", QoSProfile(
+            depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
+        if cfg.map.enable:
+            self.mapping = MapWorker(cfg.map, self.get_logger())  # its process starts importing torch now
+            self.create_timer(cfg.map.publish_period_s, self.publish_map)
         self.create_service(Trigger, "~/reset", self.on_reset)
         self.create_service(SaveMap, "~/save_map", self.on_save_map)
         self.create_timer(1.0, self.publish_diagnostics)
@@ -127,11 +507,17 @@ class VigsSlamNode(Node):
             T = np.eye(4)
         camera = conv.info_to_camera(self.info, "cam0", T)
         self.vio = VioPipeline(camera, self.imu_noise)
+        if self.settings.odometry_covariance:
+            self.covariance = OdometryCovariance(self.vio, self.imu_noise, self.settings.covariance_keyframe_stride)
+        if self.mapping is not None:
+            self.mapping.start(camera)
         mount = "found" if frame_id in self.mounts else "assumed"
         self.get_logger().info(f"VIO started: {camera.width}x{camera.height} f={camera.fx:.1f} "
                                f"{camera.distortion_model}, mount of {frame_id!r} {mount}")
         for sample in self.early_imu:  # what arrived before the calibration did
             self.vio.add_imu(sample)
+            if self.covariance is not None:
+                self.covariance.add_imu(sample)
         self.early_imu.clear()
         return True
 
@@ -141,6 +527,10 @@ class VigsSlamNode(Node):
             self.counts["imu"] += 1
             if self.vio is not None:
                 self.vio.add_imu(sample)
+                if self.covariance is not None:
+                    self.covariance.add_imu(sample)
+                if np.all(np.isfinite(sample.gyro_radps)):
+                    self._last_gyro = np.asarray(sample.gyro_radps, float)
                 if self.imu_rate_odometry:
                     T = self.vio.predict(sample.t_ns)
                     if T is not None:
@@ -188,8 +578,19 @@ class VigsSlamNode(Node):
         if out is not None and out.v_world_mps is not None:
             v_body = T[:3, :3].T @ out.v_world_mps  # Odometry twist is in the child frame
             odom.twist.twist.linear.x, odom.twist.twist.linear.y, odom.twist.twist.linear.z = (float(x) for x in v_body)
-        if out is not None and out.covariance is not None:
-            odom.pose.covariance = np.asarray(out.covariance, float).reshape(-1).tolist()
+        gyro = self._last_gyro
+        if out is not None and gyro is not None and out.gyro_bias_radps is not None:
+            w = gyro - out.gyro_bias_radps  # the IMU is the body: bias-corrected rate in the child frame
+            odom.twist.twist.angular.x, odom.twist.twist.angular.y, odom.twist.twist.angular.z = (float(x) for x in w)
+        cov = None
+        if out is not None and self.covariance is not None:
+            try:
+                cov = self.covariance.for_output(out, gyro)
+            except Exception as exc:  # the covariance is extra information: never lose the pose over it
+                self.covariance.counts["marginal_failures"] += 1
+                self.get_logger().warning(f"covariance unknown: {exc}", throttle_duration_sec=5.0)
+        odom.pose.covariance = conv.covariance6_to_msg(None if cov is None else cov[0])
+        odom.twist.covariance = conv.covariance6_to_msg(None if cov is None else cov[1])
         return odom
 
     def _publish(self, out, frame) -> None:
@@ -220,6 +621,13 @@ class VigsSlamNode(Node):
             self.pub_keyframe.publish(kf)
             self.keyframe_poses.append(PoseSample(out.t_ns, T_odom_cam[:3, 3], matrix_to_quat_xyzw(T_odom_cam[:3, :3]),
                                                   self.odom_frame, frame.frame_id))
+            if self.mapping is not None and self.counts["keyframes"] % self.settings.map.keyframe_stride == 0:
+                lm = self.vio.estimator.landmarks_world  # (M, 3) in the VIO world = odom
+                p_cam = (lm - T_odom_cam[:3, 3]) @ T_odom_cam[:3, :3]  # R^T (p - t), row-wise
+                if int(np.sum(p_cam[:, 2] > 0.1)) >= self.settings.map.min_landmarks:
+                    self.mapping.put(out.t_ns, frame.image, T_odom_cam, p_cam)
+                else:
+                    self.mapping.counts["skipped_few_landmarks"] += 1
             self.counts["keyframes"] += 1
 
     def publish_diagnostics(self) -> None:
@@ -235,10 +643,29 @@ class VigsSlamNode(Node):
             status.message = f"{st.value}: {last.reason}" if last is not None else st.value
             values = {**self.counts, **{f"vio_{k}": v for k, v in self.vio.counts.items()},
                       "segments": len(self.vio.segment_log)}
+            if self.covariance is not None:
+                values.update({f"covariance_{k}": v for k, v in self.covariance.counts.items()})
+                if self.covariance.last_error:
+                    values["covariance_last_error"] = self.covariance.last_error
+            if self.mapping is not None:
+                m = self.mapping
+                values.update({f"map_keyframes_{k}": v for k, v in m.counts.items()})
+                values["map_gaussians"] = 0 if m.snapshot is None else len(m.snapshot[1])
+                if m.seconds:
+                    values["map_seconds_per_keyframe_mean"] = f"{np.mean(m.seconds):.3f}"
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
+
+    def publish_map(self) -> None:
+        """Publish the latest map snapshot if it changed since the last publication (transient local)."""
+        snap = None if self.mapping is None else self.mapping.snapshot
+        if snap is None or snap[0] == self._map_published:
+            return
+        version, arr, t_ns = snap
+        self.pub_map.publish(conv.structured_to_cloud(arr, self.odom_frame, t_ns))
+        self._map_published = version
 
     # --- services ------------------------------------------------------------------------------------------------
     def on_reset(self, request, response):
@@ -251,25 +678,37 @@ class VigsSlamNode(Node):
         response.success, response.message = True, "VIO reset; re-initialising"
         return response
 
-    def save(self, path: Path) -> Path:
-        """Write ``<path>`` (TUM trajectory of the body) and ``<path stem>_keyframes.txt`` (keyframe camera poses)."""
+    def save(self, path: Path) -> tuple[Path, Path | None]:
+        """Write ``<path>`` (TUM trajectory of the body), ``<path stem>_keyframes.txt`` (keyframe camera poses) and,
+        when a Gaussian map exists, ``<path stem>.ply`` (3DGS layout). Returns (trajectory, PLY or None)."""
         with self._lock:
             outputs = list(self.vio.outputs) if self.vio is not None else []
             keyframes = list(self.keyframe_poses)
         write_tum_trajectory(path, outputs_to_pose_samples(outputs))
         write_tum_trajectory(path.with_name(path.stem + "_keyframes.txt"), keyframes)
-        return path
+        model = None if self.mapping is None else self.mapping.model()
+        if model is None:
+            return path, None
+        from genie4d_core.slam.gaussians import write_ply
+
+        return path, write_ply(model, path.with_suffix(".ply"))
 
     def on_save_map(self, request, response):
         target = Path(request.path or self.trajectory_path or "genie4d_map.txt")
         try:
-            response.saved_path = str(self.save(target))
-            response.success, response.message = True, "trajectory and keyframe poses (no Gaussian map yet)"
+            traj, ply = self.save(target)
+            response.saved_path = str(traj)
+            response.success = True
+            response.message = (f"trajectory, keyframe poses and Gaussian map ({ply})" if ply is not None else
+                                "trajectory and keyframe poses (no Gaussian map yet)")
         except OSError as exc:
             response.success, response.message = False, f"cannot write {target}: {exc.strerror or exc}"
         return response
 
     def close(self) -> None:
+        if self.mapping is not None:
+            self.mapping.close()
+            self.get_logger().info(f"map: {self.mapping.counts}")
         if self.trajectory_path and self.vio is not None:
             try:
                 self.save(Path(self.trajectory_path))

@@ -118,3 +118,36 @@ def test_point_cloud_with_row_padding() -> None:
     msg = PointCloud2(height=2, width=2, point_step=4, row_step=20, data=rows.tobytes(),
                       fields=[PointField(name="x", offset=0, datatype=PointField.FLOAT32, count=1)])
     assert conv.cloud_to_structured(msg)["x"].tolist() == [1.0, 2.0, 3.0, 4.0]
+
+
+def test_packing_copies_the_bytes_once_into_the_message() -> None:
+    import array
+
+    from genie4d_core.slam.gaussians import POINTCLOUD_DTYPE
+    from genie4d_ros import conversions as conv
+
+    pts = np.zeros(1000, POINTCLOUD_DTYPE)
+    pts["x"] = np.arange(1000)
+    msg = conv.structured_to_cloud(pts, "odom", 0)
+    assert isinstance(msg.data, array.array) and msg.data.typecode == "B"
+    assert bytes(msg.data) == pts.tobytes()
+    data = conv.byte_array(pts)
+    msg.data = data
+    assert msg.data is data, "the message keeps the array it is given (no second copy)"
+    pts["x"][0] = 7.0
+    assert conv.cloud_to_structured(msg)["x"][0] == 0.0, "the message owns its bytes (not a view of the input)"
+    strided = np.arange(24, dtype=np.uint8).reshape(4, 6)[:, ::2]  # not contiguous
+    assert bytes(conv.byte_array(strided)) == np.ascontiguousarray(strided).tobytes()
+
+
+def test_covariance_to_msg_and_unknown_fallback() -> None:
+    from genie4d_ros import conversions as conv
+
+    A = np.random.default_rng(0).normal(size=(6, 6))
+    P = A @ A.T + 1e-3 * np.eye(6)
+    flat = conv.covariance6_to_msg(P)
+    assert len(flat) == 36 and np.allclose(np.array(flat).reshape(6, 6), P)  # row-major
+    unknown = conv.UNKNOWN_ODOMETRY_COVARIANCE
+    assert np.array_equal(np.diag(np.array(unknown).reshape(6, 6)), -np.ones(6))
+    for bad in (None, np.full((6, 6), np.nan), np.triu(P), -P, np.eye(3)):
+        assert conv.covariance6_to_msg(bad) == unknown

@@ -69,7 +69,7 @@ def test_ingest_replays_every_message(ros_env, rclpy_context, tmp_path) -> None:
 
 
 def test_ingest_refuses_unknown_source_and_missing_path(ros_env) -> None:
-    for args, message in ((["-p", "source:=camera", "-p", "path:=x"], "source 'camera' is not available"),
+    for args, message in ((["-p", "source:=camera", "-p", "path:=x"], "source: 'camera' is not available"),
                           ([], "parameter 'path' is required"),
                           (["-p", "path:=/no/such.mcap"], "no such file")):
         proc = subprocess.run([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", *args], env=ros_env,

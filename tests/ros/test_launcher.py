@@ -28,6 +28,13 @@ def test_graph_and_presets() -> None:
         resolve_params_file("mars")
 
 
+def test_a_bad_parameter_file_is_refused_before_launch(tmp_path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("vigs_slam:\n  ros__parameters:\n    imu_wait_sec: 0.1\n")
+    with pytest.raises(ConfigError, match="imu_wait_sec"):
+        resolve_params_file(str(bad))
+
+
 def test_bad_graph_is_a_config_error(tmp_path) -> None:
     (tmp_path / "g.yaml").write_text("nodes:\n  - name: a\n")
     with pytest.raises(ConfigError, match="invalid graph description"):

@@ -1,7 +1,10 @@
-"""The vigs_slam node alone with a bag replay: odometry, pose, TF and keyframes with the expected types and frames,
-diagnostics with the status, and the ~/save_map and ~/reset services."""
+"""The vigs_slam node alone with a bag replay: odometry (with a positive-definite covariance), pose, TF and keyframes
+with the expected types and frames, the Gaussian map on genie4d/map (transient local, expected fields, finite
+values), diagnostics with the status, and the ~/save_map (trajectory + PLY) and ~/reset services. Also the odometry
+covariance on its own: positive definite, growing over each IMU-only prediction stretch between keyframes."""
 from __future__ import annotations
 
+import itertools
 import subprocess
 import sys
 from pathlib import Path
@@ -22,14 +25,18 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
     from genie4d_msgs.srv import SaveMap
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
     from std_srvs.srv import Trigger
     from tf2_msgs.msg import TFMessage
 
     node = rclpy.create_node("vigs_slam_test", context=rclpy_context)
-    got: dict[str, list] = {"odom": [], "kf": [], "tf": [], "diag": []}
+    got: dict[str, list] = {"odom": [], "kf": [], "tf": [], "diag": [], "map": []}
     node.create_subscription(Odometry, "genie4d/odometry", got["odom"].append, 100)
     node.create_subscription(Keyframe, "genie4d/keyframe", got["kf"].append, 50)
     node.create_subscription(TFMessage, "/tf", got["tf"].append, 100)
+    node.create_subscription(PointCloud2, "genie4d/map", got["map"].append, QoSProfile(
+        depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
     node.create_subscription(DiagnosticArray, "/diagnostics",
                              lambda m: got["diag"].extend(s for s in m.status if s.name == "genie4d/vigs_slam"), 10)
     executor = SingleThreadedExecutor(context=rclpy_context)
@@ -43,7 +50,9 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
         spin_while_running(executor, ingest, 90, linger_s=2.0)
         save = node.create_client(SaveMap, "/vigs_slam/save_map")
         reset = node.create_client(Trigger, "/vigs_slam/reset")
-        assert save.wait_for_service(timeout_sec=10) and reset.wait_for_service(timeout_sec=10)
+        if not (save.wait_for_service(timeout_sec=10) and reset.wait_for_service(timeout_sec=10)):
+            slam.terminate()
+            pytest.fail(f"services missing; vigs_slam (exit {slam.wait(20)}) said:\n{slam.communicate()[0][-4000:]}")
         future = save.call_async(SaveMap.Request(path=str(tmp_path / "map.txt")))
         executor.spin_until_future_complete(future, timeout_sec=20)
         saved = future.result()
@@ -58,6 +67,9 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
         ingest.communicate(timeout=20)
         executor.shutdown()
         node.destroy_node()
+    from genie4d_core.slam.gaussians import POINTCLOUD_DTYPE
+    from genie4d_ros import conversions as conv
+
     assert slam.returncode == 0, slam_out
     assert len(got["odom"]) > 50, slam_out
     odom = got["odom"][-1]
@@ -71,7 +83,82 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
     ids = [k.keyframe_id for k in got["kf"]]  # the first ones may precede our subscription's discovery
     assert ids == list(range(ids[0], ids[0] + len(ids))), "consecutive keyframe ids"
     assert any(d.message.startswith("TRACKING") for d in got["diag"])
+    # covariance: positive definite from the marginals, or exactly the documented 'unknown' marker (a keyframe after
+    # an IMU dropout has no motion constraint, so no marginal) — most poses of a normal replay have one
+    known = 0
+    for o in got["odom"]:
+        for flat in (o.pose.covariance, o.twist.covariance):
+            if list(flat) == conv.UNKNOWN_ODOMETRY_COVARIANCE:
+                continue
+            P = np.array(flat).reshape(6, 6)
+            assert np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > 0, P
+            known += 1
+    assert known > 0, slam_out
+    # the Gaussian map: at least one PointCloud2 with the documented layout and finite values
+    assert got["map"], slam_out
+
+    cloud = got["map"][-1]
+    assert cloud.header.frame_id == "odom" and [f.name for f in cloud.fields] == list(POINTCLOUD_DTYPE.names)
+    pts = conv.cloud_to_structured(cloud)
+    assert len(pts) > 100
+    for name in POINTCLOUD_DTYPE.names:
+        if name != "rgb":  # rgb: packed 0x00RRGGBB bits in a float32
+            assert np.isfinite(pts[name]).all(), name
+    assert ((pts["opacity"] >= 0) & (pts["opacity"] <= 1)).all() and (pts["scale_x"] > 0).all()
+    q = np.stack([pts[f"rot_{c}"] for c in "wxyz"], 1)
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-4)
     assert saved.success and Path(saved.saved_path).is_file()
+    assert "Gaussian map" in saved.message and (tmp_path / "map.ply").is_file(), saved.message
+    from genie4d_core.slam.gaussians import read_ply
+
+    assert len(read_ply(tmp_path / "map.ply")) > 100
     assert len(Path(saved.saved_path).read_text().splitlines()) > 50
     assert (tmp_path / "map_keyframes.txt").is_file()
     assert was_reset.success
+
+
+@pytest.mark.parametrize("stride", [1, 3])
+def test_odometry_covariance_positive_definite_and_grows_between_keyframes(stride: int) -> None:
+    from genie4d_core.slam.simulation import LandmarkWorld, LandmarkWorldConfig
+    from genie4d_core.slam.vio import VioPipeline
+    from genie4d_ros.nodes.vigs_slam import OdometryCovariance
+
+    world = LandmarkWorld(LandmarkWorldConfig(duration_s=6.0, still_s=1.5, seed=2))
+    noise = world.config.imu_noise
+    vio = VioPipeline(world.camera, noise)
+    cov = OdometryCovariance(vio, noise, keyframe_stride=stride)
+    imu, i = world.imu(), 0
+    rows = []  # (keyframe index of the anchor, is keyframe, pose cov, twist cov)
+    for t_ns, ids, norm in world.tracks():
+        while i < len(imu) and imu[i].t_ns <= t_ns:
+            vio.add_imu(imu[i])
+            cov.add_imu(imu[i])
+            i += 1
+        out = vio.add_tracks(t_ns, ids, norm)
+        if out is None or out.T_world_body is None:
+            continue
+        c = cov.for_output(out, imu[i - 1].gyro_radps)
+        assert c is not None, out
+        rows.append((vio.estimator.last_state.index, out.is_keyframe, *c))
+    keyframes = sum(r[1] for r in rows)
+    assert len(rows) > 50 and keyframes / stride - 2 <= cov.counts["marginals"] <= keyframes / stride + 2
+    for _, _, pose, twist in rows:
+        for P in (pose, twist):
+            assert np.allclose(P, P.T, atol=1e-12) and np.linalg.eigvalsh(P).min() > 0
+    # Between keyframes the pose is an IMU-only prediction from the last keyframe's marginal: the attitude
+    # uncertainty grows with every frame (gyro noise only accumulates). Position is not checked frame to frame: with a
+    # well-determined velocity its growth over 0.1 s (~1e-7 m²) is below what the rotation-translation correlation of
+    # the marginal moves it by.
+    stretches: dict[int, list] = {}
+    for row in rows:
+        stretches.setdefault(row[0], []).append(row)
+    checked = 0
+    for stretch in stretches.values():
+        if len(stretch) < 2 or not stretch[0][1] or any(r[1] for r in stretch[1:]):
+            continue
+        att = [np.trace(r[2][3:, 3:]) for r in stretch]
+        assert all(b > a for a, b in itertools.pairwise(att)), att
+        checked += 1
+    assert checked > 5, checked
+    # global position is unobservable: the odometry's position uncertainty grows over the run
+    assert np.trace(rows[-1][2][:3, :3]) > 4 * np.trace(rows[0][2][:3, :3])

@@ -1,0 +1,154 @@
+"""Settings of each node, one frozen dataclass per node (the ``ros__parameters`` of ``config/*.yaml``).
+
+Field names are the ROS parameter names; a nested group (``VigsSlamSettings.map``) gives dotted names
+(``map.enable``). Units are in the ``unit`` metadata (shown in ``ros2 param describe``) and in the names where the
+project's convention puts them (``_s``, ``_hz``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from genie4d_core.config.schema import setting
+from genie4d_core.types import ImuNoise
+
+_NOISE = ImuNoise()
+
+
+@dataclass(frozen=True)
+class IngestSettings:
+    """``ingest`` node: bag replay or the live capture server."""
+
+    source: str = setting("bag", choices=("bag", "capture"))
+    """Input kind: 'bag' replays a recording; 'capture' runs the phone/desktop capture server ('camera' is served by
+    'genie4d capture --camera N' streaming into source 'capture')."""
+    path: str = setting("")
+    """Recording to replay (bag, .mcap, rosbag2/ASL/TUM folder); required for source 'bag'."""
+    rate: float = setting(1.0, unit="x real time", min=0.01, max=100.0)
+    """Replay speed."""
+    loop: bool = setting(False)
+    """Restart at the end of the recording (stamps keep increasing)."""
+    start_offset_s: float = setting(0.0, unit="s", min=0.0, max=1e6)
+    """Skip this many seconds at the start of the recording."""
+    publish_clock: bool = setting(True)
+    """Publish /clock from the source stamps (for use_sim_time consumers)."""
+    image_queue_depth: int = setting(4, min=1, max=100)
+    """Images buffered before the oldest is dropped (the IMU is never queued behind images)."""
+    wait_for_subscribers: int = setting(0, min=0, max=100)
+    """Before replaying, wait until this many subscribers listen to the IMU and image topics."""
+    wait_timeout_s: float = setting(10.0, unit="s", min=0.0, max=3600.0)
+    """Give up waiting for subscribers after this long."""
+    exit_when_done: bool = setting(True)
+    """Shut the node down when the replay ends."""
+    base_frame: str = setting("base_link")
+    """Body frame."""
+    imu_frame: str = setting("imu_link")
+    """IMU frame (published in the Imu header)."""
+    camera_frame: str = setting("camera_optical_frame")
+    """Camera optical frame."""
+    capture_host: str = setting("127.0.0.1")
+    """capture: interface to bind (0.0.0.0 exposes the server to the network)."""
+    capture_port: int = setting(8765, min=0, max=65535)
+    """capture: TCP port (0 = any free port)."""
+    capture_token: str = setting("")
+    """capture: pairing token (empty = random, printed)."""
+    capture_tls: bool = setting(False)
+    """capture: serve https/wss (needed by phones)."""
+    capture_cert: str = setting("")
+    """capture: PEM certificate (empty = self-signed)."""
+    capture_key: str = setting("")
+    """capture: PEM key of capture_cert."""
+    capture_tls_dir: str = setting("out/capture_tls")
+    """capture: where a self-signed certificate is written."""
+    capture_max_sessions: int = setting(1, min=1, max=64)
+    """capture: concurrent sessions."""
+    capture_max_frame_bytes: int = setting(8 * 1024 * 1024, unit="B", min=1024, max=1 << 30)
+    """capture: largest WebSocket message."""
+    capture_stamps: str = setting("host", choices=("host", "device"))
+    """capture: 'host' (device stamps aligned to the host clock) or 'device' stamps."""
+    capture_blur_faces: bool = setting(False)
+    """capture: blur faces before publishing."""
+    capture_record_dir: str = setting("")
+    """capture: record sessions to MCAP here (empty = store nothing)."""
+    capture_retention_max_age_s: float = setting(7 * 24 * 3600.0, unit="s", min=0.0, max=1e9)
+    """capture: delete recordings older than this (0 = no limit)."""
+    capture_retention_max_bytes: int = setting(10 * 1024**3, unit="B", min=0, max=1 << 50)
+    """capture: keep at most this many bytes of recordings, oldest deleted first (0 = no limit)."""
+    capture_exit_after_sessions: int = setting(0, min=0, max=1_000_000)
+    """capture: shut down after this many sessions ended (0 = serve forever)."""
+
+
+@dataclass(frozen=True)
+class MapSettings:
+    """``vigs_slam`` Gaussian mapping of keyframes (``genie4d/map``), in a background process fed by a thread."""
+
+    enable: bool = setting(True)
+    """Map keyframes into the Gaussian map and publish genie4d/map."""
+    depth: str = setting("landmarks", choices=("landmarks", "dense_ba"))
+    """Depth that seeds and supervises the map: 'landmarks' (the VIO's triangulated landmarks projected into the
+    keyframe: sparse, ~0.2 s per keyframe at 1/8 resolution) or 'dense_ba' (DROID-style dense BA depth + confidence,
+    denser and better, ~2.5 s per keyframe on 2 shared cores; keyframes without confident depth fall back to the
+    landmarks)."""
+    min_landmarks: int = setting(10, min=0, max=100_000)
+    """A keyframe is queued for mapping only with at least this many VIO landmarks in front of the camera."""
+    downscale: int = setting(8, min=1, max=32)
+    """Mapping resolution = image resolution / downscale (cost is about linear in rendered pixels)."""
+    iters_per_keyframe: int = setting(2, min=0, max=200)
+    """Mapper optimisation steps after each mapped keyframe."""
+    keyframe_stride: int = setting(2, min=1, max=1000)
+    """Queue every N-th keyframe for mapping (dense BA + mapper run on those only)."""
+    queue_depth: int = setting(2, min=1, max=100)
+    """Keyframes waiting for the mapper; when full the oldest is dropped (counted), odometry never waits."""
+    max_gaussians: int = setting(20_000, min=100, max=10_000_000)
+    """Hard cap on the map size."""
+    publish_period_s: float = setting(2.0, unit="s", min=0.1, max=3600.0)
+    """genie4d/map is republished at most this often, and only when the map changed."""
+    threads: int = setting(1, min=1, max=64)
+    """torch intra-op threads of the mapping process (keep the VIO's core free)."""
+
+
+@dataclass(frozen=True)
+class VigsSlamSettings:
+    """``vigs_slam`` node: metric VIO, keyframes and the Gaussian map."""
+
+    odom_frame: str = setting("odom")
+    """Fixed frame of the odometry (parent of genie4d/odometry and of the TF)."""
+    base_frame: str = setting("base_link")
+    """Body frame (the IMU frame)."""
+    imu_frame: str = setting("imu_link")
+    """IMU frame of the camera mount in /tf_static."""
+    gyro_noise_density: float = setting(_NOISE.gyro_noise_density, unit="rad/s/sqrt(Hz)", min=0.0, max=10.0)
+    """Gyroscope white-noise density (continuous time)."""
+    gyro_random_walk: float = setting(_NOISE.gyro_random_walk, unit="rad/s^2/sqrt(Hz)", min=0.0, max=10.0)
+    """Gyroscope bias random walk."""
+    accel_noise_density: float = setting(_NOISE.accel_noise_density, unit="m/s^2/sqrt(Hz)", min=0.0, max=100.0)
+    """Accelerometer white-noise density (continuous time)."""
+    accel_random_walk: float = setting(_NOISE.accel_random_walk, unit="m/s^3/sqrt(Hz)", min=0.0, max=100.0)
+    """Accelerometer bias random walk."""
+    imu_rate_hz: float = setting(_NOISE.rate_hz, unit="Hz", min=1.0, max=100_000.0)
+    """IMU sample rate."""
+    path_length: int = setting(2000, min=1, max=10_000_000)
+    """Poses kept in genie4d/path."""
+    imu_rate_odometry: bool = setting(False)
+    """Also publish genie4d/odometry_imu at IMU rate."""
+    imu_wait_s: float = setting(0.2, unit="s", min=0.0, max=10.0)
+    """Longest wait for IMU samples covering an image."""
+    mount_timeout_s: float = setting(3.0, unit="s", min=0.0, max=600.0)
+    """Wait this long for the camera mount on /tf_static before assuming camera = IMU frame."""
+    trajectory_path: str = setting("")
+    """Write the TUM trajectory (and the map PLY beside it) here on shutdown; empty = do not write."""
+    odometry_covariance: bool = setting(True)
+    """Fill the Odometry pose/twist covariance from the smoother marginals (false: the 'unknown' fallback)."""
+    covariance_keyframe_stride: int = setting(3, min=1, max=1000)
+    """Take the smoother marginal at every N-th keyframe (~0.1 s each on 2 cores); the keyframes in between are
+    IMU-propagated from it, which over-states their uncertainty (vision since the marginal is ignored)."""
+    map: MapSettings = field(default_factory=MapSettings)
+    """Gaussian mapping."""
+
+
+NODE_SCHEMAS: dict[str, type] = {"ingest": IngestSettings, "vigs_slam": VigsSlamSettings}
+"""Node name (the key of its section in config/*.yaml) -> settings dataclass. Nodes added later register here."""
+
+
+def register_schema(node_name: str, schema: type) -> None:
+    """Add a node's settings dataclass to :data:`NODE_SCHEMAS` (so presets validate its section)."""
+    NODE_SCHEMAS[node_name] = schema
