@@ -1,5 +1,6 @@
 """Live capture (ROS-free): wire protocol, strict parser, clock alignment, sessions with bounded queues, the
-WebSocket server, the desktop client, MCAP recording under a retention policy and optional face blurring."""
+WebSocket server (with per-address login rate limiting), the desktop client, MCAP recording under a retention
+policy and optional face blurring."""
 from genie4d_core.capture.auth import check_token, generate_token, pairing_url
 from genie4d_core.capture.clock import ClockAligner, ClockEstimate
 from genie4d_core.capture.config import CaptureConfig, RecordingConfig, RetentionPolicy, TlsConfig
@@ -15,6 +16,7 @@ from genie4d_core.capture.protocol import (
     parse_client_message,
     parse_server_message,
 )
+from genie4d_core.capture.ratelimit import LoginRateLimit, LoginRateLimiter
 from genie4d_core.capture.retention import RetentionResult, apply_retention
 from genie4d_core.capture.session import CaptureSession, CaptureSink, CollectingSink, SessionInfo
 
@@ -32,6 +34,8 @@ __all__ = [
     "Hello",
     "ImuBatch",
     "Kind",
+    "LoginRateLimit",
+    "LoginRateLimiter",
     "ProtocolError",
     "RecordingConfig",
     "RetentionPolicy",

@@ -79,13 +79,21 @@ class CaptureClient:
             raise CaptureClientError(f"cannot connect to {self.url}: {exc}") from exc
         hello = Hello(self.token, self.device, self.camera, self.imu_rate_hz, int(self.device_clock_ns()),
                       "desktop", self.frame_encoding)
-        self._ws.send(wire.encode_hello(hello))
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            self._ws.send(wire.encode_hello(hello))
+        except ConnectionClosed:
+            pass  # refused before the hello was read (rate limited): the server's error is still queued
         try:
             msg = wire.parse_server_message(self._ws.recv(timeout=self.open_timeout))
         except Exception as exc:
             raise CaptureClientError(f"no welcome from {self.url}: {exc}") from exc
         if msg.kind == Kind.ERROR:
-            self._ws.close()
+            try:
+                self._ws.close()
+            except Exception:
+                pass
             raise CaptureClientError(f"server refused the session: {msg.header.get('code')}: "
                                      f"{msg.header.get('message')}")
         if msg.kind != Kind.WELCOME:

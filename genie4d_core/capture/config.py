@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from genie4d_core.capture.protocol import DEFAULT_MAX_PAYLOAD_BYTES
+from genie4d_core.capture.ratelimit import LoginRateLimit
 from genie4d_core.errors import ConfigError
 
 
@@ -68,6 +69,8 @@ class CaptureConfig:
     """folder served over HTTP (the phone web client); None = no web client"""
     stats_interval_s: float = 0.5
     """how often each client is sent its live counters"""
+    rate_limit: LoginRateLimit = field(default_factory=LoginRateLimit)
+    """failed logins (wrong token, bad or missing hello) per client address before it is locked out"""
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:

@@ -19,6 +19,7 @@ from genie4d_core.capture import protocol as wire
 from genie4d_core.capture.auth import check_token, generate_token, pairing_url
 from genie4d_core.capture.config import CaptureConfig
 from genie4d_core.capture.protocol import Bye, Frame, Hello, ImuBatch, Kind, ProtocolError
+from genie4d_core.capture.ratelimit import LoginRateLimiter
 from genie4d_core.capture.session import CaptureSession, CaptureSink
 from genie4d_core.errors import ConfigError
 
@@ -31,6 +32,7 @@ CLOSE_BAD_TOKEN = 4001
 CLOSE_PROTOCOL = 4002
 CLOSE_TIMEOUT = 4008
 CLOSE_BUSY = 4009
+CLOSE_RATE_LIMITED = 4029
 MAX_SOFT_ERRORS = 10  # malformed messages tolerated in an authenticated session before it is closed
 WS_PATH = "/ws"
 
@@ -46,6 +48,7 @@ class CaptureServer:
         self.sessions: dict[str, CaptureSession] = {}
         self.finished: list[dict] = []  # counters of ended sessions, in order
         self.rejected: dict[str, int] = {}
+        self.limiter = LoginRateLimiter(config.rate_limit)  # failed logins per client address
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
         self._ended = threading.Condition(self._lock)
@@ -187,23 +190,38 @@ class CaptureServer:
         except Exception:  # the peer is gone; the receive loop notices
             pass
 
-    async def _fail(self, ws, code: str, message: str, close_code: int) -> None:
+    async def _fail(self, ws, code: str, message: str, close_code: int, *, login_failed: bool = False,
+                    extra: dict | None = None) -> None:
         self._reject(code)
-        log.warning("capture: rejected %s: %s: %s", _peer(ws), code, message)
-        await self._send(ws, Kind.ERROR, {"code": code, "message": message, "fatal": True})
+        if login_failed:
+            self.limiter.failure(_peer_host(ws))
+        if code == "rate_limited":  # logged once per lockout by the limiter, not per refused connection
+            log.debug("capture: rejected %s: %s: %s", _peer(ws), code, message)
+        else:
+            log.warning("capture: rejected %s: %s: %s", _peer(ws), code, message)
+        await self._send(ws, Kind.ERROR, {"code": code, "message": message, "fatal": True, **(extra or {})})
         await ws.close(close_code, code)
 
     async def _handle(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
 
+        retry_s = self.limiter.acquire(_peer_host(ws))
+        if retry_s > 0:  # refused before anything is read: no token is compared
+            await self._fail(ws, "rate_limited", f"too many login attempts from this address; retry in "
+                             f"{retry_s:.0f} s", CLOSE_RATE_LIMITED, extra={"retry_after_s": round(retry_s, 1)})
+            return
         try:
             raw = await asyncio.wait_for(ws.recv(), self.config.hello_timeout_s)
         except TimeoutError:
             await self._fail(ws, "hello_timeout", f"no hello within {self.config.hello_timeout_s:.0f} s",
-                             CLOSE_TIMEOUT)
+                             CLOSE_TIMEOUT, login_failed=True)
             return
         except ConnectionClosed as exc:
-            self._reject("too_large" if exc.rcvd and exc.rcvd.code == CLOSE_TOO_BIG else "disconnected_before_hello")
+            if exc.rcvd and exc.rcvd.code == CLOSE_TOO_BIG:
+                self._reject("too_large")
+                self.limiter.failure(_peer_host(ws))
+            else:
+                self._reject("disconnected_before_hello")
             return
         received_ns = time.time_ns()
         try:
@@ -212,12 +230,13 @@ class CaptureServer:
                 raise ProtocolError("hello_expected", f"the first message must be hello, got "
                                                       f"{type(hello).__name__.lower()}")
         except ProtocolError as exc:
-            await self._fail(ws, exc.code, exc.detail, CLOSE_PROTOCOL)
+            await self._fail(ws, exc.code, exc.detail, CLOSE_PROTOCOL, login_failed=True)
             return
         if not check_token(self.token, hello.token):
             await self._fail(ws, "bad_token", "the pairing token is wrong (use the one the server printed)",
-                             CLOSE_BAD_TOKEN)
+                             CLOSE_BAD_TOKEN, login_failed=True)
             return
+        self.limiter.success(_peer_host(ws))
         with self._lock:
             if len(self.sessions) >= self.config.max_sessions:
                 busy = True
@@ -312,6 +331,14 @@ class CaptureServer:
                     return "too_many_errors"
                 log.warning("capture session %s: message rejected: %s", session.info.session_id, exc)
                 await self._send(ws, Kind.ERROR, {"code": exc.code, "message": exc.detail, "fatal": False})
+
+
+def _peer_host(ws) -> str:
+    """The client's address without the port (the rate limiter's key)."""
+    try:
+        return str(ws.remote_address[0])
+    except Exception:
+        return "?"
 
 
 def _peer(ws) -> str:

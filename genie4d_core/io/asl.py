@@ -41,7 +41,8 @@ def is_asl_folder(path: Path) -> bool:
 
 
 def _csv_rows(path: Path) -> Iterator[tuple[int, list[str]]]:
-    with open(path, encoding="utf-8", newline="") as f:
+    # undecodable bytes become U+FFFD: the row then fails to parse and is dropped (counted) like any bad row
+    with open(path, encoding="utf-8", errors="replace", newline="") as f:
         for line_no, row in enumerate(csv.reader(f), start=1):
             if row and not row[0].lstrip().startswith("#"):
                 yield line_no, [c.strip() for c in row]

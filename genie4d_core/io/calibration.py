@@ -89,25 +89,30 @@ def read_euroc_sensor_yaml(path: str | Path, name: str) -> CameraModel | ImuNois
         # EuRoC files start with OpenCV's "%YAML:1.0", which is not a YAML 1.1 directive PyYAML accepts
         text = "\n".join(ln for ln in path.read_text(encoding="utf-8").splitlines() if not ln.startswith("%YAML"))
         data = yaml.safe_load(text)
-    except (OSError, yaml.YAMLError) as exc:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
         raise CalibrationError(f"cannot read calibration: {exc}", path=path) from None
     if not isinstance(data, dict):
         raise CalibrationError("calibration is not a YAML mapping", path=path)
     T = data.get("T_BS", {})
-    T_BS = np.asarray(T.get("data", np.eye(4).reshape(-1)), float).reshape(4, 4) if isinstance(T, dict) else np.eye(4)
+    try:
+        T_BS = np.asarray(T.get("data", np.eye(4).reshape(-1)) if isinstance(T, dict) else np.eye(4), float)
+        T_BS = T_BS.reshape(4, 4)
+    except (ValueError, TypeError) as exc:
+        raise CalibrationError(f"T_BS must hold 16 numbers ({exc})", path=path) from None
     if data.get("sensor_type") == "imu" or "gyroscope_noise_density" in data:
         try:
             return ImuNoise(float(data["gyroscope_noise_density"]), float(data["gyroscope_random_walk"]),
                             float(data["accelerometer_noise_density"]), float(data["accelerometer_random_walk"]),
                             float(data.get("rate_hz", 200.0)))
-        except KeyError as exc:
-            raise CalibrationError(f"IMU calibration lacks {exc}", path=path) from None
+        except (KeyError, ValueError, TypeError) as exc:
+            raise CalibrationError(f"IMU calibration lacks or mangles {exc}", path=path) from None
     try:
         fu, fv, cu, cv = (float(x) for x in data["intrinsics"])
         width, height = (int(x) for x in data["resolution"])
+        dist = tuple(float(x) for x in data.get("distortion_coefficients", []))
     except (KeyError, ValueError, TypeError) as exc:
-        raise CalibrationError(f"camera calibration lacks intrinsics/resolution ({exc})", path=path) from None
-    dist = tuple(float(x) for x in data.get("distortion_coefficients", []))
+        raise CalibrationError(f"camera calibration lacks intrinsics/resolution/distortion ({exc})",
+                               path=path) from None
     model = "radtan" if dist and data.get("distortion_model", "radial-tangential") in (
         "radial-tangential", "radtan", "plumb_bob") and any(dist) else "none"
     return CameraModel(name, width, height, fu, fv, cu, cv, model, dist if model == "radtan" else (), T_BS, name)

@@ -1,92 +1,75 @@
-"""Fuzzing our parsers with hypothesis (about 10 000 cases in all): mutated images, point clouds and bags give a
-clear genie4d error (or a counted drop) and nothing else — no crash, no hang, no other exception type."""
+"""Fuzzing our parsers with hypothesis, the default-suite share (a few hundred cases per target, a few seconds):
+mutated images, point clouds, camera infos, IMU messages and bags, capture protocol messages and live capture
+sessions give a clear genie4d error (or a counted drop) and nothing else: no crash, no hang, no other exception
+type. The full run (10 000+ cases per group) is ``benchmarks/bench_fuzz.py``; the targets are in fuzz_targets.py."""
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
+import fuzz_targets as ft
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
-from genie4d_core.errors import Genie4DError
-from genie4d_core.io import open_source, open_writer
-from genie4d_core.io.calibration import euroc_cam0
-from genie4d_core.io.images import SUPPORTED_ENCODINGS, decode_image
-from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
-
-ENCODINGS = st.one_of(st.sampled_from(SUPPORTED_ENCODINGS), st.text(max_size=12))
+CASES = {"protocol_parser": 200, "live_capture_server": 100, "decode_image": 300, "ros_image_msg": 150,
+         "ros_pointcloud2": 300, "ros_camera_info": 100, "ros_imu_msg": 100}
+ROS_TARGETS = {"ros_image_msg", "ros_pointcloud2", "ros_camera_info", "ros_imu_msg"}
 
 
-@settings(max_examples=4000, deadline=None)
-@given(height=st.integers(-2, 64), width=st.integers(-2, 64), encoding=ENCODINGS, big=st.integers(0, 1),
-       step=st.integers(-4, 300), data=st.binary(max_size=4096))
-def test_image_decoding_never_crashes(height, width, encoding, big, step, data) -> None:
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_fuzz_target_gives_clear_errors_only(name: str) -> None:
+    if name in ROS_TARGETS:
+        pytest.importorskip("sensor_msgs")
+    r = ft.run_target(ft.target(name), CASES[name], hang_s=10.0)
+    assert r.cases >= CASES[name] * 0.9, r
+    assert r.crashes == 0 and r.hangs == 0, r.examples
+    if name != "ros_imu_msg":  # any float is a valid Imu field (NaN is dropped, counted, by the VIO)
+        assert r.clear_errors > 0, "the inputs reach the error paths"
+
+
+def test_mutated_bags_give_clear_errors() -> None:
+    t = ft.target("mutated_bags")
+    t.strategy = ft.bag_input(names=("a.mcap", "b.bag"))  # the ASL folder: see the xfail below
+    r = ft.run_target(t, 100, hang_s=10.0)
+    assert r.cases >= 90 and r.crashes == 0 and r.hangs == 0, r.examples
+    assert r.ok > 0 and r.clear_errors > 0
+
+
+def _mangle_imu_csv(folder: Path) -> None:
+    f = next(folder.rglob("imu0/data.csv"))
+    f.write_bytes(f.read_bytes().replace(b"\n", b"\n\x9f", 1))
+
+
+def _mangle_yaml_bytes(folder: Path) -> None:
+    f = next(folder.rglob("cam0/sensor.yaml"))
+    f.write_bytes(f.read_bytes() + b"\n# \xdc\n")
+
+
+def _mangle_t_bs(folder: Path) -> None:
+    f = next(folder.rglob("cam0/sensor.yaml"))
+    text = f.read_text()
+    start = text.index("  data:", text.index("T_BS"))
+    end = text.index("rate_hz:", start)
+    f.write_text(text[:start] + "  data: [1.0]\n" + text[end:])  # one number where 16 belong
+
+
+@pytest.mark.parametrize("mangle", [pytest.param(_mangle_imu_csv, id="imu-csv-invalid-utf8"),
+                                    pytest.param(_mangle_yaml_bytes, id="sensor-yaml-invalid-utf8"),
+                                    pytest.param(_mangle_t_bs, id="sensor-yaml-T_BS-one-number")])
+def test_mangled_asl_folder_gives_a_clear_error(mangle, tmp_path) -> None:
+    import shutil
+
+    from genie4d_core.errors import Genie4DError
+    from genie4d_core.io import open_source
+
+    ctx = ft._bags_setup()
     try:
-        img, canonical = decode_image(height, width, encoding, big, step, data)
-    except Genie4DError:
-        return
-    assert img.shape[:2] == (height, width) and canonical in ("mono8", "rgb8", "mono16", "16UC1", "32FC1")
-
-
-@settings(max_examples=3000, deadline=None)
-@given(fields=st.lists(st.tuples(st.text(min_size=1, max_size=4), st.integers(0, 40), st.integers(0, 10),
-                                 st.integers(0, 3)), max_size=5),
-       point_step=st.integers(0, 48), width=st.integers(0, 20), height=st.integers(0, 3), row_pad=st.integers(0, 8),
-       data=st.binary(max_size=2048))
-def test_point_cloud_decoding_never_crashes(fields, point_step, width, height, row_pad, data) -> None:
-    pytest.importorskip("sensor_msgs")
-    from sensor_msgs.msg import PointCloud2, PointField
-
-    from genie4d_ros.conversions import cloud_to_structured
-
-    msg = PointCloud2(height=height, width=width, point_step=point_step, row_step=point_step * width + row_pad,
-                      data=data, fields=[PointField(name=n, offset=o, datatype=t, count=c) for n, o, t, c in fields])
+        folder = tmp_path / "c_asl"
+        shutil.copytree(ctx["root"] / "c_asl", folder)
+    finally:
+        ft._bags_teardown(ctx)
+    mangle(folder)
     try:
-        pts = cloud_to_structured(msg)
-    except ValueError:
-        return  # the documented error for a malformed cloud
-    assert len(pts) == width * height
-
-
-@pytest.fixture(scope="module")
-def small_bags(tmp_path_factory) -> dict[str, bytes]:
-    root = tmp_path_factory.mktemp("fuzz")
-    cam = replace(euroc_cam0(), width=64, height=48)
-    rng = np.random.default_rng(0)
-    out = {}
-    for fmt, name, layout in (("mcap", "a.mcap", None), ("ros1", "b.bag", "tum")):
-        with open_writer(fmt, root / name, {"cam0": cam}, ImuNoise(), layout=layout) as w:
-            for i in range(30):
-                w.write(ImuSample(1000 + i * 5_000_000, rng.normal(size=3), rng.normal(size=3)))
-                if i % 10 == 0:
-                    w.write(ImageFrame(1000 + i * 5_000_000, rng.integers(0, 256, (48, 64), dtype=np.uint8), "mono8",
-                                       "cam0", "cam0"))
-        out[name] = (root / name).read_bytes()
-    return out
-
-
-def _read_all(path: Path) -> None:
-    try:
-        with open_source(path, require_calibration=False) as src:
+        with open_source(folder, require_calibration=False) as src:
             for _ in src:
                 pass
-            src.ground_truth()
     except Genie4DError:
         pass
-
-
-@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(name=st.sampled_from(["a.mcap", "b.bag"]), cuts=st.lists(st.tuples(st.floats(0, 1), st.binary(min_size=1,
-       max_size=16)), min_size=1, max_size=4), truncate=st.one_of(st.none(), st.floats(0.05, 1.0)))
-def test_mutated_bags_give_clear_errors(small_bags, tmp_path, name, cuts, truncate) -> None:
-    data = bytearray(small_bags[name])
-    for where, blob in cuts:
-        i = int(where * (len(data) - 1))
-        data[i: i + len(blob)] = blob
-    if truncate is not None:
-        data = data[: max(1, int(len(data) * truncate))]
-    path = tmp_path / f"m{len(data)}_{name}"
-    path.write_bytes(bytes(data))
-    _read_all(path)

@@ -114,7 +114,7 @@ def test_bad_frame_and_imu_payloads() -> None:
         wire.parse_client_message(_env(kind=3, header=header, payload=rec.tobytes()))
 
 
-# --- fuzzing -------------------------------------------------------------------------------------------------
+# --- fuzzing (the default-suite share; 10 000+ cases: benchmarks/bench_fuzz.py) ----------------------------------
 def _check(data: bytes) -> None:
     try:
         wire.parse_client_message(data, max_payload_bytes=4096)
@@ -129,14 +129,14 @@ _keys = st.sampled_from(["type", "protocol", "token", "camera", "imu", "clock", 
                          "height", "count", "sent_ns", "reason", "fx", "fy", "cx", "cy", "rate_hz"])
 
 
-@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=300))
 def test_fuzz_random_bytes(data: bytes) -> None:
     _check(data)
     _check(b"G4DC\x01" + data)
 
 
-@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(kind=st.sampled_from([1, 2, 3, 4, 16, 0, 255]), header=st.dictionaries(_keys, _json_values, max_size=8),
        payload=st.binary(max_size=200), type_name=st.sampled_from(["hello", "frame", "imu", "bye", "x"]))
 def test_fuzz_structured_headers(kind: int, header: dict, payload: bytes, type_name: str) -> None:
@@ -145,7 +145,7 @@ def test_fuzz_structured_headers(kind: int, header: dict, payload: bytes, type_n
     _check(_env(kind=kind, header=raw, payload=payload))
 
 
-@settings(max_examples=1000, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(st.data())
 def test_fuzz_mutated_valid_messages(data) -> None:
     base = data.draw(st.sampled_from([hello_bytes(), wire.encode_imu(1, [5, 6], np.ones((2, 3)), np.ones((2, 3))),
