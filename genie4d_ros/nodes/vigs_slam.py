@@ -9,6 +9,8 @@ rate, and ``/diagnostics`` (status INITIALISING / TRACKING / LOST with its reaso
 (std_srvs/Trigger) and ``~/save_map`` (genie4d_msgs/SaveMap: writes the trajectory and keyframe poses as TUM files,
 and ``<stem>.ply`` — the Gaussian map in the 3DGS layout — when a map exists). An image is processed once IMU samples
 up to its stamp have arrived (or after ``imu_wait_s``), so preintegration always spans the frame interval.
+The subscription callbacks only convert and queue; a worker thread runs the VIO, so IMU samples never wait in the
+DDS reader queue behind a slow frame (when the VIO falls behind, the oldest queued images are dropped and counted).
 
 Parameters are declared from :class:`genie4d_core.config.VigsSlamSettings` (descriptions, units, ranges).
 
@@ -431,6 +433,10 @@ class MapWorker:
             q.close()
 
 
+IMU_BACKLOG = 60_000
+"""IMU samples the worker may lag behind (5 min at 200 Hz) before the oldest are dropped (counted)."""
+
+
 class VigsSlamNode(Node):
     def __init__(self, **kwargs):
         super().__init__("vigs_slam", **kwargs)
@@ -454,11 +460,20 @@ class VigsSlamNode(Node):
         self.pending: deque = deque(maxlen=8)  # images waiting for IMU coverage
         self.early_imu: deque = deque(maxlen=4000)  # IMU before the VIO exists (no calibration yet)
         self.last_imu_ns = -1
-        self.counts = {"images": 0, "imu": 0, "bad_images": 0, "keyframes": 0, "images_dropped_waiting": 0}
+        self.counts = {"images": 0, "imu": 0, "bad_images": 0, "keyframes": 0, "images_dropped_waiting": 0,
+                       "imu_dropped_backlog": 0, "images_dropped_backlog": 0, "worker_errors": 0}
         self.keyframe_poses: list[PoseSample] = []
         self.path = PathMsg()
         self.path.header.frame_id = self.odom_frame
         self._lock = threading.Lock()
+        # The executor thread only converts and queues; a worker thread runs the VIO, so a slow frame never leaves
+        # IMU samples in the DDS reader queue (where KEEP_LAST would overwrite them). Bounded: IMU_BACKLOG samples.
+        self._inbox_imu: deque = deque()
+        self._inbox_images: deque = deque()
+        self._inbox_cv = threading.Condition()
+        self._stopping = False
+        self._worker = threading.Thread(target=self._work, name="vigs-slam-vio", daemon=True)
+        self._worker.start()
 
         imu_qos = QoSProfile(depth=1000, reliability=qos_profile_sensor_data.reliability)
         image_qos = QoSProfile(depth=10, reliability=qos_profile_sensor_data.reliability)
@@ -523,22 +538,12 @@ class VigsSlamNode(Node):
 
     def on_imu(self, msg: Imu) -> None:
         sample = conv.msg_to_imu(msg)
-        with self._lock:
-            self.counts["imu"] += 1
-            if self.vio is not None:
-                self.vio.add_imu(sample)
-                if self.covariance is not None:
-                    self.covariance.add_imu(sample)
-                if np.all(np.isfinite(sample.gyro_radps)):
-                    self._last_gyro = np.asarray(sample.gyro_radps, float)
-                if self.imu_rate_odometry:
-                    T = self.vio.predict(sample.t_ns)
-                    if T is not None:
-                        self.pub_odom_imu.publish(self._odometry(sample.t_ns, T, None))
-            else:
-                self.early_imu.append(sample)
-            self.last_imu_ns = max(self.last_imu_ns, sample.t_ns)
-            self._drain()
+        with self._inbox_cv:
+            if len(self._inbox_imu) >= IMU_BACKLOG:
+                self._inbox_imu.popleft()
+                self.counts["imu_dropped_backlog"] += 1
+            self._inbox_imu.append(sample)
+            self._inbox_cv.notify()
 
     def on_image(self, msg: Image) -> None:
         try:
@@ -547,12 +552,52 @@ class VigsSlamNode(Node):
             self.counts["bad_images"] += 1
             self.get_logger().warning(f"dropped image: {exc}", throttle_duration_sec=5.0)
             return
-        with self._lock:
-            self.counts["images"] += 1
-            if len(self.pending) == self.pending.maxlen:
-                self.counts["images_dropped_waiting"] += 1
-            self.pending.append(frame)
-            self._drain()
+        with self._inbox_cv:
+            if len(self._inbox_images) >= self.pending.maxlen:  # the VIO is behind: keep the newest images
+                self._inbox_images.popleft()
+                self.counts["images_dropped_backlog"] += 1
+            self._inbox_images.append(frame)
+            self._inbox_cv.notify()
+
+    def _work(self) -> None:
+        """Worker thread: IMU first (in arrival order), then images, until close() and the inbox is empty."""
+        while True:
+            with self._inbox_cv:
+                while not (self._inbox_imu or self._inbox_images or self._stopping):
+                    self._inbox_cv.wait(0.5)
+                if self._stopping and not (self._inbox_imu or self._inbox_images):
+                    return
+                imu, self._inbox_imu = self._inbox_imu, deque()
+                images, self._inbox_images = self._inbox_images, deque()
+            try:
+                with self._lock:
+                    for sample in imu:
+                        self._add_imu(sample)
+                    for frame in images:
+                        self.counts["images"] += 1
+                        if len(self.pending) == self.pending.maxlen:
+                            self.counts["images_dropped_waiting"] += 1
+                        self.pending.append(frame)
+                    self._drain()
+            except Exception as exc:  # keep odometry alive; the error is logged and counted
+                self.counts["worker_errors"] += 1
+                self.get_logger().error(f"VIO worker: {type(exc).__name__}: {exc}", throttle_duration_sec=5.0)
+
+    def _add_imu(self, sample) -> None:
+        self.counts["imu"] += 1
+        if self.vio is not None:
+            self.vio.add_imu(sample)
+            if self.covariance is not None:
+                self.covariance.add_imu(sample)
+            if np.all(np.isfinite(sample.gyro_radps)):
+                self._last_gyro = np.asarray(sample.gyro_radps, float)
+            if self.imu_rate_odometry:
+                T = self.vio.predict(sample.t_ns)
+                if T is not None:
+                    self.pub_odom_imu.publish(self._odometry(sample.t_ns, T, None))
+        else:
+            self.early_imu.append(sample)
+        self.last_imu_ns = max(self.last_imu_ns, sample.t_ns)
 
     def _drain(self) -> None:
         """Process queued images once the IMU covers their stamp, or once a newer image is imu_wait_s younger
@@ -706,6 +751,12 @@ class VigsSlamNode(Node):
         return response
 
     def close(self) -> None:
+        with self._inbox_cv:  # finish what was received (bounded), then stop the worker
+            self._stopping = True
+            self._inbox_cv.notify()
+        self._worker.join(timeout=10.0)
+        if self._worker.is_alive():
+            self.get_logger().warning("VIO worker still busy after 10 s; saving what is done")
         if self.mapping is not None:
             self.mapping.close()
             self.get_logger().info(f"map: {self.mapping.counts}")
