@@ -55,6 +55,8 @@ setup(
             "ingest = genie4d_ros.nodes.ingest:main",
             "recorder = genie4d_ros.nodes.recorder:main",
             "vigs_slam = genie4d_ros.nodes.vigs_slam:main",
+            "semantic4d = genie4d_ros.nodes.semantic4d:main",
+            "world_model = genie4d_ros.nodes.world_model:main",
         ],
     },
 )

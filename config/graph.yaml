@@ -10,6 +10,14 @@ nodes:
     module: genie4d_ros.nodes.vigs_slam
     executable: vigs_slam
     restart: {max_restarts: 3, window_s: 60.0}
+  - name: semantic4d
+    module: genie4d_ros.nodes.semantic4d
+    executable: semantic4d
+    restart: {max_restarts: 3, window_s: 60.0}
+  - name: world_model
+    module: genie4d_ros.nodes.world_model
+    executable: world_model
+    restart: {max_restarts: 3, window_s: 60.0}
   - name: ingest
     module: genie4d_ros.nodes.ingest
     executable: ingest

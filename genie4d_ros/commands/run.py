@@ -1,7 +1,7 @@
 """``genie4d run``: the main job. Launches the node graph as separate processes beside a recorder, replays a
 recording through it, records every topic to ``DIR/recording.mcap``, then writes ``summary.json`` (message counts
-and rates per topic) and ``report.html`` (+ PNG). Stages that exist publish into the graph; the report says
-which ran."""
+and rates per topic, odometry ATE, semantic-4D points and world-model rollout counts) and ``report.html`` (+ PNGs:
+rates, trajectory, 4D points). Stages that exist publish into the graph; the report says which ran."""
 from __future__ import annotations
 
 import argparse
@@ -15,6 +15,7 @@ from collections import defaultdict
 from datetime import datetime, timezone
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from genie4d_core.errors import ConfigError
@@ -25,6 +26,7 @@ log = logging.getLogger("genie4d.run")
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_BAG = REPO / "bags" / "euroc_synth_10s.mcap"
+SENSOR_CONSUMERS = ("vigs_slam",)  # graph nodes subscribed to the camera and IMU topics (the replay waits for them)
 
 
 def recording_stats(path: Path) -> dict:
@@ -71,6 +73,81 @@ def odometry_vs_ground_truth(recording: Path, bag: Path, png: Path) -> dict | No
             "alignment": "SE(3) Umeyama over poses associated within 10 ms", "plot": png.name}
 
 
+def points4d_summary(recording: Path, png: Path, last_messages: int = 8) -> dict:
+    """Message counts of ``genie4d/points4d`` (with point and per-label counts), ``genie4d/latent_action`` and
+    ``genie4d/rollout``, read back from the recording, and a top-view figure of the last ``last_messages`` point
+    clouds coloured by time (plus the last rollouts in red). A cloud that does not decode is counted in
+    ``points4d_undecodable``."""
+    from rosbags.highlevel import AnyReader
+
+    from genie4d_core.io.typestore import ros2_typestore
+    from genie4d_ros.conversions import cloud_to_structured
+
+    wanted = {"/genie4d/points4d", "/genie4d/rollout", "/genie4d/latent_action", "/genie4d/labels"}
+    clouds, rollouts, n_points, labels, names = [], [], 0, {}, None
+    result: dict = {"points4d_messages": 0, "rollout_messages": 0, "latent_action_messages": 0,
+                    "points4d_undecodable": 0}
+    with AnyReader([recording], default_typestore=ros2_typestore()) as reader:
+        conns = [c for c in reader.connections if c.topic in wanted]
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == "/genie4d/points4d":
+                result["points4d_messages"] += 1
+                try:
+                    pts = cloud_to_structured(msg)
+                except ValueError:
+                    result["points4d_undecodable"] += 1
+                    continue
+                n_points += len(pts)
+                if "label" in (pts.dtype.names or ()):
+                    for k, v in zip(*np.unique(pts["label"], return_counts=True), strict=True):
+                        labels[int(k)] = labels.get(int(k), 0) + int(v)
+                clouds = [*clouds[-(last_messages - 1):], pts] if last_messages > 1 else [pts]
+            elif conn.topic == "/genie4d/rollout":
+                result["rollout_messages"] += 1
+                try:
+                    rollouts = [*rollouts[-3:], cloud_to_structured(msg)]
+                except ValueError:
+                    pass
+            elif conn.topic == "/genie4d/latent_action":
+                result["latent_action_messages"] += 1
+            elif conn.topic == "/genie4d/labels":
+                try:
+                    names = {d["id"]: d["name"] for d in json.loads(msg.data)["labels"]}
+                except (ValueError, KeyError, TypeError):
+                    names = None
+    result["points4d_points"] = n_points
+    if result["points4d_messages"]:
+        result["points_per_message"] = round(n_points / result["points4d_messages"], 1)
+    result["label_counts"] = {(names or {}).get(k, str(k)): v for k, v in sorted(labels.items())}
+    if not clouds:
+        result["note"] = "no genie4d/points4d in the recording"
+        return result
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return result
+    pts = np.concatenate([np.stack([c["x"], c["y"], c["t"]], axis=1).astype(float) for c in clouds
+                          if {"x", "y", "t"} <= set(c.dtype.names or ())] or [np.zeros((0, 3))])
+    fig, ax = plt.subplots(figsize=(7, 6))
+    sc = ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=2, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="t relative to its message stamp [s]")
+    for r in rollouts:
+        ax.scatter(r["x"], r["y"], s=3, c="tab:red", alpha=0.5)
+    ax.set_xlabel("x odom [m]")
+    ax.set_ylabel("y odom [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(f"genie4d/points4d: last {len(clouds)} messages (top view)" + (", rollouts red" if rollouts else ""))
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    result["plot"] = png.name
+    return result
+
+
 def write_report(out: Path, summary: dict) -> None:
     rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v.get('type', ''))}</td><td>{v['messages']}</td>"
                    f"<td>{v['rate_hz'] if v['rate_hz'] is not None else '-'}</td></tr>"
@@ -102,6 +179,16 @@ def write_report(out: Path, summary: dict) -> None:
                     f"<img src=\"{odo['plot']}\" alt=\"trajectory\">")
     else:
         odo_html = f"<h2>odometry</h2><p>{html.escape(odo.get('note', 'not run'))}</p>"
+    p4 = summary.get("points4d") or {}
+    if p4.get("points4d_messages"):
+        labels = ", ".join(f"{html.escape(k)} {v}" for k, v in p4.get("label_counts", {}).items())
+        p4_html = (f"<h2>semantic 4D points and world model</h2><p>{p4['points4d_messages']} genie4d/points4d "
+                   f"messages, {p4['points4d_points']} points ({p4.get('points_per_message', 0)} per message); "
+                   f"labels: {labels}. World model: {p4['latent_action_messages']} latent actions, "
+                   f"{p4['rollout_messages']} rollouts (one per accepted ActionToken on genie4d/action_cmd).</p>"
+                   + (f"<img src=\"{p4['plot']}\" alt=\"4D points\">" if p4.get("plot") else ""))
+    else:
+        p4_html = f"<h2>semantic 4D points</h2><p>{html.escape(p4.get('note', 'not run'))}</p>"
     (out / "report.html").write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>genie4d run</title>
 <style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:2px 10px;text-align:left}}img{{max-width:100%}}
 </style></head><body>
@@ -110,6 +197,7 @@ def write_report(out: Path, summary: dict) -> None:
 on {html.escape(summary['machine'])}; nodes: {', '.join(summary['nodes'])}. Recording: <code>recording.mcap</code>.
 Command: <code>{html.escape(summary['command'])}</code></p>
 {odo_html}
+{p4_html}
 <h2>topics</h2><table><tr><th>topic</th><th>type</th><th>messages</th><th>rate [Hz]</th></tr>{rows}</table>{png}
 <h2>launcher</h2><ul>{events}</ul></body></html>""", encoding="utf-8")
 
@@ -134,9 +222,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     graph = load_graph(args.graph)
     recorder = NodeSpec("recorder", "genie4d_ros.nodes.recorder", "recorder", max_restarts=0, window_s=60.0)
+    n_wait = 1 + sum(s.name in SENSOR_CONSUMERS for s in graph)  # the recorder + the sensor consumers
     overrides = {"recorder": [f"output:={out / 'recording.mcap'}"],
                  # the recorder and every consumer node must be listening before the replay starts
-                 "ingest": [f"path:={bag}", f"rate:={args.rate}", f"wait_for_subscribers:={len(graph)}"],
+                 "ingest": [f"path:={bag}", f"rate:={args.rate}", f"wait_for_subscribers:={n_wait}"],
                  "vigs_slam": [f"trajectory_path:={out / 'trajectory_tum.txt'}"]}
     launcher = Launcher([recorder, *graph], resolve_params_file(args.config), overrides, log_dir=out / "logs")
     t0 = time.monotonic()
@@ -150,11 +239,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     wall_s = time.monotonic() - t0
     topics = recording_stats(out / "recording.mcap")
     odometry = odometry_vs_ground_truth(out / "recording.mcap", bag, out / "trajectory.png")
+    points4d = points4d_summary(out / "recording.mcap", out / "points4d.png")
     summary = {
         "input": str(bag), "input_kind": kind, "input_duration_s": round(duration_s, 3), "rate": args.rate,
         "wall_s": round(wall_s, 2), "machine": f"{os.cpu_count()} cores", "nodes": [s.name for s in graph],
         "command": " ".join(["genie4d run", f"--bag {bag}", f"--rate {args.rate}", f"--out {out}"]),
-        "odometry": odometry, "topics": topics, "launcher_events": launcher.events,
+        "odometry": odometry, "points4d": points4d, "topics": topics, "launcher_events": launcher.events,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out, summary)
@@ -163,6 +253,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if odometry and "ate_rmse_se3_m" in odometry:
         print(f"odometry: {odometry['poses']} poses, ATE {odometry['ate_rmse_se3_m']:.4f} m (SE(3)), "
               f"Sim(3) scale {odometry['sim3_scale']:.4f}")
+    if points4d.get("points4d_messages"):
+        print(f"points4d: {points4d['points4d_messages']} messages, {points4d['points4d_points']} points; world model: "
+              f"{points4d['latent_action_messages']} latent actions, {points4d['rollout_messages']} rollouts")
     return 0
 
 

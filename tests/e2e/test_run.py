@@ -1,10 +1,13 @@
 """`genie4d run` end to end: separate node processes on real DDS, a replayed bag, every topic recorded to an MCAP
-that opens with rosbags and mcap, a summary whose counts match the input."""
+that opens with rosbags and mcap, a summary whose counts match the input; on the bundled sample, labelled 4D points
+arrive with valid fields and ActionTokens sent on genie4d/action_cmd yield rollouts."""
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -68,12 +71,45 @@ def test_recorder_refuses_bad_output(ros_env, output, message) -> None:
     assert proc.returncode == 2 and message in proc.stderr, proc.stderr
 
 
-def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, tmp_path) -> None:
-    bag = Path(__file__).resolve().parents[2] / "bags" / "euroc_synth_10s.mcap"
+REPO = Path(__file__).resolve().parents[2]
+WORLD_MODEL_LANDED = (importlib.util.find_spec("genie4d_core.worldmodel.rollout") is not None
+                      and (REPO / "genie4d_core" / "worldmodel" / "checkpoints" / "default.pt").is_file())
+
+
+def run_sending_action_tokens(cmd: list[str], env: dict, context, timeout_s: float, log: Path) -> tuple[int, str]:
+    """Run ``cmd`` (a `genie4d run`, output to ``log``) while a planner stand-in publishes an ActionToken on
+    genie4d/action_cmd every 0.5 s (real rclpy, the run's DDS domain). Returns (exit code, output)."""
+    import rclpy
+    from genie4d_msgs.msg import ActionToken
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    node = rclpy.create_node("e2e_planner", context=context)
+    pub = node.create_publisher(ActionToken, "genie4d/action_cmd", QoSProfile(depth=10,
+                                                                             reliability=ReliabilityPolicy.RELIABLE))
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, text=True)
+        deadline = time.monotonic() + timeout_s
+        try:
+            while proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.5)
+                pub.publish(ActionToken(action=2, codebook_size=8, source=ActionToken.SOURCE_PLANNER, horizon=5))
+        finally:
+            if proc.poll() is None:
+                proc.terminate()
+            proc.wait(timeout=60)
+            node.destroy_node()
+    return proc.returncode, log.read_text()
+
+
+def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, rclpy_context, tmp_path) -> None:
+    from genie4d_ros.conversions import cloud_to_structured
+
+    bag = REPO / "bags" / "euroc_synth_10s.mcap"
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(bag), "--out", str(out),
-                           "--quiet"], env=ros_env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    code, output = run_sending_action_tokens([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(bag),
+                                              "--out", str(out), "--quiet"], ros_env, rclpy_context, 300,
+                                             tmp_path / "run.log")
+    assert code == 0, output
     summary = json.loads((out / "summary.json").read_text())
     odo, topics = summary["odometry"], summary["topics"]
     assert topics["/imu/data_raw"]["messages"] == 2001 and topics["/camera/image_raw"]["messages"] == 201
@@ -84,3 +120,20 @@ def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, tmp_path) ->
     for topic in ("/genie4d/pose", "/genie4d/path", "/tf", "/genie4d/keyframe", "/diagnostics"):
         assert topics[topic]["messages"] > 0, topic
     assert (out / "trajectory.png").is_file() and (out / "trajectory_tum.txt").is_file()
+    # semantic 4D points: every message has the documented layout, finite values, times <= 0 (relative to stamp)
+    p4 = summary["points4d"]
+    assert p4["points4d_messages"] > 0, (p4, summary["launcher_events"])
+    assert p4["points4d_messages"] == topics["/genie4d/points4d"]["messages"] and p4["points4d_undecodable"] == 0
+    assert topics["/genie4d/labels"]["messages"] == 1 and (out / "points4d.png").is_file()
+    with AnyReader([out / "recording.mcap"], default_typestore=ros2_typestore()) as reader:
+        conns = [c for c in reader.connections if c.topic == "/genie4d/points4d"]
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            assert msg.header.frame_id == "odom"
+            assert [f.name for f in msg.fields] == ["x", "y", "z", "t", "track_id", "label", "confidence", "rgb"]
+            pts = cloud_to_structured(msg)
+            assert len(pts) > 0 and all(np.isfinite(pts[f]).all() for f in ("x", "y", "z", "t", "confidence"))
+            assert (pts["t"] <= 0).all() and (pts["label"] < 9).all()
+    if WORLD_MODEL_LANDED:  # ActionTokens sent during the replay yield rollouts
+        assert p4["rollout_messages"] > 0 and p4["latent_action_messages"] > 0, (p4, summary["launcher_events"])
+        assert p4["rollout_messages"] == topics["/genie4d/rollout"]["messages"]

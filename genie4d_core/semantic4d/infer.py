@@ -1,0 +1,444 @@
+"""Online semantic-4D inference on keyframes (ROS-free; the ``semantic4d`` node wraps it).
+
+:class:`Semantic4DRunner` keeps a **reference keyframe** and runs the shipped pairwise model once per new keyframe
+on the pair (reference, new) — cost O(T) over a clip, as in training. Every ``reanchor_every`` keyframes the newest
+keyframe becomes the reference. The reference's tokens (shared encoder + Semantic Injection Adapter) and its
+labels are computed once per reference.
+
+Per keyframe the runner returns :class:`Points4D`: the reference pixels' tracked positions at the new keyframe's time
+(the tracking head ^iX^i_j), moved into the ODOM frame with the reference keyframe's pose ``T_odom_camera``, plus
+the results of the previous ``clip_window - 1`` keyframes (so one output holds a short 4D clip; ``t_s`` <= 0 is the
+point's time relative to the newest keyframe). ``track_id`` is stable per reference pixel (unique across
+re-anchoring), so a consumer can follow a track across messages.
+
+Images are resized (area) to ``target_height`` rows (the model was trained at 160 x 120) and centre-cropped to
+multiples of the patch size (width at most ``max_width``); intrinsics follow the same scale and crop (lens distortion
+is ignored: the model is pinhole). Mono images are replicated to RGB.
+
+**Metric scale.** The model was trained on metric synthetic data, but its output is only trusted up to scale. The
+runner multiplies the model's points by ``scale``:
+
+1. ``depth``: when the reference keyframe carries a depth image, the median of depth / predicted z over the
+   reference's valid pixels (from the pair (reference, reference));
+2. ``vio_baseline``: otherwise, for each pair whose VIO camera baseline is at least ``min_baseline_m``, the
+   camera position of the new keyframe in the reference frame is recovered from the model's reconstruction
+   (PnP-RANSAC on ^iX^j_j against the new keyframe's pixels) and scale = |VIO baseline| / |model baseline|;
+   the median of these estimates within the current reference is used;
+3. ``prior``: until either exists, the scale that puts the reference's median predicted depth at
+   ``prior_depth_m`` (the model's raw output is normalised to a mean point norm of about 1: training is
+   scale-invariant, DUSt3R-style).
+
+Measured on held-out ``tum-dynamic`` seeds 1000/1001 (ground-truth poses standing in for the VIO, keyframes every
+3rd frame, reference re-anchored every 12): the VIO-baseline scale at the end of each reference was 0.28-0.77 x the
+depth-derived one in colour and 0.16-0.88 x in grey (medians 0.75 / 0.30 colour, 0.55 / 0.17 grey): it is biased
+LOW and noisy, a rough fallback only. With depth, the reference's points lie a median 0.16 m from the true surface
+(``tests/core/semantic4d/test_infer.py``). Publish depth in the keyframe where you have it.
+
+``Points4D.scale_source`` says which one applied. Labels: :mod:`genie4d_core.semantic4d.labels` (probe on the
+same frozen features the adapter reads); ``confidence`` is the label's probability, ``track_confidence`` the
+tracking head's confidence mapped to 0..1 (1 - 1/c).
+
+Optional diffusion refiner: ``refiner="auto"`` uses ``genie4d_core.semantic4d.refiner.load_refiner()`` when that module
+exists (``Refiner.refine_outputs(out, fused_i, fused_j)``); otherwise the runner runs without it and says so in
+``refiner_status``.
+"""
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from genie4d_core.errors import ConfigError, Genie4DError
+from genie4d_core.geometry import T_inverse
+from genie4d_core.semantic4d.model import PairOutput
+
+log = logging.getLogger("genie4d.semantic4d")
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "adapter_semloss.pt"
+
+POINTS4D_DTYPE = np.dtype({
+    "names": ["x", "y", "z", "t", "track_id", "label", "confidence", "rgb"],
+    "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "u1", "<f4", "<f4"],
+    "offsets": [0, 4, 8, 12, 16, 20, 24, 28], "itemsize": 32})
+"""Layout of one 4D point (32 bytes): x y z [m, odom frame] float32; t [s relative to the header stamp] float32;
+track_id uint32; label uint8 (class id) + 3 padding bytes; confidence (label probability, 0..1) float32; rgb float32
+holding the packed 0x00RRGGBB bytes (the PCL / RViz convention)."""
+
+
+class KeyframeError(Genie4DError):
+    """A keyframe the runner cannot use (wrong image shape, bad intrinsics, non-finite pose)."""
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    """Settings of :class:`Semantic4DRunner`."""
+
+    checkpoint: str | None = None
+    """Pairwise-model checkpoint (None = the shipped ``checkpoints/adapter_semloss.pt``)."""
+    labels_checkpoint: str | None = None
+    """Label-probe checkpoint (None = the shipped ``checkpoints/labels.pt``; "none" = no labels, all 0)."""
+    refiner: str = "auto"
+    """``auto`` (use the diffusion refiner when its module is installed), ``none``, or a refiner checkpoint path."""
+    reanchor_every: int = 10
+    """Keyframes per reference (the newest keyframe becomes the reference after this many)."""
+    clip_window: int = 4
+    """Keyframe results in one output (the newest and up to clip_window - 1 before it)."""
+    max_points: int = 4000
+    """At most this many points per output (reference pixels are subsampled on a regular grid)."""
+    target_height: int = 120
+    """Rows of the model input [px] (the model was trained at 160 x 120)."""
+    max_width: int = 224
+    """At most this many columns after resizing (centre crop) [px]."""
+    min_track_confidence: float = 0.0
+    """Drop points whose track confidence (0..1) is below this."""
+    min_baseline_m: float = 0.05
+    """VIO baseline needed for a scale estimate from it [m]."""
+    prior_depth_m: float = 3.0
+    """Median scene depth assumed before any depth / VIO-baseline scale exists [m]."""
+    threads: int = 1
+    """torch intra-op threads."""
+
+    def validate(self) -> RunnerConfig:
+        checks = [(self.reanchor_every >= 1, "reanchor_every must be >= 1"),
+                  (self.clip_window >= 1, "clip_window must be >= 1"),
+                  (self.max_points >= 1, "max_points must be >= 1"),
+                  (16 <= self.target_height <= 1024, "target_height must be in 16..1024"),
+                  (self.max_width >= 16, "max_width must be >= 16"),
+                  (0.0 <= self.min_track_confidence < 1.0, "min_track_confidence must be in [0, 1)"),
+                  (self.min_baseline_m > 0, "min_baseline_m must be > 0"),
+                  (self.prior_depth_m > 0, "prior_depth_m must be > 0"), (self.threads >= 1, "threads >= 1")]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(f"semantic4d runner: {msg}")
+        return self
+
+
+@dataclass(frozen=True)
+class KeyframeInput:
+    """One keyframe as the runner needs it."""
+
+    t_ns: int
+    """Stamp [ns]."""
+    keyframe_id: int
+    image: np.ndarray
+    """(H, W) mono8 or (H, W, 3) RGB uint8."""
+    K: np.ndarray
+    """(3, 3) pinhole intrinsics of ``image`` [px]."""
+    T_odom_camera: np.ndarray
+    """(4, 4) pose of the camera optical frame in odom."""
+    depth_m: np.ndarray | None = None
+    """(H, W) depth [m] (0 / non-finite = invalid), or None."""
+
+
+@dataclass(frozen=True)
+class Points4D:
+    """One output: N points (arrays of length N). Frames: positions in odom; times relative to ``t_ns``."""
+
+    t_ns: int
+    """Stamp of the newest keyframe (the header stamp)."""
+    keyframe_id: int
+    reference_id: int
+    """keyframe_id of the current reference."""
+    xyz_odom_m: np.ndarray
+    """(N, 3) float32 positions [m] in the odom frame."""
+    t_s: np.ndarray
+    """(N,) float32 time of each point relative to t_ns [s] (<= 0)."""
+    track_id: np.ndarray
+    """(N,) uint32 stable id of the reference pixel the point belongs to."""
+    label: np.ndarray
+    """(N,) uint8 class id (``label_names``)."""
+    confidence: np.ndarray
+    """(N,) float32 probability of ``label`` (0..1)."""
+    track_confidence: np.ndarray
+    """(N,) float32 tracking-head confidence mapped to 0..1."""
+    rgb: np.ndarray
+    """(N, 3) uint8 colour of the reference pixel."""
+    scale: float
+    """Factor applied to the model's points."""
+    scale_source: str
+    """``depth``, ``vio_baseline`` or ``prior`` (see the module docstring)."""
+    infer_ms: float = 0.0
+    """Wall time of this keyframe's inference [ms]."""
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def to_structured(self) -> np.ndarray:
+        """(N,) array of ``POINTS4D_DTYPE``."""
+        out = np.zeros(len(self), POINTS4D_DTYPE)
+        out["x"], out["y"], out["z"] = self.xyz_odom_m.T
+        out["t"], out["track_id"], out["label"], out["confidence"] = (self.t_s, self.track_id, self.label,
+                                                                       self.confidence)
+        out["rgb"] = pack_rgb(self.rgb)
+        return out
+
+
+def pack_rgb(rgb: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 -> (N,) float32 whose bytes are 0x00RRGGBB."""
+    rgb = np.asarray(rgb, np.uint32)
+    return ((rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]).astype(np.uint32).view(np.float32)
+
+
+def unpack_rgb(packed: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pack_rgb`: (N,) float32 -> (N, 3) uint8."""
+    u = np.ascontiguousarray(packed, np.float32).view(np.uint32)
+    return np.stack([(u >> 16) & 255, (u >> 8) & 255, u & 255], axis=1).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class PreparedImage:
+    """The model-resolution version of a keyframe."""
+
+    image: torch.Tensor
+    """[1, 3, h, w] float 0..1."""
+    rgb: np.ndarray
+    """(h, w, 3) uint8."""
+    K: np.ndarray
+    """(3, 3) intrinsics of the resized, cropped image."""
+    depth_m: np.ndarray | None
+    """(h, w) depth [m] (nearest-neighbour resized) or None."""
+
+
+def prepare_image(image: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None, target_height: int,
+                  max_width: int, multiple: int) -> PreparedImage:
+    """Resize to ``target_height`` rows (INTER_AREA), centre-crop to multiples of ``multiple`` (width <= max_width),
+    mono -> RGB; K scaled and shifted consistently (pixel centres at integer coordinates)."""
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3))):
+        raise KeyframeError(f"keyframe image must be (H, W) or (H, W, 3) uint8, got {img.shape} {img.dtype}")
+    H, W = img.shape[:2]
+    if H < 8 or W < 8:
+        raise KeyframeError(f"keyframe image {W}x{H} is too small")
+    K = np.asarray(K, float)
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise KeyframeError(f"keyframe intrinsics are not a valid pinhole K: {K.tolist()}")
+    if depth_m is not None and np.asarray(depth_m).shape != (H, W):
+        raise KeyframeError(f"keyframe depth {np.asarray(depth_m).shape} does not match the image {H}x{W}")
+    s = target_height / H
+    w_s = max(multiple, round(W * s))
+    h_s = int(target_height)
+    resized = cv2.resize(img, (w_s, h_s), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+    if resized.ndim == 2:
+        resized = np.repeat(resized[..., None], 3, axis=2)
+    elif resized.shape[2] == 1:
+        resized = np.repeat(resized, 3, axis=2)
+    w_c = min(w_s - w_s % multiple, max_width - max_width % multiple)
+    h_c = h_s - h_s % multiple
+    x0, y0 = (w_s - w_c) // 2, (h_s - h_c) // 2
+    rgb = np.ascontiguousarray(resized[y0:y0 + h_c, x0:x0 + w_c])
+    sx, sy = w_s / W, h_s / H
+    K2 = np.array([[K[0, 0] * sx, 0.0, (K[0, 2] + 0.5) * sx - 0.5 - x0],
+                   [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5 - y0], [0.0, 0.0, 1.0]])
+    depth = None
+    if depth_m is not None:
+        d = cv2.resize(np.nan_to_num(np.asarray(depth_m, np.float32), nan=0.0, posinf=0.0, neginf=0.0),
+                       (w_s, h_s), interpolation=cv2.INTER_NEAREST)
+        depth = d[y0:y0 + h_c, x0:x0 + w_c]
+    tensor = torch.from_numpy(rgb.transpose(2, 0, 1).copy()).float().div_(255.0)[None]
+    return PreparedImage(tensor, rgb, K2, depth)
+
+
+def load_refiner_auto(spec: str) -> tuple[object | None, str]:
+    """(refiner or None, human-readable status) for ``RunnerConfig.refiner``."""
+    if spec == "none":
+        return None, "refiner disabled (refiner=none)"
+    try:
+        from genie4d_core.semantic4d.refiner import load_refiner
+    except ImportError as exc:
+        if spec != "auto":
+            raise ConfigError(f"refiner {spec!r} requested but genie4d_core.semantic4d.refiner is missing: "
+                              f"{exc}") from None
+        return None, "refiner module not available (genie4d_core.semantic4d.refiner): running without it"
+    ref = load_refiner(None if spec == "auto" else spec)
+    if ref is None:
+        return None, "refiner module present but no refiner checkpoint: running without it"
+    return ref, f"refiner loaded ({type(ref).__name__})"
+
+
+@dataclass
+class _Reference:
+    keyframe_id: int
+    t_ns: int
+    epoch: int
+    prep: PreparedImage
+    T_odom_camera: np.ndarray
+    sem: torch.Tensor | None
+    tokens: torch.Tensor  # [1, N, D] fused tokens of the reference
+    grid_h: int
+    grid_w: int
+    sample: np.ndarray  # (M,) flat pixel indices emitted for this reference
+    label: np.ndarray  # (M,) uint8
+    label_conf: np.ndarray  # (M,) float32
+    self_pair: PairOutput | None = None  # the pair (reference, reference)
+    scale: float = 1.0
+    scale_source: str = "prior"
+    scale_estimates: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _Slice:
+    t_ns: int
+    xyz: np.ndarray
+    track_id: np.ndarray
+    label: np.ndarray
+    conf: np.ndarray
+    track_conf: np.ndarray
+    rgb: np.ndarray
+
+
+class Semantic4DRunner:
+    """Keyframes in, :class:`Points4D` out (see the module docstring). Not thread-safe: one caller at a time."""
+
+    def __init__(self, cfg: RunnerConfig | None = None) -> None:
+        from genie4d_core.semantic4d.encoders import build_encoder
+        from genie4d_core.semantic4d.labels import class_names, load_probe
+        from genie4d_core.semantic4d.train import load_checkpoint
+
+        self.cfg = (cfg or RunnerConfig()).validate()
+        torch.set_num_threads(self.cfg.threads)
+        self.model, self.train_cfg, _ = load_checkpoint(self.cfg.checkpoint or DEFAULT_CHECKPOINT)
+        self.patch = self.model.cfg.patch_size
+        needs_sem = self.model.cfg.use_adapter
+        self.probe = None
+        self.label_names = class_names()
+        if self.cfg.labels_checkpoint != "none":
+            self.probe, self.label_names, _ = load_probe(self.cfg.labels_checkpoint)
+            needs_sem = True
+        self.encoder = None
+        if needs_sem:
+            enc_cfg = self.train_cfg.encoder if self.model.cfg.use_adapter else self.probe.cfg.encoder
+            if self.probe is not None and self.probe.cfg.encoder != enc_cfg:
+                raise ConfigError(f"label probe reads encoder {self.probe.cfg.encoder} but the model uses {enc_cfg}")
+            self.encoder = build_encoder(enc_cfg)
+        self.refiner, self.refiner_status = load_refiner_auto(self.cfg.refiner)
+        log.info(self.refiner_status)
+        self.reference: _Reference | None = None
+        self.since_anchor = 0
+        self.epoch = -1
+        self.window: deque[_Slice] = deque(maxlen=self.cfg.clip_window)
+        self.counts = {"keyframes": 0, "references": 0, "points": 0, "scale_estimates": 0, "pnp_failures": 0}
+
+    # --- model pieces --------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def _tokens(self, prep: PreparedImage) -> tuple[torch.Tensor, torch.Tensor | None, int, int]:
+        sem = self.encoder.encode(prep.image) if self.encoder is not None else None
+        tok, h, w = self.model.encode_frame(prep.image)
+        if self.model.cfg.use_adapter:
+            tok = self.model.inject(tok, sem)
+        return tok, sem, h, w
+
+    @torch.no_grad()
+    def _pair(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int) -> PairOutput:
+        out = self.model.decode(ti, tj, h, w)
+        if self.refiner is not None:
+            out = self.refiner.refine_outputs(out, ti, tj)
+        return out
+
+    def _anchor(self, kf: KeyframeInput, prep: PreparedImage) -> _Reference:
+        tok, sem, gh, gw = self._tokens(prep)
+        h, w = prep.rgb.shape[:2]
+        per_slice = max(1, self.cfg.max_points // self.cfg.clip_window)
+        stride = max(1, int(np.ceil(np.sqrt(h * w / per_slice))))
+        vv, uu = np.mgrid[stride // 2:h:stride, stride // 2:w:stride]
+        sample = (vv * w + uu).ravel()[:per_slice]
+        if self.probe is not None:
+            lab, conf = self.probe.predict(sem, prep.image)
+            label = lab[0].numpy().ravel()[sample].astype(np.uint8)
+            label_conf = conf[0].numpy().ravel()[sample].astype(np.float32)
+        else:
+            label, label_conf = np.zeros(len(sample), np.uint8), np.zeros(len(sample), np.float32)
+        self.epoch += 1
+        self.counts["references"] += 1
+        ref = _Reference(kf.keyframe_id, kf.t_ns, self.epoch, prep, np.asarray(kf.T_odom_camera, float), sem, tok,
+                         gh, gw, sample, label, label_conf)
+        ref.self_pair = out = self._pair(tok, tok, gh, gw)
+        z = out.X_track[0, 2].numpy().ravel()
+        zpos = z[z > 1e-3]
+        ref.scale = self.cfg.prior_depth_m / float(np.median(zpos)) if zpos.size else 1.0
+        if prep.depth_m is not None:
+            d = prep.depth_m.ravel()
+            ok = (d > 0) & np.isfinite(d) & (z > 1e-3)
+            if ok.sum() >= 20:
+                ref.scale, ref.scale_source = float(np.median(d[ok] / z[ok])), "depth"
+        return ref
+
+    def _vio_scale(self, ref: _Reference, kf: KeyframeInput, prep: PreparedImage, out: PairOutput) -> None:
+        """Add one scale estimate from the VIO baseline between the reference and this keyframe (PnP on X_recon)."""
+        T_ref_j = T_inverse(ref.T_odom_camera) @ np.asarray(kf.T_odom_camera, float)
+        baseline_vio = float(np.linalg.norm(T_ref_j[:3, 3]))
+        if baseline_vio < self.cfg.min_baseline_m:
+            return
+        X = out.X_recon[0].numpy().reshape(3, -1).T.astype(np.float64)  # frame j's pixels, in the reference frame
+        c = out.conf_recon[0].numpy().ravel()
+        h, w = prep.rgb.shape[:2]
+        vv, uu = np.mgrid[0:h, 0:w]
+        px = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)
+        keep = np.argsort(-c)[: max(50, len(c) // 4)][:: max(1, len(c) // 4 // 400)]
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(X[keep], px[keep], prep.K, None, iterationsCount=100,
+                                                     reprojectionError=2.0, flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inliers is None or len(inliers) < 20:
+            self.counts["pnp_failures"] += 1
+            return
+        R, _ = cv2.Rodrigues(rvec)
+        baseline_model = float(np.linalg.norm(-R.T @ tvec.ravel()))  # camera j's centre in the reference frame
+        if baseline_model < 1e-6:
+            self.counts["pnp_failures"] += 1
+            return
+        ref.scale_estimates.append(baseline_vio / baseline_model)
+        self.counts["scale_estimates"] += 1
+        ref.scale, ref.scale_source = float(np.median(ref.scale_estimates)), "vio_baseline"
+
+    # --- public --------------------------------------------------------------------------------------------------
+    def process(self, kf: KeyframeInput) -> Points4D:
+        """Run one keyframe; raises KeyframeError for an unusable keyframe (the runner state is unchanged)."""
+        import time
+
+        t0 = time.perf_counter()
+        T = np.asarray(kf.T_odom_camera, float)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise KeyframeError(f"keyframe {kf.keyframe_id}: T_odom_camera must be a finite 4x4 matrix")
+        prep = prepare_image(kf.image, kf.K, kf.depth_m, self.cfg.target_height, self.cfg.max_width, self.patch)
+        ref = self.reference
+        if ref is not None and ref.prep.rgb.shape != prep.rgb.shape:
+            ref = None  # the camera changed: start over
+        if ref is None or self.since_anchor >= self.cfg.reanchor_every:
+            ref = self.reference = self._anchor(kf, prep)
+            self.since_anchor = 0
+        self.since_anchor += 1
+        if kf.keyframe_id == ref.keyframe_id and kf.t_ns == ref.t_ns and ref.self_pair is not None:
+            out = ref.self_pair
+        else:
+            out = self._pair(ref.tokens, self._tokens(prep)[0], ref.grid_h, ref.grid_w)
+            if ref.scale_source != "depth":
+                self._vio_scale(ref, kf, prep, out)
+        X = out.X_track[0].numpy().reshape(3, -1).T[ref.sample].astype(np.float64) * ref.scale
+        xyz = X @ ref.T_odom_camera[:3, :3].T + ref.T_odom_camera[:3, 3]
+        ct = 1.0 - 1.0 / out.conf_track[0].numpy().ravel()[ref.sample]
+        keep = np.isfinite(xyz).all(1) & (ct >= self.cfg.min_track_confidence)
+        n_px = ref.prep.rgb.shape[0] * ref.prep.rgb.shape[1]
+        track = ((ref.epoch * n_px + ref.sample) % 2**32).astype(np.uint32)
+        self.window.append(_Slice(kf.t_ns, xyz[keep].astype(np.float32), track[keep], ref.label[keep],
+                                  ref.label_conf[keep], ct[keep].astype(np.float32),
+                                  ref.prep.rgb.reshape(-1, 3)[ref.sample][keep]))
+        self.counts["keyframes"] += 1
+        sl = list(self.window)
+        res = Points4D(
+            kf.t_ns, kf.keyframe_id, ref.keyframe_id, np.concatenate([s.xyz for s in sl]),
+            np.concatenate([np.full(len(s.xyz), (s.t_ns - kf.t_ns) * 1e-9, np.float32) for s in sl]),
+            np.concatenate([s.track_id for s in sl]), np.concatenate([s.label for s in sl]),
+            np.concatenate([s.conf for s in sl]), np.concatenate([s.track_conf for s in sl]),
+            np.concatenate([s.rgb for s in sl]), ref.scale, ref.scale_source,
+            (time.perf_counter() - t0) * 1e3)
+        self.counts["points"] += len(res)
+        return res
+
+    def reset(self) -> None:
+        """Forget the reference and the window (e.g. after the odometry was reset)."""
+        self.reference, self.since_anchor = None, 0
+        self.window.clear()

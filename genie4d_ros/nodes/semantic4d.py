@@ -1,0 +1,223 @@
+"""``semantic4d`` node: semantically labelled 4D points from keyframes (genie4d_core.semantic4d.infer).
+
+Subscribes ``genie4d/keyframe`` (genie4d_msgs/Keyframe: image, optional depth, camera_info, ``T_odom_camera``).
+Publishes ``genie4d/points4d`` (sensor_msgs/PointCloud2, frame ``odom``, fields ``x y z t track_id label confidence
+rgb``: see ``POINTS4D_DTYPE`` in genie4d_core.semantic4d.infer — x y z float32 [m], t float32 [s] relative to the
+header stamp (the newest keyframe's stamp; <= 0), track_id uint32, label uint8 class id, confidence float32 label
+probability, rgb float32 packed 0x00RRGGBB), ``genie4d/labels`` (std_msgs/String, JSON
+``{"field": "label", "labels": [{"id": 0, "name": "sky"}, ...]}``, transient local = latched) and ``/diagnostics``.
+
+Inference runs on a worker thread behind a bounded queue (``queue_size``): when it is full the OLDEST waiting
+keyframe is dropped (counted, logged), so the executor never blocks and the output stays current. The whole process
+lowers its CPU priority first (``nice``, default 19, applied before torch is imported) so that on a small machine the
+odometry process wins the CPU over the 4D inference.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import sys
+import threading
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from genie4d_msgs.msg import Keyframe
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
+
+from genie4d_core.errors import Genie4DError
+from genie4d_core.geometry import make_T, quat_xyzw_to_matrix
+from genie4d_ros import conversions as conv
+from genie4d_ros.nodes._main import run_node
+
+
+def keyframe_to_input(msg: Keyframe):
+    """genie4d_msgs/Keyframe -> infer.KeyframeInput. Raises Genie4DError (bad image / intrinsics) or ValueError."""
+    from genie4d_core.semantic4d.infer import KeyframeError, KeyframeInput
+
+    frame = conv.msg_to_image(msg.image, "cam0", "genie4d/keyframe")
+    img = frame.image
+    if img.dtype == np.uint16:  # mono16: keep the high byte
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = np.ascontiguousarray(img[:, :, :3])
+    if img.dtype != np.uint8:
+        raise KeyframeError(f"keyframe image encoding {frame.encoding} is not an 8-bit colour/mono image")
+    depth = None
+    if msg.depth.width > 0 and msg.depth.height > 0:
+        d = conv.msg_to_image(msg.depth, "depth", "genie4d/keyframe depth")
+        depth = d.image.astype(np.float32) * (1e-3 if d.encoding == "16UC1" else 1.0)
+    K = np.asarray(msg.camera_info.k, float).reshape(3, 3)
+    if msg.camera_info.width and (msg.camera_info.width, msg.camera_info.height) != (img.shape[1], img.shape[0]):
+        raise KeyframeError(f"camera_info is {msg.camera_info.width}x{msg.camera_info.height} but the image is "
+                            f"{img.shape[1]}x{img.shape[0]}")
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    quat = np.array([q.x, q.y, q.z, q.w], float)
+    if not np.isfinite(quat).all() or abs(np.linalg.norm(quat) - 1.0) > 1e-3:
+        raise KeyframeError(f"keyframe {msg.keyframe_id}: pose orientation is not a unit quaternion")
+    T = make_T(quat_xyzw_to_matrix(quat), np.array([p.x, p.y, p.z], float))
+    return KeyframeInput(conv.ns_from_time(msg.header.stamp), int(msg.keyframe_id), img, K, T, depth)
+
+
+def lower_priority(increment: int, logger) -> int:
+    """Add ``increment`` to this process's niceness (POSIX); returns the new niceness (a warning if refused)."""
+    try:
+        return os.nice(increment) if increment else os.nice(0)
+    except (AttributeError, OSError) as exc:
+        logger.warning(f"cannot lower the process priority: {exc}")
+        return 0
+
+
+class Semantic4DNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("semantic4d", **kwargs)
+
+        def d(text: str, lo=None, hi=None, integer: bool = False) -> ParameterDescriptor:
+            desc = ParameterDescriptor(description=text)
+            if integer and lo is not None:
+                desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
+            elif lo is not None:
+                desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+            return desc
+
+        p = self.declare_parameter
+        p("nice", 19, d("niceness added to this process at start-up (0 = same priority as the odometry)", 0, 19, True))
+        self.niceness = lower_priority(int(self.get_parameter("nice").value), self.get_logger())
+        # Subscribe BEFORE importing torch and loading the models (a few seconds): keyframes published meanwhile wait
+        # in the reliable reader's history (depth 5) instead of being lost at start-up.
+        p("queue_size", 4, d("keyframes waiting for inference; the oldest is dropped beyond", 1, 100, True))
+        self.counts = {"keyframes": 0, "bad_keyframes": 0, "dropped_queue_full": 0, "published": 0, "points": 0,
+                       "inference_errors": 0}
+        self.last: dict = {}
+        self._lock = threading.Lock()
+        self._queue: queue.Queue = queue.Queue(maxsize=int(self.get_parameter("queue_size").value))
+        self._stop = threading.Event()
+        self.create_subscription(Keyframe, "genie4d/keyframe", self.on_keyframe,
+                                 QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+
+        from genie4d_core.semantic4d.infer import RunnerConfig, Semantic4DRunner
+
+        base = RunnerConfig()
+        p("odom_frame", "odom", d("frame of the published points (the keyframe pose's parent)"))
+        p("checkpoint", "", d("pairwise-model checkpoint (empty = shipped adapter_semloss.pt)"))
+        p("labels_checkpoint", "", d("label-probe checkpoint (empty = shipped labels.pt, 'none' = no labels)"))
+        p("refiner", base.refiner, d("auto (use the diffusion refiner if installed), none, or a checkpoint path"))
+        p("reanchor_every", base.reanchor_every, d("keyframes per reference keyframe", 1, 1000, True))
+        p("clip_window", base.clip_window, d("keyframe results per message (newest + older)", 1, 64, True))
+        p("max_points", base.max_points, d("points per message at most", 1, 1_000_000, True))
+        p("target_height", base.target_height, d("model input rows [px]", 16, 1024, True))
+        p("max_width", base.max_width, d("model input columns at most [px]", 16, 4096, True))
+        p("min_track_confidence", base.min_track_confidence, d("drop points below this track confidence", 0.0, 0.99))
+        p("min_baseline_m", base.min_baseline_m, d("VIO baseline for a scale estimate [m]", 0.001, 100.0))
+        p("prior_depth_m", base.prior_depth_m, d("median depth assumed before any scale estimate [m]", 0.1, 1000.0))
+        p("threads", base.threads, d("torch threads", 1, 64, True))
+        g = lambda name: self.get_parameter(name).value  # noqa: E731
+        self.odom_frame = g("odom_frame")
+        cfg = RunnerConfig(checkpoint=g("checkpoint") or None, labels_checkpoint=g("labels_checkpoint") or None,
+                           refiner=g("refiner"), reanchor_every=int(g("reanchor_every")),
+                           clip_window=int(g("clip_window")), max_points=int(g("max_points")),
+                           target_height=int(g("target_height")), max_width=int(g("max_width")),
+                           min_track_confidence=float(g("min_track_confidence")),
+                           min_baseline_m=float(g("min_baseline_m")), prior_depth_m=float(g("prior_depth_m")),
+                           threads=int(g("threads")))
+        self.runner = Semantic4DRunner(cfg)  # ConfigError -> run_node exits 2 with the message
+        self.get_logger().info(f"semantic4d ready: {self.runner.refiner_status}; labels "
+                               f"{', '.join(self.runner.label_names)}")
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_points = self.create_publisher(PointCloud2, "genie4d/points4d",
+                                                QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        self.pub_labels = self.create_publisher(String, "genie4d/labels", latched)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_labels.publish(String(data=json.dumps(
+            {"field": "label", "labels": [{"id": i, "name": n} for i, n in enumerate(self.runner.label_names)]})))
+        self.create_timer(1.0, self.publish_diagnostics)
+        self._worker = threading.Thread(target=self._work, name="semantic4d-infer", daemon=True)
+        self._worker.start()
+
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._lock:
+            self.counts[key] += n
+
+    def on_keyframe(self, msg: Keyframe) -> None:
+        self._count("keyframes")
+        try:
+            kf = keyframe_to_input(msg)
+        except (Genie4DError, ValueError) as exc:
+            self._count("bad_keyframes")
+            self.get_logger().warning(f"dropped keyframe {msg.keyframe_id}: {exc}", throttle_duration_sec=5.0)
+            return
+        while True:
+            try:
+                self._queue.put_nowait(kf)
+                return
+            except queue.Full:
+                try:
+                    old = self._queue.get_nowait()
+                except queue.Empty:
+                    continue
+                self._count("dropped_queue_full")
+                self.get_logger().warning(f"inference busy: dropped keyframe {old.keyframe_id} (queue full, "
+                                          f"{self.counts['dropped_queue_full']} so far)", throttle_duration_sec=5.0)
+
+    def _work(self) -> None:
+        from genie4d_core.semantic4d.infer import KeyframeError
+
+        while not self._stop.is_set():
+            try:
+                kf = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                res = self.runner.process(kf)
+            except KeyframeError as exc:
+                self._count("bad_keyframes")
+                self.get_logger().warning(f"dropped keyframe {kf.keyframe_id}: {exc}", throttle_duration_sec=5.0)
+                continue
+            except Exception as exc:  # a failed inference must not kill the node
+                self._count("inference_errors")
+                self.get_logger().error(f"inference failed on keyframe {kf.keyframe_id}: {type(exc).__name__}: "
+                                        f"{exc}", throttle_duration_sec=5.0)
+                continue
+            if self._stop.is_set():
+                return
+            self.pub_points.publish(conv.structured_to_cloud(res.to_structured(), self.odom_frame, res.t_ns))
+            with self._lock:
+                self.counts["published"] += 1
+                self.counts["points"] += len(res)
+                self.last = {"scale": round(res.scale, 4), "scale_source": res.scale_source,
+                             "infer_ms": round(res.infer_ms, 1), "reference_id": res.reference_id,
+                             "points_last": len(res)}
+
+    def publish_diagnostics(self) -> None:
+        with self._lock:
+            values = {**self.counts, **self.last, "queued": self._queue.qsize(), "niceness": self.niceness,
+                      **{f"runner_{k}": v for k, v in self.runner.counts.items()},
+                      "refiner": self.runner.refiner_status}
+        status = DiagnosticStatus(name="genie4d/semantic4d", hardware_id="semantic4d")
+        if values["published"] == 0:
+            status.level, status.message = DiagnosticStatus.WARN, "waiting for keyframes"
+        elif values["dropped_queue_full"] or values["inference_errors"]:
+            status.level, status.message = DiagnosticStatus.WARN, "running; keyframes dropped (see counts)"
+        else:
+            status.level, status.message = DiagnosticStatus.OK, "running"
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=10.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node("semantic4d", Semantic4DNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

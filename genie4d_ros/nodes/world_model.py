@@ -1,0 +1,204 @@
+"""``world_model`` node: latent actions and action-conditioned rollouts (genie4d_core.worldmodel.rollout).
+
+Subscribes ``genie4d/points4d`` (PointCloud2 with at least ``x y z label``; when a ``t`` field is present only the
+newest slice, ``t`` = its maximum, is the observed state; ``track_id`` is NOT passed on: the semantic-4D track ids
+name pixels, not objects, so the world model groups dynamic-class points into objects itself) and ``genie4d/action_cmd``
+(genie4d_msgs/ActionToken from a planner or a user). Publishes ``genie4d/latent_action`` (ActionToken, source
+``inferred``, ``probabilities`` = the posterior over the codebook, one message per object and observed step) and
+``genie4d/rollout`` (PointCloud2 in the points' frame, fields ``x y z t label`` with ``t`` = seconds AFTER the header
+stamp, which is the last observation's stamp), and ``/diagnostics``.
+
+Horizon: the token's ``horizon`` when > 0, else the ``horizon`` parameter (default 1 step), capped at ``max_horizon``.
+A token whose action is outside the codebook, whose ``codebook_size`` differs from the model's, whose probabilities
+have the wrong length, or that arrives before any observed state, is dropped with a logged, counted warning.
+The process lowers its CPU priority at start-up (``nice``, default 19) so that the odometry keeps the CPU.
+When ``genie4d_core.worldmodel.rollout`` is not installed the node still runs, reports it in /diagnostics (ERROR)
+and drops every token (counted).
+"""
+from __future__ import annotations
+
+import sys
+import threading
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from genie4d_msgs.msg import ActionToken
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+
+from genie4d_core.errors import Genie4DError
+from genie4d_ros import conversions as conv
+from genie4d_ros.nodes._main import run_node
+from genie4d_ros.nodes.semantic4d import lower_priority
+
+OBS_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "<u4")])
+
+
+def observed_state(cloud: np.ndarray) -> np.ndarray:
+    """A points4d structured array -> the observation the world model reads (x y z label), newest slice only when
+    the cloud has a ``t`` field. ValueError when x, y, z or label is missing."""
+    names = cloud.dtype.names or ()
+    missing = [f for f in ("x", "y", "z", "label") if f not in names]
+    if missing:
+        raise ValueError(f"points4d cloud lacks field(s) {', '.join(missing)} (has {', '.join(names)})")
+    if "t" in names and len(cloud):
+        cloud = cloud[cloud["t"] >= cloud["t"].max() - 1e-6]
+    ok = np.isfinite(cloud["x"]) & np.isfinite(cloud["y"]) & np.isfinite(cloud["z"])
+    cloud = cloud[ok]
+    out = np.zeros(len(cloud), OBS_DTYPE)
+    for f in ("x", "y", "z", "label"):
+        out[f] = cloud[f]
+    return out
+
+
+def rollout_cloud(steps: list[np.ndarray]) -> np.ndarray:
+    """Per-step arrays (fields x y z t label, any dtypes) -> one (N,) array x y z t float32, label uint32."""
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t", "<f4"), ("label", "<u4")])
+    parts = []
+    for s in steps:
+        a = np.zeros(len(s), dt)
+        for f in dt.names:
+            a[f] = s[f]
+        parts.append(a)
+    return np.concatenate(parts) if parts else np.zeros(0, dt)
+
+
+class WorldModelNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("world_model", **kwargs)
+        p = self.declare_parameter
+        p("nice", 19, ParameterDescriptor(
+            description="niceness added to this process at start-up (0 = same priority as the odometry)",
+            integer_range=[IntegerRange(from_value=0, to_value=19, step=1)]))
+        self.niceness = lower_priority(int(self.get_parameter("nice").value), self.get_logger())
+        p("checkpoint", "", ParameterDescriptor(description="world-model checkpoint (empty = the shipped default)"))
+        p("horizon", 1, ParameterDescriptor(description="rollout steps for a token with horizon 0",
+                                            integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)]))
+        p("max_horizon", 100, ParameterDescriptor(description="longest rollout [steps]; longer requests are capped",
+                                                  integer_range=[IntegerRange(from_value=1, to_value=10000, step=1)]))
+        p("frame_id", "odom", ParameterDescriptor(description="frame of the rollout when no points arrived yet"))
+        g = lambda name: self.get_parameter(name).value  # noqa: E731
+        self.horizon, self.max_horizon = int(g("horizon")), int(g("max_horizon"))
+        self.frame_id = g("frame_id")
+        self.counts = {"points4d": 0, "observed": 0, "latent_actions": 0, "tokens": 0, "rollouts": 0,
+                       "tokens_dropped": 0, "bad_points4d": 0, "errors": 0}
+        self.last_stamp = None
+        self._lock = threading.Lock()
+        self.runner = None
+        self.unavailable = ""
+        try:
+            from genie4d_core.worldmodel.rollout import WorldModelRunner
+        except ImportError as exc:
+            self.unavailable = f"world model not available (genie4d_core.worldmodel.rollout: {exc})"
+            self.get_logger().error(self.unavailable)
+        else:
+            try:
+                self.runner = WorldModelRunner.from_checkpoint(g("checkpoint") or None)
+            except Genie4DError as exc:
+                if g("checkpoint"):
+                    raise  # a checkpoint the user named: refuse the configuration (exit 2)
+                self.unavailable = f"world model not available (no shipped checkpoint: {exc})"
+                self.get_logger().error(self.unavailable)
+        if self.runner is not None:
+            self.get_logger().info(f"world model ready: codebook {self.runner.codebook_size}, "
+                                   f"step {self.runner.step_s:.3f} s")
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_latent = self.create_publisher(ActionToken, "genie4d/latent_action", reliable)
+        self.pub_rollout = self.create_publisher(PointCloud2, "genie4d/rollout", QoSProfile(
+            depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(PointCloud2, "genie4d/points4d", self.on_points, QoSProfile(
+            depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        self.create_subscription(ActionToken, "genie4d/action_cmd", self.on_action, reliable)
+        self.create_timer(1.0, self.publish_diagnostics)
+
+    def _drop(self, what: str, reason: str) -> None:
+        with self._lock:
+            self.counts["tokens_dropped" if what == "token" else "bad_points4d"] += 1
+            n = self.counts["tokens_dropped" if what == "token" else "bad_points4d"]
+        self.get_logger().warning(f"dropped {what}: {reason} ({n} so far)", throttle_duration_sec=2.0)
+
+    def on_points(self, msg: PointCloud2) -> None:
+        self.counts["points4d"] += 1
+        if self.runner is None:
+            return
+        try:
+            obs = observed_state(conv.cloud_to_structured(msg))
+        except ValueError as exc:
+            self._drop("points4d", str(exc))
+            return
+        if len(obs) == 0:
+            self._drop("points4d", "no finite points")
+            return
+        try:
+            with self._lock:
+                actions = self.runner.observe(obs, conv.ns_from_time(msg.header.stamp) * 1e-9)
+                self.last_stamp, self.frame_id = msg.header.stamp, msg.header.frame_id or self.frame_id
+                self.counts["observed"] += 1
+        except Genie4DError as exc:
+            self._drop("points4d", str(exc))
+            return
+        for a in actions:
+            tok = ActionToken(action=int(a.action), codebook_size=int(self.runner.codebook_size),
+                              probabilities=[float(x) for x in np.asarray(a.probabilities, float)],
+                              source=ActionToken.SOURCE_INFERRED, horizon=0)
+            tok.header = msg.header
+            self.pub_latent.publish(tok)
+            self.counts["latent_actions"] += 1
+
+    def on_action(self, msg: ActionToken) -> None:
+        self.counts["tokens"] += 1
+        if self.runner is None:
+            self._drop("token", self.unavailable)
+            return
+        k = int(self.runner.codebook_size)
+        if msg.codebook_size != k:
+            self._drop("token", f"codebook_size {msg.codebook_size} != the model's {k}")
+            return
+        if not 0 <= msg.action < k:
+            self._drop("token", f"action {msg.action} outside the codebook 0..{k - 1}")
+            return
+        if len(msg.probabilities) not in (0, k):
+            self._drop("token", f"{len(msg.probabilities)} probabilities for a codebook of {k}")
+            return
+        if self.last_stamp is None:
+            self._drop("token", "no observed state yet (no genie4d/points4d received)")
+            return
+        horizon = int(msg.horizon) if msg.horizon > 0 else self.horizon
+        if horizon > self.max_horizon:
+            self.get_logger().warning(f"horizon {horizon} capped at max_horizon {self.max_horizon}",
+                                      throttle_duration_sec=5.0)
+            horizon = self.max_horizon
+        try:
+            with self._lock:
+                steps = self.runner.rollout(int(msg.action), horizon)
+                stamp = self.last_stamp
+        except Genie4DError as exc:
+            self._drop("token", str(exc))
+            return
+        cloud = rollout_cloud(steps)
+        self.pub_rollout.publish(conv.structured_to_cloud(cloud, self.frame_id, conv.ns_from_time(stamp)))
+        self.counts["rollouts"] += 1
+
+    def publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name="genie4d/world_model", hardware_id="world_model")
+        if self.runner is None:
+            status.level, status.message = DiagnosticStatus.ERROR, self.unavailable
+        elif self.counts["observed"] == 0:
+            status.level, status.message = DiagnosticStatus.WARN, "waiting for genie4d/points4d"
+        else:
+            status.level, status.message = DiagnosticStatus.OK, "running"
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node("world_model", WorldModelNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

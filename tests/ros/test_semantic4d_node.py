@@ -1,0 +1,126 @@
+"""The semantic4d node alone: keyframes of a synthetic sequence in, labelled 4D points out (field layout, frame,
+finite values, stable track ids, times relative to the stamp), latched label names, a malformed keyframe dropped and
+counted in /diagnostics while the node keeps running."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+
+def keyframes(n: int, bad_at: int):
+    from genie4d_msgs.msg import Keyframe
+
+    from genie4d_core.geometry import matrix_to_quat_xyzw
+    from genie4d_core.synth import generate
+    from genie4d_core.types import CameraModel, ImageFrame
+    from genie4d_ros import conversions as conv
+
+    seq = generate("tum-dynamic", 1000, 2.0, resolution_scale=0.25, distort=False)
+    c = seq.camera
+    cam = CameraModel("cam0", c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+    out = []
+    for k in range(n):
+        f = seq.render_frame(3 * k)
+        kf = Keyframe(keyframe_id=k)
+        kf.header.stamp = conv.time_from_ns(f.t_ns)
+        kf.header.frame_id = "odom"
+        kf.image = conv.image_to_msg(ImageFrame(f.t_ns, f.image, "rgb8", "cam0", "camera_optical_frame"))
+        kf.camera_info = conv.camera_to_info(cam, f.t_ns)
+        kf.pose.header = kf.header
+        T = f.T_world_cam
+        q = matrix_to_quat_xyzw(T[:3, :3])
+        kf.pose.pose.position.x, kf.pose.pose.position.y, kf.pose.pose.position.z = (float(x) for x in T[:3, 3])
+        o = kf.pose.pose.orientation
+        o.x, o.y, o.z, o.w = (float(x) for x in q)
+        if k == bad_at:
+            kf.image.step = 3  # truncated rows: the node must drop it
+        out.append(kf)
+    return out
+
+
+def test_semantic4d_node(ros_env, rclpy_context) -> None:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from genie4d_msgs.msg import Keyframe
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2, PointField
+    from std_msgs.msg import String
+
+    from genie4d_ros import conversions as conv
+
+    n, bad_at = 6, 2
+    msgs = keyframes(n, bad_at)
+    node = rclpy.create_node("semantic4d_test", context=rclpy_context)
+    got: dict[str, list] = {"points": [], "labels": [], "diag": []}
+    node.create_subscription(PointCloud2, "genie4d/points4d", got["points"].append, 20)
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(String, "genie4d/labels", got["labels"].append, latched)
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: got["diag"].extend(s for s in m.status if s.name == "genie4d/semantic4d"), 10)
+    pub = node.create_publisher(Keyframe, "genie4d/keyframe",
+                                QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.semantic4d", "--ros-args",
+                             "-p", "max_points:=2000", "-p", "clip_window:=2", "-p", "reanchor_every:=4"],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def spin_until(cond, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not cond() and time.monotonic() < deadline and proc.poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+
+    try:
+        spin_until(lambda: pub.get_subscription_count() > 0 and got["labels"], 40)
+        for m in msgs:  # spaced so that the bounded queue never overflows: every good keyframe gives a message
+            pub.publish(m)
+            spin_until(lambda: False, 0.4)
+        spin_until(lambda: len(got["points"]) >= n - 1 and any(_value(d, "published") == str(n - 1)
+                                                            for d in got["diag"]), 30)
+        alive = proc.poll() is None
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=20)[0]
+        executor.shutdown()
+        node.destroy_node()
+    assert alive and proc.returncode == 0, out
+    names = json.loads(got["labels"][0].data)
+    assert names["field"] == "label" and names["labels"][7] == {"id": 7, "name": "cyclist"}
+    assert len(got["points"]) == n - 1, out
+    first = got["points"][0]
+    assert [(f.name, f.datatype) for f in first.fields] == [
+        ("x", PointField.FLOAT32), ("y", PointField.FLOAT32), ("z", PointField.FLOAT32), ("t", PointField.FLOAT32),
+        ("track_id", PointField.UINT32), ("label", PointField.UINT8), ("confidence", PointField.FLOAT32),
+        ("rgb", PointField.FLOAT32)]
+    assert first.header.frame_id == "odom" and first.point_step == 32
+    good = [m for k, m in enumerate(msgs) if k != bad_at]
+    assert [p.header.stamp for p in got["points"]] == [m.header.stamp for m in good]
+    clouds = [conv.cloud_to_structured(p) for p in got["points"]]
+    for c in clouds:
+        assert 0 < len(c) <= 2000
+        for f in ("x", "y", "z", "t", "confidence"):
+            assert np.isfinite(c[f]).all(), f
+        assert (c["t"] <= 0).all() and (c["label"] < 9).all()
+        assert ((c["confidence"] >= 0) & (c["confidence"] <= 1)).all()
+        assert np.abs(np.stack([c["x"], c["y"], c["z"]])).max() < 200.0
+    # the second message holds the newest slice (t = 0) and the previous keyframe's (t < 0), same tracks
+    newest, older = clouds[1][clouds[1]["t"] == 0], clouds[1][clouds[1]["t"] < 0]
+    assert len(older) and set(older["track_id"]) == set(newest["track_id"]) == set(clouds[0]["track_id"])
+    # re-anchored after 4 keyframes: new track ids
+    assert not set(clouds[4]["track_id"][clouds[4]["t"] == 0]) & set(clouds[0]["track_id"])
+    last = [d for d in got["diag"] if d.values][-1]
+    assert _value(last, "bad_keyframes") == "1" and _value(last, "published") == str(n - 1)
+    assert _value(last, "niceness") == "19"  # the inference process yields the CPU to the odometry
+    assert _value(last, "scale_source") == "prior" or _value(last, "scale_source") == "vio_baseline"
+
+
+def _value(status, key: str) -> str | None:
+    return next((v.value for v in status.values if v.key == key), None)
