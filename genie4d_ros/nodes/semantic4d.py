@@ -66,10 +66,26 @@ def keyframe_to_input(msg: Keyframe):
 def lower_priority(increment: int, logger) -> int:
     """Add ``increment`` to this process's niceness (POSIX); returns the new niceness (a warning if refused)."""
     try:
-        return os.nice(increment) if increment else os.nice(0)
+        niceness = os.nice(increment) if increment else os.nice(0)
     except (AttributeError, OSError) as exc:
         logger.warning(f"cannot lower the process priority: {exc}")
         return 0
+    _lower_autogroup(niceness, logger)
+    return niceness
+
+
+def _lower_autogroup(niceness: int, logger) -> None:
+    """With Linux autogroup scheduling, CPU time is shared between sessions first, so a process's own niceness does not
+    yield to processes of other sessions (the launcher starts every node in a session of its own). When this process
+    leads its session, give the session's autogroup the same niceness; otherwise leave it (it is the caller's group)."""
+    group = "/proc/self/autogroup"
+    if not niceness or not os.path.exists(group) or os.getsid(0) != os.getpid():
+        return
+    try:
+        with open(group, "w") as fh:
+            fh.write(str(niceness))
+    except OSError as exc:
+        logger.warning(f"cannot lower the autogroup priority: {exc}")
 
 
 class Semantic4DNode(Node):
