@@ -18,7 +18,10 @@ setup(
     packages=find_packages(include=["genie4d_core", "genie4d_core.*", "genie4d_ros", "genie4d_ros.*"]),
     package_data={
         "genie4d_core": ["py.typed", "semantic4d/checkpoints/*.pt", "semantic4d/checkpoints/*.json",
-                         "semantic4d/checkpoints/README.md", "semantic4d/checkpoints/logs/*.csv"],
+                         "semantic4d/checkpoints/*.png", "semantic4d/checkpoints/README.md",
+                         "semantic4d/checkpoints/logs/*.csv", "worldmodel/checkpoints/*.pt",
+                         "worldmodel/checkpoints/*.json", "worldmodel/checkpoints/*.png",
+                         "worldmodel/checkpoints/*.csv", "worldmodel/checkpoints/README.md"],
         "genie4d_ros": ["py.typed", "web/*.html", "web/*.js", "web/*.css"],
     },
     data_files=[

@@ -148,6 +148,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     sub.required = True
     eval_semantic4d.register(sub.add_parser("semantic4d", help="APD/EPE/Chamfer of the semantic-4D variants + KLT "
                                                               "baseline"))
+    from genie4d_ros.commands import world_model
+
+    world_model.register_eval(sub)
     vio = sub.add_parser("vio", help="odometry accuracy and speed (VIO vs IMU-only vs mono VO)",
                          description="genie4d eval vio: " + (__doc__ or "").split("\n\n")[1])
     vio.add_argument("--source", required=True, help=f"recording with ground truth, or a preset: {', '.join(PRESETS)}")

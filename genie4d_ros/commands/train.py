@@ -74,6 +74,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_semantic4d)
+    from genie4d_ros.commands import world_model
+
+    world_model.register_train(sub)
 
     r = sub.add_parser("refiner", help="diffusion refiner of the pointmaps (backbone frozen)",
                        description="train the conditional diffusion refiner on the frozen semantic-4D backbone's "

@@ -1,0 +1,198 @@
+"""Object point trajectories and true actions from the synthetic worlds, and the window sampler of training.
+
+Each dynamic object of a synthetic scene (``genie4d_core.synth``; preset object counts, e.g. tum-dynamic = 1 cyclist
++ 3 walkers) gives one :class:`ObjectTrajectory`: ``n_points`` surface points fixed on its parts (the ground-truth
+3D point-track anchors of ``synth.tracks``, all faces but the bottom) sampled every ``step_s`` seconds in the world
+frame (z up, metres), plus the true action of every step interval. These are **ground-truth 4D points** (no
+rendering, no visibility): the CPU budget of this machine does not allow rendering and running the perception stage
+over tens of minutes of scenes. Training augments them with random subsets, one-sided (partial-view) subsets and
+noise so that the encoder also takes the partial clouds of a real perception stage.
+
+Window layout (:class:`WindowSampler`): L consecutive steps of one object, step 0 = context (t−1), step 1 = the
+"current" step t whose point centroid is the window's translation anchor (all L point sets are expressed relative to
+it; with ``canonical`` the window is also rotated about z so that the principal horizontal axis of the current
+step's points is the x axis, see :func:`canonical_yaw`), steps 2..L−1 = the future.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from genie4d_core.errors import ConfigError
+from genie4d_core.synth.presets import get_preset
+from genie4d_core.synth.scene import ACTION_NAMES, build_scene
+from genie4d_core.synth.tracks import anchor_positions, sample_track_anchors
+
+N_ACTIONS = len(ACTION_NAMES)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which synthetic worlds and how they are cut into steps."""
+
+    preset: str = "tum-dynamic"
+    """Synthetic preset (its n_cyclists / n_walkers decide the objects per scene)."""
+    seeds: tuple[int, ...] = tuple(range(48))
+    """Generator seeds (training: < 1000; held-out: >= 1000)."""
+    duration_s: float = 60.0
+    """Scene length [s] (no rendering, so long scenes are cheap)."""
+    step_s: float = 0.2
+    """World-model time step [s] (action spans are 0.8–2.5 s, i.e. 4–12 steps)."""
+    n_points: int = 64
+    """Surface points per object and step."""
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectTrajectory:
+    """One dynamic object of one scene sampled every step."""
+
+    seed: int
+    instance_id: int
+    class_id: int
+    kind: str
+    """``cyclist`` or ``walker``."""
+    t_s: np.ndarray
+    """(S,) step times [s since sequence start]."""
+    points_m: np.ndarray
+    """(S, N, 3) float32 world-frame surface points [m]."""
+    heading_rad: np.ndarray
+    """(S,) yaw of the object frame in the world [rad]."""
+    action: np.ndarray
+    """(S−1,) int true action of step interval [t_k, t_k+1) (the action at its midpoint)."""
+    pure: np.ndarray
+    """(S−1,) bool: the interval lies inside one action span (no action change within the step)."""
+
+
+def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
+    """Every dynamic object of scene ``seed`` as an :class:`ObjectTrajectory`."""
+    if cfg.step_s <= 0 or cfg.duration_s < 3 * cfg.step_s:
+        raise ConfigError(f"step_s={cfg.step_s} must be > 0 and duration_s={cfg.duration_s} at least 3 steps")
+    if cfg.n_points < 8:
+        raise ConfigError(f"n_points={cfg.n_points} too small (>= 8)")
+    p = get_preset(cfg.preset)
+    scene = build_scene(int(seed), cfg.duration_s, n_cyclists=p.n_cyclists, n_walkers=p.n_walkers, mono=True)
+    anchors = sample_track_anchors(scene, int(seed), 0, cfg.n_points)
+    n_steps = int(np.floor(cfg.duration_s / cfg.step_s + 1e-9)) + 1
+    t = np.arange(n_steps) * cfg.step_s
+    pts = np.stack([anchor_positions(scene, anchors, float(tk)) for tk in t]).astype(np.float32)  # (S, K·N, 3)
+    out = []
+    for k, obj in enumerate(scene.objects):
+        sel = anchors.object_index == k
+        plan = obj.plan
+        mid = 0.5 * (t[:-1] + t[1:])
+        seg_mid = np.clip(np.searchsorted(plan.t0_s, mid, side="right") - 1, 0, len(plan.t0_s) - 1)
+        seg_a = np.clip(np.searchsorted(plan.t0_s, t[:-1] + 1e-9, side="right") - 1, 0, len(plan.t0_s) - 1)
+        seg_b = np.clip(np.searchsorted(plan.t0_s, t[1:] - 1e-9, side="right") - 1, 0, len(plan.t0_s) - 1)
+        heading = np.array([plan.evaluate(float(tk))[3] for tk in t])
+        out.append(ObjectTrajectory(int(seed), obj.instance_id, obj.class_id, obj.kind, t, pts[:, sel],
+                                    heading, plan.action[seg_mid].astype(np.int64), seg_a == seg_b))
+    return out
+
+
+def build_dataset(cfg: DataConfig) -> list[ObjectTrajectory]:
+    """All objects of all ``cfg.seeds``."""
+    return [o for s in cfg.seeds for o in object_trajectories(s, cfg)]
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Point-set augmentation of training windows (imitates partial, noisy perception output)."""
+
+    min_points: int = 24
+    """Fewest points kept per step (the count is drawn per batch in [min_points, N])."""
+    partial_prob: float = 0.5
+    """Probability that a window keeps the points facing a random horizontal direction instead of a random
+    subset (the same points at every step of the window)."""
+    noise_m: float = 0.005
+    """Gaussian point noise σ [m] (independent per step)."""
+
+
+def subsample_points(points: np.ndarray, n_keep: int, rng: np.random.Generator, partial_prob: float = 0.0,
+                     noise_m: float = 0.0, ref_step: int = 1) -> np.ndarray:
+    """Windows (B, L, N, 3) -> (B, L, n_keep, 3): the SAME points of a window are kept at every step (an object
+    tracked over time), chosen on step ``ref_step``: a random subset or (with ``partial_prob``) the n_keep points
+    farthest along a random horizontal direction (a one-sided view); plus independent Gaussian noise."""
+    B, L, n, _ = points.shape
+    ref = points[:, ref_step]  # (B, N, 3)
+    score = rng.random((B, n))
+    ang = rng.uniform(0, 2 * np.pi, B)
+    v = np.stack([np.cos(ang), np.sin(ang)], axis=-1)  # (B, 2)
+    view = np.einsum("bnk,bk->bn", ref[..., :2] - ref[..., :2].mean(axis=1, keepdims=True), v)
+    side = rng.random(B) < partial_prob
+    score = np.where(side[:, None], view + 0.05 * score, score)
+    idx = np.argsort(-score, axis=-1)[:, :n_keep]  # (B, n_keep)
+    out = np.take_along_axis(points, np.broadcast_to(idx[:, None, :, None], (B, L, n_keep, 3)), axis=2)
+    if noise_m > 0:
+        out = out + rng.normal(0.0, noise_m, out.shape).astype(out.dtype)
+    return out
+
+
+def canonical_yaw(points: np.ndarray, minor: np.ndarray | bool = False) -> np.ndarray:
+    """points (..., n, 3) -> (...,) yaw [rad] of the set's horizontal principal axis — the major axis, or the
+    minor one where ``minor`` (...,) is true (objects wider than long, e.g. pedestrians: their minor axis is the
+    walking direction) — its sign fixed by the third moment along the axis (so the same shape always gets the same
+    frame; ambiguous only for shapes symmetric under a half turn, e.g. the walker)."""
+    xy = points[..., :2] - points[..., :2].mean(axis=-2, keepdims=True)
+    cov = np.einsum("...ni,...nj->...ij", xy, xy)
+    _, vec = np.linalg.eigh(cov)
+    axis = np.where(np.asarray(minor)[..., None], vec[..., :, 0], vec[..., :, 1])  # (..., 2)
+    proj = np.einsum("...ni,...i->...n", xy, axis)
+    sign = np.where((proj ** 3).sum(axis=-1) < 0, -1.0, 1.0)
+    return np.arctan2(sign * axis[..., 1], sign * axis[..., 0])
+
+
+def rotate_yaw(points: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Rotate (..., n, 3) points about z by yaw_rad (...,) (broadcast over the leading axes)."""
+    c, s = np.cos(yaw_rad)[..., None], np.sin(yaw_rad)[..., None]
+    x, y = points[..., 0], points[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y, points[..., 2]], axis=-1).astype(points.dtype)
+
+
+class WindowSampler:
+    """Random windows of ``length`` consecutive steps of one object (see the module docstring for the layout)."""
+
+    def __init__(self, trajectories: list[ObjectTrajectory], length: int, seed: int = 0,
+                 augment: AugmentConfig | None = None, canonical: bool = False,
+                 minor_axis_classes: tuple[int, ...] = ()) -> None:
+        if length < 3:
+            raise ConfigError(f"window length {length} < 3 (context, current, next)")
+        self.trajs = [o for o in trajectories if len(o.t_s) >= length]
+        if not self.trajs:
+            longest = max((len(o.t_s) for o in trajectories), default=0)
+            raise ConfigError(f"no object trajectory has {length} steps (the longest has {longest}); use longer "
+                              "sequences")
+        self.length = length
+        self.rng = np.random.default_rng(seed)
+        self.augment = augment
+        self.canonical = canonical
+        self.minor_axis_classes = tuple(minor_axis_classes)
+        self.n_windows = np.array([len(o.t_s) - length + 1 for o in self.trajs])
+
+    def sample(self, batch: int) -> dict[str, np.ndarray]:
+        """points (B, L, n, 3) float32 relative to the anchor (and, when ``canonical``, rotated by −yaw_rad about z),
+        anchor_m (B, 3), yaw_rad (B,), action (B, L−1), pure (B, L−1), heading_rad (B, L), class_id (B,)."""
+        p = self.n_windows / self.n_windows.sum()
+        oi = self.rng.choice(len(self.trajs), size=batch, p=p)
+        return self.windows([(int(i), int(self.rng.integers(0, self.n_windows[i]))) for i in oi])
+
+    def windows(self, picks: list[tuple[int, int]]) -> dict[str, np.ndarray]:
+        """The windows (trajectory index, first step) as in :meth:`sample`."""
+        L = self.length
+        pts = np.stack([self.trajs[i].points_m[s:s + L] for i, s in picks])  # (B, L, N, 3)
+        if self.augment is not None:
+            a = self.augment
+            n_keep = int(self.rng.integers(a.min_points, pts.shape[2] + 1))
+            pts = subsample_points(pts, n_keep, self.rng, a.partial_prob, a.noise_m)
+        anchor = pts[:, 1].mean(axis=1)  # (B, 3)
+        rel = (pts - anchor[:, None, None]).astype(np.float32)
+        cls = np.array([self.trajs[i].class_id for i, _ in picks])
+        yaw = canonical_yaw(rel[:, 1], np.isin(cls, self.minor_axis_classes)) if self.canonical else \
+            np.zeros(len(rel))
+        if self.canonical:
+            rel = rotate_yaw(rel, -yaw[:, None])
+        return {"points": rel, "anchor_m": anchor, "yaw_rad": yaw,
+                "action": np.stack([self.trajs[i].action[s:s + L - 1] for i, s in picks]),
+                "pure": np.stack([self.trajs[i].pure[s:s + L - 1] for i, s in picks]),
+                "heading_rad": np.stack([self.trajs[i].heading_rad[s:s + L] for i, s in picks]),
+                "class_id": cls}

@@ -1,0 +1,230 @@
+"""The world-model networks: state encoder, latent-action model, space-time dynamics predictor, point decoder.
+
+Shapes: B batch, L window steps, n points per object and step, T = 1 + n_shape_tokens latent tokens per step,
+d = token_dim, C = context steps of the predictor (t−1, t), A = action_dim.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from genie4d_core.worldmodel.vq import VectorQuantizer, VQOutput
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the world model (stored in every checkpoint)."""
+
+    token_dim: int = 32
+    """d: width of one latent token."""
+    n_shape_tokens: int = 1
+    """Shape tokens per step (plus one pose token)."""
+    point_hidden: int = 64
+    """Per-point MLP width of the PointNet encoder."""
+    mlp_hidden: int = 128
+    """Hidden width of the encoder heads, the latent-action MLP and the decoder."""
+    cond_dim: int = 32
+    """Width of the action embedding that drives the AdaLN modulations."""
+    action_dim: int = 16
+    """A: latent-action (codebook vector) dimension."""
+    n_codes: int = 8
+    """Codebook size (the number of latent actions)."""
+    width: int = 64
+    """Predictor transformer width."""
+    heads: int = 4
+    """Attention heads of the predictor."""
+    depth: int = 2
+    """Space-time blocks of the predictor."""
+    context: int = 2
+    """C: steps the predictor sees (t−1, t)."""
+    decoder_points: int = 64
+    """Points the decoder emits per object."""
+    pose_scale_m: float = 2.0
+    """Centroid offsets are divided by this before the pose MLP [m]."""
+    canonical_yaw: bool = False
+    """Inputs are rotated about z into the frame of the current step's principal horizontal axis
+    (``data.canonical_yaw``), so that motions are seen in an object-aligned frame."""
+    minor_axis_classes: tuple[int, ...] = ()
+    """Class ids whose canonical axis is the minor horizontal axis (pedestrians: wider than long)."""
+
+    @property
+    def n_tokens(self) -> int:
+        return 1 + self.n_shape_tokens
+
+    @property
+    def latent_dim(self) -> int:
+        return self.n_tokens * self.token_dim
+
+
+def _mlp(i: int, h: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, o))
+
+
+class StateEncoder(nn.Module):
+    """Point set of one object (relative to the window anchor) -> latent tokens: a pose token from the set's
+    centroid and shape tokens from a PointNet (per-point MLP, max + mean pooling) over the centred points, then a
+    non-affine BatchNorm over the flattened latent (training: batch statistics; eval: running statistics)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        h = cfg.point_hidden
+        self.point = nn.Sequential(nn.Linear(3, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, 2 * h))
+        self.shape = _mlp(4 * h, cfg.mlp_hidden, cfg.n_shape_tokens * cfg.token_dim)
+        self.pose = _mlp(3 + 4 * h, cfg.mlp_hidden, cfg.token_dim)
+        # LeWM-style projector end: a non-affine BatchNorm over the batch keeps every latent dimension at unit
+        # variance while training (SIGReg then shapes the joint distribution); running statistics at inference.
+        self.norm = nn.BatchNorm1d(cfg.n_tokens * cfg.token_dim, affine=False, momentum=0.01)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """points (..., n, 3) [m, relative to the anchor] -> z (..., T, d)."""
+        lead = points.shape[:-2]
+        p = points.reshape(-1, *points.shape[-2:])
+        c = p.mean(dim=1)  # (B', 3)
+        f = self.point(p - c[:, None])  # (B', n, 2h)
+        g = torch.cat([f.max(dim=1).values, f.mean(dim=1)], dim=1)  # (B', 4h)
+        shape = self.shape(g).reshape(len(p), self.cfg.n_shape_tokens, self.cfg.token_dim)
+        pose = self.pose(torch.cat([c / self.cfg.pose_scale_m, g], dim=1))[:, None]
+        z = self.norm(torch.cat([pose, shape], dim=1).flatten(1))
+        return z.reshape(*lead, self.cfg.n_tokens, self.cfg.token_dim)
+
+
+class LatentActionModel(nn.Module):
+    """(z_t, z_{t+1}) -> continuous latent action -> 8-entry codebook (straight-through)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        D = cfg.latent_dim
+        self.net = _mlp(3 * D, cfg.mlp_hidden, cfg.action_dim)
+        self.vq = VectorQuantizer(cfg.n_codes, cfg.action_dim)
+
+    def encode(self, z_t: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
+        """z_t, z_next (B, T, d) -> (B, A) continuous latent actions."""
+        a, b = z_t.flatten(1), z_next.flatten(1)
+        return self.net(torch.cat([a, b, b - a], dim=1))
+
+    def forward(self, z_t: torch.Tensor, z_next: torch.Tensor) -> VQOutput:
+        return self.vq(self.encode(z_t, z_next))
+
+
+class AdaLN(nn.Module):
+    """LayerNorm without affine whose shift / scale / gate come from the action vector (zero-initialised, so every
+    block starts as the identity)."""
+
+    def __init__(self, width: int, cond_dim: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(width, elementwise_affine=False)
+        self.mod = nn.Linear(cond_dim, 3 * width)
+        nn.init.zeros_(self.mod.weight)
+        nn.init.zeros_(self.mod.bias)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, ..., w), cond (B, c) -> (modulated normalised x, gate (B, 1.., w))."""
+        shift, scale, gate = self.mod(cond).chunk(3, dim=-1)
+        view = (x.shape[0],) + (1,) * (x.ndim - 2) + (x.shape[-1],)
+        return self.norm(x) * (1 + scale.view(view)) + shift.view(view), gate.view(view)
+
+
+class SpaceTimeBlock(nn.Module):
+    """Spatial attention (tokens of one step), causal temporal attention (one token over the context steps) and an
+    MLP, each AdaLN-conditioned on the action and gated."""
+
+    def __init__(self, width: int, heads: int, cond_dim: int) -> None:
+        super().__init__()
+        self.n1, self.n2, self.n3 = AdaLN(width, cond_dim), AdaLN(width, cond_dim), AdaLN(width, cond_dim)
+        self.space = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.time = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.mlp = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(), nn.Linear(2 * width, width))
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x (B, C, T, w), cond (B, c) -> (B, C, T, w)."""
+        B, C, T, w = x.shape
+        h, g = self.n1(x, cond)
+        hs = h.reshape(B * C, T, w)
+        x = x + g * self.space(hs, hs, hs, need_weights=False)[0].reshape(B, C, T, w)
+        h, g = self.n2(x, cond)
+        ht = h.transpose(1, 2).reshape(B * T, C, w)
+        mask = torch.triu(torch.ones(C, C, dtype=torch.bool), diagonal=1)
+        at = self.time(ht, ht, ht, attn_mask=mask, need_weights=False)[0]
+        x = x + g * at.reshape(B, T, C, w).transpose(1, 2)
+        h, g = self.n3(x, cond)
+        return x + g * self.mlp(h)
+
+
+class DynamicsPredictor(nn.Module):
+    """g_ψ(z_{t−C+1..t}, a_t) -> ẑ_{t+1} = z_t + Δ (small space-time transformer, AdaLN action conditioning)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        self.inp = nn.Linear(cfg.token_dim, w)
+        self.pos_token = nn.Parameter(torch.randn(cfg.n_tokens, w) * 0.02)
+        self.pos_time = nn.Parameter(torch.randn(cfg.context, w) * 0.02)
+        self.cond = nn.Sequential(nn.Linear(cfg.action_dim, cfg.cond_dim), nn.GELU(),
+                                  nn.Linear(cfg.cond_dim, cfg.cond_dim))
+        self.blocks = nn.ModuleList(SpaceTimeBlock(w, cfg.heads, cfg.cond_dim) for _ in range(cfg.depth))
+        self.out_norm = nn.LayerNorm(w)
+        self.out = nn.Linear(w, cfg.token_dim)
+
+    def forward(self, context: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """context (B, C, T, d) latents of steps t−C+1..t, action (B, A) codebook vectors -> ẑ_{t+1} (B, T, d)."""
+        x = self.inp(context) + self.pos_token[None, None] + self.pos_time[None, :, None]
+        cond = self.cond(action)
+        for blk in self.blocks:
+            x = blk(x, cond)
+        return context[:, -1] + self.out(self.out_norm(x[:, -1]))
+
+
+class PointDecoder(nn.Module):
+    """Latent (B, T, d) -> (B, decoder_points, 3) point set relative to the anchor: a centroid plus local offsets."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.net = _mlp(cfg.latent_dim, cfg.mlp_hidden, 3 + 3 * cfg.decoder_points)
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (points (B, P, 3), centroid (B, 3)) [m, relative to the anchor]."""
+        o = self.net(z.flatten(1))
+        c = o[:, :3] * self.cfg.pose_scale_m
+        local = o[:, 3:].reshape(len(z), self.cfg.decoder_points, 3)
+        local = local - local.mean(dim=1, keepdim=True)
+        return c[:, None] + local, c
+
+
+class WorldModel(nn.Module):
+    """Encoder + latent-action model + predictor + decoder."""
+
+    def __init__(self, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or ModelConfig()
+        self.encoder = StateEncoder(self.cfg)
+        self.lam = LatentActionModel(self.cfg)
+        self.predictor = DynamicsPredictor(self.cfg)
+        self.decoder = PointDecoder(self.cfg)
+
+    def parameter_counts(self) -> dict[str, int]:
+        return {k: sum(p.numel() for p in m.parameters())
+                for k, m in (("encoder", self.encoder), ("latent_action", self.lam), ("predictor", self.predictor),
+                             ("decoder", self.decoder), ("total", self))}
+
+    def rollout(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """context (B, C, T, d), actions (B, K) int code indices -> (B, K, T, d) predicted latents of the next K
+        steps (each prediction is fed back as context)."""
+        ctx = list(context.unbind(1))
+        out = []
+        for k in range(actions.shape[1]):
+            a = self.lam.vq.lookup(actions[:, k])
+            z = self.predictor(torch.stack(ctx[-self.cfg.context:], dim=1), a)
+            out.append(z)
+            ctx.append(z)
+        return torch.stack(out, dim=1)
+
+
+def chamfer_m(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a (B, P, 3), b (B, Q, 3) -> (B,) symmetric mean nearest-neighbour distance ½(a→b + b→a) [m]."""
+    d = torch.cdist(a, b)
+    return 0.5 * (d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1))

@@ -1,0 +1,255 @@
+"""Runtime API of the world model (used by the ROS ``world_model`` node): keep a rolling per-object latent state from
+observed 4D points, infer the latent action between consecutive observations, and roll objects forward under a
+user-chosen action (codebook index).
+
+Objects: points whose ``label`` is a dynamic class (``CLASS_TABLE`` ``dynamic``) are grouped by ``track_id`` or
+``instance`` when the array has such a field (non-zero), else by label and 3D proximity (single-linkage clusters,
+1 m); groups are associated with the objects of the previous observation by nearest centroid (< 1.5 m) when no ids
+are given. Each object keeps its last two observed point sets; they are re-expressed relative to the newest
+centroid (the translation anchor) and encoded, so the latents of one object always share one frame.
+
+Observations are expected about ``step_s`` apart (the model's time step); gaps that deviate by more than 50 % are
+accepted and counted in ``irregular_steps``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from genie4d_core.errors import ConfigError, Genie4DError
+from genie4d_core.synth.scene import CLASS_TABLE
+from genie4d_core.worldmodel.data import canonical_yaw, rotate_yaw
+
+DYNAMIC_CLASS_IDS = frozenset(c.class_id for c in CLASS_TABLE if c.dynamic)
+ROLLOUT_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("t", np.float32),
+                          ("label", np.uint32)])
+CLUSTER_LINK_M = 1.0
+ASSOCIATE_M = 1.5
+MIN_OBJECT_POINTS = 8
+
+
+@dataclass(frozen=True)
+class InferredAction:
+    """The latent action of one object between the previous and the current observation."""
+
+    object_id: int
+    action: int
+    probabilities: np.ndarray
+    """(codebook_size,) softmax over negative code distances; sums to 1."""
+
+
+@dataclass
+class _Object:
+    object_id: int
+    label: int
+    history: list[np.ndarray] = field(default_factory=list)
+    """Last observed point sets (n, 3) world [m], oldest first (at most 2)."""
+    last_action: int | None = None
+
+
+def _cluster(points: np.ndarray, link_m: float) -> np.ndarray:
+    """(N, 3) -> (N,) cluster index (single linkage at link_m, via a KD-tree)."""
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
+    from scipy.sparse import coo_matrix
+
+    n = len(points)
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
+        coo_matrix((n, n))
+    return connected_components(g, directed=False)[1]
+
+
+class WorldModelRunner:
+    """Stateful inference around a trained :class:`~genie4d_core.worldmodel.model.WorldModel`."""
+
+    def __init__(self, model, step_s: float, n_points: int) -> None:
+        self.model = model.eval()
+        self.codebook_size: int = model.cfg.n_codes
+        self.step_s: float = float(step_s)
+        self.n_points = int(n_points)
+        self.objects: dict[int, _Object] = {}
+        self._next_id = 1
+        self._last_stamp_s: float | None = None
+        self.irregular_steps = 0
+        self.dropped_groups = 0
+        self._rng = np.random.default_rng(0)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path | None = None) -> WorldModelRunner:
+        """Load a checkpoint (None = the shipped ``checkpoints/default.pt``)."""
+        from genie4d_core.worldmodel.evaluate import DEFAULT_CHECKPOINT
+        from genie4d_core.worldmodel.train import load_checkpoint
+
+        torch.set_num_threads(1)
+        model, cfg, _ = load_checkpoint(Path(path) if path is not None else DEFAULT_CHECKPOINT)
+        return cls(model, cfg.data.step_s, cfg.data.n_points)
+
+    # ------------------------------------------------------------------ observation
+    def _groups(self, points: np.ndarray) -> list[tuple[int | None, int, np.ndarray]]:
+        names = points.dtype.names or ()
+        missing = [f for f in ("x", "y", "z", "label") if f not in names]
+        if missing:
+            raise ConfigError(f"observe: points need fields x, y, z, label; missing {', '.join(missing)}")
+        xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
+        label = points["label"].astype(np.int64)
+        finite = np.isfinite(xyz).all(axis=1)
+        dyn = finite & np.isin(label, list(DYNAMIC_CLASS_IDS))
+        ids = None
+        for f in ("track_id", "instance"):
+            if f in names:
+                ids = points[f].astype(np.int64)
+                break
+        out: list[tuple[int | None, int, np.ndarray]] = []
+        if ids is not None and np.any(ids[dyn] > 0):
+            for i in np.unique(ids[dyn & (ids > 0)]):
+                sel = dyn & (ids == i)
+                lab = int(np.bincount(label[sel]).argmax())
+                out.append((int(i), lab, xyz[sel]))
+            return out
+        for lab in np.unique(label[dyn]):
+            sel = np.flatnonzero(dyn & (label == lab))
+            cl = _cluster(xyz[sel], CLUSTER_LINK_M)
+            for c in np.unique(cl):
+                out.append((None, int(lab), xyz[sel[cl == c]]))
+        return out
+
+    def _associate(self, groups: list[tuple[int | None, int, np.ndarray]]) -> dict[int, tuple[int, np.ndarray]]:
+        result: dict[int, tuple[int, np.ndarray]] = {}
+        free = {k: o for k, o in self.objects.items() if o.history}
+        for gid, lab, pts in sorted(groups, key=lambda g: -len(g[2])):
+            if len(pts) < MIN_OBJECT_POINTS:
+                self.dropped_groups += 1
+                continue
+            if gid is not None:
+                oid = gid
+            else:
+                c = pts.mean(axis=0)
+                best, best_d = None, ASSOCIATE_M
+                for k, o in free.items():
+                    if o.label == lab and k not in result:
+                        d = float(np.linalg.norm(o.history[-1].mean(axis=0) - c))
+                        if d < best_d:
+                            best, best_d = k, d
+                if best is None:
+                    while self._next_id in self.objects or self._next_id in result:
+                        self._next_id += 1
+                    best = self._next_id
+                oid = best
+            result[oid] = (lab, pts)
+        return result
+
+    def _fixed_size(self, pts: np.ndarray) -> np.ndarray:
+        n = self.n_points
+        if len(pts) == n:
+            return pts
+        idx = self._rng.choice(len(pts), n, replace=len(pts) < n) if len(pts) < n else \
+            np.sort(self._rng.choice(len(pts), n, replace=False))
+        return pts[idx]
+
+    @torch.no_grad()
+    def _encode(self, obj: _Object) -> tuple[torch.Tensor, np.ndarray, float]:
+        """(z (C, T, d) of the history relative to the newest centroid (rotated into the newest step's canonical
+        frame when the model uses one), anchor (3,), yaw [rad])."""
+        anchor = obj.history[-1].mean(axis=0)
+        hist = np.stack([self._fixed_size(h) - anchor for h in obj.history])
+        if len(hist) == 1:
+            hist = np.concatenate([hist, hist])  # no motion seen yet: the context repeats the only state
+        minor = obj.label in self.model.cfg.minor_axis_classes
+        yaw = float(canonical_yaw(hist[-1], minor)) if self.model.cfg.canonical_yaw else 0.0
+        if yaw:
+            hist = rotate_yaw(hist, np.full(len(hist), -yaw))
+        z = self.model.encoder(torch.as_tensor(hist, dtype=torch.float32))
+        return z, anchor, yaw
+
+    def observe(self, points: np.ndarray, stamp_s: float) -> list[InferredAction]:
+        """Take one observation (structured array: float x, y, z [m, odom frame], uint label, optional track_id /
+        instance) at ``stamp_s``; returns the latent action of every object seen in this and the previous call
+        (empty on the first call). Objects not seen in this observation are forgotten."""
+        if not isinstance(points, np.ndarray) or points.dtype.names is None:
+            raise ConfigError("observe: points must be a numpy structured array with fields x, y, z, label")
+        if not np.isfinite(stamp_s):
+            raise ConfigError(f"observe: stamp_s must be finite, got {stamp_s}")
+        if self._last_stamp_s is not None:
+            dt = stamp_s - self._last_stamp_s
+            if dt <= 0:
+                raise ConfigError(f"observe: stamp {stamp_s} s not after the previous one ({self._last_stamp_s} s)")
+            if abs(dt - self.step_s) > 0.5 * self.step_s:
+                self.irregular_steps += 1
+        self._last_stamp_s = float(stamp_s)
+        seen = self._associate(self._groups(points))
+        out: list[InferredAction] = []
+        new: dict[int, _Object] = {}
+        for oid, (lab, pts) in seen.items():
+            obj = self.objects.get(oid) or _Object(oid, lab)
+            obj.label = lab
+            had_history = bool(obj.history)
+            obj.history = [*obj.history, pts][-2:]
+            new[oid] = obj
+            if had_history:
+                z, _, _ = self._encode(obj)
+                with torch.no_grad():
+                    e = self.model.lam.encode(z[-2:-1], z[-1:])
+                    d = self.model.lam.vq.distances(e)[0]
+                    cb = self.model.lam.vq.codebook
+                    scale = float((torch.cdist(cb, cb) ** 2).sum() / max(len(cb) * (len(cb) - 1), 1))
+                    p = torch.softmax(-d / max(0.1 * scale, 1e-9), dim=0).double().numpy()
+                p = p / p.sum()
+                a = int(np.argmin(d.numpy()))
+                obj.last_action = a
+                out.append(InferredAction(oid, a, p))
+        self.objects = new
+        return out
+
+    # ------------------------------------------------------------------ rollout
+    def _check_action(self, action: int, name: str = "action") -> int:
+        if isinstance(action, bool) or not isinstance(action, (int, np.integer)):
+            raise ConfigError(f"{name} must be an integer codebook index in [0, {self.codebook_size}), got "
+                              f"{action!r}")
+        if not 0 <= int(action) < self.codebook_size:
+            raise ConfigError(f"{name} {int(action)} is outside the codebook: valid latent actions are 0.."
+                              f"{self.codebook_size - 1}")
+        return int(action)
+
+    @torch.no_grad()
+    def rollout(self, action: int, horizon: int, object_id: int | None = None) -> list[np.ndarray]:
+        """Roll the tracked objects ``horizon`` steps: ``object_id`` (or every object when None) under ``action``,
+        the other objects under their last inferred action (stop-like 'hold' when none was inferred yet: their
+        last points are kept still). Returns one structured array (``ROLLOUT_DTYPE``: x y z t label) per step,
+        t = seconds after the last observation."""
+        a = self._check_action(action)
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ConfigError(f"horizon must be an integer >= 1, got {horizon!r}")
+        if not self.objects:
+            raise Genie4DError("rollout: no state yet — call observe() with points of at least one dynamic object "
+                               "first")
+        if object_id is not None and object_id not in self.objects:
+            raise ConfigError(f"rollout: unknown object_id {object_id}; tracked objects: "
+                              f"{sorted(self.objects)}")
+        steps: list[list[np.ndarray]] = [[] for _ in range(int(horizon))]
+        for oid, obj in self.objects.items():
+            act = a if object_id is None or oid == object_id else obj.last_action
+            if act is None:
+                pts = obj.history[-1]
+                for k in range(int(horizon)):
+                    steps[k].append(self._pack(pts, (k + 1) * self.step_s, obj.label))
+                continue
+            z, anchor, yaw = self._encode(obj)
+            zs = self.model.rollout(z[None], torch.full((1, int(horizon)), act, dtype=torch.long))[0]
+            dec, _ = self.model.decoder(zs)
+            dec = rotate_yaw(dec.numpy().astype(np.float64), np.full(len(dec), yaw)) + anchor
+            for k in range(int(horizon)):
+                steps[k].append(self._pack(dec[k], (k + 1) * self.step_s, obj.label))
+        return [np.concatenate(s) if s else np.zeros(0, ROLLOUT_DTYPE) for s in steps]
+
+    @staticmethod
+    def _pack(xyz: np.ndarray, t_s: float, label: int) -> np.ndarray:
+        out = np.zeros(len(xyz), ROLLOUT_DTYPE)
+        out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        out["t"] = t_s
+        out["label"] = label
+        return out
