@@ -6,7 +6,9 @@ from genie4d_core.config.nodes import (
     NODE_SCHEMAS,
     IngestSettings,
     MapSettings,
+    Semantic4DSettings,
     VigsSlamSettings,
+    WorldModelSettings,
     register_schema,
 )
 from genie4d_core.config.schema import ParamSpec, build, field_docs, flatten, group, setting, to_flat
@@ -16,7 +18,9 @@ __all__ = [
     "IngestSettings",
     "MapSettings",
     "ParamSpec",
+    "Semantic4DSettings",
     "VigsSlamSettings",
+    "WorldModelSettings",
     "build",
     "field_docs",
     "flatten",

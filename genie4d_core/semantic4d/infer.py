@@ -317,6 +317,13 @@ class Semantic4DRunner:
                 raise ConfigError(f"label probe reads encoder {self.probe.cfg.encoder} but the model uses {enc_cfg}")
             self.encoder = build_encoder(enc_cfg)
         self.refiner, self.refiner_status = load_refiner_auto(self.cfg.refiner)
+        if self.refiner is not None:
+            try:
+                self.refiner.check_backbone(self.model)  # a refiner only fits the backbone it was trained on
+            except ConfigError as exc:
+                if self.cfg.refiner != "auto":
+                    raise
+                self.refiner, self.refiner_status = None, f"refiner not used: {exc}"
         log.info(self.refiner_status)
         self.reference: _Reference | None = None
         self.since_anchor = 0

@@ -23,16 +23,17 @@ import threading
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from genie4d_msgs.msg import Keyframe
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
+from genie4d_core.config import Semantic4DSettings
 from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry import make_T, quat_xyzw_to_matrix
 from genie4d_ros import conversions as conv
 from genie4d_ros.nodes._main import run_node
+from genie4d_ros.params import declare_settings
 
 
 def keyframe_to_input(msg: Keyframe):
@@ -92,55 +93,30 @@ class Semantic4DNode(Node):
     def __init__(self, **kwargs):
         super().__init__("semantic4d", **kwargs)
 
-        def d(text: str, lo=None, hi=None, integer: bool = False) -> ParameterDescriptor:
-            desc = ParameterDescriptor(description=text)
-            if integer and lo is not None:
-                desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
-            elif lo is not None:
-                desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
-            return desc
-
-        p = self.declare_parameter
-        p("nice", 19, d("niceness added to this process at start-up (0 = same priority as the odometry)", 0, 19, True))
-        self.niceness = lower_priority(int(self.get_parameter("nice").value), self.get_logger())
+        cfg = self.settings = declare_settings(self, Semantic4DSettings)  # cheap: no torch yet
+        self.niceness = lower_priority(cfg.nice, self.get_logger())
         # Subscribe BEFORE importing torch and loading the models (a few seconds): keyframes published meanwhile wait
         # in the reliable reader's history (depth 5) instead of being lost at start-up.
-        p("queue_size", 4, d("keyframes waiting for inference; the oldest is dropped beyond", 1, 100, True))
         self.counts = {"keyframes": 0, "bad_keyframes": 0, "dropped_queue_full": 0, "published": 0, "points": 0,
                        "inference_errors": 0}
         self.last: dict = {}
         self._lock = threading.Lock()
-        self._queue: queue.Queue = queue.Queue(maxsize=int(self.get_parameter("queue_size").value))
+        self._queue: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
         self._stop = threading.Event()
         self.create_subscription(Keyframe, "genie4d/keyframe", self.on_keyframe,
                                  QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
 
         from genie4d_core.semantic4d.infer import RunnerConfig, Semantic4DRunner
 
-        base = RunnerConfig()
-        p("odom_frame", "odom", d("frame of the published points (the keyframe pose's parent)"))
-        p("checkpoint", "", d("pairwise-model checkpoint (empty = shipped adapter_semloss.pt)"))
-        p("labels_checkpoint", "", d("label-probe checkpoint (empty = shipped labels.pt, 'none' = no labels)"))
-        p("refiner", base.refiner, d("auto (use the diffusion refiner if installed), none, or a checkpoint path"))
-        p("reanchor_every", base.reanchor_every, d("keyframes per reference keyframe", 1, 1000, True))
-        p("clip_window", base.clip_window, d("keyframe results per message (newest + older)", 1, 64, True))
-        p("max_points", base.max_points, d("points per message at most", 1, 1_000_000, True))
-        p("target_height", base.target_height, d("model input rows [px]", 16, 1024, True))
-        p("max_width", base.max_width, d("model input columns at most [px]", 16, 4096, True))
-        p("min_track_confidence", base.min_track_confidence, d("drop points below this track confidence", 0.0, 0.99))
-        p("min_baseline_m", base.min_baseline_m, d("VIO baseline for a scale estimate [m]", 0.001, 100.0))
-        p("prior_depth_m", base.prior_depth_m, d("median depth assumed before any scale estimate [m]", 0.1, 1000.0))
-        p("threads", base.threads, d("torch threads", 1, 64, True))
-        g = lambda name: self.get_parameter(name).value  # noqa: E731
-        self.odom_frame = g("odom_frame")
-        cfg = RunnerConfig(checkpoint=g("checkpoint") or None, labels_checkpoint=g("labels_checkpoint") or None,
-                           refiner=g("refiner"), reanchor_every=int(g("reanchor_every")),
-                           clip_window=int(g("clip_window")), max_points=int(g("max_points")),
-                           target_height=int(g("target_height")), max_width=int(g("max_width")),
-                           min_track_confidence=float(g("min_track_confidence")),
-                           min_baseline_m=float(g("min_baseline_m")), prior_depth_m=float(g("prior_depth_m")),
-                           threads=int(g("threads")))
-        self.runner = Semantic4DRunner(cfg)  # ConfigError -> run_node exits 2 with the message
+        self.odom_frame = cfg.odom_frame
+        runner_cfg = RunnerConfig(checkpoint=cfg.checkpoint or None, labels_checkpoint=cfg.labels_checkpoint or None,
+                                  refiner=cfg.refiner, reanchor_every=cfg.reanchor_every,
+                                  clip_window=cfg.clip_window, max_points=cfg.max_points,
+                                  target_height=cfg.target_height, max_width=cfg.max_width,
+                                  min_track_confidence=cfg.min_track_confidence,
+                                  min_baseline_m=cfg.min_baseline_m, prior_depth_m=cfg.prior_depth_m,
+                                  threads=cfg.threads)
+        self.runner = Semantic4DRunner(runner_cfg)  # ConfigError -> run_node exits 2 with the message
         self.get_logger().info(f"semantic4d ready: {self.runner.refiner_status}; labels "
                                f"{', '.join(self.runner.label_names)}")
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,

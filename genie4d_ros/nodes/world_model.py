@@ -23,15 +23,16 @@ import threading
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from genie4d_msgs.msg import ActionToken
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
+from genie4d_core.config import WorldModelSettings
 from genie4d_core.errors import Genie4DError
 from genie4d_ros import conversions as conv
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.nodes.semantic4d import lower_priority
+from genie4d_ros.params import declare_settings
 
 OBS_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "<u4")])
 
@@ -68,20 +69,9 @@ def rollout_cloud(steps: list[np.ndarray]) -> np.ndarray:
 class WorldModelNode(Node):
     def __init__(self, **kwargs):
         super().__init__("world_model", **kwargs)
-        p = self.declare_parameter
-        p("nice", 19, ParameterDescriptor(
-            description="niceness added to this process at start-up (0 = same priority as the odometry)",
-            integer_range=[IntegerRange(from_value=0, to_value=19, step=1)]))
-        self.niceness = lower_priority(int(self.get_parameter("nice").value), self.get_logger())
-        p("checkpoint", "", ParameterDescriptor(description="world-model checkpoint (empty = the shipped default)"))
-        p("horizon", 1, ParameterDescriptor(description="rollout steps for a token with horizon 0",
-                                            integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)]))
-        p("max_horizon", 100, ParameterDescriptor(description="longest rollout [steps]; longer requests are capped",
-                                                  integer_range=[IntegerRange(from_value=1, to_value=10000, step=1)]))
-        p("frame_id", "odom", ParameterDescriptor(description="frame of the rollout when no points arrived yet"))
-        g = lambda name: self.get_parameter(name).value  # noqa: E731
-        self.horizon, self.max_horizon = int(g("horizon")), int(g("max_horizon"))
-        self.frame_id = g("frame_id")
+        cfg = self.settings = declare_settings(self, WorldModelSettings)
+        self.niceness = lower_priority(cfg.nice, self.get_logger())
+        self.horizon, self.max_horizon, self.frame_id = cfg.horizon, cfg.max_horizon, cfg.frame_id
         self.counts = {"points4d": 0, "observed": 0, "latent_actions": 0, "tokens": 0, "rollouts": 0,
                        "tokens_dropped": 0, "bad_points4d": 0, "errors": 0}
         self.last_stamp = None
@@ -95,9 +85,9 @@ class WorldModelNode(Node):
             self.get_logger().error(self.unavailable)
         else:
             try:
-                self.runner = WorldModelRunner.from_checkpoint(g("checkpoint") or None)
+                self.runner = WorldModelRunner.from_checkpoint(cfg.checkpoint or None)
             except Genie4DError as exc:
-                if g("checkpoint"):
+                if cfg.checkpoint:
                     raise  # a checkpoint the user named: refuse the configuration (exit 2)
                 self.unavailable = f"world model not available (no shipped checkpoint: {exc})"
                 self.get_logger().error(self.unavailable)

@@ -89,3 +89,15 @@ def test_missing_file_is_a_clear_error(tmp_path: Path) -> None:
         load_params_file(tmp_path / "nope.yaml")
     with pytest.raises(ConfigError, match="unknown preset 'mars'"):
         load_preset("mars")
+
+
+def test_semantic4d_settings_defaults_match_the_runner_config() -> None:
+    from genie4d_core.config import Semantic4DSettings
+    from genie4d_core.semantic4d.infer import RunnerConfig
+
+    node, runner = Semantic4DSettings(), RunnerConfig()
+    for name in ("refiner", "reanchor_every", "clip_window", "max_points", "target_height", "max_width",
+                 "min_track_confidence", "min_baseline_m", "prior_depth_m", "threads"):
+        assert getattr(node, name) == getattr(runner, name), name
+    assert (node.checkpoint or None) == runner.checkpoint
+    assert (node.labels_checkpoint or None) == runner.labels_checkpoint

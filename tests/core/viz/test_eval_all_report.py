@@ -122,12 +122,10 @@ def test_report_json_and_eval_vio_agree_on_a_short_sequence(tmp_path) -> None:
     for key, t in results["tables"].items():
         for field in ("machine", "data", "alignment", "command"):
             assert t["meta"].get(field), (key, field)
-    for key in ("apd", "chamfer", "ablation", "latency"):  # landed with issue #7
+    # landed with issues #7 (apd, chamfer, ablation, latency), #8 (refiner) and #9 (world_model)
+    for key in ("apd", "chamfer", "ablation", "latency", "refiner", "world_model"):
         assert results["tables"][key]["status"] == "ok", (key, results["tables"][key].get("reason"))
-    for key, issue in (("world_model", "#9"),):
-        assert results["tables"][key]["status"] == "not_available"
-        assert f"issue {issue}" in results["tables"][key]["reason"] or issue in results["tables"][key]["reason"]
-        assert "not landed" in cells.na[key]
+    assert not cells.na, f"tables not available: {cells.na}"
     assert "genie4d eval all --seed-list 1000 --duration 3" in html
     assert (tmp_path / "all" / "ate_euroc_1000.png").stat().st_size > 10_000
 
