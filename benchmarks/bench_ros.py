@@ -8,7 +8,9 @@
    without ``check_fields``: the setter copies the bytes a second time into a new array.array) for comparison.
 2. Latency: ingest + vigs_slam as separate processes on real DDS (localhost, private domain); this process
    subscribes to camera/image_raw and genie4d/odometry and matches them by stamp: latency = receive time of the
-   pose - receive time of its image (p50/p99), plus the achieved replay rate.
+   pose - receive time of its image (p50/p99), plus the achieved replay rate. With ``--full-graph`` the
+   semantic4d and world_model nodes run too (each in its own session, as the launcher starts them) and the
+   latency image -> genie4d/points4d (matched by the keyframe's image stamp) is measured beside it.
 Writes results.json and latency.png into --out.
 """
 from __future__ import annotations
@@ -89,13 +91,19 @@ def bench_conversions() -> dict:
     return out
 
 
-def bench_latency(bag: Path, rate: float, slam_args: list[str] | None = None) -> dict:
+def _percentiles(lat_ms: np.ndarray, prefix: str) -> dict:
+    return {f"{prefix}_p50": float(np.percentile(lat_ms, 50)) if lat_ms.size else None,
+            f"{prefix}_p99": float(np.percentile(lat_ms, 99)) if lat_ms.size else None,
+            f"{prefix}_max": float(lat_ms.max()) if lat_ms.size else None}
+
+
+def bench_latency(bag: Path, rate: float, slam_args: list[str] | None = None, full_graph: bool = False) -> dict:
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import Image, PointCloud2
 
     env = {**os.environ, "ROS_DOMAIN_ID": str(150 + os.getpid() % 50), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
@@ -111,8 +119,15 @@ def bench_latency(bag: Path, rate: float, slam_args: list[str] | None = None) ->
     node.create_subscription(Odometry, "genie4d/odometry",
                              lambda m: pose_rx.setdefault((m.header.stamp.sec, m.header.stamp.nanosec),
                                                           time.monotonic()), 100)
+    points_rx: dict[tuple[int, int], float] = {}
+    node.create_subscription(PointCloud2, "genie4d/points4d",
+                             lambda m: points_rx.setdefault((m.header.stamp.sec, m.header.stamp.nanosec),
+                                                            time.monotonic()), 10)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
+    learned = [subprocess.Popen([sys.executable, "-m", f"genie4d_ros.nodes.{name}"], env=env, start_new_session=True,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+               for name in (("semantic4d", "world_model") if full_graph else ())]
     slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam", "--ros-args", *(slam_args or [])],
                             env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -128,7 +143,7 @@ def bench_latency(bag: Path, rate: float, slam_args: list[str] | None = None) ->
         while time.monotonic() < end:
             ex.spin_once(timeout_sec=0.01)
     finally:
-        for p in (ingest, slam):
+        for p in (ingest, slam, *learned):
             if p.poll() is None:
                 p.terminate()
             p.wait(timeout=20)
@@ -136,13 +151,13 @@ def bench_latency(bag: Path, rate: float, slam_args: list[str] | None = None) ->
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
     lat = np.array([pose_rx[k] - image_rx[k] for k in pose_rx if k in image_rx]) * 1e3
+    lat_points = np.array([points_rx[k] - image_rx[k] for k in points_rx if k in image_rx]) * 1e3
     stamps = sorted(image_rx)
     span = (stamps[-1][0] + stamps[-1][1] * 1e-9) - (stamps[0][0] + stamps[0][1] * 1e-9) if stamps else 0.0
     rx_span = (image_rx[stamps[-1]] - image_rx[stamps[0]]) if stamps else 0.0  # replay only, not process start-up
     return {"bag": str(bag), "requested_rate": rate, "images_received": len(image_rx), "poses": len(pose_rx),
-            "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
-            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
-            "latency_ms_max": float(lat.max()) if lat.size else None,
+            **_percentiles(lat, "latency_ms"), "full_graph": full_graph, "points4d_messages": len(points_rx),
+            **(_percentiles(lat_points, "points4d_latency_ms") if full_graph else {}),
             "achieved_replay_rate": span / rx_span if rx_span > 0 else None, "wall_s_with_startup": wall,
             "_latencies_ms": lat.tolist()}
 
@@ -153,12 +168,15 @@ def main() -> int:
     parser.add_argument("--rate", type=float, default=1.0)
     parser.add_argument("--out", default="out/bench_ros")
     parser.add_argument("--no-map", action="store_true", help="run vigs_slam with map.enable:=false")
+    parser.add_argument("--full-graph", action="store_true",
+                        help="also run semantic4d + world_model and measure image -> genie4d/points4d")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = {"machine": f"{os.cpu_count()} cores", "conversions": bench_conversions()}
     print(json.dumps(results["conversions"], indent=2))
-    latency = bench_latency(Path(args.bag), args.rate, ["-p", "map.enable:=false"] if args.no_map else [])
+    latency = bench_latency(Path(args.bag), args.rate, ["-p", "map.enable:=false"] if args.no_map else [],
+                            full_graph=args.full_graph)
     latency["map_enabled"] = not args.no_map
     lat = latency.pop("_latencies_ms")
     results["latency_image_to_pose"] = latency

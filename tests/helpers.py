@@ -130,3 +130,20 @@ def close_browser(proc, profile: str) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
     shutil.rmtree(profile, ignore_errors=True)
+
+
+def write_video(path, frames: int = 12, size=(96, 64), fps: float = 20.0) -> list[np.ndarray]:
+    """Write an MJPG .avi whose frame k has mean brightness growing with k (so order can be checked after decoding)."""
+    import cv2
+
+    w, h = size
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+    assert writer.isOpened()
+    out = []
+    for k in range(frames):
+        img = np.full((h, w, 3), 10 + 18 * k, np.uint8)
+        img[:, : w // 2, 2] = 200  # a red left half (BGR), to check the channel order
+        writer.write(img)
+        out.append(img)
+    writer.release()
+    return out

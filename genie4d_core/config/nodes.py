@@ -18,11 +18,15 @@ _NOISE = ImuNoise()
 class IngestSettings:
     """``ingest`` node: bag replay or the live capture server."""
 
-    source: str = setting("bag", choices=("bag", "capture"))
-    """Input kind: 'bag' replays a recording; 'capture' runs the phone/desktop capture server ('camera' is served by
-    'genie4d capture --camera N' streaming into source 'capture')."""
+    source: str = setting("bag", choices=("bag", "camera", "capture"))
+    """Input kind: 'bag' replays a recording; 'camera' reads an OpenCV device index or a video file (images only,
+    no IMU); 'capture' runs the phone/desktop capture server."""
     path: str = setting("")
-    """Recording to replay (bag, .mcap, rosbag2/ASL/TUM folder); required for source 'bag'."""
+    """bag: recording to replay (bag, .mcap, rosbag2/ASL/TUM folder); camera: device (/dev/video0) or video file."""
+    camera_hfov_deg: float = setting(60.0, unit="deg", min=1.0, max=179.0)
+    """camera: horizontal field of view of the assumed pinhole when no camera_calibration is given."""
+    camera_calibration: str = setting("")
+    """camera: EuRoC-style sensor.yaml with the intrinsics (empty = pinhole from camera_hfov_deg, logged)."""
     rate: float = setting(1.0, unit="x real time", min=0.01, max=100.0)
     """Replay speed."""
     loop: bool = setting(False)

@@ -15,9 +15,10 @@ same topics are published, CameraInfo from the locked intrinsics of each session
 127.0.0.1, needs the pairing token it prints, records nothing unless ``capture_record_dir`` is set.
 
 Parameters (declared from :class:`genie4d_core.config.IngestSettings`, with descriptions and ranges): ``source``
-(``bag`` | ``capture``), ``path``, ``rate`` (> 0), ``loop`` (restart at the end, stamps shifted forward so they keep
-increasing), ``start_offset_s``, ``publish_clock``, ``image_queue_depth``, ``exit_when_done``, frame names, and the
-``capture_*`` parameters of the capture server.
+(``bag`` | ``camera`` | ``capture``), ``path`` (camera: ``/dev/videoN`` or a video file; images only, intrinsics
+from ``camera_calibration`` or an assumed pinhole of ``camera_hfov_deg``), ``rate`` (> 0), ``loop`` (restart at
+the end, stamps shifted forward so they keep increasing), ``start_offset_s``, ``publish_clock``,
+``image_queue_depth``, ``exit_when_done``, frame names, and the ``capture_*`` parameters of the capture server.
 """
 from __future__ import annotations
 
@@ -48,6 +49,11 @@ from genie4d_ros.params import declare_settings
 SOURCES = ("bag", "capture")
 
 
+IMU_HISTORY = 2000
+"""Writer history of imu/data_raw (10 s at 200 Hz): a reliable subscriber that stalls for a moment still gets every
+sample (KEEP_LAST would otherwise overwrite what it has not acknowledged)."""
+
+
 class IngestNode(Node):
     def __init__(self, **kwargs):
         super().__init__("ingest", **kwargs)
@@ -63,7 +69,8 @@ class IngestNode(Node):
             return
         path = g("path").value
         if not path:
-            raise Genie4DError("ingest: parameter 'path' is required for source 'bag'")
+            hint = " (a device such as /dev/video0, or a video file)" if source_kind == "camera" else ""
+            raise Genie4DError(f"ingest: parameter 'path' is required for source '{source_kind}'{hint}")
         self.rate = float(g("rate").value)
         self.loop = bool(g("loop").value)
         self.start_offset_ns = int(float(g("start_offset_s").value) * 1e9)
@@ -71,7 +78,16 @@ class IngestNode(Node):
         self.exit_when_done = bool(g("exit_when_done").value)
         self.wait_for_subscribers = int(g("wait_for_subscribers").value)
         self.wait_timeout_s = float(g("wait_timeout_s").value)
-        self.source = open_source(path)
+        if source_kind == "camera":
+            from genie4d_core.io.camera import is_device_spec, open_camera
+
+            if is_device_spec(path) and (self.rate != 1.0 or self.loop or self.start_offset_ns):
+                raise Genie4DError("ingest: a live camera device plays at rate 1.0, without loop or start_offset_s "
+                                   "(those apply to recordings and video files)")
+            self.source = open_camera(path, hfov_deg=self.settings.camera_hfov_deg,
+                                      calibration=self.settings.camera_calibration or None)
+        else:
+            self.source = open_source(path)
         self.camera = self.source.cameras.get("cam0")
         self.get_logger().info(f"replaying {self.source.describe()}")
 
@@ -79,7 +95,7 @@ class IngestNode(Node):
         self.pub_image = self.create_publisher(Image, "camera/image_raw", reliable)
         self.pub_info = self.create_publisher(CameraInfo, "camera/camera_info", reliable)
         self.pub_depth = self.create_publisher(Image, "camera/depth/image_raw", reliable)
-        self.pub_imu = self.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=400))
+        self.pub_imu = self.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=IMU_HISTORY))
         self.pub_clock = self.create_publisher(Clock, "/clock", QoSProfile(depth=10))
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                              reliability=ReliabilityPolicy.RELIABLE)
@@ -115,7 +131,7 @@ class IngestNode(Node):
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_image = self.create_publisher(Image, "camera/image_raw", reliable)
         self.pub_info = self.create_publisher(CameraInfo, "camera/camera_info", reliable)
-        self.pub_imu = self.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=400))
+        self.pub_imu = self.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=IMU_HISTORY))
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                              reliability=ReliabilityPolicy.RELIABLE)
         self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", latched)

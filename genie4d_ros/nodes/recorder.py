@@ -29,6 +29,11 @@ from genie4d_ros.nodes._main import run_node
 DEFAULT_EXCLUDE = ("/rosout", "/parameter_events")
 
 
+LARGE_TYPES = frozenset({"sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/PointCloud2",
+                         "genie4d_msgs/msg/Keyframe"})
+"""Message types recorded with a shallow reader history (they are big); everything else gets a deep one."""
+
+
 class RecorderNode(Node):
     def __init__(self, **kwargs):
         super().__init__("recorder", **kwargs)
@@ -72,11 +77,15 @@ class RecorderNode(Node):
         self._discover()
         self.get_logger().info(f"recording to {self.output}")
 
-    def _qos_for(self, topic: str) -> QoSProfile:
+    def _qos_for(self, topic: str, msgtype: str) -> QoSProfile:
+        """The publishers' reliability and durability; a deep reader history for small high-rate messages (IMU,
+        clock, TF: 10 s of IMU at 200 Hz) so a recorder that stalls for a moment on a busy machine loses nothing,
+        a shallower one for large messages (images, clouds: bounded memory)."""
         infos = self.get_publishers_info_by_topic(topic)
         latched = any(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
         best_effort = infos and all(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos)
-        return QoSProfile(depth=100 if not latched else 10,
+        large = msgtype in LARGE_TYPES
+        return QoSProfile(depth=10 if latched else (100 if large else 2000),
                           durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
                           reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
 
@@ -101,8 +110,8 @@ class RecorderNode(Node):
                     msgdef, _ = self.store.generate_msgdef(msgtype, ros_version=2)
                     self._schemas[msgtype] = self._mcap.register_schema(msgtype, "ros2msg", msgdef.encode())
                 self._channels[topic] = self._mcap.register_channel(topic, "cdr", self._schemas[msgtype])
-            self._subs[topic] = self.create_subscription(cls, topic, self._writer_for(topic), self._qos_for(topic),
-                                                         raw=True)
+            self._subs[topic] = self.create_subscription(cls, topic, self._writer_for(topic),
+                                                         self._qos_for(topic, msgtype), raw=True)
             self.get_logger().info(f"recording {topic} [{msgtype}]")
 
     def _writer_for(self, topic: str):

@@ -221,7 +221,19 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
     ``("mapped", payload)``, ``("pending", None)``
     (waiting for a second keyframe), ``("rejected", message)`` or ``("error", message)``."""
     import os
+    import queue
     import time
+
+    parent_pid = os.getppid()
+
+    def next_request():
+        """The next request; None when asked to stop or when the node died (a kill -9 must not leave us behind)."""
+        while True:
+            try:
+                return requests.get(timeout=1.0)
+            except queue.Empty:
+                if os.getppid() != parent_pid:
+                    return None
 
     try:
         os.nice(10)  # the VIO keeps priority on a busy machine (19 starves the mapper under load)
@@ -235,7 +247,7 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
         from genie4d_ros.commands.map import _undistorter
 
         torch.set_num_threads(settings.threads)
-        camera = requests.get()
+        camera = next_request()
         if camera is None:
             return
         pinhole, undistort = _undistorter(camera)
@@ -265,7 +277,7 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
 
     pending: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
     while True:
-        item = requests.get()
+        item = next_request()
         if item is None:
             return
         t_ns, image, T_wc, p_cam_m = item

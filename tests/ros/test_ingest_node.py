@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from helpers import spin_while_running, write_bag
+from helpers import spin_while_running, write_bag, write_video
 
 pytestmark = pytest.mark.ros
 
@@ -69,9 +69,50 @@ def test_ingest_replays_every_message(ros_env, rclpy_context, tmp_path) -> None:
 
 
 def test_ingest_refuses_unknown_source_and_missing_path(ros_env) -> None:
-    for args, message in ((["-p", "source:=camera", "-p", "path:=x"], "source: 'camera' is not available"),
+    for args, message in ((["-p", "source:=webcam", "-p", "path:=x"], "source: 'webcam' is not available"),
                           ([], "parameter 'path' is required"),
-                          (["-p", "path:=/no/such.mcap"], "no such file")):
+                          (["-p", "path:=/no/such.mcap"], "no such file"),
+                          (["-p", "source:=camera", "-p", "path:=/no/such.mp4"], "no such video file"),
+                          (["-p", "source:=camera", "-p", "path:=/dev/video0", "-p", "rate:=2.0"],
+                           "plays at rate 1.0")):
         proc = subprocess.run([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", *args], env=ros_env,
                               capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+
+
+def test_ingest_camera_source_publishes_a_video_file(ros_env, rclpy_context, tmp_path) -> None:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image, Imu
+
+    from genie4d_ros import conversions as conv
+
+    write_video(tmp_path / "clip.avi", frames=10)
+    node = rclpy.create_node("ingest_camera_listener", context=rclpy_context)
+    got: dict[str, list] = {"image": [], "info": []}
+    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Image, "camera/image_raw", got["image"].append, reliable)
+    node.create_subscription(CameraInfo, "camera/camera_info", got["info"].append, reliable)
+    node.create_subscription(Imu, "imu/data_raw", lambda m: None, reliable)  # wait_for_subscribers counts both
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p", "source:=camera",
+                             "-p", f"path:={tmp_path / 'clip.avi'}", "-p", "camera_hfov_deg:=90.0",
+                             "-p", "wait_for_subscribers:=1"],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        spin_while_running(executor, proc, 60.0, linger_s=1.0)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        out = proc.communicate(timeout=10)[0]
+        executor.shutdown()
+        node.destroy_node()
+    assert proc.returncode == 0, out
+    assert len(got["image"]) == 10 and len(got["info"]) == 10, out
+    frame = conv.msg_to_image(got["image"][3])
+    assert frame.encoding == "rgb8" and frame.image.shape == (64, 96, 3)
+    assert got["info"][0].k[0] == pytest.approx(48.0) and "assuming a pinhole" in out
+    stamps = [conv.ns_from_time(m.header.stamp) for m in got["image"]]
+    assert np.all(np.diff(stamps) > 0)
