@@ -75,8 +75,12 @@ class VioPipeline:
     """Metric monocular visual-inertial odometry. Feed ``add_imu`` and ``add_image`` (or ``add_tracks``) in time
     order."""
 
-    def __init__(self, camera: CameraModel, imu_noise: ImuNoise | None = None, config: VioConfig | None = None) -> None:
+    def __init__(self, camera: CameraModel, imu_noise: ImuNoise | None = None, config: VioConfig | None = None,
+                 max_outputs: int | None = None) -> None:
+        """``max_outputs``: keep only the newest outputs in ``outputs`` (a long-running node keeps its trajectory
+        compactly itself); None keeps every output (offline evaluation)."""
         self.camera = camera
+        self.max_outputs = max_outputs
         self.imu_noise = imu_noise or ImuNoise()
         self.config = config or VioConfig()
         self.focal_px = 0.5 * (camera.fx + camera.fy)
@@ -86,7 +90,7 @@ class VioPipeline:
         self.keyframes = KeyframeSelector(self.config.frontend, self.focal_px)  # for external tracks
         self.counts: Counter = Counter()
         self.segment_log: list[dict] = []
-        self.outputs: list[VioOutput] = []
+        self.outputs: list[VioOutput] | deque[VioOutput] = []
         self.reset()
 
     def reset(self) -> None:
@@ -103,7 +107,7 @@ class VioPipeline:
         self._first_frame = True
         self.counts.clear()
         self.segment_log = []
-        self.outputs = []
+        self.outputs = deque(maxlen=self.max_outputs) if self.max_outputs else []
 
     # --- IMU -----------------------------------------------------------------------------------------------------
     def add_imu(self, sample: ImuSample) -> None:
@@ -346,6 +350,44 @@ class VioPipeline:
         """Counts and segments for logs and benchmarks."""
         return {"counts": dict(self.counts), "estimator": dict(self.estimator.counts),
                 "segments": list(self.segment_log), "frontend": dict(self.tracker.stats)}
+
+
+class TrajectoryLog:
+    """A compact, growing record of poses (64 bytes each: t_ns + position + quaternion), for long-running nodes
+    that must write the whole trajectory at the end without keeping every :class:`VioOutput`."""
+
+    BLOCK = 4096
+
+    def __init__(self, parent_frame: str = "world", child_frame: str = "body") -> None:
+        self.parent_frame, self.child_frame = parent_frame, child_frame
+        self.clear()
+
+    def clear(self) -> None:
+        self._blocks: list[np.ndarray] = []  # each (BLOCK, 8): t_ns (as float64 bits), x y z, qx qy qz qw
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, t_ns: int, T_parent_child: np.ndarray) -> None:
+        """Record the pose ``T_parent_child`` (4x4) at ``t_ns``."""
+        i = self._n % self.BLOCK
+        if i == 0:
+            self._blocks.append(np.empty((self.BLOCK, 8)))
+        row = self._blocks[-1][i]
+        row[0] = np.array(int(t_ns), np.int64).view(np.float64)  # exact: the int64 bits, not a rounded float
+        row[1:4] = T_parent_child[:3, 3]
+        row[4:] = matrix_to_quat_xyzw(np.asarray(T_parent_child)[:3, :3])
+        self._n += 1
+
+    def pose_samples(self) -> list[PoseSample]:
+        """Every recorded pose, oldest first."""
+        if not self._n:
+            return []
+        rows = np.concatenate(self._blocks)[: self._n]
+        stamps = rows[:, 0].copy().view(np.int64)
+        return [PoseSample(int(t), r[1:4].copy(), r[4:].copy(), self.parent_frame, self.child_frame)
+                for t, r in zip(stamps, rows, strict=True)]
 
 
 def outputs_to_pose_samples(outputs: list[VioOutput], child_frame: str = "body") -> list[PoseSample]:

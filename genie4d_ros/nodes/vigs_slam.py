@@ -64,8 +64,8 @@ from genie4d_core.io.errors import SourceError
 from genie4d_core.io.groundtruth import write_tum_trajectory
 from genie4d_core.slam.estimator import Status
 from genie4d_core.slam.imu import ImuIntegrator
-from genie4d_core.slam.vio import VioOutput, VioPipeline, outputs_to_pose_samples
-from genie4d_core.types import CameraModel, ImuNoise, ImuSample, PoseSample
+from genie4d_core.slam.vio import TrajectoryLog, VioOutput, VioPipeline
+from genie4d_core.types import CameraModel, ImuNoise, ImuSample
 from genie4d_ros import conversions as conv
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.params import declare_settings, settings_summary
@@ -445,6 +445,9 @@ class MapWorker:
             q.close()
 
 
+VIO_OUTPUTS_KEPT = 1000
+"""VIO outputs kept in memory (the whole trajectory is kept compactly in ``VigsSlamNode.trajectory``)."""
+
 IMU_BACKLOG = 60_000
 """IMU samples the worker may lag behind (5 min at 200 Hz) before the oldest are dropped (counted)."""
 
@@ -474,7 +477,10 @@ class VigsSlamNode(Node):
         self.last_imu_ns = -1
         self.counts = {"images": 0, "imu": 0, "bad_images": 0, "keyframes": 0, "images_dropped_waiting": 0,
                        "imu_dropped_backlog": 0, "images_dropped_backlog": 0, "worker_errors": 0}
-        self.keyframe_poses: list[PoseSample] = []
+        # Compact logs of the whole run for ~/save_map and trajectory_path (the VIO itself keeps only its newest
+        # outputs, so memory stays flat on a long run).
+        self.trajectory = TrajectoryLog(self.odom_frame, self.base_frame)
+        self.keyframe_poses = TrajectoryLog(self.odom_frame, "camera")
         self.path = PathMsg()
         self.path.header.frame_id = self.odom_frame
         self._lock = threading.Lock()
@@ -533,7 +539,7 @@ class VigsSlamNode(Node):
             self.get_logger().warning(f"no /tf_static mount for {frame_id!r}: assuming camera = IMU frame")
             T = np.eye(4)
         camera = conv.info_to_camera(self.info, "cam0", T)
-        self.vio = VioPipeline(camera, self.imu_noise)
+        self.vio = VioPipeline(camera, self.imu_noise, max_outputs=VIO_OUTPUTS_KEPT)
         if self.settings.odometry_covariance:
             self.covariance = OdometryCovariance(self.vio, self.imu_noise, self.settings.covariance_keyframe_stride)
         if self.mapping is not None:
@@ -654,6 +660,7 @@ class VigsSlamNode(Node):
         if out.T_world_body is None:
             return
         T = np.asarray(out.T_world_body, float)
+        self.trajectory.append(out.t_ns, T)
         odom = self._odometry(out.t_ns, T, out)
         self.pub_odom.publish(odom)
         pose = PoseStamped()
@@ -676,8 +683,8 @@ class VigsSlamNode(Node):
             kf.pose.header = odom.header
             _pose_fields(kf.pose.pose, T_odom_cam)
             self.pub_keyframe.publish(kf)
-            self.keyframe_poses.append(PoseSample(out.t_ns, T_odom_cam[:3, 3], matrix_to_quat_xyzw(T_odom_cam[:3, :3]),
-                                                  self.odom_frame, frame.frame_id))
+            self.keyframe_poses.child_frame = frame.frame_id
+            self.keyframe_poses.append(out.t_ns, T_odom_cam)
             if self.mapping is not None and self.counts["keyframes"] % self.settings.map.keyframe_stride == 0:
                 lm = self.vio.estimator.landmarks_world  # (M, 3) in the VIO world = odom
                 p_cam = (lm - T_odom_cam[:3, 3]) @ T_odom_cam[:3, :3]  # R^T (p - t), row-wise
@@ -730,6 +737,7 @@ class VigsSlamNode(Node):
             if self.vio is not None:
                 self.vio.reset()
             self.path.poses.clear()
+            self.trajectory.clear()
             self.keyframe_poses.clear()
         self.get_logger().info("reset: re-initialising")
         response.success, response.message = True, "VIO reset; re-initialising"
@@ -739,9 +747,9 @@ class VigsSlamNode(Node):
         """Write ``<path>`` (TUM trajectory of the body), ``<path stem>_keyframes.txt`` (keyframe camera poses) and,
         when a Gaussian map exists, ``<path stem>.ply`` (3DGS layout). Returns (trajectory, PLY or None)."""
         with self._lock:
-            outputs = list(self.vio.outputs) if self.vio is not None else []
-            keyframes = list(self.keyframe_poses)
-        write_tum_trajectory(path, outputs_to_pose_samples(outputs))
+            poses = self.trajectory.pose_samples()
+            keyframes = self.keyframe_poses.pose_samples()
+        write_tum_trajectory(path, poses)
         write_tum_trajectory(path.with_name(path.stem + "_keyframes.txt"), keyframes)
         model = None if self.mapping is None else self.mapping.model()
         if model is None:
