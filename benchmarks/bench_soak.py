@@ -264,7 +264,7 @@ def main() -> int:
     result = {
         "minutes": args.minutes, "bag": args.bag, "rate": args.rate, "nodes": names, "started_utc": started,
         "wall_s": round(time.monotonic() - t0, 1), "stopped_early": stopped_early,
-        "machine": f"{os.cpu_count()}-core CPU, shared with other jobs (training, tests) during the run",
+        "machine": f"{os.cpu_count()}-core CPU (other load: see loadavg_1min of the samples)",
         "command": " ".join(["python benchmarks/bench_soak.py", *sys.argv[1:]]),
         "final": final, "rss_trend": trends, "rates_after_minute_1": rate_spread,
         "launcher_events": launcher.events, "restarts": restarts, "topics_counted": sorted(counts),
