@@ -13,8 +13,6 @@
 """
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from collections.abc import Callable
@@ -39,7 +37,13 @@ from genie4d_core.semantic4d.refiner import (
     residual_target,
     tokens_to_grid,
 )
-from genie4d_core.semantic4d.train import git_hash, load_checkpoint, seed_everything
+from genie4d_core.semantic4d.train import (
+    git_hash,
+    load_checkpoint,
+    resumed_rows,
+    seed_everything,
+    write_metrics_files,
+)
 
 DEFAULT_BACKBONE = CHECKPOINT_DIR / "adapter_semloss.pt"
 
@@ -323,9 +327,7 @@ def train_refiner(cfg: RefinerTrainConfig, out_dir: str | Path, *, backbone: str
         torch.set_rng_state(blob["torch_rng"])
         rng.bit_generator.state = blob["batch_rng"]
         step0, wall0 = int(blob["step"]), float(blob.get("wall_s", 0.0))
-        mpath = out / "metrics.json"
-        if mpath.is_file():
-            rows = [r for r in json.loads(mpath.read_text())["rows"] if r["step"] <= step0]
+        rows = resumed_rows(out, step0)
     ckpt = out / "checkpoint.pt"
     net.train()
     t0 = time.perf_counter()
@@ -370,10 +372,4 @@ def train_refiner(cfg: RefinerTrainConfig, out_dir: str | Path, *, backbone: str
 
 
 def write_metrics(out: Path, rows: list[dict], cfg: RefinerTrainConfig) -> None:
-    if not rows:
-        return
-    with open(out / "metrics.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    (out / "metrics.json").write_text(json.dumps({"config": asdict(cfg), "git": git_hash(), "rows": rows}, indent=1))
+    write_metrics_files(out, rows, {"config": asdict(cfg), "git": git_hash()})

@@ -202,9 +202,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
         torch.set_rng_state(blob["torch_rng"])
         sampler.rng.bit_generator.state = blob["sampler_rng"]
         step0, wall0 = int(blob["step"]), float(blob.get("wall_s", 0.0))
-        mpath = out / "metrics.json"
-        if mpath.is_file():
-            rows = [r for r in json.loads(mpath.read_text())["rows"] if r["step"] <= step0]
+        rows = resumed_rows(out, step0)
     ckpt = out / "checkpoint.pt"
     model.train()
     t0 = time.perf_counter()
@@ -249,6 +247,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
 
 
 def write_metrics(out: Path, rows: list[dict], cfg: TrainConfig) -> None:
+    write_metrics_files(out, rows, {"config": asdict(cfg), "variant": variant_of(cfg), "git": git_hash()})
+
+
+def write_metrics_files(out: Path, rows: list[dict], header: dict) -> None:
+    """OUT/metrics.csv (the union of the rows' keys, in first-seen order) and OUT/metrics.json (``header`` + rows)
+    of a training run; nothing when there are no rows. Shared by every training loop of the package."""
     if not rows:
         return
     with open(out / "metrics.csv", "w", newline="") as fh:
@@ -256,8 +260,13 @@ def write_metrics(out: Path, rows: list[dict], cfg: TrainConfig) -> None:
         w = csv.DictWriter(fh, fieldnames=names, restval="")
         w.writeheader()
         w.writerows(rows)
-    (out / "metrics.json").write_text(json.dumps({"config": asdict(cfg), "variant": variant_of(cfg),
-                                                  "git": git_hash(), "rows": rows}, indent=1))
+    (out / "metrics.json").write_text(json.dumps({**header, "rows": rows}, indent=1))
+
+
+def resumed_rows(out: Path, step: int) -> list[dict]:
+    """The metric rows of OUT/metrics.json up to ``step`` (a resumed run continues its log), [] without a log."""
+    mpath = out / "metrics.json"
+    return [r for r in json.loads(mpath.read_text())["rows"] if r["step"] <= step] if mpath.is_file() else []
 
 
 def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Path:
