@@ -143,7 +143,7 @@ class VigsSlamSettings:
     odometry_covariance: bool = setting(True)
     """Fill the Odometry pose/twist covariance from the smoother marginals (false: the 'unknown' fallback)."""
     covariance_keyframe_stride: int = setting(3, min=1, max=1000)
-    """Take the smoother marginal at every N-th keyframe (~0.1 s each on 2 cores); the keyframes in between are
+    """Take the smoother marginal at every N-th keyframe (20–40 ms each on 2 cores, taken after the keyframe's odometry is published); the keyframes in between are
     IMU-propagated from it, which over-states their uncertainty (vision since the marginal is ignored)."""
     map: MapSettings = field(default_factory=MapSettings)
     """Gaussian mapping."""

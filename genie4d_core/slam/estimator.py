@@ -400,6 +400,22 @@ class SlidingWindowEstimator:
     def last_state(self) -> KeyframeState | None:
         return self._last
 
+    def marginal_covariances(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Marginal covariances of keyframe ``index`` from the smoother: pose (6, 6) in GTSAM's tangent (rotation then
+        translation, body frame), velocity (3, 3) world, bias (6, 6) [accel, gyro]. None with the batch smoother (no
+        marginals). Raises RuntimeError/IndexError/ValueError where GTSAM cannot give one (a key no longer in the
+        window, an indeterminate system). Costs tens of ms (a Bayes-tree shortcut): keep it off the hot path."""
+        sm = self._smoother
+        if sm is None or not isinstance(sm, gtsam.IncrementalFixedLagSmoother):
+            return None
+        isam = sm.getISAM2()
+        keys = gtsam.KeyVector()
+        for key in (X(index), V(index), B(index)):
+            keys.append(key)
+        joint = isam.jointMarginalCovariance(keys)  # one Bayes-tree query for the three
+        return (np.asarray(joint.at(X(index), X(index))), np.asarray(joint.at(V(index), V(index))),
+                np.asarray(joint.at(B(index), B(index))))
+
     @property
     def landmarks_world(self) -> np.ndarray:
         """(M, 3) landmark positions in the window."""

@@ -18,7 +18,9 @@ Odometry covariance (``odometry_covariance``): at every ``covariance_keyframe_st
 smoother's marginals of the keyframe pose (GTSAM tangent: rotation then translation, both in the body frame), velocity
 (world) and gyro bias; from there they are propagated to each image stamp with the IMU preintegration covariance of
 the interval (first order, pose-velocity cross terms of the marginal ignored; keyframes between two marginals get
-the IMU-only propagation, an over-statement of their uncertainty). Published in the nav_msgs convention: pose
+the IMU-only propagation, an over-statement of their uncertainty). The marginal (tens of ms of GTSAM) is taken after
+its keyframe's odometry is published, so it never delays a pose; that keyframe's own covariance is the propagation
+from the previous marginal. Published in the nav_msgs convention: pose
 covariance over (x y z rot_x rot_y rot_z) in the parent frame ``odom_frame``, twist covariance over
 (vx vy vz wx wy wz) in the child frame ``base_frame``; the angular twist is the bias-corrected gyro at the image and
 its variance the discrete gyro noise plus the bias marginal. Unknown (not tracking, the batch smoother, a failed
@@ -97,25 +99,22 @@ class OdometryCovariance:
         self._anchor_segment = -1
         self._seen_index = -1
         self._integrator: ImuIntegrator | None = None
+        self._due: tuple[int, int, int] | None = None  # (t_ns, keyframe index, segment) of a marginal to take
 
     def add_imu(self, sample: ImuSample) -> None:
         if np.all(np.isfinite(sample.gyro_radps)) and np.all(np.isfinite(sample.accel_mps2)):
             self._buffer.append(sample)
 
     def _marginals(self, index: int):
-        from gtsam.symbol_shorthand import B, V, X
-
-        smoother = getattr(self.vio.estimator, "_smoother", None)  # the VIO's own GTSAM fixed-lag smoother
-        if smoother is None or not hasattr(smoother, "marginalCovariance"):  # batch smoother: no marginals
-            return None
         try:
-            P_pose = np.asarray(smoother.marginalCovariance(X(index)))  # (6, 6) [rot_b, t_b]
-            P_vel = np.asarray(smoother.marginalCovariance(V(index)))  # (3, 3) world
-            P_bias = np.asarray(smoother.marginalCovariance(B(index)))  # (6, 6) [accel, gyro]
+            m = self.vio.estimator.marginal_covariances(index)
         except (RuntimeError, IndexError, ValueError) as exc:  # e.g. a key not in the BayesTree
             self.counts["marginal_failures"] += 1
             self.last_error = f"{type(exc).__name__}: {exc} (keyframe {index})"
             return None
+        if m is None:  # batch smoother: no marginals
+            return None
+        P_pose, P_vel, P_bias = m
         P9 = np.zeros((9, 9))
         P9[:6, :6], P9[6:, 6:] = P_pose, P_vel
         return P9, P_bias[3:, 3:]
@@ -172,8 +171,34 @@ class OdometryCovariance:
         G[6:, 6:] = R_i
         return F @ P9_a @ F.T + G @ Sigma @ G.T
 
+    @property
+    def anchor_keyframe(self) -> int | None:
+        """Index of the keyframe whose marginal the covariances are propagated from (None: no anchor)."""
+        return None if self._anchor is None else self._anchor[1]
+
+    def refresh(self) -> None:
+        """Take the marginal that :meth:`for_output` found due (call it after the output is published).
+
+        The marginal of the newest keyframe costs tens of ms (a Bayes-tree shortcut in GTSAM): taken here, off the
+        odometry's path, it delays nothing but the next frame's turn on the worker; the output that made it due was
+        given the propagation from the previous anchor (an over-statement of its uncertainty, never an
+        under-statement)."""
+        due, self._due = self._due, None
+        if due is None:
+            return
+        t_ns, index, segment = due
+        st = self.vio.estimator.last_state
+        if st is None or st.index != index:  # the smoother moved on: the next keyframe makes it due again
+            return
+        if self._anchor_at(t_ns, index):
+            self._keyframes_since_anchor = 0
+            self._anchor_segment = segment
+
     def for_output(self, out: VioOutput, gyro_radps: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
-        """Pose and twist covariance (ROS order and frames) of a tracked output, None when unknown."""
+        """Pose and twist covariance (ROS order and frames) of a tracked output, None when unknown.
+
+        Propagates from the current anchor only (no GTSAM call); when a new marginal is due (every
+        ``keyframe_stride``-th keyframe, a new VIO segment) it is noted for :meth:`refresh`."""
         st = self.vio.estimator.last_state
         if out.status != Status.TRACKING or out.T_world_body is None or st is None:
             self._anchor = None
@@ -182,17 +207,15 @@ class OdometryCovariance:
         if st.index != self._seen_index:
             self._seen_index = st.index
             self._keyframes_since_anchor += 1
+        usable = self._anchor is not None and self._anchor_segment == out.segment
         if self._anchor is None or self._anchor[1] != st.index:
-            # A marginal costs tens of ms (GTSAM Bayes-tree marginal of the newest pose): with a stride > 1 the
-            # keyframes in between are IMU-propagated from the last marginal (vision ignored: conservative).
-            stale = self._anchor is None or self._keyframes_since_anchor >= self.keyframe_stride or \
-                self._anchor_segment != out.segment
-            if stale:
-                if st.t_ns > out.t_ns or not self._anchor_at(st.t_ns, st.index):
-                    self.counts["unknown"] += 1
-                    return None
-                self._keyframes_since_anchor = 0
-                self._anchor_segment = out.segment
+            # with a stride > 1 the keyframes in between are IMU-propagated from the last marginal (vision ignored:
+            # conservative)
+            if (not usable or self._keyframes_since_anchor >= self.keyframe_stride) and st.t_ns <= out.t_ns:
+                self._due = (st.t_ns, st.index, out.segment)
+        if not usable:
+            self.counts["unknown"] += 1
+            return None
         P9 = self._propagate(out.t_ns, out.T_world_body)
         R = np.asarray(out.T_world_body[:3, :3])
         # pose: position in the parent frame (δp = R δt_b), rotation about the parent's axes (δθ = R δθ_b)
@@ -631,6 +654,12 @@ class VigsSlamNode(Node):
             out = self.vio.add_image(frame)
             if out is not None:
                 self._publish(out, frame)
+                if self.covariance is not None:
+                    try:
+                        self.covariance.refresh()  # the marginal, after the odometry is out
+                    except Exception as exc:  # the covariance is extra information: never lose the VIO over it
+                        self.covariance.counts["marginal_failures"] += 1
+                        self.get_logger().warning(f"covariance marginal: {exc}", throttle_duration_sec=5.0)
 
     # --- outputs -------------------------------------------------------------------------------------------------
     def _odometry(self, t_ns: int, T: np.ndarray, out) -> Odometry:

@@ -93,7 +93,7 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
             P = np.array(flat).reshape(6, 6)
             assert np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > 0, P
             known += 1
-    assert known > 0, slam_out
+    assert known >= len(got["odom"]), (known, len(got["odom"]), slam_out)  # at least half of pose + twist known
     # the Gaussian map: at least one PointCloud2 with the documented layout and finite values
     assert got["map"], slam_out
 
@@ -138,27 +138,34 @@ def test_odometry_covariance_positive_definite_and_grows_between_keyframes(strid
         if out is None or out.T_world_body is None:
             continue
         c = cov.for_output(out, imu[i - 1].gyro_radps)
-        assert c is not None, out
-        rows.append((vio.estimator.last_state.index, out.is_keyframe, *c))
+        anchor = cov.anchor_keyframe
+        cov.refresh()  # as the node does after publishing: the marginal is taken off the odometry's path
+        if c is None:  # unknown only until the first marginal
+            assert not rows and anchor is None, out
+            continue
+        rows.append((anchor, out.is_keyframe, *c))
     keyframes = sum(r[1] for r in rows)
     assert len(rows) > 50 and keyframes / stride - 2 <= cov.counts["marginals"] <= keyframes / stride + 2
+    assert cov.counts["unknown"] <= 1
     for _, _, pose, twist in rows:
         for P in (pose, twist):
             assert np.allclose(P, P.T, atol=1e-12) and np.linalg.eigvalsh(P).min() > 0
-    # Between keyframes the pose is an IMU-only prediction from the last keyframe's marginal: the attitude
-    # uncertainty grows with every frame (gyro noise only accumulates). Position is not checked frame to frame: with a
-    # well-determined velocity its growth over 0.1 s (~1e-7 m²) is below what the rotation-translation correlation of
-    # the marginal moves it by.
+    # Between two marginals the pose is an IMU-only prediction from the anchor keyframe's marginal (the keyframes in
+    # between and the one that makes the next marginal due included): the attitude uncertainty grows with every
+    # frame (gyro noise only accumulates). Position is not checked frame to frame: with a well-determined velocity
+    # its growth over 0.1 s (~1e-7 m²) is below what the rotation-translation correlation of the marginal moves it by.
     stretches: dict[int, list] = {}
     for row in rows:
         stretches.setdefault(row[0], []).append(row)
     checked = 0
     for stretch in stretches.values():
-        if len(stretch) < 2 or not stretch[0][1] or any(r[1] for r in stretch[1:]):
+        if len(stretch) < 2:
             continue
         att = [np.trace(r[2][3:, 3:]) for r in stretch]
         assert all(b > a for a, b in itertools.pairwise(att)), att
         checked += 1
     assert checked > 5, checked
+    if stride > 1:  # keyframes inside a stretch: they did not get a marginal of their own
+        assert any(sum(r[1] for r in s) > 1 for s in stretches.values())
     # global position is unobservable: the odometry's position uncertainty grows over the run
     assert np.trace(rows[-1][2][:3, :3]) > 4 * np.trace(rows[0][2][:3, :3])

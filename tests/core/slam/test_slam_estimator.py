@@ -104,3 +104,23 @@ def test_image_pipeline_on_rendered_synthetic_sequence():
     res = ate(est, gt, "se3")
     assert res.rmse_m < 0.1, res.summary()
     assert vio.counts["lost_segments"] == 0
+
+
+def test_marginal_covariances_match_gtsam_per_key_marginals_and_batch_has_none():
+    from gtsam.symbol_shorthand import B, V, X
+
+    from genie4d_core.slam.estimator import EstimatorConfig
+
+    world = LandmarkWorld(LandmarkWorldConfig(duration_s=4.0, still_s=1.5, seed=1))
+    vio, _ = run_tracks(world)
+    k = vio.estimator.last_state.index
+    P_pose, P_vel, P_bias = vio.estimator.marginal_covariances(k)
+    assert P_pose.shape == (6, 6) and P_vel.shape == (3, 3) and P_bias.shape == (6, 6)
+    smoother = vio.estimator._smoother  # the oracle: GTSAM's one-key marginals of the same smoother
+    for P, key in ((P_pose, X(k)), (P_vel, V(k)), (P_bias, B(k))):
+        assert np.allclose(P, np.asarray(smoother.marginalCovariance(key)), rtol=1e-6, atol=1e-12)
+        assert np.linalg.eigvalsh(P).min() > 0
+    with pytest.raises((RuntimeError, IndexError, ValueError)):
+        vio.estimator.marginal_covariances(k + 1000)  # not in the window
+    batch, _ = run_tracks(world, VioConfig(estimator=EstimatorConfig(smoother="batch")))
+    assert batch.estimator.marginal_covariances(batch.estimator.last_state.index) is None
