@@ -143,8 +143,9 @@ class VigsSlamSettings:
     odometry_covariance: bool = setting(True)
     """Fill the Odometry pose/twist covariance from the smoother marginals (false: the 'unknown' fallback)."""
     covariance_keyframe_stride: int = setting(3, min=1, max=1000)
-    """Take the smoother marginal at every N-th keyframe (20–40 ms each on 2 cores, taken after the keyframe's odometry is published); the keyframes in between are
-    IMU-propagated from it, which over-states their uncertainty (vision since the marginal is ignored)."""
+    """Take the smoother marginal at every N-th keyframe (20–40 ms each on 2 cores, after that keyframe's odometry is
+    published); the poses in between are IMU-propagated from it, which over-states their uncertainty (vision since
+    the marginal is ignored)."""
     map: MapSettings = field(default_factory=MapSettings)
     """Gaussian mapping."""
 
