@@ -170,6 +170,10 @@ class SlidingWindowEstimator:
             p = gtsam.ISAM2Params()
             p.setRelinearizeThreshold(0.05)
             p.relinearizeSkip = 1
+            # A fixed-lag smoother removes factors all the time (marginalised keyframes, landmarks): without this
+            # iSAM2 leaves a null slot per removed factor and its factor graph (and variable index) grows for the
+            # whole run — ~2 MB/min of RSS and a slowly rising update time at 1x on the bundled sample.
+            p.findUnusedFactorSlots = True
             self._smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, p)
         else:
             lm = gtsam.LevenbergMarquardtParams()
