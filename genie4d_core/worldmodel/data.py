@@ -11,7 +11,8 @@ noise so that the encoder also takes the partial clouds of a real perception sta
 Window layout (:class:`WindowSampler`): L consecutive steps of one object, step 0 = context (t−1), step 1 = the
 "current" step t whose point centroid is the window's translation anchor (all L point sets are expressed relative to
 it; with ``canonical`` the window is also rotated about z so that the principal horizontal axis of the current
-step's points is the x axis, see :func:`canonical_yaw`), steps 2..L−1 = the future.
+step's points is the x axis, see :func:`canonical_yaw`; for ``motion_aligned_classes`` its sign follows the step
+t−1 -> t, see :func:`motion_aligned_yaw`), steps 2..L−1 = the future.
 """
 from __future__ import annotations
 
@@ -142,6 +143,16 @@ def canonical_yaw(points: np.ndarray, minor: np.ndarray | bool = False) -> np.nd
     return np.arctan2(sign * axis[..., 1], sign * axis[..., 0])
 
 
+def motion_aligned_yaw(yaw_rad: np.ndarray, step_m: np.ndarray, min_step_m: float = 0.02) -> np.ndarray:
+    """Flip a canonical yaw (...,) by a half turn where the object's last observed horizontal step ``step_m``
+    (..., 2 or 3) [m, world axes] points backwards along the axis by more than ``min_step_m``: an object whose shape is
+    symmetric under a half turn (a walker) then gets the frame of its direction of travel, so that moving along
+    its axis always looks the same and only the speed tells forward from back. Shorter steps keep the yaw."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    along = c * step_m[..., 0] + s * step_m[..., 1]
+    return np.where(along < -min_step_m, np.angle(np.exp(1j * (yaw_rad + np.pi))), yaw_rad)
+
+
 def rotate_yaw(points: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
     """Rotate (..., n, 3) points about z by yaw_rad (...,) (broadcast over the leading axes)."""
     c, s = np.cos(yaw_rad)[..., None], np.sin(yaw_rad)[..., None]
@@ -154,7 +165,7 @@ class WindowSampler:
 
     def __init__(self, trajectories: list[ObjectTrajectory], length: int, seed: int = 0,
                  augment: AugmentConfig | None = None, canonical: bool = False,
-                 minor_axis_classes: tuple[int, ...] = ()) -> None:
+                 minor_axis_classes: tuple[int, ...] = (), motion_aligned_classes: tuple[int, ...] = ()) -> None:
         if length < 3:
             raise ConfigError(f"window length {length} < 3 (context, current, next)")
         self.trajs = [o for o in trajectories if len(o.t_s) >= length]
@@ -167,6 +178,7 @@ class WindowSampler:
         self.augment = augment
         self.canonical = canonical
         self.minor_axis_classes = tuple(minor_axis_classes)
+        self.motion_aligned_classes = tuple(motion_aligned_classes)
         self.n_windows = np.array([len(o.t_s) - length + 1 for o in self.trajs])
 
     def sample(self, batch: int) -> dict[str, np.ndarray]:
@@ -189,6 +201,9 @@ class WindowSampler:
         cls = np.array([self.trajs[i].class_id for i, _ in picks])
         yaw = canonical_yaw(rel[:, 1], np.isin(cls, self.minor_axis_classes)) if self.canonical else \
             np.zeros(len(rel))
+        if self.canonical and self.motion_aligned_classes:
+            step = -rel[:, 0].mean(axis=1)  # centroid step t−1 -> t (the current centroid is the origin)
+            yaw = np.where(np.isin(cls, self.motion_aligned_classes), motion_aligned_yaw(yaw, step), yaw)
         if self.canonical:
             rel = rotate_yaw(rel, -yaw[:, None])
         return {"points": rel, "anchor_m": anchor, "yaw_rad": yaw,

@@ -29,7 +29,7 @@ import torch
 from genie4d_core.errors import ConfigError
 from genie4d_core.synth.scene import ACTION_NAMES
 from genie4d_core.worldmodel.data import DataConfig, ObjectTrajectory, WindowSampler, build_dataset, rotate_yaw
-from genie4d_core.worldmodel.model import WorldModel, chamfer_m
+from genie4d_core.worldmodel.model import WorldModel, chamfer_m, pair_motion
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "default.pt"
@@ -94,7 +94,8 @@ class EncodedWindows:
 def encode_windows(model: WorldModel, trajs: list[ObjectTrajectory], window: int, stride: int,
                    chunk: int = 256) -> EncodedWindows:
     sampler = WindowSampler(trajs, window, augment=None, canonical=model.cfg.canonical_yaw,
-                            minor_axis_classes=model.cfg.minor_axis_classes)
+                            minor_axis_classes=model.cfg.minor_axis_classes,
+                            motion_aligned_classes=model.cfg.motion_aligned_classes)
     picks = [(i, s) for i, n in enumerate(sampler.n_windows) for s in range(0, int(n), stride)]
     if not picks:
         raise ConfigError("no evaluation windows (sequences too short)")
@@ -117,7 +118,10 @@ def evaluate_model(model: WorldModel, trajs: list[ObjectTrajectory], window: int
     W, L = z.shape[:2]
     K = model.cfg.n_codes
     # codes of every consecutive pair j -> j+1 (j = 1..L-2)
-    pairs = [model.lam(z[:, j], z[:, j + 1]).index for j in range(1, L - 1)]
+    pts_all = torch.from_numpy(b["points"])
+    pairs = [model.lam(z[:, j], z[:, j + 1],
+                       pair_motion(pts_all[:, j], pts_all[:, j + 1]) if model.cfg.lam_motion else None).index
+             for j in range(1, L - 1)]
     codes_all = torch.stack(pairs, dim=1)  # (W, L-2)
     c0 = codes_all[:, 0].numpy()
     freq = np.bincount(c0, minlength=K) / len(c0)

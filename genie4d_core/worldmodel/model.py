@@ -5,6 +5,7 @@ d = token_dim, C = context steps of the predictor (t−1, t), A = action_dim.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -48,6 +49,16 @@ class ModelConfig:
     (``data.canonical_yaw``), so that motions are seen in an object-aligned frame."""
     minor_axis_classes: tuple[int, ...] = ()
     """Class ids whose canonical axis is the minor horizontal axis (pedestrians: wider than long)."""
+    motion_aligned_classes: tuple[int, ...] = ()
+    """Class ids (shapes symmetric under a half turn, e.g. pedestrians) whose canonical frame takes its sign from the
+    last observed step (``data.motion_aligned_yaw``) instead of the shape's third moment."""
+    lam_motion: bool = False
+    """The latent-action model also sees the observed motion of the pair (:func:`pair_motion`: centroid
+    displacement and the yaw change of the horizontal principal axis, from the two point sets), as Genie's
+    latent-action model sees the observations themselves rather than only the encoder's latents."""
+    motion_scale_m: float = 0.25
+    """Centroid displacements are divided by this before the latent-action model [m] (yaw changes by the same
+    number in rad): a walker's 0.2 s step is ~0.26 m."""
 
     @property
     def n_tokens(self) -> int:
@@ -91,22 +102,45 @@ class StateEncoder(nn.Module):
         return z.reshape(*lead, self.cfg.n_tokens, self.cfg.token_dim)
 
 
+def pair_motion(p_t: torch.Tensor, p_next: torch.Tensor) -> torch.Tensor:
+    """Observed motion between two point sets of one object in one frame: p_t (B, n, 3), p_next (B, m, 3) [m] ->
+    (B, 4) = centroid displacement (3) [m] and the yaw change of the horizontal principal axis [rad], wrapped to
+    (−π/2, π/2] (an axis has no sign, so this needs no point correspondences and no front/back)."""
+    def axis_angle(p: torch.Tensor) -> torch.Tensor:
+        xy = p[..., :2] - p[..., :2].mean(dim=-2, keepdim=True)
+        sxx, syy = xy[..., 0].pow(2).mean(-1), xy[..., 1].pow(2).mean(-1)
+        sxy = (xy[..., 0] * xy[..., 1]).mean(-1)
+        return 0.5 * torch.atan2(2 * sxy, sxx - syy)  # major-axis angle, defined modulo π
+
+    d = p_next.mean(dim=-2) - p_t.mean(dim=-2)
+    dyaw = axis_angle(p_next) - axis_angle(p_t)
+    dyaw = torch.remainder(dyaw + math.pi / 2, math.pi) - math.pi / 2
+    return torch.cat([d, dyaw[..., None]], dim=-1)
+
+
 class LatentActionModel(nn.Module):
-    """(z_t, z_{t+1}) -> continuous latent action -> 8-entry codebook (straight-through)."""
+    """(z_t, z_{t+1}[, observed motion]) -> continuous latent action -> 8-entry codebook (straight-through)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         D = cfg.latent_dim
-        self.net = _mlp(3 * D, cfg.mlp_hidden, cfg.action_dim)
+        self.cfg = cfg
+        self.net = _mlp(3 * D + (4 if cfg.lam_motion else 0), cfg.mlp_hidden, cfg.action_dim)
         self.vq = VectorQuantizer(cfg.n_codes, cfg.action_dim)
 
-    def encode(self, z_t: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
-        """z_t, z_next (B, T, d) -> (B, A) continuous latent actions."""
+    def encode(self, z_t: torch.Tensor, z_next: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
+        """z_t, z_next (B, T, d), motion (B, 4) from :func:`pair_motion` (required when ``lam_motion``) -> (B, A)
+        continuous latent actions."""
         a, b = z_t.flatten(1), z_next.flatten(1)
-        return self.net(torch.cat([a, b, b - a], dim=1))
+        x = [a, b, b - a]
+        if self.cfg.lam_motion:
+            if motion is None:
+                raise ValueError("this latent-action model needs the pair's observed motion (lam_motion=True)")
+            x.append(motion / self.cfg.motion_scale_m)
+        return self.net(torch.cat(x, dim=1))
 
-    def forward(self, z_t: torch.Tensor, z_next: torch.Tensor) -> VQOutput:
-        return self.vq(self.encode(z_t, z_next))
+    def forward(self, z_t: torch.Tensor, z_next: torch.Tensor, motion: torch.Tensor | None = None) -> VQOutput:
+        return self.vq(self.encode(z_t, z_next, motion))
 
 
 class AdaLN(nn.Module):

@@ -21,7 +21,8 @@ import torch
 
 from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.synth.scene import CLASS_TABLE
-from genie4d_core.worldmodel.data import canonical_yaw, rotate_yaw
+from genie4d_core.worldmodel.data import canonical_yaw, motion_aligned_yaw, rotate_yaw
+from genie4d_core.worldmodel.model import pair_motion
 
 DYNAMIC_CLASS_IDS = frozenset(c.class_id for c in CLASS_TABLE if c.dynamic)
 ROLLOUT_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("t", np.float32),
@@ -152,19 +153,21 @@ class WorldModelRunner:
         return pts[idx]
 
     @torch.no_grad()
-    def _encode(self, obj: _Object) -> tuple[torch.Tensor, np.ndarray, float]:
+    def _encode(self, obj: _Object) -> tuple[torch.Tensor, np.ndarray, float, torch.Tensor]:
         """(z (C, T, d) of the history relative to the newest centroid (rotated into the newest step's canonical
-        frame when the model uses one), anchor (3,), yaw [rad])."""
+        frame when the model uses one), anchor (3,), yaw [rad], the history's points (C, n, 3) in that frame)."""
         anchor = obj.history[-1].mean(axis=0)
         hist = np.stack([self._fixed_size(h) - anchor for h in obj.history])
         if len(hist) == 1:
             hist = np.concatenate([hist, hist])  # no motion seen yet: the context repeats the only state
         minor = obj.label in self.model.cfg.minor_axis_classes
         yaw = float(canonical_yaw(hist[-1], minor)) if self.model.cfg.canonical_yaw else 0.0
+        if self.model.cfg.canonical_yaw and obj.label in self.model.cfg.motion_aligned_classes:
+            yaw = float(motion_aligned_yaw(np.float64(yaw), hist[-1].mean(axis=0) - hist[-2].mean(axis=0)))
         if yaw:
             hist = rotate_yaw(hist, np.full(len(hist), -yaw))
-        z = self.model.encoder(torch.as_tensor(hist, dtype=torch.float32))
-        return z, anchor, yaw
+        pts = torch.as_tensor(hist, dtype=torch.float32)
+        return self.model.encoder(pts), anchor, yaw, pts
 
     def observe(self, points: np.ndarray, stamp_s: float) -> list[InferredAction]:
         """Take one observation (structured array: float x, y, z [m, odom frame], uint label, optional track_id /
@@ -191,9 +194,10 @@ class WorldModelRunner:
             obj.history = [*obj.history, pts][-2:]
             new[oid] = obj
             if had_history:
-                z, _, _ = self._encode(obj)
+                z, _, _, hist_pts = self._encode(obj)
                 with torch.no_grad():
-                    e = self.model.lam.encode(z[-2:-1], z[-1:])
+                    motion = pair_motion(hist_pts[-2:-1], hist_pts[-1:]) if self.model.cfg.lam_motion else None
+                    e = self.model.lam.encode(z[-2:-1], z[-1:], motion)
                     d = self.model.lam.vq.distances(e)[0]
                     cb = self.model.lam.vq.codebook
                     scale = float((torch.cdist(cb, cb) ** 2).sum() / max(len(cb) * (len(cb) - 1), 1))
@@ -238,7 +242,7 @@ class WorldModelRunner:
                 for k in range(int(horizon)):
                     steps[k].append(self._pack(pts, (k + 1) * self.step_s, obj.label))
                 continue
-            z, anchor, yaw = self._encode(obj)
+            z, anchor, yaw, _ = self._encode(obj)
             zs = self.model.rollout(z[None], torch.full((1, int(horizon)), act, dtype=torch.long))[0]
             dec, _ = self.model.decoder(zs)
             dec = rotate_yaw(dec.numpy().astype(np.float64), np.full(len(dec), yaw)) + anchor

@@ -30,7 +30,7 @@ import torch
 from genie4d_core.errors import ConfigError
 from genie4d_core.synth.scene import CLASS_IDS
 from genie4d_core.worldmodel.data import AugmentConfig, DataConfig, WindowSampler, build_dataset
-from genie4d_core.worldmodel.model import ModelConfig, WorldModel, chamfer_m
+from genie4d_core.worldmodel.model import ModelConfig, WorldModel, chamfer_m, pair_motion
 from genie4d_core.worldmodel.sigreg import sigreg
 
 
@@ -109,7 +109,9 @@ def window_losses(model: WorldModel, points: torch.Tensor, cfg: TrainConfig,
     L = points.shape[1]
     z = model.encoder(points)  # (B, L, T, d)
     zt, zn = z[:, 1:-1].flatten(0, 1), z[:, 2:].flatten(0, 1)  # (B(L-2), T, d)
-    vq = model.lam(zt, zn)
+    motion = pair_motion(points[:, 1:-1].flatten(0, 1), points[:, 2:].flatten(0, 1)) if model.cfg.lam_motion \
+        else None
+    vq = model.lam(zt, zn, motion)
     ctx = torch.stack([z[:, j - 1:j + 1] for j in range(1, L - 1)], dim=1).flatten(0, 1)  # (B(L-2), 2, T, d)
     if model.training and cfg.context_dropout > 0:
         drop = torch.rand(len(ctx), generator=generator) < cfg.context_dropout
@@ -157,7 +159,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> Train
     t_start = time.perf_counter()
     trajs = build_dataset(cfg.data)
     sampler = WindowSampler(trajs, cfg.window, seed=cfg.seed, augment=cfg.augment, canonical=cfg.model.canonical_yaw,
-                            minor_axis_classes=cfg.model.minor_axis_classes)
+                            minor_axis_classes=cfg.model.minor_axis_classes,
+                            motion_aligned_classes=cfg.model.motion_aligned_classes)
     model = WorldModel(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)

@@ -138,3 +138,50 @@ def test_config_and_checkpoint_errors(tmp_path):
     torch.save({"format": "other"}, tmp_path / "other.pt")
     with pytest.raises(ConfigError, match="not a genie4d"):
         load_checkpoint(tmp_path / "other.pt")
+
+
+def test_pair_motion_is_the_centroid_shift_and_axis_yaw_change():
+    from genie4d_core.worldmodel.model import pair_motion
+
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(40, 3)) * np.array([1.0, 0.3, 0.5])  # elongated along x
+    for yaw, expect in ((0.3, 0.3), (-0.5, -0.5), (3.0, 3.0 - np.pi)):  # an axis has no sign: 3 rad = 3 - π
+        shift = np.array([0.2, -0.1, 0.05])
+        q = rotate_yaw(p[None], np.array([yaw]))[0] + shift
+        q = q[rng.permutation(len(q))][:30]  # no correspondences needed (a subset, shuffled)
+        m = pair_motion(torch.tensor(p[None], dtype=torch.float32), torch.tensor(q[None], dtype=torch.float32))[0]
+        assert m.shape == (4,)
+        assert abs(float(m[3]) - expect) < 0.15, (yaw, float(m[3]))
+    exact = rotate_yaw(p[None], np.array([0.4]))[0] + np.array([0.3, 0.0, 0.0])
+    m = pair_motion(torch.tensor(p[None]), torch.tensor(exact[None]))[0].numpy()
+    assert np.allclose(m[:3], exact.mean(0) - p.mean(0), atol=1e-9) and abs(m[3] - 0.4) < 1e-6
+
+
+def test_latent_action_model_with_motion_needs_it():
+    from dataclasses import replace
+
+    cfg = preset_config("tiny")
+    m = WorldModel(replace(cfg.model, lam_motion=True))
+    z = m.encoder(torch.randn(3, 2, 17, 3))
+    with pytest.raises(ValueError, match="observed motion"):
+        m.lam(z[:, 0], z[:, 1])
+    assert m.lam(z[:, 0], z[:, 1], torch.zeros(3, 4)).index.shape == (3,)
+
+
+def test_motion_aligned_yaw_turns_the_frame_to_the_direction_of_travel():
+    from genie4d_core.worldmodel.data import motion_aligned_yaw
+
+    yaw = np.array([0.0, 0.0, 0.0, np.pi / 2])
+    step = np.array([[-0.1, 0.0], [0.1, 0.0], [-0.01, 0.0], [0.0, -0.1]])
+    assert np.allclose(motion_aligned_yaw(yaw, step), [np.pi, 0.0, 0.0, -np.pi / 2])
+    # in the sampler: every pedestrian window that moved along its axis did so towards +x of its frame
+    from genie4d_core.synth.scene import CLASS_IDS
+
+    ped = CLASS_IDS["pedestrian"]
+    trajs = object_trajectories(2, DataConfig(seeds=(2,), duration_s=20.0, n_points=32))
+    b = WindowSampler(trajs, 4, seed=0, canonical=True, minor_axis_classes=(ped,),
+                      motion_aligned_classes=(ped,)).sample(200)
+    step_x = -b["points"][:, 0].mean(axis=1)[:, 0]  # step t−1 -> t in the window frame
+    is_ped = b["class_id"] == ped
+    assert is_ped.any() and (step_x[is_ped] >= -0.02 - 1e-6).all()
+    assert (step_x[is_ped] > 0.1).any()
