@@ -232,9 +232,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     runner = threading.Thread(target=launcher.run, kwargs={"timeout_s": duration_s / args.rate + 60.0}, daemon=True)
     runner.start()
     with tqdm(total=round(duration_s, 1), unit="s", desc="replay", disable=args.quiet) as bar:
+        replayed = False
         while runner.is_alive():
             runner.join(timeout=0.5)
+            if replayed:  # the bag is done; the graph is finishing (no more rate figures to show)
+                continue
             bar.n = round(min(duration_s, (time.monotonic() - t0) * args.rate), 1)
+            if bar.n >= bar.total:
+                replayed = True
+                bar.set_postfix_str("replayed; stopping the graph")
             bar.refresh()
     wall_s = time.monotonic() - t0
     topics = recording_stats(out / "recording.mcap")
