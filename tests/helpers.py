@@ -48,6 +48,26 @@ def spin_while_running(executor, proc, timeout_s: float, linger_s: float = 1.0) 
         executor.spin_once(timeout_sec=0.05)
 
 
+def run_node_collecting(executor, node, args: list[str], env: dict, timeout_s: float = 60.0,
+                        linger_s: float = 1.0) -> tuple[int, str]:
+    """Run ``python -m <args>`` as a child process while ``executor`` spins our listener ``node``, then stop it (if
+    it has not exited), shut the executor down and destroy the node. Returns (exit code, the child's output)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        spin_while_running(executor, proc, timeout_s, linger_s)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        out = proc.communicate(timeout=10)[0]
+        executor.shutdown()
+        node.destroy_node()
+    return proc.returncode, out
+
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 
 

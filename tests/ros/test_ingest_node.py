@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from helpers import spin_while_running, write_bag, write_video
+from helpers import run_node_collecting, write_bag, write_video
 
 pytestmark = pytest.mark.ros
 
@@ -37,19 +37,10 @@ def test_ingest_replays_every_message(ros_env, rclpy_context, tmp_path) -> None:
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
     # wait_for_subscribers: the replay starts once discovery has matched our IMU and image subscriptions
-    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args",
-                             "-p", f"path:={tmp_path / 'in.mcap'}", "-p", "rate:=0.5",
-                             "-p", "wait_for_subscribers:=1"],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        spin_while_running(executor, proc, 60.0, linger_s=1.0)
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        out = proc.communicate(timeout=10)[0]
-        executor.shutdown()
-        node.destroy_node()
-    assert proc.returncode == 0, out
+    code, out = run_node_collecting(executor, node, ["genie4d_ros.nodes.ingest", "--ros-args",
+                                                     "-p", f"path:={tmp_path / 'in.mcap'}", "-p", "rate:=0.5",
+                                                     "-p", "wait_for_subscribers:=1"], ros_env)
+    assert code == 0, out
     if not got["imu"] or conv.ns_from_time(got["imu"][0].header.stamp) != imu[0].t_ns:
         pytest.fail(f"replay started before discovery matched: {len(got['imu'])} IMU messages\n{out}")
     assert len(got["imu"]) == len(imu), out
@@ -97,19 +88,11 @@ def test_ingest_camera_source_publishes_a_video_file(ros_env, rclpy_context, tmp
     node.create_subscription(Imu, "imu/data_raw", lambda m: None, reliable)  # wait_for_subscribers counts both
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
-    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p", "source:=camera",
-                             "-p", f"path:={tmp_path / 'clip.avi'}", "-p", "camera_hfov_deg:=90.0",
-                             "-p", "wait_for_subscribers:=1"],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        spin_while_running(executor, proc, 60.0, linger_s=1.0)
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        out = proc.communicate(timeout=10)[0]
-        executor.shutdown()
-        node.destroy_node()
-    assert proc.returncode == 0, out
+    code, out = run_node_collecting(executor, node, ["genie4d_ros.nodes.ingest", "--ros-args", "-p", "source:=camera",
+                                                     "-p", f"path:={tmp_path / 'clip.avi'}",
+                                                     "-p", "camera_hfov_deg:=90.0", "-p", "wait_for_subscribers:=1"],
+                                    ros_env)
+    assert code == 0, out
     assert len(got["image"]) == 10 and len(got["info"]) == 10, out
     frame = conv.msg_to_image(got["image"][3])
     assert frame.encoding == "rgb8" and frame.image.shape == (64, 96, 3)
