@@ -53,13 +53,21 @@ class DenseBAConfig:
     """Huber threshold of the reprojection residual [BA-grid px]."""
     flow_fb_px: float = 1.0
     """Forward–backward flow inconsistency at which the flow weight is 1/e [BA-grid px]; 3x this rejects."""
+    outlier_px: float = 3.0
+    """Hard outlier gate: in the second half of the Gauss–Newton iterations (after the depths of new keyframes have
+    left their constant initial value), measurements whose reprojection residual exceeds
+    this get zero weight [BA-grid px] (0 = off: Huber only). DIS flow between distant keyframes can be consistent
+    forward-backward and still wrong by many pixels; Huber alone lets those pull the depths."""
     flow_sigma_px: float = 2.0
     """Std. dev. of one flow measurement [BA-grid px] (dense flow errors are correlated: keep it pessimistic so that
     the VIO priors are not swamped by thousands of pixels)."""
-    prior_sigma_rot_rad: float = 0.005
-    """Std. dev. of the VIO rotation prior [rad]."""
-    prior_sigma_trans_m: float = 0.01
-    """Std. dev. of the VIO translation prior [m]."""
+    prior_sigma_rot_rad: float = 5e-4
+    """Std. dev. of the VIO rotation prior [rad]. Tight on purpose: with looser priors (5e-3 rad / 1e-2 m) the
+    correlated errors of thousands of flow pixels (moving objects, low parallax) pulled the poses and biased whole
+    windows' depth by 20–30 %; with these the BA depth median error on synthetic EuRoC (dev seed) fell from
+    0.17–0.30 to 0.05–0.07, the same as with the poses held fixed."""
+    prior_sigma_trans_m: float = 1e-3
+    """Std. dev. of the VIO translation prior [m] (see ``prior_sigma_rot_rad``)."""
     init_depth_m: float = 3.0
     """Initial depth of pixels never estimated before [m] (DROID initialises to a constant too)."""
     depth_prior_weight: float = 1e-3
@@ -74,6 +82,12 @@ class DenseBAConfig:
     """Relative depth std. dev. at which the confidence is 0.5."""
     min_confidence: float = 0.05
     """Depth pixels with a confidence below this are returned as 0 (unknown)."""
+    consistency_rel: float = 0.0
+    """Multi-view consistency filter (0 = off): a depth pixel is kept only if, moved into at least
+    ``consistency_min_views`` other keyframes of the window, its depth there agrees with theirs within this relative
+    error. Removes depths that fit their own flow edges but not the rest of the window."""
+    consistency_min_views: int = 2
+    """See ``consistency_rel``."""
 
 
 @dataclass(frozen=True)
@@ -238,7 +252,7 @@ class DenseBA:
 
     # ------------------------------------------------------------------ solver
     def _linearise(self, edges: np.ndarray, targets: np.ndarray, wflow: np.ndarray, T_cw: np.ndarray,
-                   rho: np.ndarray) -> tuple:
+                   rho: np.ndarray, gate: bool = False) -> tuple:
         """Residuals and Jacobians of every edge × pixel. Returns r (E, P, 2), w (E, P), Ji, Jj (E, P, 2, 6),
         Jr (E, P, 2)."""
         K = self.K
@@ -270,12 +284,39 @@ class DenseBA:
         nr = np.linalg.norm(r, axis=-1)
         hub = np.where(nr <= self.config.huber_px, 1.0, self.config.huber_px / np.maximum(nr, 1e-12))
         w = wflow * hub * front / self.config.flow_sigma_px ** 2
+        if gate and self.config.outlier_px > 0:
+            w = w * (nr <= self.config.outlier_px)
         return r, w, Ji, Jj, Jr, nr
 
     def _cost(self, nr: np.ndarray, wflow: np.ndarray, front_ok: np.ndarray | None = None) -> float:
         k = self.config.huber_px
         rho_h = np.where(nr <= k, 0.5 * nr ** 2, k * (nr - 0.5 * k))
         return float((wflow * rho_h).sum()) / self.config.flow_sigma_px ** 2
+
+    def _consistent(self, depth: np.ndarray, T_cw: np.ndarray) -> np.ndarray:
+        """depth (n, P) with pixels that fewer than ``consistency_min_views`` other keyframes agree with set to 0."""
+        c = self.config
+        n = depth.shape[0]
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        votes = np.zeros(depth.shape, dtype=np.int32)
+        for i in range(n):
+            ok_i = depth[i] > 0
+            Xi = self._rays * depth[i][:, None]
+            for j in range(n):
+                if j == i:
+                    continue
+                T_ji = T_cw[j] @ np.linalg.inv(T_cw[i])
+                Xj = Xi @ T_ji[:3, :3].T + T_ji[:3, 3]
+                z = Xj[:, 2]
+                zs = np.where(z > 0.05, z, 1.0)
+                u = np.rint(fx * Xj[:, 0] / zs + cx).astype(int)
+                v = np.rint(fy * Xj[:, 1] / zs + cy).astype(int)
+                inside = ok_i & (z > 0.05) & (u >= 0) & (u < self.w) & (v >= 0) & (v < self.h)
+                d_j = np.zeros_like(z)
+                d_j[inside] = depth[j][v[inside] * self.w + u[inside]]
+                agree = inside & (d_j > 0) & (np.abs(z - d_j) <= c.consistency_rel * d_j)
+                votes[i] += agree
+        return np.where(votes >= c.consistency_min_views, depth, 0.0)
 
     def solve(self) -> DenseBAResult:
         """Gauss–Newton on the current window; updates the stored poses and depths and returns the result."""
@@ -295,7 +336,7 @@ class DenseBA:
         costs: list[float] = []
         Hrr_data = np.zeros(n * P)
         for it in range(c.iterations + 1):
-            r, w, Ji, Jj, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho)
+            r, w, Ji, Jj, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho, gate=it >= max(1, c.iterations // 2))
             prior_res = np.stack([_pose_log(T_cw[k] @ np.linalg.inv(T_prior[k])) for k in range(n)])
             cost = self._cost(nr, wflow) + 0.5 * float(np.einsum("ka,ab,kb->", prior_res, Lam, prior_res)) + \
                 0.5 * c.depth_prior_weight * float(((rho - rho_prior) ** 2).sum())
@@ -359,6 +400,8 @@ class DenseBA:
         conf = 1.0 / (1.0 + (rel / c.conf_rel_std) ** 2)
         conf[Hrr_data.reshape(n, P) <= 0] = 0.0
         depth = np.where(conf >= c.min_confidence, 1.0 / rho, 0.0)
+        if c.consistency_rel > 0:
+            depth = self._consistent(depth, T_cw)
         return DenseBAResult(
             t_ns=np.array([f["t_ns"] for f in frames], np.int64),
             T_world_cam=np.stack([np.linalg.inv(T) for T in T_cw]),

@@ -4,7 +4,9 @@ Runs the VIO (``genie4d_core.slam.vio``) for metric keyframe poses, the dense BA
 (or the recording's depth stream with ``--depth sensor``), and the incremental Gaussian mapper; writes ``map.ply``
 (standard 3DGS layout), renders of held-out (non-keyframe) frames at their VIO pose beside the real image
 (``renders/*.png``) and ``map.json`` with ``psnr_db``, ``depth_abs_rel`` (null without ground-truth depth),
-``num_gaussians``, ``seconds_per_keyframe`` and the keyframe interval. Distorted (radtan) cameras are undistorted to
+``num_gaussians``, ``seconds_per_keyframe`` and the keyframe interval; with ``--depth dense_ba`` and a
+ground-truth depth stream also ``dense_ba_depth_abs_rel`` (per keyframe the median |d − d*| / d* over the pixels the
+BA returned, averaged over keyframes) and ``dense_ba_depth_coverage`` (share of ground-truth pixels it returned). Distorted (radtan) cameras are undistorted to
 a pinhole with the same K first.
 """
 from __future__ import annotations
@@ -72,6 +74,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
+    waiting_depth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     holdout: list[tuple[int, np.ndarray, np.ndarray]] = []
     t_ba = t_map = 0.0
     n_kf = n_frames = 0
@@ -79,8 +82,24 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     first_t = last_t = None
     count = 0
 
+    ba_rel: list[float] = []
+    ba_cov: list[float] = []
+
+    def score_ba_depth(t_ns, depth):
+        """Median AbsRel and coverage of one dense-BA depth map against the ground-truth depth (when there is one)."""
+        if t_ns not in depth_by_t:
+            return
+        gd = cv2.resize(undistort(depth_by_t[t_ns], nearest=True), (depth.shape[1], depth.shape[0]),
+                        interpolation=cv2.INTER_NEAREST)
+        ok = (depth > 0) & (gd > 0)
+        ba_cov.append(float(ok.sum() / max(1, (gd > 0).sum())))
+        if ok.any():
+            ba_rel.append(float(np.median(np.abs(depth[ok] - gd[ok]) / gd[ok])))
+
     def feed(t_ns, img, T_wc, depth, conf):
         nonlocal t_map, rejected
+        if args.depth == "dense_ba":
+            score_ba_depth(t_ns, depth)
         t0 = time.perf_counter()
         try:
             mapper.add_keyframe(t_ns, img, T_wc, depth, conf)
@@ -97,6 +116,9 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             continue
         if s.sensor == "depth":
             depth_by_t[s.t_ns] = s.image
+            if s.t_ns in waiting_depth:  # a keyframe whose depth image comes after it in the stream
+                img_k, T_k = waiting_depth.pop(s.t_ns)
+                feed(s.t_ns, img_k, T_k, undistort(s.image, nearest=True), None)
             continue
         if s.sensor != image_sensor:
             continue
@@ -117,8 +139,9 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         if args.depth == "sensor":
             d = depth_by_t.get(s.t_ns)
             if d is None:
-                raise Genie4DError("--depth sensor: the recording has no 'depth' stream at the keyframe stamps")
-            feed(s.t_ns, img, T_wc, undistort(d, nearest=True), None)
+                waiting_depth[s.t_ns] = (img, T_wc)  # fed when the depth image with this stamp arrives
+            else:
+                feed(s.t_ns, img, T_wc, undistort(d, nearest=True), None)
         else:
             t0 = time.perf_counter()
             res = ba.add_keyframe(s.t_ns, img, T_wc)
@@ -138,6 +161,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             idx = int(np.searchsorted(res.t_ns, t_k))
             if idx < len(res.t_ns) and res.t_ns[idx] == t_k:
                 feed(t_k, im_k, res.T_world_cam[idx], res.depth_m[idx], res.confidence[idx])
+    if args.depth == "sensor" and waiting_depth and not mapper.keyframes:
+        raise Genie4DError("--depth sensor: the recording has no 'depth' stream at the keyframe stamps")
     if len(mapper.model) == 0:
         raise Genie4DError("no keyframe could be mapped (VIO never tracked, or every depth map was empty)")
     t0 = time.perf_counter()
@@ -159,7 +184,9 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         renders.append((t_ns, pred, tgt))
     duration = (last_t - first_t) * 1e-9 if first_t is not None else 0.0
     return {"mapper": mapper, "renders": renders, "psnr_db": float(np.mean(psnrs)) if psnrs else None,
-            "depth_abs_rel": float(np.mean(rels)) if rels else None, "num_gaussians": len(mapper.model),
+            "depth_abs_rel": float(np.mean(rels)) if rels else None,
+            "dense_ba_depth_abs_rel": float(np.mean(ba_rel)) if ba_rel else None,
+            "dense_ba_depth_coverage": float(np.mean(ba_cov)) if ba_cov else None, "num_gaussians": len(mapper.model),
             "keyframes": n_kf, "keyframes_mapped": len(mapper.keyframes), "keyframes_rejected": rejected,
             "frames": n_frames, "holdout_frames": len(holdout),
             "seconds_per_keyframe": (t_ba + t_map) / max(1, n_kf),

@@ -20,7 +20,9 @@ def _gt_depth(seq, k, ba):
 
 
 def test_converges_from_perturbed_poses_and_depth(seq):
-    ba = DenseBA(seq.camera, DenseBAConfig(window=4, iterations=6))
+    # Priors as loose as the 1 cm perturbation (the defaults are tighter: VIO poses are better than that).
+    ba = DenseBA(seq.camera, DenseBAConfig(window=4, iterations=6, prior_sigma_trans_m=0.01,
+                                           prior_sigma_rot_rad=0.005))
     rng = np.random.default_rng(0)
     frames = list(range(100, 140, 10))
     res = None
@@ -55,3 +57,66 @@ def test_rejects_nan_pose(seq):
     T[1, 1] = np.nan
     with pytest.raises(DenseBAError, match="finite"):
         ba.add_keyframe(f.t_ns, f.image, T)
+
+
+def _gt_window(seq, ba, frames):
+    """GT poses (T_cam_world), grid depth (n, P) and a flow function built from them (perfect correspondences)."""
+    fr = [seq.render_frame(k) for k in frames]
+    depth = np.stack([_gt_depth(seq, k, ba).ravel() for k in frames]).astype(np.float64)
+    T_cw = np.stack([np.linalg.inv(f.T_world_cam) for f in fr])
+    by_t = {f.t_ns: i for i, f in enumerate(fr)}
+
+    def flow(fi, fj):
+        i, j = by_t[fi["t_ns"]], by_t[fj["t_ns"]]
+        g = depth[i]
+        T_ji = T_cw[j] @ np.linalg.inv(T_cw[i])
+        Xj = (ba._rays * np.where(g > 0, g, 50.0)[:, None]) @ T_ji[:3, :3].T + T_ji[:3, 3]
+        p = Xj[:, :2] / Xj[:, 2:3] * ba.K[[0, 1], [0, 1]] + ba.K[:2, 2]
+        ok = (g > 0) & (Xj[:, 2] > 0.1) & (p[:, 0] >= 0) & (p[:, 0] <= ba.w - 1) & (p[:, 1] >= 0) & \
+            (p[:, 1] <= ba.h - 1)
+        return p - ba._uv, ok.astype(np.float64)
+
+    return fr, depth, T_cw, flow
+
+
+@pytest.mark.parametrize("gate_px, expect_good", [(3.0, True), (0.0, False)])
+def test_outlier_gate_ignores_consistent_but_wrong_flow(seq, gate_px, expect_good):
+    """One edge's flow is shifted by 6 px on a block of pixels (what DIS does between distant keyframes): with the gate
+    the block's depth stays at the truth; with Huber alone it is pulled off."""
+    ba = DenseBA(seq.camera, DenseBAConfig(window=4, frame_gap=3, iterations=6, outlier_px=gate_px))
+    frames = [100, 104, 108, 112]  # keyframe 0 is seen by 3 edges, one of them corrupted
+    fr, depth, _, flow = _gt_window(seq, ba, frames)
+    block = np.zeros((ba.h, ba.w), bool)
+    block[ba.h // 4:ba.h // 2, ba.w // 4:ba.w // 2] = True
+    block = block.ravel()
+
+    def corrupted(fi, fj):
+        f, w = flow(fi, fj)
+        if fi["t_ns"] == fr[0].t_ns and fj["t_ns"] == fr[1].t_ns:
+            f = f.copy()
+            f[block, 0] += 6.0
+        return f, w
+
+    ba._flow = corrupted
+    res = None
+    for f, k in zip(fr, frames, strict=True):
+        res = ba.add_keyframe(f.t_ns, f.image, f.T_world_cam, depth_init_m=_gt_depth(seq, k, ba) * 1.1)
+    gd = depth[0]
+    ok = block & (gd > 0) & (res.depth_m[0].ravel() > 0)
+    err = np.median(np.abs(res.depth_m[0].ravel()[ok] - gd[ok]) / gd[ok])
+    print(f"gate {gate_px} px: median AbsRel in the corrupted block {err:.3f}")
+    assert (err < 0.02) == expect_good
+
+
+def test_consistency_filter_drops_depth_the_window_disagrees_with(seq):
+    ba = DenseBA(seq.camera, DenseBAConfig(consistency_rel=0.05, consistency_min_views=2))
+    _, depth, T_cw, _ = _gt_window(seq, ba, [100, 104, 108, 112])
+    bad = depth.copy()
+    block = np.zeros((ba.h, ba.w), bool)
+    block[ba.h // 3:2 * ba.h // 3, ba.w // 3:2 * ba.w // 3] = True
+    bad[1, block.ravel()] *= 1.3
+    out = ba._consistent(bad, T_cw)
+    assert np.all(out[1, block.ravel()] == 0)  # the wrong block is removed ...
+    good = (depth[1] > 0) & ~block.ravel()
+    assert (out[1][good] > 0).mean() > 0.5  # ... most of the rest of that keyframe survives
+    np.testing.assert_array_equal(out[out > 0], bad[out > 0])  # kept depths are unchanged

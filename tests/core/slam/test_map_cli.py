@@ -1,0 +1,27 @@
+"""`genie4d map` on a short synthetic EuRoC run: writes the PLY, the renders and map.json with the documented keys."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--downscale", "8", "--iters", "1",
+         "--holdout-every", "4"]
+
+
+@pytest.mark.parametrize("depth", ["dense_ba", "sensor"])
+def test_map_cli_writes_map_and_figures(tmp_path, depth):
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, "--depth", depth, "--out",
+                           str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads((tmp_path / "map.json").read_text())
+    assert (tmp_path / "map.ply").stat().st_size > 0 and list((tmp_path / "renders").glob("*.png"))
+    assert res["num_gaussians"] > 0 and res["keyframes_mapped"] > 0 and res["depth_source"] == depth
+    assert res["psnr_db"] > 5 and 0 < res["depth_abs_rel"] < 1
+    assert res["seconds_per_keyframe"] > 0 and res["keyframe_interval_s"] > 0
+    if depth == "dense_ba":  # scored against the synthetic ground-truth depth
+        assert 0 < res["dense_ba_depth_abs_rel"] < 1 and 0 < res["dense_ba_depth_coverage"] <= 1
+    else:
+        assert res["dense_ba_depth_abs_rel"] is None and res["dense_ba_depth_coverage"] is None
