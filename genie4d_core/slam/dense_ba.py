@@ -335,8 +335,9 @@ class DenseBA:
         Lam = np.diag([1 / c.prior_sigma_trans_m ** 2] * 3 + [1 / c.prior_sigma_rot_rad ** 2] * 3)
         costs: list[float] = []
         Hrr_data = np.zeros(n * P)
+        gate_from = max(1, c.iterations // 2)
         for it in range(c.iterations + 1):
-            r, w, Ji, Jj, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho, gate=it >= max(1, c.iterations // 2))
+            r, w, Ji, Jj, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho, gate=it >= gate_from)
             prior_res = np.stack([_pose_log(T_cw[k] @ np.linalg.inv(T_prior[k])) for k in range(n)])
             cost = self._cost(nr, wflow) + 0.5 * float(np.einsum("ka,ab,kb->", prior_res, Lam, prior_res)) + \
                 0.5 * c.depth_prior_weight * float(((rho - rho_prior) ** 2).sum())

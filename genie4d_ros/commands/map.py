@@ -6,8 +6,8 @@ Runs the VIO (``genie4d_core.slam.vio``) for metric keyframe poses, the dense BA
 (``renders/*.png``) and ``map.json`` with ``psnr_db``, ``depth_abs_rel`` (null without ground-truth depth),
 ``num_gaussians``, ``seconds_per_keyframe`` and the keyframe interval; with ``--depth dense_ba`` and a
 ground-truth depth stream also ``dense_ba_depth_abs_rel`` (per keyframe the median |d − d*| / d* over the pixels the
-BA returned, averaged over keyframes) and ``dense_ba_depth_coverage`` (share of ground-truth pixels it returned). Distorted (radtan) cameras are undistorted to
-a pinhole with the same K first.
+BA returned, averaged over keyframes) and ``dense_ba_depth_coverage`` (share of ground-truth pixels it returned).
+Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 """
 from __future__ import annotations
 
