@@ -3,10 +3,13 @@
 Runs the VIO (``genie4d_core.slam.vio``) for metric keyframe poses, the dense BA for per-keyframe depth + confidence
 (or the recording's depth stream with ``--depth sensor``), and the incremental Gaussian mapper; writes ``map.ply``
 (standard 3DGS layout), renders of held-out (non-keyframe) frames at their VIO pose beside the real image
-(``renders/*.png``) and ``map.json`` with ``psnr_db``, ``depth_abs_rel`` (null without ground-truth depth),
-``num_gaussians``, ``seconds_per_keyframe`` and the keyframe interval; with ``--depth dense_ba`` and a
-ground-truth depth stream also ``dense_ba_depth_abs_rel`` (per keyframe the median |d − d*| / d* over the pixels the
-BA returned, averaged over keyframes) and ``dense_ba_depth_coverage`` (share of ground-truth pixels it returned).
+(``renders/*.png``) and ``map.json`` with ``psnr_db`` (and ``psnr_exposure_aligned_db``: after the least-squares
+gain + bias of each render, since a map cannot know a held-out frame's auto-exposure), ``depth_abs_rel`` (null
+without ground-truth depth), ``num_gaussians``, ``seconds_per_keyframe`` and the keyframe interval; with
+``--depth dense_ba`` and a ground-truth depth stream also ``dense_ba_depth_abs_rel`` (per keyframe the median
+|d − d*| / d* over the pixels the BA returned, averaged over keyframes) and ``dense_ba_depth_coverage`` (share of
+ground-truth pixels it returned); beside them, with ground-truth depth, ``vio_landmark_depth_abs_rel`` (the same
+median for the VIO's sparse landmarks in view of each keyframe) and ``vio_landmarks_per_keyframe``.
 Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 """
 from __future__ import annotations
@@ -34,6 +37,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
     parser.add_argument("--iters", type=int, default=4, help="mapper optimisation steps per keyframe")
+    parser.add_argument("--exposure", action="store_true",
+                        help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style)")
     parser.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes at the end")
     parser.add_argument("--holdout-every", type=int, default=20, help="evaluate every N-th non-keyframe frame")
     parser.add_argument("--max-keyframes", type=int, default=0, help="stop after this many keyframes (0 = all)")
@@ -70,7 +75,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     pin, undistort = _undistorter(camera)
     vio = VioPipeline(camera, imu_noise)
     ba = DenseBA(pin, DenseBAConfig())
-    mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters))
+    mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
+                                               exposure=args.exposure))
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -83,6 +89,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     count = 0
 
     ba_rel: list[float] = []
+    lm_by_t: dict[int, np.ndarray] = {}
     ba_cov: list[float] = []
 
     def score_ba_depth(t_ns, depth):
@@ -136,6 +143,11 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                 holdout.append((s.t_ns, img, T_wc))
             continue
         n_kf += 1
+        lm_w = vio.estimator.landmarks_world
+        if len(lm_w):  # the VIO's own sparse depth at this keyframe, scored against ground truth at the end
+            T_cw = np.linalg.inv(T_wc)
+            p_c = lm_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+            lm_by_t[s.t_ns] = p_c[p_c[:, 2] > 0.05]
         if args.depth == "sensor":
             d = depth_by_t.get(s.t_ns)
             if d is None:
@@ -169,12 +181,16 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     mapper.refine(args.refine)
     t_refine = time.perf_counter() - t0
     # Held-out evaluation at the VIO pose of each non-keyframe frame.
-    psnrs, rels, renders = [], [], []
+    psnrs, psnrs_exp, rels, renders = [], [], [], []
     for t_ns, img, T_wc in holdout:
         r = mapper.render(T_wc)
         tgt = cv2.resize(to_rgb_float(img), (mapper.width, mapper.height), interpolation=cv2.INTER_AREA)
         pred = r.color.clamp(0, 1).numpy()
         psnrs.append(psnr(pred, tgt))
+        # The map cannot know a held-out frame's auto-exposure: also score after the best gain + bias (2 numbers).
+        A = np.c_[pred.ravel(), np.ones(pred.size)]
+        gain, bias = np.linalg.lstsq(A, tgt.ravel(), rcond=None)[0]
+        psnrs_exp.append(psnr(np.clip(pred * gain + bias, 0, 1), tgt))
         if t_ns in depth_by_t:
             gd = cv2.resize(undistort(depth_by_t[t_ns], nearest=True), (mapper.width, mapper.height),
                             interpolation=cv2.INTER_NEAREST)
@@ -182,11 +198,30 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             if ok.any():
                 rels.append(float(np.mean(np.abs(r.depth.numpy()[ok] - gd[ok]) / gd[ok])))
         renders.append((t_ns, pred, tgt))
+    lm_rel, lm_count = [], []
+    Kp = pin.K
+    for t_ns, p_c in lm_by_t.items():
+        if t_ns not in depth_by_t:
+            continue
+        gd = undistort(depth_by_t[t_ns], nearest=True)
+        u = np.rint(Kp[0, 0] * p_c[:, 0] / p_c[:, 2] + Kp[0, 2]).astype(int)
+        v = np.rint(Kp[1, 1] * p_c[:, 1] / p_c[:, 2] + Kp[1, 2]).astype(int)
+        ok = (u >= 0) & (u < gd.shape[1]) & (v >= 0) & (v < gd.shape[0])
+        g = gd[v[ok], u[ok]]
+        z = p_c[ok, 2][g > 0]
+        g = g[g > 0]
+        if len(g):
+            lm_rel.append(float(np.median(np.abs(z - g) / g)))
+            lm_count.append(len(g))
     duration = (last_t - first_t) * 1e-9 if first_t is not None else 0.0
     return {"mapper": mapper, "renders": renders, "psnr_db": float(np.mean(psnrs)) if psnrs else None,
+            "psnr_exposure_aligned_db": float(np.mean(psnrs_exp)) if psnrs_exp else None,
             "depth_abs_rel": float(np.mean(rels)) if rels else None,
             "dense_ba_depth_abs_rel": float(np.mean(ba_rel)) if ba_rel else None,
-            "dense_ba_depth_coverage": float(np.mean(ba_cov)) if ba_cov else None, "num_gaussians": len(mapper.model),
+            "dense_ba_depth_coverage": float(np.mean(ba_cov)) if ba_cov else None,
+            "vio_landmark_depth_abs_rel": float(np.mean(lm_rel)) if lm_rel else None,
+            "vio_landmarks_per_keyframe": float(np.mean(lm_count)) if lm_count else None,
+            "num_gaussians": len(mapper.model),
             "keyframes": n_kf, "keyframes_mapped": len(mapper.keyframes), "keyframes_rejected": rejected,
             "frames": n_frames, "holdout_frames": len(holdout),
             "seconds_per_keyframe": (t_ba + t_map) / max(1, n_kf),

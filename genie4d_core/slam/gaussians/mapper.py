@@ -76,6 +76,11 @@ class MapperConfig:
     """Hard cap on the map size (seeding and densification stop there)."""
     seed: int = 0
     """Seed of the keyframe-sampling and split random draws."""
+    exposure: bool = False
+    """Per-keyframe affine exposure (gain e^a, bias b) applied to the render before the photometric loss and learnt
+    with it (MonoGS-style), so that auto-exposure changes are not baked into the Gaussians' colours."""
+    lr_exposure: float = 0.01
+    """Learning rate of the exposure parameters (Adam)."""
     raster: RasterConfig = field(default_factory=RasterConfig)
     """Rasterizer settings."""
     loss: LossConfig = field(default_factory=LossConfig)
@@ -92,6 +97,9 @@ class MapKeyframe:
     conf: torch.Tensor | None  # (h, w) in [0, 1]
     normals: tuple[torch.Tensor, torch.Tensor] | None  # (h, w, 3), (h, w) bool
     T_cam_world: torch.Tensor  # (4, 4)
+    exposure: torch.Tensor = field(default_factory=lambda: torch.zeros(2, requires_grad=True))
+    """(2,) log-gain a and bias b: the render is compared as e^a · colour + b (learnt when ``config.exposure``)."""
+    exposure_opt: torch.optim.Optimizer | None = None
 
 
 def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
@@ -295,9 +303,17 @@ class GaussianMapper:
         kf = kf or self._pick()
         c = self.config
         r = render(self.model, kf.T_cam_world, self.K, self.width, self.height, c.raster)
-        loss, terms = mapping_loss(r.color, r.depth, r.alpha, r.normal, kf.rgb, kf.depth, self.K, c.loss,
+        color = r.color
+        if c.exposure:
+            if kf.exposure_opt is None:
+                kf.exposure_opt = torch.optim.Adam([kf.exposure], lr=c.lr_exposure)
+            color = torch.exp(kf.exposure[0]) * color + kf.exposure[1]
+        loss, terms = mapping_loss(color, r.depth, r.alpha, r.normal, kf.rgb, kf.depth, self.K, c.loss,
                                    kf.conf, kf.normals)
         loss.backward()
+        if c.exposure:
+            kf.exposure_opt.step()
+            kf.exposure_opt.zero_grad()
         with torch.no_grad():
             vis = r.radii > 0
             if r.means2d.grad is not None:

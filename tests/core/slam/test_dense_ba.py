@@ -83,7 +83,8 @@ def _gt_window(seq, ba, frames):
 def test_outlier_gate_ignores_consistent_but_wrong_flow(seq, gate_px, expect_good):
     """One edge's flow is shifted by 6 px on a block of pixels (what DIS does between distant keyframes): with the gate
     the block's depth stays at the truth; with Huber alone it is pulled off."""
-    ba = DenseBA(seq.camera, DenseBAConfig(window=4, frame_gap=3, iterations=6, outlier_px=gate_px))
+    ba = DenseBA(seq.camera, DenseBAConfig(window=4, frame_gap=3, iterations=6, outlier_px=gate_px,
+                                           consistency_rel=0.0))  # the gate alone
     frames = [100, 104, 108, 112]  # keyframe 0 is seen by 3 edges, one of them corrupted
     fr, depth, _, flow = _gt_window(seq, ba, frames)
     block = np.zeros((ba.h, ba.w), bool)

@@ -95,3 +95,23 @@ def test_nan_pose_and_empty_depth_rejected(seq):
     fresh = _mapper(seq)
     with pytest.raises(MapperError, match="first keyframe needs a depth"):
         fresh.add_keyframe(f.t_ns, f.image, f.T_world_cam, None)
+
+
+def test_exposure_learns_the_gain_of_a_darker_keyframe(seq):
+    """With ``exposure`` on, a keyframe shown 30 % darker gets a negative log-gain; the colours stay the bright ones."""
+    m = _mapper(seq, iters_per_keyframe=0, densify_every=0, exposure=True, lr_exposure=0.02)
+    f = seq.render_frame(30)
+    m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+    for _ in range(10):
+        m.step(m.keyframes[0])
+    dark = (f.image.astype(np.float32) * 0.7).astype(np.uint8)
+    m.add_keyframe(f.t_ns + 1, dark, f.T_world_cam, None)
+    for _ in itertools.repeat(None, 40):
+        for kf in m.keyframes:
+            m.step(kf)
+    gain_bright, gain_dark = (float(torch.exp(kf.exposure.detach()[0])) for kf in m.keyframes)
+    assert gain_dark < 0.85 and gain_dark < gain_bright - 0.1
+    off = _mapper(seq, iters_per_keyframe=0, densify_every=0)
+    off.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+    off.step()
+    assert float(off.keyframes[0].exposure.detach().abs().sum()) == 0.0  # not learnt when the option is off

@@ -19,8 +19,10 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     res = json.loads((tmp_path / "map.json").read_text())
     assert (tmp_path / "map.ply").stat().st_size > 0 and list((tmp_path / "renders").glob("*.png"))
     assert res["num_gaussians"] > 0 and res["keyframes_mapped"] > 0 and res["depth_source"] == depth
-    assert res["psnr_db"] > 5 and 0 < res["depth_abs_rel"] < 1
+    assert res["psnr_db"] > 5 and res["psnr_exposure_aligned_db"] >= res["psnr_db"] - 1e-6
+    assert 0 < res["depth_abs_rel"] < 1
     assert res["seconds_per_keyframe"] > 0 and res["keyframe_interval_s"] > 0
+    assert 0 < res["vio_landmark_depth_abs_rel"] < 1 and res["vio_landmarks_per_keyframe"] > 0
     if depth == "dense_ba":  # scored against the synthetic ground-truth depth
         assert 0 < res["dense_ba_depth_abs_rel"] < 1 and 0 < res["dense_ba_depth_coverage"] <= 1
     else:
