@@ -57,8 +57,8 @@ class DenseBAConfig:
     """Forward–backward flow inconsistency at which the flow weight is 1/e [BA-grid px]; 3x this rejects."""
     outlier_px: float = 3.0
     """Hard outlier gate: in the second half of the Gauss–Newton iterations (after the depths of new keyframes have
-    left their constant initial value), measurements whose reprojection residual exceeds
-    this get zero weight [BA-grid px] (0 = off: Huber only). DIS flow between distant keyframes can be consistent
+    left their constant initial value), measurements whose reprojection residual exceeds this get zero weight
+    [BA-grid px] (0 = off: Huber only). DIS flow between distant keyframes can be consistent
     forward-backward and still wrong by many pixels; Huber alone lets those pull the depths."""
     flow_sigma_px: float = 2.0
     """Std. dev. of one flow measurement [BA-grid px] (dense flow errors are correlated: keep it pessimistic so that
@@ -88,8 +88,8 @@ class DenseBAConfig:
     """Multi-view consistency filter (0 = off): a depth pixel is kept only if, moved into at least
     ``consistency_min_views`` other keyframes of the window, its depth there agrees with theirs within this relative
     error. Removes depths that fit their own flow edges but not the rest of the window. On the synthetic EuRoC dev
-seed (80 keyframes) it took the map's held-out depth AbsRel from 0.131 to 0.103 and PSNR from 19.4 to 19.9 dB, with
-40 % fewer Gaussians."""
+    seed (80 keyframes) it took the map's held-out depth AbsRel from 0.131 to 0.103 and PSNR from 19.4 to 19.9 dB,
+    with 40 % fewer Gaussians."""
     consistency_min_views: int = 2
     """See ``consistency_rel``."""
 
