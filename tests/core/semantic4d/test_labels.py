@@ -46,6 +46,7 @@ def test_grey_replicates_luma() -> None:
 
 
 def test_probe_trains_on_tiny_data_and_round_trips(tmp_path) -> None:
+    torch.manual_seed(0)  # the random-conv encoder and the probe draw from torch's global generator
     enc_cfg = EncoderConfig(name="random-conv", random_conv_channels=16)
     cfg = ProbeTrainConfig(probe=ProbeConfig(encoder=enc_cfg, feature_channels=16, hidden=8), seeds=(0,),
                            duration_s=0.5, resolution_scale=0.1, frame_step=3, steps=25, pixels_per_step=1024,
