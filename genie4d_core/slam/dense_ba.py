@@ -232,6 +232,14 @@ class DenseBA:
         self._flow_cache[key] = out
         return out
 
+    def _transfer(self, X_i: np.ndarray, T_ji: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points (N, 3) in camera i -> their pixels (N, 2) on the BA grid of camera j and depth z (N,) there
+        (pixels of points with z <= 0.05 m are meaningless: mask them with z)."""
+        X_j = X_i @ T_ji[:3, :3].T + T_ji[:3, 3]
+        z = X_j[:, 2]
+        p = X_j[:, :2] / np.where(z > 0.05, z, 1.0)[:, None] * self.K[[0, 1], [0, 1]] + self.K[:2, 2]
+        return p, z
+
     def _edges(self) -> np.ndarray:
         c = self.config
         n = len(self._frames)
@@ -244,11 +252,7 @@ class DenseBA:
                     edges.append((i, j))
                     continue
                 fi, fj = self._frames[i], self._frames[j]
-                T_ji = fj["T_cw"] @ np.linalg.inv(fi["T_cw"])
-                X = self._rays[::7] / fi["rho"][::7, None]
-                Xj = X @ T_ji[:3, :3].T + T_ji[:3, 3]
-                z = Xj[:, 2]
-                p = Xj[:, :2] / np.maximum(z, 1e-6)[:, None] * self.K[[0, 1], [0, 1]] + self.K[:2, 2]
+                p, z = self._transfer(self._rays[::7] / fi["rho"][::7, None], fj["T_cw"] @ np.linalg.inv(fi["T_cw"]))
                 ok = (z > 0.05) & (p[:, 0] > 0) & (p[:, 0] < self.w - 1) & (p[:, 1] > 0) & (p[:, 1] < self.h - 1)
                 if ok.mean() >= c.min_overlap:
                     edges.append((i, j))
@@ -301,7 +305,6 @@ class DenseBA:
         """depth (n, P) with pixels that fewer than ``consistency_min_views`` other keyframes agree with set to 0."""
         c = self.config
         n = depth.shape[0]
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         votes = np.zeros(depth.shape, dtype=np.int32)
         for i in range(n):
             ok_i = depth[i] > 0
@@ -309,12 +312,8 @@ class DenseBA:
             for j in range(n):
                 if j == i:
                     continue
-                T_ji = T_cw[j] @ np.linalg.inv(T_cw[i])
-                Xj = Xi @ T_ji[:3, :3].T + T_ji[:3, 3]
-                z = Xj[:, 2]
-                zs = np.where(z > 0.05, z, 1.0)
-                u = np.rint(fx * Xj[:, 0] / zs + cx).astype(int)
-                v = np.rint(fy * Xj[:, 1] / zs + cy).astype(int)
+                p, z = self._transfer(Xi, T_cw[j] @ np.linalg.inv(T_cw[i]))
+                u, v = np.rint(p[:, 0]).astype(int), np.rint(p[:, 1]).astype(int)
                 inside = ok_i & (z > 0.05) & (u >= 0) & (u < self.w) & (v >= 0) & (v < self.h)
                 d_j = np.zeros_like(z)
                 d_j[inside] = depth[j][v[inside] * self.w + u[inside]]

@@ -92,12 +92,18 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     lm_by_t: dict[int, np.ndarray] = {}
     ba_cov: list[float] = []
 
+    def gt_depth(t_ns, size=None):
+        """The recording's depth at ``t_ns``, undistorted, resized (nearest) to size = (w, h); None if it has none."""
+        if t_ns not in depth_by_t:
+            return None
+        d = undistort(depth_by_t[t_ns], nearest=True)
+        return d if size is None else cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
+
     def score_ba_depth(t_ns, depth):
         """Median AbsRel and coverage of one dense-BA depth map against the ground-truth depth (when there is one)."""
-        if t_ns not in depth_by_t:
+        gd = gt_depth(t_ns, (depth.shape[1], depth.shape[0]))
+        if gd is None:
             return
-        gd = cv2.resize(undistort(depth_by_t[t_ns], nearest=True), (depth.shape[1], depth.shape[0]),
-                        interpolation=cv2.INTER_NEAREST)
         ok = (depth > 0) & (gd > 0)
         ba_cov.append(float(ok.sum() / max(1, (gd > 0).sum())))
         if ok.any():
@@ -191,9 +197,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         A = np.c_[pred.ravel(), np.ones(pred.size)]
         gain, bias = np.linalg.lstsq(A, tgt.ravel(), rcond=None)[0]
         psnrs_exp.append(psnr(np.clip(pred * gain + bias, 0, 1), tgt))
-        if t_ns in depth_by_t:
-            gd = cv2.resize(undistort(depth_by_t[t_ns], nearest=True), (mapper.width, mapper.height),
-                            interpolation=cv2.INTER_NEAREST)
+        gd = gt_depth(t_ns, (mapper.width, mapper.height))
+        if gd is not None:
             ok = (gd > 0) & (r.alpha.numpy() > 0.5)
             if ok.any():
                 rels.append(float(np.mean(np.abs(r.depth.numpy()[ok] - gd[ok]) / gd[ok])))
@@ -201,9 +206,9 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     lm_rel, lm_count = [], []
     Kp = pin.K
     for t_ns, p_c in lm_by_t.items():
-        if t_ns not in depth_by_t:
+        gd = gt_depth(t_ns)
+        if gd is None:
             continue
-        gd = undistort(depth_by_t[t_ns], nearest=True)
         u = np.rint(Kp[0, 0] * p_c[:, 0] / p_c[:, 2] + Kp[0, 2]).astype(int)
         v = np.rint(Kp[1, 1] * p_c[:, 1] / p_c[:, 2] + Kp[1, 2]).astype(int)
         ok = (u >= 0) & (u < gd.shape[1]) & (v >= 0) & (v < gd.shape[0])
