@@ -39,6 +39,10 @@ class IngestSettings:
     """Images buffered before the oldest is dropped (the IMU is never queued behind images)."""
     wait_for_subscribers: int = setting(0, min=0, max=100)
     """Before replaying, wait until this many subscribers listen to the IMU and image topics."""
+    wait_for_recorded_topics: str = setting("")
+    """Before replaying, also wait until the node named 'recorder' subscribes to each of these comma-separated
+    topics (output topics of the graph: a recorder discovers a publisher only seconds after it appears on a busy
+    machine, and the recording would miss the first outputs)."""
     wait_timeout_s: float = setting(10.0, unit="s", min=0.0, max=3600.0)
     """Give up waiting for subscribers after this long."""
     exit_when_done: bool = setting(True)
@@ -137,7 +141,7 @@ class VigsSlamSettings:
     imu_wait_s: float = setting(0.2, unit="s", min=0.0, max=10.0)
     """Longest wait for IMU samples covering an image."""
     mount_timeout_s: float = setting(3.0, unit="s", min=0.0, max=600.0)
-    """Wait this long for the camera mount on /tf_static before assuming camera = IMU frame."""
+    """Wait this long after the first image for the camera mount on /tf_static before assuming camera = IMU frame."""
     trajectory_path: str = setting("")
     """Write the TUM trajectory (and the map PLY beside it) here on shutdown; empty = do not write."""
     odometry_covariance: bool = setting(True)

@@ -9,10 +9,16 @@ to re-create), which is what lets the fixed-lag smoother marginalise old keyfram
 
 The estimator takes external feature tracks (``add_keyframe(t_ns, ids, norm)``): the image front-end and the
 real-data check (GTSAM's EqVIO file with its own tracks) feed the same entry point.
+
+IMU samples are kept in a time-ordered history and preintegrated only when a keyframe asks for them: a keyframe's
+factor spans exactly (previous keyframe, its stamp], however far the IMU stream runs ahead of the images (a ROS node
+that gets a burst of IMU before a late image, or images held while the IMU stalled), and a segment can start in the
+past (a moving initialisation's window) from the same history.
 """
 from __future__ import annotations
 
 import logging
+from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -24,6 +30,9 @@ from genie4d_core.slam.imu import ImuConfig, ImuIntegrator, ImuPropagator, make_
 from genie4d_core.types import ImuNoise, ImuSample
 
 log = logging.getLogger("genie4d.slam")
+
+IMU_HISTORY_S = 30.0
+"""IMU kept for preintegration and for starting a segment in the past [s] (keyframes come far more often)."""
 
 
 class Status(str, Enum):
@@ -127,7 +136,7 @@ class SlidingWindowEstimator:
             gtsam.noiseModel.Isotropic.Sigma(2, self.config.pixel_sigma_px))
         self.propagator = ImuPropagator(self.params, self.config.imu.max_dt_s)
         self._next_index = 0  # keyframe keys are unique across re-initialisations
-        self._last_imu: ImuSample | None = None
+        self._imu: deque[ImuSample] = deque()  # time-ordered history (IMU_HISTORY_S), kept across segments
         self.counts = {"keyframes": 0, "landmarks": 0, "gated": 0, "optimiser_failures": 0}
         self._clear()
 
@@ -156,11 +165,10 @@ class SlidingWindowEstimator:
                    held_imu: ImuSample | None = None) -> None:
         """Start a segment with a prior on the first keyframe's state at ``t_ns`` (a camera stamp).
 
-        held_imu: the IMU reading in force at ``t_ns`` when initialising in the past (replaying a window);
-        default the latest sample."""
+        held_imu: the IMU reading in force at ``t_ns``; default the last sample at or before ``t_ns`` in the
+        history."""
         self._clear()
-        if held_imu is not None:
-            self._last_imu = held_imu
+        held = held_imu if held_imu is not None else self._held_at(t_ns)
         cfg = self.config
         rs = cfg.prior_rot_sigma_rad if rot_sigma_rad is None else rot_sigma_rad
         vs = cfg.prior_vel_sigma_mps if vel_sigma_mps is None else vel_sigma_mps
@@ -198,8 +206,8 @@ class SlidingWindowEstimator:
         self._smoother.update(graph, values, {X(k): ts, V(k): ts, B(k): ts})
         self._kf = [(k, t_ns)]
         self._kf_pose[k] = pose.matrix() @ self.T_body_cam
-        self._integrator = ImuIntegrator(self.params, bias, t_ns, self._last_imu, cfg.imu.max_dt_s)
-        self.propagator.reset(gtsam.NavState(pose, vel), bias, t_ns, self._last_imu)
+        self._integrator = ImuIntegrator(self.params, bias, t_ns, held, cfg.imu.max_dt_s)
+        self.propagator.reset(gtsam.NavState(pose, vel), bias, t_ns, held)
         self._last = KeyframeState(t_ns, k, pose.matrix(), vel, bias.accelerometer(), bias.gyroscope(), 0, 0)
         self.initialised = True
         self.status = Status.TRACKING
@@ -216,11 +224,31 @@ class SlidingWindowEstimator:
 
     # --- inputs --------------------------------------------------------------------------------------------------
     def add_imu(self, sample: ImuSample) -> None:
-        """Feed every (validated, time-ordered) IMU sample."""
-        self._last_imu = sample
-        if self._integrator is not None:
-            self._integrator.add(sample)
+        """Feed every (validated, time-ordered) IMU sample; one not newer than the last is already held (ignored).
+        It is preintegrated when a keyframe at or after its stamp is added."""
+        if self._imu and sample.t_ns <= self._imu[-1].t_ns:
+            return
+        self._imu.append(sample)
+        while (sample.t_ns - self._imu[0].t_ns) * 1e-9 > IMU_HISTORY_S:
+            self._imu.popleft()
         self.propagator.add(sample)
+
+    def _imu_between(self, after_ns: int, until_ns: int) -> list[ImuSample]:
+        """History samples with ``after_ns < t_ns <= until_ns``, oldest first (a scan from the newest end)."""
+        out = []
+        for s in reversed(self._imu):
+            if s.t_ns <= after_ns:
+                break
+            if s.t_ns <= until_ns:
+                out.append(s)
+        return out[::-1]
+
+    def _held_at(self, t_ns: int) -> ImuSample | None:
+        """The reading in force at ``t_ns``: the last history sample at or before it."""
+        for s in reversed(self._imu):
+            if s.t_ns <= t_ns:
+                return s
+        return None
 
     def predict(self, t_ns: int | None = None) -> gtsam.NavState | None:
         """IMU-propagated state at ``t_ns`` (default: the latest IMU stamp) from the last optimised keyframe."""
@@ -241,6 +269,8 @@ class SlidingWindowEstimator:
         cfg = self.config
         k_prev, _ = self._kf[-1]
         k = self._new_index()
+        for s in self._imu_between(self._integrator.t_ns, t_ns):
+            self._integrator.add(s)
         self._integrator.integrate_until(t_ns)
         pim = self._integrator.pim
         prev = self._last
@@ -322,7 +352,8 @@ class SlidingWindowEstimator:
             est = self._smoother.calculateEstimate()
         except RuntimeError as exc:  # IndeterminantLinearSystem and friends
             self.counts["optimiser_failures"] += 1
-            self._fail(f"optimiser failure: {str(exc).splitlines()[0][:120]}")
+            detail = (str(exc).strip().splitlines() or [""])[0][:120]
+            self._fail(f"optimiser failure: {type(exc).__name__}" + (f": {detail}" if detail else ""))
             return None
         return self._read_back(est, k, t_ns, observed)
 
@@ -384,9 +415,9 @@ class SlidingWindowEstimator:
                 (t_ns - self._last_vision_t_ns) * 1e-9 > cfg.max_vision_gap_s:
             self._fail(f"no landmark observed for {(t_ns - self._last_vision_t_ns) * 1e-9:.1f} s")
             return None
-        self._integrator = ImuIntegrator(self.params, bias, t_ns, self._integrator.last_sample if self._integrator
-                                         else self._last_imu, cfg.imu.max_dt_s)
-        self.propagator.reset(gtsam.NavState(pose, vel), bias, t_ns, self._last_imu)
+        held = self._integrator.last_sample  # the reading in force at t_ns
+        self._integrator = ImuIntegrator(self.params, bias, t_ns, held, cfg.imu.max_dt_s)
+        self.propagator.reset(gtsam.NavState(pose, vel), bias, t_ns, held)
         self._last = KeyframeState(t_ns, k, T, np.asarray(vel), bias.accelerometer(), bias.gyroscope(), observed,
                                    len(self._landmarks))
         self.counts["keyframes"] += 1

@@ -110,6 +110,7 @@ class ImuPropagator:
         self.bias = gtsam.imuBias.ConstantBias()
         self._integrator: ImuIntegrator | None = None
         self._buffer: list[ImuSample] = []  # samples after the anchor (for re-anchoring in the past)
+        self._held_at_anchor: ImuSample | None = None  # the reading in force at the anchor
 
     def reset(self, state: gtsam.NavState, bias: gtsam.imuBias.ConstantBias, t_ns: int,
               held_sample: ImuSample | None = None) -> None:
@@ -118,6 +119,7 @@ class ImuPropagator:
         later = [s for s in self._buffer if s.t_ns > t_ns]
         earlier = [s for s in self._buffer if s.t_ns <= t_ns]
         held = earlier[-1] if earlier else held_sample
+        self._held_at_anchor = held
         self._integrator = ImuIntegrator(self.params, bias, t_ns, held, self.max_dt_s)
         self._buffer = later
         for s in later:
@@ -134,11 +136,23 @@ class ImuPropagator:
 
     def predict(self, t_ns: int | None = None) -> gtsam.NavState | None:
         """State at ``t_ns`` (default: the last IMU stamp; a later stamp extrapolates with the held reading, an
-        earlier one returns the latest state); None before the first anchor."""
+        earlier one — an image older than IMU already received — is integrated from the anchor up to it; one at or
+        before the anchor returns the anchor); None before the first anchor."""
         if self.anchor is None or self._integrator is None:
             return None
         if t_ns is not None and t_ns > self._integrator.t_ns:
             self._integrator.integrate_until(t_ns)
+        elif t_ns is not None and t_ns < self._integrator.t_ns:
+            start = self._integrator.start_t_ns
+            if t_ns <= start:
+                return self.anchor
+            past = ImuIntegrator(self.params, self.bias, start, self._held_at_anchor, self.max_dt_s)
+            for s in self._buffer:
+                if s.t_ns > t_ns:
+                    break
+                past.add(s)
+            past.integrate_until(t_ns)
+            return past.pim.predict(self.anchor, self.bias)
         return self._integrator.pim.predict(self.anchor, self.bias)
 
     @property

@@ -282,7 +282,7 @@ class VioPipeline:
 
     def _start_from_window(self, res: MovingInit, samples: list[ImuSample]) -> bool:
         """Start the smoother at the window's first keyframe with the aligned state (loose velocity prior, so the
-        smoother re-estimates scale) and replay the window's keyframes and IMU through it."""
+        smoother re-estimates scale) and replay the window's keyframes through it (the estimator holds the IMU)."""
         est = self.estimator
         Ts = self._anchored_window(res.T_world_body)
         R_fix = Ts[0][:3, :3] @ res.T_world_body[0][:3, :3].T  # yaw change of the anchoring
@@ -294,18 +294,11 @@ class VioPipeline:
             held = s
         est.initialise(frames[0][0], Ts[0], R_fix @ res.v_world_mps[0], np.zeros(3), res.gyro_bias_radps,
                        vel_sigma_mps=0.3, rot_sigma_rad=0.02, gyro_bias_sigma_radps=0.005, held_imu=held)
-        i = 0
         for t_k, ids_k, norm_k in frames[1:]:
-            while i < len(samples) and samples[i].t_ns <= t_k:
-                if samples[i].t_ns > frames[0][0]:
-                    est.add_imu(samples[i])
-                i += 1
             if est.add_keyframe(t_k, ids_k, norm_k) is None:
                 self.counts["init_window_failed"] += 1
                 est.reset()
                 return False
-        for s in samples[i:]:
-            est.add_imu(s)
         return True
 
     def _anchored_window(self, Ts: np.ndarray) -> np.ndarray:

@@ -27,6 +27,10 @@ log = logging.getLogger("genie4d.run")
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_BAG = REPO / "bags" / "euroc_synth_10s.mcap"
 SENSOR_CONSUMERS = ("vigs_slam",)  # graph nodes subscribed to the camera and IMU topics (the replay waits for them)
+FIRST_OUTPUT = {"vigs_slam": "/genie4d/odometry", "semantic4d": "/genie4d/points4d",
+                "world_model": "/genie4d/latent_action"}
+"""A topic each graph node publishes: the replay starts once the recorder records them (it would miss the first
+seconds of odometry otherwise, on a machine busy starting the graph)."""
 
 
 def recording_stats(path: Path) -> dict:
@@ -227,6 +231,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                  # the recorder and every consumer node must be listening before the replay starts
                  "ingest": [f"path:={bag}", f"rate:={args.rate}", f"wait_for_subscribers:={n_wait}"],
                  "vigs_slam": [f"trajectory_path:={out / 'trajectory_tum.txt'}"]}
+    outputs = [FIRST_OUTPUT[s.name] for s in graph if s.name in FIRST_OUTPUT]
+    if outputs:
+        overrides["ingest"].append("wait_for_recorded_topics:=" + ",".join(outputs))
     launcher = Launcher([recorder, *graph], resolve_params_file(args.config), overrides, log_dir=out / "logs")
     t0 = time.monotonic()
     runner = threading.Thread(target=launcher.run, kwargs={"timeout_s": duration_s / args.rate + 60.0}, daemon=True)

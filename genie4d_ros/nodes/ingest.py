@@ -78,6 +78,7 @@ class IngestNode(Node):
         self.exit_when_done = bool(g("exit_when_done").value)
         self.wait_for_subscribers = int(g("wait_for_subscribers").value)
         self.wait_timeout_s = float(g("wait_timeout_s").value)
+        self.wait_for_recorded = [t.strip() for t in self.settings.wait_for_recorded_topics.split(",") if t.strip()]
         if source_kind == "camera":
             from genie4d_core.io.camera import is_device_spec, open_camera
 
@@ -194,19 +195,27 @@ class IngestNode(Node):
                 except queue.Empty:
                     pass
 
+    def _not_recorded(self) -> list[str]:
+        """Topics of ``wait_for_recorded_topics`` the recorder does not subscribe to yet."""
+        return [t for t in self.wait_for_recorded
+                if not any(i.node_name == "recorder" for i in self.get_subscriptions_info_by_topic(t))]
+
     def _wait_for_subscribers(self) -> None:
         deadline = time.monotonic() + self.wait_timeout_s
         while not self._stop.is_set() and time.monotonic() < deadline:
             if min(self.pub_imu.get_subscription_count(),
-                   self.pub_image.get_subscription_count()) >= self.wait_for_subscribers:
+                   self.pub_image.get_subscription_count()) >= self.wait_for_subscribers and not self._not_recorded():
                 return
             self._stop.wait(0.05)
-        self.get_logger().warning(f"replaying without {self.wait_for_subscribers} subscribers after "
-                                  f"{self.wait_timeout_s:.0f} s")
+        n = min(self.pub_imu.get_subscription_count(), self.pub_image.get_subscription_count())
+        missing = self._not_recorded()
+        self.get_logger().warning(f"replaying after {self.wait_timeout_s:.0f} s with {n} of "
+                                  f"{self.wait_for_subscribers} subscribers"
+                                  + (f"; the recorder does not record {', '.join(missing)} yet" if missing else ""))
 
     def _replay(self) -> None:
         shift_ns = 0
-        if self.wait_for_subscribers:
+        if self.wait_for_subscribers or self.wait_for_recorded:
             self._wait_for_subscribers()
         try:
             while not self._stop.is_set():

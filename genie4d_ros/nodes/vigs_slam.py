@@ -2,7 +2,9 @@
 
 Subscribes ``camera/image_raw``, ``camera/camera_info`` and ``imu/data_raw`` (sensor-data QoS: best effort, with
 a deep IMU queue), and the camera mount from ``/tf_static`` (``imu_link -> <camera frame>``; identity with a
-warning if none arrives within ``mount_timeout_s``). Publishes ``genie4d/odometry`` (nav_msgs/Odometry),
+warning if none has arrived ``mount_timeout_s`` after the first image — counted from the first image, not from the
+node's start, so a slow start of the graph does not turn a late but present mount into a wrong one).
+Publishes ``genie4d/odometry`` (nav_msgs/Odometry),
 ``genie4d/pose`` (PoseStamped), ``genie4d/path`` (Path), TF ``odom -> base_link`` stamped with the image stamp,
 ``genie4d/keyframe`` (genie4d_msgs/Keyframe with ``T_odom_camera``), optionally ``genie4d/odometry_imu`` at IMU
 rate, and ``/diagnostics`` (status INITIALISING / TRACKING / LOST with its reason, counts). Services ``~/reset``
@@ -330,12 +332,13 @@ class VigsSlamNode(Node):
         self._last_gyro: np.ndarray | None = None
         self.info: CameraInfo | None = None
         self.mounts: dict[str, np.ndarray] = {}
-        self.started_ns = self.get_clock().now().nanoseconds
+        self.first_image_ns: int | None = None  # receive time of the first image (the mount wait starts there)
         self.pending: deque = deque(maxlen=8)  # images waiting for IMU coverage
         self.early_imu: deque = deque(maxlen=4000)  # IMU before the VIO exists (no calibration yet)
         self.last_imu_ns = -1
         self.counts = {"images": 0, "imu": 0, "bad_images": 0, "keyframes": 0, "images_dropped_waiting": 0,
-                       "imu_dropped_backlog": 0, "images_dropped_backlog": 0, "worker_errors": 0}
+                       "imu_dropped_backlog": 0, "images_dropped_backlog": 0, "images_dropped_waiting_mount": 0,
+                       "worker_errors": 0}
         # Compact logs of the whole run for ~/save_map and trajectory_path (the VIO itself keeps only its newest
         # outputs, so memory stays flat on a long run).
         self.trajectory = TrajectoryLog(self.odom_frame, self.base_frame)
@@ -392,8 +395,11 @@ class VigsSlamNode(Node):
             return False
         T = self.mounts.get(frame_id)
         if T is None:
-            waited_s = (self.get_clock().now().nanoseconds - self.started_ns) * 1e-9
-            if waited_s < self.mount_timeout_s:
+            now_ns = self.get_clock().now().nanoseconds
+            if self.first_image_ns is None:
+                self.first_image_ns = now_ns
+            if (now_ns - self.first_image_ns) * 1e-9 < self.mount_timeout_s:
+                self.counts["images_dropped_waiting_mount"] += 1
                 return False
             self.get_logger().warning(f"no /tf_static mount for {frame_id!r}: assuming camera = IMU frame")
             T = np.eye(4)

@@ -114,3 +114,75 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
     assert len(Path(saved.saved_path).read_text().splitlines()) > 50
     assert (tmp_path / "map_keyframes.txt").is_file()
     assert was_reset.success
+
+
+def test_a_camera_mount_that_arrives_after_the_first_images_is_used(ros_env, rclpy_context) -> None:
+    """The graph may start slowly (CI: four processes importing torch): the mount wait runs from the first image, so a
+    node that has been up for longer than ``mount_timeout_s`` still uses a /tf_static that comes shortly after it."""
+    import time
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import CameraInfo, Image, Imu
+    from tf2_msgs.msg import TFMessage
+
+    from genie4d_core.io import open_source
+    from genie4d_core.types import ImageFrame, ImuSample
+    from genie4d_ros import conversions as conv
+
+    with open_source(BAG) as src:
+        camera = src.cameras["cam0"]
+        samples = []
+        for s in src:
+            if samples and s.t_ns > samples[0].t_ns + 3_000_000_000:
+                break
+            if isinstance(s, ImuSample) or (isinstance(s, ImageFrame) and s.sensor == "cam0"):
+                samples.append(s)
+    node = rclpy.create_node("late_mount_test", context=rclpy_context)
+    diag: list = []
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: diag.extend(s for s in m.status if s.name == "genie4d/vigs_slam"), 10)
+    sensor_qos = QoSProfile(depth=1000, reliability=qos_profile_sensor_data.reliability)
+    pub_imu = node.create_publisher(Imu, "imu/data_raw", sensor_qos)
+    pub_image = node.create_publisher(Image, "camera/image_raw", sensor_qos)
+    pub_info = node.create_publisher(CameraInfo, "camera/camera_info", sensor_qos)
+    pub_tf = node.create_publisher(TFMessage, "/tf_static", QoSProfile(
+        depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    timeout_s = 1.0
+    slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam", "--ros-args", "-p",
+                             f"mount_timeout_s:={timeout_s}", "-p", "map.enable:=false"],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not diag and time.monotonic() < deadline and slam.poll() is None:
+            executor.spin_once(timeout_sec=0.1)
+        assert diag, "the node never came up"
+        up = time.monotonic()
+        while time.monotonic() - up < 1.5 * timeout_s:  # the node has now been up longer than the mount timeout
+            executor.spin_once(timeout_sec=0.05)
+        wall0, t0, mount_sent = time.monotonic(), samples[0].t_ns, False
+        for s in samples:
+            while time.monotonic() - wall0 < (s.t_ns - t0) * 1e-9:
+                executor.spin_once(timeout_sec=0.002)
+            if not mount_sent and (s.t_ns - t0) * 1e-9 > 0.3 * timeout_s:  # images flow, then the mount comes
+                pub_tf.publish(TFMessage(transforms=[conv.matrix_to_transform(
+                    np.asarray(camera.T_body_cam, float), "imu_link", "camera_optical_frame", s.t_ns)]))
+                mount_sent = True
+            if isinstance(s, ImuSample):
+                pub_imu.publish(conv.imu_to_msg(s, "imu_link"))
+            else:
+                pub_image.publish(conv.image_to_msg(s, "camera_optical_frame"))
+                pub_info.publish(conv.camera_to_info(camera, s.t_ns, "camera_optical_frame"))
+        for _ in range(20):
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        slam.terminate()
+        out = slam.communicate(timeout=30)[0]
+        executor.shutdown()
+        node.destroy_node()
+    assert "mount of 'camera_optical_frame' found" in out, out[-3000:]
+    assert "assuming camera = IMU frame" not in out, out[-3000:]

@@ -14,14 +14,17 @@ def gt_poses(world: LandmarkWorld) -> list[PoseSample]:
 
 
 def run_tracks(world: LandmarkWorld, config: VioConfig | None = None, imu: list[ImuSample] | None = None,
-               frames: list | None = None) -> tuple[VioPipeline, list[VioOutput]]:
+               frames: list | None = None, imu_lead_s: float = 0.0) -> tuple[VioPipeline, list[VioOutput]]:
+    """Feed IMU up to each frame's stamp (plus ``imu_lead_s``: the IMU stream running ahead of the images, as on a
+    busy ROS node), then the frame's tracks."""
     vio = VioPipeline(world.camera, world.imu_noise, config or VioConfig())
     imu = world.imu() if imu is None else imu
     frames = world.tracks() if frames is None else frames
     outs = []
     i = 0
+    lead_ns = int(imu_lead_s * 1e9)
     for f in frames:
-        while i < len(imu) and imu[i].t_ns <= f[0]:
+        while i < len(imu) and imu[i].t_ns <= f[0] + lead_ns:
             vio.add_imu(imu[i])
             i += 1
         o = vio.add_tracks(*f)

@@ -44,6 +44,21 @@ def test_imu_gap_of_half_a_second_does_not_diverge():
     assert ate(outputs_to_pose_samples(outs), gt_poses(world), "se3").rmse_m < 0.2
 
 
+def test_imu_running_ahead_of_the_images_gives_the_same_trajectory():
+    """A ROS node may receive IMU well past an image's stamp before it processes the image (a burst, a slow frame,
+    images held through an IMU stall): each keyframe's preintegration and each frame's pose must still end at that
+    frame's stamp, so the result does not depend on how far the IMU ran ahead."""
+    world = _world(8.0)
+    imu = [s for s in world.imu() if not (4.0e9 <= s.t_ns < 4.5e9)]  # with an IMU gap, where images wait longest
+    _, in_step = run_tracks(world, imu=imu)
+    _, ahead = run_tracks(world, imu=imu, imu_lead_s=0.3)
+    assert [o.t_ns for o in ahead] == [o.t_ns for o in in_step]
+    assert [o.status for o in ahead] == [o.status for o in in_step]
+    for a, b in zip(ahead, in_step, strict=True):
+        if b.T_world_body is not None:
+            assert np.linalg.norm(a.T_world_body[:3, 3] - b.T_world_body[:3, 3]) < 1e-3, a.t_ns
+
+
 def test_camera_gap_of_two_seconds_starts_a_new_segment():
     world = _world(12.0)
     frames = [f for f in world.tracks() if not (5.0e9 <= f[0] < 7.0e9)]
