@@ -120,6 +120,10 @@ def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, rclpy_contex
     for topic in ("/genie4d/pose", "/genie4d/path", "/tf", "/genie4d/keyframe", "/diagnostics"):
         assert topics[topic]["messages"] > 0, topic
     assert (out / "trajectory.png").is_file() and (out / "trajectory_tum.txt").is_file()
+    # the replay waited for the recorder to record the outputs (wait_for_recorded_topics): every pose the VIO wrote
+    # to its trajectory was published after the recorder subscribed (one may be lost at the very end of the graph)
+    written = [ln for ln in (out / "trajectory_tum.txt").read_text().splitlines() if not ln.startswith("#")]
+    assert topics["/genie4d/odometry"]["messages"] >= len(written) - 1, (len(written), summary["launcher_events"])
     # semantic 4D points: every message has the documented layout, finite values, times <= 0 (relative to stamp)
     p4 = summary["points4d"]
     assert p4["points4d_messages"] > 0, (p4, summary["launcher_events"])

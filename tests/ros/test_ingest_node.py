@@ -99,3 +99,16 @@ def test_ingest_camera_source_publishes_a_video_file(ros_env, rclpy_context, tmp
     assert got["info"][0].k[0] == pytest.approx(48.0) and "assuming a pinhole" in out
     stamps = [conv.ns_from_time(m.header.stamp) for m in got["image"]]
     assert np.all(np.diff(stamps) > 0)
+
+
+def test_ingest_waits_for_the_recorder_then_replays_anyway_with_a_warning(ros_env, tmp_path) -> None:
+    """``wait_for_recorded_topics``: no node named 'recorder' subscribes to the topic, so the replay starts after
+    ``wait_timeout_s`` and says which topic was not recorded (it never hangs)."""
+    write_bag(tmp_path / "in.mcap")
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p",
+                           f"path:={tmp_path / 'in.mcap'}", "-p", "wait_for_recorded_topics:=/genie4d/odometry",
+                           "-p", "wait_timeout_s:=1.0"], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    log = proc.stdout + proc.stderr
+    assert "the recorder does not record /genie4d/odometry yet" in log, log
+    assert "replay finished" in log, log
