@@ -261,40 +261,50 @@ class DenseBA:
     # ------------------------------------------------------------------ solver
     def _linearise(self, edges: np.ndarray, targets: np.ndarray, wflow: np.ndarray, T_cw: np.ndarray,
                    rho: np.ndarray, gate: bool = False) -> tuple:
-        """Residuals and Jacobians of every edge × pixel. Returns r (E, P, 2), w (E, P), Ji, Jj (E, P, 2, 6),
-        Jr (E, P, 2)."""
+        """Residuals and Jacobians of every edge × pixel, in closed form and in planes (edge, component, pixel) so
+        every product is a contiguous vector operation (this runs for every pixel of every edge, every iteration).
+        targets (E, 2, P). Returns r (E, 2, P), w (E, P), J (E, 12, 2, P) = [∂r/∂ξ_i | ∂r/∂ξ_j] (ξ = (v, ω),
+        left perturbation of T_cam_world), Jr (E, 2, P) = ∂r/∂ρ_i, |r| (E, P)."""
         K = self.K
-        fx, fy = K[0, 0], K[1, 1]
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         i, j = edges[:, 0], edges[:, 1]
         T_ji = T_cw[j] @ np.linalg.inv(T_cw[i])  # (E, 4, 4)
-        R_ji, t_ji = T_ji[:, :3, :3], T_ji[:, :3, 3]
-        Xi = self._rays[None] / rho[i][:, :, None]  # (E, P, 3)
-        Xj = np.einsum("eab,epb->epa", R_ji, Xi) + t_ji[:, None]
-        z = Xj[..., 2]
+        R, t = T_ji[:, :3, :3], T_ji[:, :3, 3]
+        Xi = self._rays.T[None] / rho[i][:, None, :]  # (E, 3, P)
+        Xj = R @ Xi + t[:, :, None]
+        x, y, z = Xj[:, 0], Xj[:, 1], Xj[:, 2]
         front = z > 0.05
-        zs = np.where(front, z, 1.0)
-        x, y = Xj[..., 0], Xj[..., 1]
-        proj = np.stack([fx * x / zs + K[0, 2], fy * y / zs + K[1, 2]], -1)
-        r = proj - targets
-        Jp = np.zeros((*z.shape, 2, 3))
-        Jp[..., 0, 0] = fx / zs
-        Jp[..., 0, 2] = -fx * x / zs ** 2
-        Jp[..., 1, 1] = fy / zs
-        Jp[..., 1, 2] = -fy * y / zs ** 2
-        eye = np.broadcast_to(np.eye(3), (*Xj.shape[:-1], 3, 3))
-        dXj_dxij = np.concatenate([eye, -_skew(Xj)], -1)  # (E, P, 3, 6)
-        dXj_dxii = -np.einsum("eab,epbc->epac", R_ji, np.concatenate([eye, -_skew(Xi)], -1))
-        Jj = Jp @ dXj_dxij
-        Ji = Jp @ dXj_dxii
-        dXj_drho = np.einsum("eab,epb->epa", R_ji, -Xi / rho[i][:, :, None])
-        Jr = np.einsum("epab,epb->epa", Jp, dXj_drho)
+        iz = 1.0 / np.where(front, z, 1.0)
+        r = np.stack([fx * x * iz + cx, fy * y * iz + cy], 1) - targets
+        # ∂(u, v)/∂Xj rows: (p, 0, q) and (0, s, m)
+        p_, q_ = fx * iz, -fx * x * iz * iz
+        s_, m_ = fy * iz, -fy * y * iz * iz
+        E, P = z.shape
+        J = np.empty((E, 12, 2, P))
+        # frame j: [∂uv/∂Xj, ∂uv/∂Xj · (−[Xj]x)]; a row a gives a·(−[X]x) = (X × a)
+        J[:, 6, 0], J[:, 7, 0], J[:, 8, 0] = p_, 0.0, q_
+        J[:, 9, 0], J[:, 10, 0], J[:, 11, 0] = y * q_, z * p_ - x * q_, -y * p_
+        J[:, 6, 1], J[:, 7, 1], J[:, 8, 1] = 0.0, s_, m_
+        J[:, 9, 1], J[:, 10, 1], J[:, 11, 1] = y * m_ - z * s_, -x * m_, x * s_
+        # frame i: −(∂uv/∂Xj · R_ji) [I, −[Xi]x]
+        xi, yi, zi = Xi[:, 0], Xi[:, 1], Xi[:, 2]
+        for row, (a, b, k) in enumerate(((p_, q_, 0), (s_, m_, 1))):
+            A = [a * R[:, k, c, None] + b * R[:, 2, c, None] for c in range(3)]  # (E, P) each
+            J[:, 0, row], J[:, 1, row], J[:, 2, row] = -A[0], -A[1], -A[2]
+            J[:, 3, row] = zi * A[1] - yi * A[2]
+            J[:, 4, row] = xi * A[2] - zi * A[0]
+            J[:, 5, row] = yi * A[0] - xi * A[1]
+        # ∂Xj/∂ρ_i = R_ji · (−Xi / ρ_i) = −(Xj − t_ji) / ρ_i
+        inv_rho = 1.0 / rho[i]
+        dx, dy, dz = (-(Xj[:, c] - t[:, c, None]) * inv_rho for c in range(3))
+        Jr = np.stack([p_ * dx + q_ * dz, s_ * dy + m_ * dz], 1)
         # Huber IRLS weight x flow weight.
-        nr = np.linalg.norm(r, axis=-1)
+        nr = np.sqrt(r[:, 0] ** 2 + r[:, 1] ** 2)
         hub = np.where(nr <= self.config.huber_px, 1.0, self.config.huber_px / np.maximum(nr, 1e-12))
         w = wflow * hub * front / self.config.flow_sigma_px ** 2
         if gate and self.config.outlier_px > 0:
             w = w * (nr <= self.config.outlier_px)
-        return r, w, Ji, Jj, Jr, nr
+        return r, w, J, Jr, nr
 
     def _cost(self, nr: np.ndarray, wflow: np.ndarray, front_ok: np.ndarray | None = None) -> float:
         k = self.config.huber_px
@@ -328,7 +338,7 @@ class DenseBA:
         n, P = len(frames), self.h * self.w
         edges = self._edges()
         flows = [self._flow(frames[a], frames[b]) for a, b in edges]
-        targets = np.stack([self._uv + f for f, _ in flows])  # (E, P, 2)
+        targets = np.stack([(self._uv + f).T for f, _ in flows])  # (E, 2, P)
         wflow = np.stack([wt for _, wt in flows])  # (E, P)
         T_cw = np.stack([f["T_cw"] for f in frames])
         T_prior = np.stack([f["T_cw_prior"] for f in frames])
@@ -339,53 +349,44 @@ class DenseBA:
         costs: list[float] = []
         Hrr_data = np.zeros(n * P)
         gate_from = max(1, c.iterations // 2)
+        didx = (edges[:, 0][:, None] * P + np.arange(P)[None]).ravel()  # (E*P,) depth index of each measurement
         for it in range(c.iterations + 1):
-            r, w, Ji, Jj, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho, gate=it >= gate_from)
+            r, w, J, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho, gate=it >= gate_from)
             prior_res = np.stack([_pose_log(T_cw[k] @ np.linalg.inv(T_prior[k])) for k in range(n)])
             cost = self._cost(nr, wflow) + 0.5 * float(np.einsum("ka,ab,kb->", prior_res, Lam, prior_res)) + \
                 0.5 * c.depth_prior_weight * float(((rho - rho_prior) ** 2).sum())
             costs.append(cost)
             # Depth information of the data term (used for confidence even after the last iteration).
-            Hrr_data = np.zeros(n * P)
-            didx = (edges[:, 0][:, None] * P + np.arange(P)[None]).ravel()  # (E*P,) depth index of each measurement
-            np.add.at(Hrr_data, didx, (w * (Jr ** 2).sum(-1)).ravel())
+            Hrr_data = np.bincount(didx, (w * (Jr[:, 0] ** 2 + Jr[:, 1] ** 2)).ravel(), n * P)
             if it == c.iterations:
                 break
-            # ---- normal equations
+            # ---- normal equations: per edge, H_e = Σ_p Jᵀ W J (12 x 12) and b_e = Σ_p Jᵀ W r by batched BLAS
+            E = len(edges)
+            wJ = J * w[:, None, None]  # (E, 12, 2, P)
+            wJf = wJ.reshape(E, 12, 2 * P)
+            H_e = wJf @ J.reshape(E, 12, 2 * P).transpose(0, 2, 1)  # (E, 12, 12)
+            b_e = (wJf @ r.reshape(E, 2 * P, 1))[..., 0]
             Hpp = np.zeros((6 * n, 6 * n))
             bp = np.zeros(6 * n)
-            wJi, wJj = w[..., None, None] * Ji, w[..., None, None] * Jj
-            blocks = {
-                "ii": np.einsum("epab,epac->ebc", wJi, Ji), "ij": np.einsum("epab,epac->ebc", wJi, Jj),
-                "jj": np.einsum("epab,epac->ebc", wJj, Jj),
-            }
-            bi = np.einsum("epab,epa->eb", wJi, r)
-            bj = np.einsum("epab,epa->eb", wJj, r)
             for e, (a, b) in enumerate(edges):
-                sa, sb = slice(6 * a, 6 * a + 6), slice(6 * b, 6 * b + 6)
-                Hpp[sa, sa] += blocks["ii"][e]
-                Hpp[sb, sb] += blocks["jj"][e]
-                Hpp[sa, sb] += blocks["ij"][e]
-                Hpp[sb, sa] += blocks["ij"][e].T
-                bp[sa] += bi[e]
-                bp[sb] += bj[e]
+                idx = np.r_[6 * a:6 * a + 6, 6 * b:6 * b + 6]
+                Hpp[np.ix_(idx, idx)] += H_e[e]
+                bp[idx] += b_e[e]
             for k in range(n):
                 s = slice(6 * k, 6 * k + 6)
                 Hpp[s, s] += Lam
                 bp[s] += Lam @ prior_res[k]
             Hrr = Hrr_data + c.depth_prior_weight
-            br = np.zeros(n * P)
-            np.add.at(br, didx, (w * (Jr * r).sum(-1)).ravel())
+            br = np.bincount(didx, (w * (Jr[:, 0] * r[:, 0] + Jr[:, 1] * r[:, 1])).ravel(), n * P)
             br += c.depth_prior_weight * (rho - rho_prior).ravel()
             Hrr = Hrr * (1 + c.damping)
             # H_pρ: (6n, nP) dense — small for a window (6n ≤ 60 rows).
             Hpr = np.zeros((6 * n, n * P))
-            ci = np.einsum("epab,epa->epb", wJi, Jr)  # (E, P, 6)
-            cj = np.einsum("epab,epa->epb", wJj, Jr)
+            cij = wJ[:, :, 0] * Jr[:, None, 0] + wJ[:, :, 1] * Jr[:, None, 1]  # (E, 12, P)
             for e, (a, b) in enumerate(edges):
-                cols = a * P + np.arange(P)
-                Hpr[6 * a:6 * a + 6, cols] += ci[e].T
-                Hpr[6 * b:6 * b + 6, cols] += cj[e].T
+                cols = slice(a * P, (a + 1) * P)
+                Hpr[6 * a:6 * a + 6, cols] += cij[e, :6]
+                Hpr[6 * b:6 * b + 6, cols] += cij[e, 6:]
             # Schur complement on the (diagonal) depth block.
             HprD = Hpr / Hrr[None]
             S = Hpp - HprD @ Hpr.T
