@@ -148,76 +148,79 @@ def _tile_pairs(proj: Projection, n_tx: int, n_ty: int, tile: int) -> tuple[torc
     return tid[srt], gid[srt]
 
 
-def composite(alpha: torch.Tensor) -> torch.Tensor:
-    """Front-to-back weights ``α_i Π_{j<i}(1 − α_j)`` along the last axis, with 3DGS early termination.
-
-    alpha: (..., K) already clamped / thresholded -> (..., K) weights."""
-    one_minus = 1.0 - alpha
-    T_incl = torch.cumprod(one_minus, dim=-1)
-    T_excl = torch.cat([torch.ones_like(T_incl[..., :1]), T_incl[..., :-1]], dim=-1)
-    keep = (T_incl.detach() >= T_MIN).to(alpha.dtype)
-    return alpha * T_excl * keep
-
-
-def gaussian_alpha(d: torch.Tensor, conic: torch.Tensor, opac: torch.Tensor) -> torch.Tensor:
-    """α of Gaussians at pixel offsets. d: (..., 2) pixel − mean; conic: (..., 3); opac: (...,) -> (...,)."""
-    dx, dy = d[..., 0], d[..., 1]
-    power = -0.5 * (conic[..., 0] * dx * dx + conic[..., 2] * dy * dy) - conic[..., 1] * dx * dy
-    alpha = (opac * torch.exp(power.clamp_max(0.0))).clamp_max(ALPHA_MAX)
-    return torch.where(alpha >= ALPHA_MIN, alpha, torch.zeros_like(alpha))
-
-
 class _TileComposite(torch.autograd.Function):
     """Alpha compositing of a padded batch of tiles with a hand-written backward (the 3DGS gradient, vectorised).
 
     Inputs: pix (Tc, P, 2) pixel centres; mean (Tc, K, 2); conic (Tc, K, 3); opac (Tc, K) (0 on padding);
     feats (Tc, K, C). Output (Tc, P, C + 1): composited features and the accumulated alpha. Autograd through the
     (Tc, P, K) intermediates costs ~5x more time and memory on the CPU, hence the explicit backward (checked against
-    autograd on the reference renderer and by finite differences in the tests)."""
+    autograd on the reference renderer and by finite differences in the tests). The exponent of every
+    (pixel, Gaussian) pair is one batched matmul of a per-pixel quadratic basis with per-Gaussian coefficients, and
+    its gradients are moments of the same basis (another matmul); the forward keeps alpha, transmittance and weights
+    for the backward when a gradient is needed (2x faster than recomputing them with element-wise offsets, and less
+    peak memory than the element-wise version's temporaries)."""
 
     @staticmethod
-    def _alpha(pix, mean, conic, opac):
-        d = pix[:, :, None, :] - mean[:, None, :, :]  # (Tc, P, K, 2)
-        dx, dy = d[..., 0], d[..., 1]
-        a, b, c = (conic[:, None, :, i] for i in range(3))
-        power = (-0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy).clamp_max(0.0)
-        g = torch.exp(power)
+    def _basis(pix, mean, conic):
+        """The exponent as a quadratic form in the pixel coordinates, so one batched matmul evaluates it for every
+        (pixel, Gaussian) pair: power = B @ coef with B = [1, u, v, u², uv, v²] (Tc, P, 6) and coef (Tc, 6, K).
+        Coordinates are relative to each tile's first pixel (small numbers: no float32 cancellation)."""
+        ref = pix[:, :1, :]
+        u, v = (pix - ref).unbind(-1)  # (Tc, P)
+        mx, my = (mean - ref).unbind(-1)  # (Tc, K)
+        a, b, c = conic.unbind(-1)
+        B = torch.stack([torch.ones_like(u), u, v, u * u, u * v, v * v], -1)
+        coef = torch.stack([-0.5 * a * mx * mx - 0.5 * c * my * my - b * mx * my, a * mx + b * my, c * my + b * mx,
+                            -0.5 * a, -b, -0.5 * c], 1)
+        return B, coef, mx, my
+
+    @staticmethod
+    def _alpha(B, coef, opac):
+        g = torch.exp(torch.bmm(B, coef).clamp_max_(0.0))  # (Tc, P, K)
         raw = opac[:, None, :] * g
         alpha = raw.clamp_max(ALPHA_MAX)
         live = alpha >= ALPHA_MIN
-        alpha = torch.where(live, alpha, torch.zeros_like(alpha))
-        return alpha, live & (raw < ALPHA_MAX), g, dx, dy
+        alpha = alpha * live
+        return alpha, live & (raw < ALPHA_MAX), g
 
     @staticmethod
     def forward(ctx, pix, mean, conic, opac, feats):
-        alpha, _, _, _, _ = _TileComposite._alpha(pix, mean, conic, opac)
-        w = composite(alpha)
-        ctx.save_for_backward(pix, mean, conic, opac, feats)
-        return torch.cat([torch.einsum("tpk,tkc->tpc", w, feats), w.sum(-1, keepdim=True)], -1)
+        B, coef, mx, my = _TileComposite._basis(pix, mean, conic)
+        alpha, free, g = _TileComposite._alpha(B, coef, opac)
+        T_incl = torch.cumprod(1.0 - alpha, dim=-1)
+        T_excl = torch.cat([torch.ones_like(T_incl[..., :1]), T_incl[..., :-1]], dim=-1)
+        keep = T_incl >= T_MIN  # 3DGS early termination
+        w = alpha * T_excl * keep
+        if any(ctx.needs_input_grad):  # keep the (Tc, P, K) intermediates: cheaper than computing them again
+            ctx.save_for_backward(conic, opac, feats, B, mx, my, alpha, free, g, T_excl, keep, w)
+        return torch.cat([torch.bmm(w, feats), w.sum(-1, keepdim=True)], -1)
 
     @staticmethod
     def backward(ctx, grad_out):
-        pix, mean, conic, opac, feats = ctx.saved_tensors
-        alpha, free, g, dx, dy = _TileComposite._alpha(pix, mean, conic, opac)
+        conic, opac, feats, B, mx, my, alpha, free, g, T_excl, keep, w = ctx.saved_tensors
         one_minus = 1.0 - alpha
-        T_incl = torch.cumprod(one_minus, dim=-1)
-        T_excl = torch.cat([torch.ones_like(T_incl[..., :1]), T_incl[..., :-1]], dim=-1)
-        keep = (T_incl >= T_MIN).to(alpha.dtype)
-        w = alpha * T_excl * keep
         C = feats.shape[-1]
         g_feat, g_acc = grad_out[..., :C], grad_out[..., C:]
-        grad_feats = torch.einsum("tpk,tpc->tkc", w, g_feat)
-        cg = torch.einsum("tkc,tpc->tpk", feats, g_feat) + g_acc  # (Tc, P, K): (c_k · g) incl. the alpha channel
+        grad_feats = torch.bmm(w.transpose(1, 2), g_feat)
+        cg = torch.bmm(g_feat, feats.transpose(1, 2)) + g_acc  # (Tc, P, K): (c_k · g) incl. the alpha channel
         wc = w * cg
-        suffix = wc.flip(-1).cumsum(-1).flip(-1) - wc  # Σ_{j>k} w_j (c_j · g)
+        csum = wc.cumsum(-1)
+        suffix = csum[..., -1:] - csum  # Σ_{j>k} w_j (c_j · g)
         d_alpha = keep * T_excl * cg - suffix / one_minus
-        d_raw = d_alpha * free.to(alpha.dtype)  # d alpha / d (o·g) = 1 where neither clamped nor skipped
-        grad_opac = (d_raw * g).sum(1)
-        d_power = d_raw * opac[:, None, :] * g
-        a, b, c = (conic[:, None, :, i] for i in range(3))
-        grad_conic = torch.stack([(-0.5 * d_power * dx * dx).sum(1), (-d_power * dx * dy).sum(1),
-                                  (-0.5 * d_power * dy * dy).sum(1)], -1)
-        grad_mean = torch.stack([(d_power * (a * dx + b * dy)).sum(1), (d_power * (b * dx + c * dy)).sum(1)], -1)
+        d_raw = d_alpha * free  # d alpha / d (o·g) = 1 where neither clamped nor skipped
+        d_raw_g = d_raw * g
+        grad_opac = d_raw_g.sum(1)
+        d_power = d_raw_g * opac[:, None, :]
+        # Σ_p d_power · {1, u, v, u², uv, v²} by one batched matmul, then the moments about each Gaussian's mean:
+        # S_x = Σ d dx, S_xx = Σ d dx², ... with dx = u − mx (tile-relative), as the exponent's derivatives need.
+        M1, Mu, Mv, Muu, Muv, Mvv = torch.bmm(B.transpose(1, 2), d_power).unbind(1)  # (Tc, K) each
+        S_x, S_y = Mu - mx * M1, Mv - my * M1
+        S_xx = Muu - 2 * mx * Mu + mx * mx * M1
+        S_xy = Muv - mx * Mv - my * Mu + mx * my * M1
+        S_yy = Mvv - 2 * my * Mv + my * my * M1
+        a, b, c = conic.unbind(-1)
+        grad_conic = torch.stack([-0.5 * S_xx, -S_xy, -0.5 * S_yy], -1)
+        grad_mean = torch.stack([a * S_x + b * S_y, b * S_x + c * S_y], -1)
         return None, grad_mean, grad_conic, grad_opac, grad_feats
 
 
