@@ -22,17 +22,10 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_capture import proc_stats  # noqa: E402  (the single-client benchmark's /proc reader)
+
 TOKEN = "bench-load-token-0123456789"
-
-
-def proc_stats(pid: int) -> tuple[float, int]:
-    """(user+system CPU seconds, RSS bytes) of a process, from /proc."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    with open(f"/proc/{pid}/statm") as f:
-        rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    return cpu, rss
 
 
 def percentiles_ms(lat_ns: list[int]) -> dict:
