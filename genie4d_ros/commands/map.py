@@ -37,6 +37,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
     parser.add_argument("--iters", type=int, default=4, help="mapper optimisation steps per keyframe")
+    parser.add_argument("--ba-window", type=int, default=6, help="dense-BA keyframe window (at least 2)")
+    parser.add_argument("--ba-iters", type=int, default=6, help="dense-BA Gauss-Newton iterations per keyframe")
+    parser.add_argument("--ba-downscale", type=int, default=8, help="dense-BA depth grid = image / this")
     parser.add_argument("--exposure", action="store_true",
                         help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style)")
     parser.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes at the end")
@@ -74,7 +77,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
 
     pin, undistort = _undistorter(camera)
     vio = VioPipeline(camera, imu_noise)
-    ba = DenseBA(pin, DenseBAConfig())
+    ba = DenseBA(pin, DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
                                                exposure=args.exposure))
     T_bc = np.asarray(camera.T_body_cam, float)
@@ -243,6 +246,9 @@ def run_map(args: argparse.Namespace) -> int:
     from genie4d_core.slam.gaussians import write_ply
     from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
 
+    if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1:
+        raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0 and --ba-downscale >= 1 (got {args.ba_window}, "
+                          f"{args.ba_iters}, {args.ba_downscale})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.source in PRESETS:
@@ -269,6 +275,7 @@ def run_map(args: argparse.Namespace) -> int:
         both = (np.concatenate([tgt, pred], 1) * 255).astype(np.uint8)
         cv2.imwrite(str(out / "renders" / f"{t_ns}.png"), cv2.cvtColor(both, cv2.COLOR_RGB2BGR))
     res.update({"source": args.source, "wall_s": wall, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+                "dense_ba": {"window": args.ba_window, "iterations": args.ba_iters, "downscale": args.ba_downscale},
                 "command": "genie4d map " + " ".join(sys.argv[2:])})
     (out / "map.json").write_text(json.dumps(res, indent=2))
     fmt = lambda x, s: "-" if x is None else format(x, s)  # noqa: E731

@@ -23,7 +23,14 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     assert 0 < res["depth_abs_rel"] < 1
     assert res["seconds_per_keyframe"] > 0 and res["keyframe_interval_s"] > 0
     assert 0 < res["vio_landmark_depth_abs_rel"] < 1 and res["vio_landmarks_per_keyframe"] > 0
+    assert res["dense_ba"] == {"window": 6, "iterations": 6, "downscale": 8}
     if depth == "dense_ba":  # scored against the synthetic ground-truth depth
         assert 0 < res["dense_ba_depth_abs_rel"] < 1 and 0 < res["dense_ba_depth_coverage"] <= 1
     else:
         assert res["dense_ba_depth_abs_rel"] is None and res["dense_ba_depth_coverage"] is None
+
+
+def test_map_cli_refuses_a_bad_dense_ba_window(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
+                           "--ba-window", "1"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--ba-window must be >= 2" in proc.stderr, proc.stderr[-2000:]
