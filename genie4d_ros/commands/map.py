@@ -43,6 +43,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exposure", action="store_true",
                         help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style)")
     parser.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes at the end")
+    parser.add_argument("--eval-downscale", type=int, default=0,
+                        help="score held-out frames at image / this (0 = the mapping resolution); set it to compare "
+                             "runs mapped at different resolutions")
     parser.add_argument("--holdout-every", type=int, default=20, help="evaluate every N-th non-keyframe frame")
     parser.add_argument("--max-keyframes", type=int, default=0, help="stop after this many keyframes (0 = all)")
     parser.set_defaults(func=run_map)
@@ -189,18 +192,25 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     t0 = time.perf_counter()
     mapper.refine(args.refine)
     t_refine = time.perf_counter() - t0
-    # Held-out evaluation at the VIO pose of each non-keyframe frame.
+    # Held-out evaluation at the VIO pose of each non-keyframe frame, at the mapping or the --eval-downscale resolution.
+    ev_w, ev_h = mapper.width, mapper.height
+    ev_K = None
+    if args.eval_downscale:
+        ev_w, ev_h = max(8, round(pin.width / args.eval_downscale)), max(8, round(pin.height / args.eval_downscale))
+        sx, sy = ev_w / pin.width, ev_h / pin.height
+        ev_K = np.array([[pin.fx * sx, 0, (pin.cx + 0.5) * sx - 0.5], [0, pin.fy * sy, (pin.cy + 0.5) * sy - 0.5],
+                         [0, 0, 1]])
     psnrs, psnrs_exp, rels, renders = [], [], [], []
     for t_ns, img, T_wc in holdout:
-        r = mapper.render(T_wc)
-        tgt = cv2.resize(to_rgb_float(img), (mapper.width, mapper.height), interpolation=cv2.INTER_AREA)
+        r = mapper.render(T_wc, ev_w, ev_h, ev_K)
+        tgt = cv2.resize(to_rgb_float(img), (ev_w, ev_h), interpolation=cv2.INTER_AREA)
         pred = r.color.clamp(0, 1).numpy()
         psnrs.append(psnr(pred, tgt))
         # The map cannot know a held-out frame's auto-exposure: also score after the best gain + bias (2 numbers).
         A = np.c_[pred.ravel(), np.ones(pred.size)]
         gain, bias = np.linalg.lstsq(A, tgt.ravel(), rcond=None)[0]
         psnrs_exp.append(psnr(np.clip(pred * gain + bias, 0, 1), tgt))
-        gd = gt_depth(t_ns, (mapper.width, mapper.height))
+        gd = gt_depth(t_ns, (ev_w, ev_h))
         if gd is not None:
             ok = (gd > 0) & (r.alpha.numpy() > 0.5)
             if ok.any():
@@ -236,7 +246,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             "seconds_per_keyframe_dense_ba": t_ba / max(1, n_kf),
             "seconds_per_keyframe_mapper": t_map / max(1, len(mapper.keyframes)),
             "keyframe_interval_s": duration / max(1, n_kf), "refine_seconds": t_refine,
-            "map_resolution": [mapper.width, mapper.height], "depth_source": args.depth}
+            "map_resolution": [mapper.width, mapper.height], "eval_resolution": [ev_w, ev_h],
+            "depth_source": args.depth}
 
 
 def run_map(args: argparse.Namespace) -> int:
@@ -246,6 +257,8 @@ def run_map(args: argparse.Namespace) -> int:
     from genie4d_core.slam.gaussians import write_ply
     from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
 
+    if args.eval_downscale < 0:
+        raise ConfigError(f"--eval-downscale must be >= 0 (0 = the mapping resolution), got {args.eval_downscale}")
     if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0 and --ba-downscale >= 1 (got {args.ba_window}, "
                           f"{args.ba_iters}, {args.ba_downscale})")

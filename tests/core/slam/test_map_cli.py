@@ -13,7 +13,9 @@ SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--dow
 
 @pytest.mark.parametrize("depth", ["dense_ba", "sensor"])
 def test_map_cli_writes_map_and_figures(tmp_path, depth):
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, "--depth", depth, "--out",
+    # the sensor run is also scored at twice the mapping resolution (--eval-downscale)
+    extra = ["--eval-downscale", "4"] if depth == "sensor" else []
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, *extra, "--depth", depth, "--out",
                            str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "map.json").read_text())
@@ -24,6 +26,8 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     assert res["seconds_per_keyframe"] > 0 and res["keyframe_interval_s"] > 0
     assert 0 < res["vio_landmark_depth_abs_rel"] < 1 and res["vio_landmarks_per_keyframe"] > 0
     assert res["dense_ba"] == {"window": 6, "iterations": 6, "downscale": 8}
+    w, h = res["map_resolution"]
+    assert res["eval_resolution"] == ([2 * w, 2 * h] if depth == "sensor" else [w, h])
     if depth == "dense_ba":  # scored against the synthetic ground-truth depth
         assert 0 < res["dense_ba_depth_abs_rel"] < 1 and 0 < res["dense_ba_depth_coverage"] <= 1
     else:
