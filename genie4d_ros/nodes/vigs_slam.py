@@ -332,7 +332,7 @@ class VigsSlamNode(Node):
         self._last_gyro: np.ndarray | None = None
         self.info: CameraInfo | None = None
         self.mounts: dict[str, np.ndarray] = {}
-        self.first_image_ns: int | None = None  # receive time of the first image (the mount wait starts there)
+        self.first_image_ns: int | None = None  # when the first image was processed (the mount wait starts there)
         self.pending: deque = deque(maxlen=8)  # images waiting for IMU coverage
         self.early_imu: deque = deque(maxlen=4000)  # IMU before the VIO exists (no calibration yet)
         self.last_imu_ns = -1
