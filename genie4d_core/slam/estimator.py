@@ -161,14 +161,13 @@ class SlidingWindowEstimator:
     def initialise(self, t_ns: int, T_world_body: np.ndarray, v_world_mps: np.ndarray,
                    accel_bias_mps2: np.ndarray, gyro_bias_radps: np.ndarray,
                    vel_sigma_mps: float | None = None, rot_sigma_rad: float | None = None,
-                   accel_bias_sigma_mps2: float | None = None, gyro_bias_sigma_radps: float | None = None,
-                   held_imu: ImuSample | None = None) -> None:
+                   accel_bias_sigma_mps2: float | None = None, gyro_bias_sigma_radps: float | None = None) -> None:
         """Start a segment with a prior on the first keyframe's state at ``t_ns`` (a camera stamp).
 
-        held_imu: the IMU reading in force at ``t_ns``; default the last sample at or before ``t_ns`` in the
-        history."""
+        The IMU reading in force at ``t_ns`` (the last history sample at or before it) starts the preintegration, so
+        a segment may start in the past (a moving initialisation's window)."""
         self._clear()
-        held = held_imu if held_imu is not None else self._held_at(t_ns)
+        held = self._held_at(t_ns)
         cfg = self.config
         rs = cfg.prior_rot_sigma_rad if rot_sigma_rad is None else rot_sigma_rad
         vs = cfg.prior_vel_sigma_mps if vel_sigma_mps is None else vel_sigma_mps

@@ -270,7 +270,7 @@ class VioPipeline:
                     res, reason = align_visual_inertial(self._init_frames, samples, self.camera.T_body_cam,
                                                         self.focal_px, cfg.moving_init,
                                                         cfg.estimator.imu.gravity_mps2)
-                    if res is not None and self._start_from_window(res, samples):
+                    if res is not None and self._start_from_window(res):
                         self._start_segment(t_ns, f"moving (scale {res.scale:.3f})")
                         self._reset_keyframe_reference(t_ns, ids, norm)
                         return self._output(t_ns, True, len(ids))
@@ -280,20 +280,15 @@ class VioPipeline:
         return VioOutput(t_ns, Status.INITIALISING if est.status != Status.LOST else Status.LOST,
                          est.reason, is_kf, self._segment, num_tracks=len(ids))
 
-    def _start_from_window(self, res: MovingInit, samples: list[ImuSample]) -> bool:
+    def _start_from_window(self, res: MovingInit) -> bool:
         """Start the smoother at the window's first keyframe with the aligned state (loose velocity prior, so the
         smoother re-estimates scale) and replay the window's keyframes through it (the estimator holds the IMU)."""
         est = self.estimator
         Ts = self._anchored_window(res.T_world_body)
         R_fix = Ts[0][:3, :3] @ res.T_world_body[0][:3, :3].T  # yaw change of the anchoring
         frames = self._init_frames
-        held = None
-        for s in samples:
-            if s.t_ns > frames[0][0]:
-                break
-            held = s
         est.initialise(frames[0][0], Ts[0], R_fix @ res.v_world_mps[0], np.zeros(3), res.gyro_bias_radps,
-                       vel_sigma_mps=0.3, rot_sigma_rad=0.02, gyro_bias_sigma_radps=0.005, held_imu=held)
+                       vel_sigma_mps=0.3, rot_sigma_rad=0.02, gyro_bias_sigma_radps=0.005)
         for t_k, ids_k, norm_k in frames[1:]:
             if est.add_keyframe(t_k, ids_k, norm_k) is None:
                 self.counts["init_window_failed"] += 1

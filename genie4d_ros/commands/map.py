@@ -72,7 +72,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     import cv2
 
     from genie4d_core.errors import Genie4DError
-    from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig
+    from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig, scaled_K
     from genie4d_core.slam.gaussians import GaussianMapper, MapperConfig, psnr
     from genie4d_core.slam.gaussians.mapper import to_rgb_float
     from genie4d_core.slam.vio import VioPipeline
@@ -197,9 +197,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     ev_K = None
     if args.eval_downscale:
         ev_w, ev_h = max(8, round(pin.width / args.eval_downscale)), max(8, round(pin.height / args.eval_downscale))
-        sx, sy = ev_w / pin.width, ev_h / pin.height
-        ev_K = np.array([[pin.fx * sx, 0, (pin.cx + 0.5) * sx - 0.5], [0, pin.fy * sy, (pin.cy + 0.5) * sy - 0.5],
-                         [0, 0, 1]])
+        ev_K = scaled_K(pin, ev_w, ev_h)
     psnrs, psnrs_exp, rels, renders = [], [], [], []
     for t_ns, img, T_wc in holdout:
         r = mapper.render(T_wc, ev_w, ev_h, ev_K)

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from genie4d_core.errors import Genie4DError
+from genie4d_core.slam.dense_ba import scaled_K
 from genie4d_core.slam.gaussians.losses import LossConfig, depth_to_normals, mapping_loss
 from genie4d_core.slam.gaussians.model import PARAM_NAMES, GaussianModel
 from genie4d_core.slam.gaussians.rasterizer import RasterConfig, RenderOutput, render
@@ -177,9 +178,7 @@ class GaussianMapper:
         self.camera = camera
         self.width = max(8, round(camera.width / c.downscale))
         self.height = max(8, round(camera.height / c.downscale))
-        sx, sy = self.width / camera.width, self.height / camera.height
-        self.K = torch.tensor([[camera.fx * sx, 0, (camera.cx + 0.5) * sx - 0.5],
-                               [0, camera.fy * sy, (camera.cy + 0.5) * sy - 0.5], [0, 0, 1]], dtype=torch.float32)
+        self.K = torch.as_tensor(scaled_K(camera, self.width, self.height), dtype=torch.float32)
         self.model = GaussianModel.empty()
         self.keyframes: list[MapKeyframe] = []
         self._rng = np.random.default_rng(c.seed)
