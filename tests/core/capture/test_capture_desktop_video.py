@@ -30,7 +30,9 @@ def test_video_file_is_streamed_vision_only(tmp_path) -> None:
         writer.write(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
     writer.release()
     sink = CollectingSink()
-    srv = CaptureServer(CaptureConfig(port=0, token=TOKEN), sink)
+    # --rate 0 sends as fast as the encoder goes: a queue that holds the whole clip, so that a slow host (the live
+    # policy drops the oldest frame) does not decide the count
+    srv = CaptureServer(CaptureConfig(port=0, token=TOKEN, frame_queue_depth=32), sink)
     srv.start()
     try:
         proc = capture("--video", str(path), "--server", f"ws://127.0.0.1:{srv.port}", "--token", TOKEN,
@@ -41,6 +43,7 @@ def test_video_file_is_streamed_vision_only(tmp_path) -> None:
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert result["frames_sent"] == 15 and result["imu_sent"] == 0
+    assert result["server"]["frames_published"] == 15, result["server"]
     info = sink.started[0]
     assert info.vision_only and (info.camera.width, info.camera.height) == (160, 120)
     frames = sink.frames[info.session_id]
