@@ -9,7 +9,10 @@ without ground-truth depth), ``num_gaussians``, ``seconds_per_keyframe`` and the
 ``--depth dense_ba`` and a ground-truth depth stream also ``dense_ba_depth_abs_rel`` (per keyframe the median
 |d − d*| / d* over the pixels the BA returned, averaged over keyframes) and ``dense_ba_depth_coverage`` (share of
 ground-truth pixels it returned); beside them, with ground-truth depth, ``vio_landmark_depth_abs_rel`` (the same
-median for the VIO's sparse landmarks in view of each keyframe) and ``vio_landmarks_per_keyframe``.
+median for the VIO's sparse landmarks in view of each keyframe) and ``vio_landmarks_per_keyframe``. With instance
+labels (synthetic presets) ``psnr_static_db`` scores only the pixels on no moving object (a static map cannot show
+those). ``--refine N`` runs N extra steps over all keyframes after the sequence; ``before_refine`` then holds the
+scores of the on-line map and ``refine_seconds`` the extra time (not in ``seconds_per_keyframe``).
 Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 """
 from __future__ import annotations
@@ -95,6 +98,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     count = 0
 
     ba_rel: list[float] = []
+    static_by_t: dict[int, np.ndarray] = {}  # held-out frame -> pixels on no moving object (instance id 0)
     lm_by_t: dict[int, np.ndarray] = {}
     ba_cov: list[float] = []
 
@@ -132,6 +136,10 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             vio.add_imu(s)
             continue
         if not isinstance(s, ImageFrame):
+            continue
+        if s.sensor == "instances":
+            if holdout and holdout[-1][0] == s.t_ns:  # only the held-out frames' masks are kept
+                static_by_t[s.t_ns] = undistort(s.image, nearest=True) == 0
             continue
         if s.sensor == "depth":
             depth_by_t[s.t_ns] = s.image
@@ -189,31 +197,43 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         raise Genie4DError("--depth sensor: the recording has no 'depth' stream at the keyframe stamps")
     if len(mapper.model) == 0:
         raise Genie4DError("no keyframe could be mapped (VIO never tracked, or every depth map was empty)")
-    t0 = time.perf_counter()
-    mapper.refine(args.refine)
-    t_refine = time.perf_counter() - t0
     # Held-out evaluation at the VIO pose of each non-keyframe frame, at the mapping or the --eval-downscale resolution.
     ev_w, ev_h = mapper.width, mapper.height
     ev_K = None
     if args.eval_downscale:
         ev_w, ev_h = max(8, round(pin.width / args.eval_downscale)), max(8, round(pin.height / args.eval_downscale))
         ev_K = scaled_K(pin, ev_w, ev_h)
-    psnrs, psnrs_exp, rels, renders = [], [], [], []
-    for t_ns, img, T_wc in holdout:
-        r = mapper.render(T_wc, ev_w, ev_h, ev_K)
-        tgt = cv2.resize(to_rgb_float(img), (ev_w, ev_h), interpolation=cv2.INTER_AREA)
-        pred = r.color.clamp(0, 1).numpy()
-        psnrs.append(psnr(pred, tgt))
-        # The map cannot know a held-out frame's auto-exposure: also score after the best gain + bias (2 numbers).
-        A = np.c_[pred.ravel(), np.ones(pred.size)]
-        gain, bias = np.linalg.lstsq(A, tgt.ravel(), rcond=None)[0]
-        psnrs_exp.append(psnr(np.clip(pred * gain + bias, 0, 1), tgt))
-        gd = gt_depth(t_ns, (ev_w, ev_h))
-        if gd is not None:
-            ok = (gd > 0) & (r.alpha.numpy() > 0.5)
-            if ok.any():
-                rels.append(float(np.mean(np.abs(r.depth.numpy()[ok] - gd[ok]) / gd[ok])))
-        renders.append((t_ns, pred, tgt))
+
+    def evaluate_holdout() -> dict:
+        psnrs, psnrs_exp, psnrs_static, rels, renders = [], [], [], [], []
+        for t_ns, img, T_wc in holdout:
+            r = mapper.render(T_wc, ev_w, ev_h, ev_K)
+            tgt = cv2.resize(to_rgb_float(img), (ev_w, ev_h), interpolation=cv2.INTER_AREA)
+            pred = r.color.clamp(0, 1).numpy()
+            psnrs.append(psnr(pred, tgt))
+            # The map cannot know a held-out frame's auto-exposure: also score after the best gain + bias (2 numbers).
+            A = np.c_[pred.ravel(), np.ones(pred.size)]
+            gain, bias = np.linalg.lstsq(A, tgt.ravel(), rcond=None)[0]
+            psnrs_exp.append(psnr(np.clip(pred * gain + bias, 0, 1), tgt))
+            if t_ns in static_by_t:  # a static map cannot show the moving objects: also score the rest
+                st = cv2.resize(static_by_t[t_ns].astype(np.uint8), (ev_w, ev_h), interpolation=cv2.INTER_NEAREST)
+                if st.any():
+                    psnrs_static.append(psnr(pred, tgt, st > 0))
+            gd = gt_depth(t_ns, (ev_w, ev_h))
+            if gd is not None:
+                ok = (gd > 0) & (r.alpha.numpy() > 0.5)
+                if ok.any():
+                    rels.append(float(np.mean(np.abs(r.depth.numpy()[ok] - gd[ok]) / gd[ok])))
+            renders.append((t_ns, pred, tgt))
+        mean = lambda v: float(np.mean(v)) if v else None  # noqa: E731
+        return {"psnr_db": mean(psnrs), "psnr_exposure_aligned_db": mean(psnrs_exp),
+                "psnr_static_db": mean(psnrs_static), "depth_abs_rel": mean(rels), "renders": renders}
+
+    before = evaluate_holdout() if args.refine else None
+    t0 = time.perf_counter()
+    mapper.refine(args.refine)
+    t_refine = time.perf_counter() - t0
+    scores = evaluate_holdout()
     lm_rel, lm_count = [], []
     Kp = pin.K
     for t_ns, p_c in lm_by_t.items():
@@ -230,9 +250,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             lm_rel.append(float(np.median(np.abs(z - g) / g)))
             lm_count.append(len(g))
     duration = (last_t - first_t) * 1e-9 if first_t is not None else 0.0
-    return {"mapper": mapper, "renders": renders, "psnr_db": float(np.mean(psnrs)) if psnrs else None,
-            "psnr_exposure_aligned_db": float(np.mean(psnrs_exp)) if psnrs_exp else None,
-            "depth_abs_rel": float(np.mean(rels)) if rels else None,
+    return {"mapper": mapper, **scores,
+            "before_refine": None if before is None else {k: v for k, v in before.items() if k != "renders"},
             "dense_ba_depth_abs_rel": float(np.mean(ba_rel)) if ba_rel else None,
             "dense_ba_depth_coverage": float(np.mean(ba_cov)) if ba_cov else None,
             "vio_landmark_depth_abs_rel": float(np.mean(lm_rel)) if lm_rel else None,
@@ -243,7 +262,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             "seconds_per_keyframe": (t_ba + t_map) / max(1, n_kf),
             "seconds_per_keyframe_dense_ba": t_ba / max(1, n_kf),
             "seconds_per_keyframe_mapper": t_map / max(1, len(mapper.keyframes)),
-            "keyframe_interval_s": duration / max(1, n_kf), "refine_seconds": t_refine,
+            "keyframe_interval_s": duration / max(1, n_kf), "refine_steps": args.refine, "refine_seconds": t_refine,
             "map_resolution": [mapper.width, mapper.height], "eval_resolution": [ev_w, ev_h],
             "depth_source": args.depth}
 
@@ -267,7 +286,7 @@ def run_map(args: argparse.Namespace) -> int:
 
         seq = generate(args.source, args.seed, args.duration)
         camera, noise, sensor = seq.camera, seq.imu_noise, seq.preset.image_sensor
-        samples = seq.iter_samples(["imu", sensor, "depth"])
+        samples = seq.iter_samples(["imu", sensor, "depth", "instances"])
     else:
         from genie4d_core.io import open_source
 
@@ -291,6 +310,9 @@ def run_map(args: argparse.Namespace) -> int:
     (out / "map.json").write_text(json.dumps(res, indent=2))
     fmt = lambda x, s: "-" if x is None else format(x, s)  # noqa: E731
     print(f"map: {res['num_gaussians']} Gaussians from {res['keyframes_mapped']}/{res['keyframes']} keyframes; "
-          f"held-out PSNR {fmt(res['psnr_db'], '.2f')} dB, depth AbsRel {fmt(res['depth_abs_rel'], '.3f')}; "
+          f"held-out PSNR {fmt(res['psnr_db'], '.2f')} dB (static pixels {fmt(res['psnr_static_db'], '.2f')}), "
+          f"depth AbsRel {fmt(res['depth_abs_rel'], '.3f')}"
+          + (f" (before {args.refine} refinement steps: {fmt(res['before_refine']['psnr_db'], '.2f')} dB, "
+             f"{res['refine_seconds']:.0f} s)" if res["before_refine"] else "") + "; "
           f"{res['seconds_per_keyframe']:.2f} s/keyframe vs interval {res['keyframe_interval_s']:.2f} s -> {out}")
     return 0

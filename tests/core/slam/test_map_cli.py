@@ -13,8 +13,8 @@ SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--dow
 
 @pytest.mark.parametrize("depth", ["dense_ba", "sensor"])
 def test_map_cli_writes_map_and_figures(tmp_path, depth):
-    # the sensor run is also scored at twice the mapping resolution (--eval-downscale)
-    extra = ["--eval-downscale", "4"] if depth == "sensor" else []
+    # the sensor run is also scored at twice the mapping resolution (--eval-downscale) and refined at the end
+    extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else []
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, *extra, "--depth", depth, "--out",
                            str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -23,6 +23,7 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     assert res["num_gaussians"] > 0 and res["keyframes_mapped"] > 0 and res["depth_source"] == depth
     assert res["psnr_db"] > 5 and res["psnr_exposure_aligned_db"] >= res["psnr_db"] - 1e-6
     assert 0 < res["depth_abs_rel"] < 1
+    assert res["psnr_static_db"] > 5  # the synthetic preset has instance labels: pixels on no moving object
     assert res["seconds_per_keyframe"] > 0 and res["keyframe_interval_s"] > 0
     assert 0 < res["vio_landmark_depth_abs_rel"] < 1 and res["vio_landmarks_per_keyframe"] > 0
     assert res["dense_ba"] == {"window": 6, "iterations": 6, "downscale": 8}
@@ -30,8 +31,12 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     assert res["eval_resolution"] == ([2 * w, 2 * h] if depth == "sensor" else [w, h])
     if depth == "dense_ba":  # scored against the synthetic ground-truth depth
         assert 0 < res["dense_ba_depth_abs_rel"] < 1 and 0 < res["dense_ba_depth_coverage"] <= 1
+        assert res["before_refine"] is None and res["refine_steps"] == 0
     else:
         assert res["dense_ba_depth_abs_rel"] is None and res["dense_ba_depth_coverage"] is None
+        # one step per keyframe leaves the map under-fitted: 30 more steps over all keyframes must show on held-out
+        assert res["refine_steps"] == 30 and res["refine_seconds"] > 0
+        assert res["psnr_db"] > res["before_refine"]["psnr_db"] + 0.2, (res["before_refine"], res["psnr_db"])
 
 
 def test_map_cli_refuses_a_bad_dense_ba_window(tmp_path):
