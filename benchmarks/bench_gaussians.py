@@ -1,7 +1,10 @@
 """Benchmark of the Gaussian map (issue #6): held-out PSNR, depth AbsRel vs ground truth, dense-BA depth AbsRel,
 seconds per keyframe vs the keyframe interval, and a rasterizer throughput table (Gaussians × resolution → ms fwd/bwd).
 
-    .venv/bin/python benchmarks/bench_gaussians.py [--duration 30] [--seed 0] [--skip-map] [--iters 4]
+    .venv/bin/python benchmarks/bench_gaussians.py [--duration 30] [--seed 0] [--skip-map] [--iters 4] [--refine N]
+
+``--refine N`` adds N optimisation steps over all keyframes after the sequence (``genie4d map --refine``); the
+on-line scores are then under ``before_refine`` and the extra time under ``refine_seconds``.
 
 Prints and saves ``out/bench_gaussians/bench_gaussians.json`` and ``.png``. Figures are from the machine it runs on.
 """
@@ -49,13 +52,14 @@ def raster_table(sizes=(1000, 5000, 20000), resolutions=((94, 60), (188, 120), (
     return rows
 
 
-def run_map(duration: float, seed: int, depth: str, iters: int, downscale: int, out: Path) -> dict:
+def run_map(duration: float, seed: int, depth: str, iters: int, downscale: int, out: Path, refine: int = 0) -> dict:
     from genie4d_ros.commands.map import register
 
     p = argparse.ArgumentParser()
     register(p)
     args = p.parse_args(["--source", "euroc", "--out", str(out / f"map_{depth}"), "--duration", str(duration),
-                         "--seed", str(seed), "--depth", depth, "--iters", str(iters), "--downscale", str(downscale)])
+                         "--seed", str(seed), "--depth", depth, "--iters", str(iters), "--downscale", str(downscale),
+                         "--refine", str(refine)])
     args.func(args)
     return json.loads((out / f"map_{depth}" / "map.json").read_text())
 
@@ -67,6 +71,7 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=4)
     ap.add_argument("--downscale", type=int, default=4)
     ap.add_argument("--skip-map", action="store_true")
+    ap.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes after the sequence")
     a = ap.parse_args()
     out = Path("out/bench_gaussians")
     out.mkdir(parents=True, exist_ok=True)
@@ -77,11 +82,13 @@ def main() -> None:
         targets = {"psnr_db": 25.0, "depth_abs_rel": 0.05}
         res["targets"] = targets
         for depth in ("dense_ba", "sensor"):
-            m = run_map(a.duration, a.seed, depth, a.iters, a.downscale, out)
+            m = run_map(a.duration, a.seed, depth, a.iters, a.downscale, out, a.refine)
             res[f"map_{depth}"] = m
-            print(f"map ({depth} depth): PSNR {m['psnr_db']} dB (target >= 25), AbsRel {m['depth_abs_rel']} "
-                  f"(target <= 0.05), {m['seconds_per_keyframe']:.3f} s/kf vs interval "
-                  f"{m['keyframe_interval_s']:.3f} s, {m['num_gaussians']} Gaussians")
+            on_line = (f"; on-line {m['before_refine']}, refine {m['refine_seconds']:.0f} s" if m["before_refine"]
+                       else "")
+            print(f"map ({depth} depth): PSNR {m['psnr_db']} dB (target >= 25; static pixels {m['psnr_static_db']}), "
+                  f"AbsRel {m['depth_abs_rel']} (target <= 0.05), {m['seconds_per_keyframe']:.3f} s/kf vs interval "
+                  f"{m['keyframe_interval_s']:.3f} s, {m['num_gaussians']} Gaussians{on_line}")
     (out / "bench_gaussians.json").write_text(json.dumps(res, indent=2))
     try:
         import matplotlib

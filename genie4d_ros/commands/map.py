@@ -11,8 +11,9 @@ without ground-truth depth), ``num_gaussians``, ``seconds_per_keyframe`` and the
 ground-truth pixels it returned); beside them, with ground-truth depth, ``vio_landmark_depth_abs_rel`` (the same
 median for the VIO's sparse landmarks in view of each keyframe) and ``vio_landmarks_per_keyframe``. With instance
 labels (synthetic presets) ``psnr_static_db`` scores only the pixels on no moving object (a static map cannot show
-those). ``--refine N`` runs N extra steps over all keyframes after the sequence; ``before_refine`` then holds the
-scores of the on-line map and ``refine_seconds`` the extra time (not in ``seconds_per_keyframe``).
+those). ``--refine N`` runs N extra steps over all keyframes after the sequence (learning rates falling to
+``--refine-final-lr`` times their values); ``before_refine`` then holds the scores of the on-line map and
+``refine_seconds`` the extra time (not in ``seconds_per_keyframe``).
 Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 """
 from __future__ import annotations
@@ -46,6 +47,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exposure", action="store_true",
                         help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style)")
     parser.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes at the end")
+    parser.add_argument("--refine-final-lr", type=float, default=0.1,
+                        help="the refinement's learning rates fall log-linearly to this fraction (0 < x <= 1)")
     parser.add_argument("--eval-downscale", type=int, default=0,
                         help="score held-out frames at image / this (0 = the mapping resolution); set it to compare "
                              "runs mapped at different resolutions")
@@ -85,7 +88,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     vio = VioPipeline(camera, imu_noise)
     ba = DenseBA(pin, DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
-                                               exposure=args.exposure))
+                                               exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr))
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -276,6 +279,9 @@ def run_map(args: argparse.Namespace) -> int:
 
     if args.eval_downscale < 0:
         raise ConfigError(f"--eval-downscale must be >= 0 (0 = the mapping resolution), got {args.eval_downscale}")
+    if args.refine < 0 or not 0.0 < args.refine_final_lr <= 1.0:
+        raise ConfigError(f"--refine must be >= 0 and --refine-final-lr in (0, 1] (got {args.refine}, "
+                          f"{args.refine_final_lr})")
     if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0 and --ba-downscale >= 1 (got {args.ba_window}, "
                           f"{args.ba_iters}, {args.ba_downscale})")

@@ -73,6 +73,8 @@ class MapperConfig:
     """Gaussians below this opacity are removed."""
     prune_scale_m: float = 1.0
     """Gaussians with a σ above this are removed [m]."""
+    refine_final_lr_scale: float = 0.1
+    """``refine`` lowers the learning rates log-linearly to this fraction over its steps (1 = constant)."""
     max_gaussians: int = 60_000
     """Hard cap on the map size (seeding and densification stop there)."""
     seed: int = 0
@@ -295,8 +297,9 @@ class GaussianMapper:
             return self.keyframes[-1]
         return self.keyframes[int(self._rng.integers(lo, n))]
 
-    def step(self, kf: MapKeyframe | None = None) -> dict:
-        """One optimisation step on ``kf`` (default: sampled from the window). Returns the loss terms."""
+    def step(self, kf: MapKeyframe | None = None, densify: bool = True) -> dict:
+        """One optimisation step on ``kf`` (default: sampled from the window), with the periodic densification
+        unless ``densify`` is False. Returns the loss terms."""
         if len(self.model) == 0 or not self.keyframes:
             return {}
         kf = kf or self._pick()
@@ -320,7 +323,7 @@ class GaussianMapper:
                 self._grad_cnt[vis] += 1
         self._ensure_opt().step(self.model)
         self._steps += 1
-        if c.densify_every and self._steps % c.densify_every == 0:
+        if densify and c.densify_every and self._steps % c.densify_every == 0:
             self.densify_and_prune()
         return terms
 
@@ -391,7 +394,23 @@ class GaussianMapper:
         self.history.append(info)
         return info
 
-    def refine(self, iters: int) -> None:
-        """Extra optimisation steps over all keyframes (e.g. at the end of a sequence)."""
-        for _ in range(iters):
-            self.step(self.keyframes[int(self._rng.integers(0, len(self.keyframes)))])
+    def refine(self, iters: int, final_lr_scale: float | None = None, densify: bool = True) -> None:
+        """Extra optimisation steps over all keyframes (e.g. at the end of a sequence), each on a keyframe drawn
+        uniformly. The learning rates fall log-linearly from their values to ``final_lr_scale`` (default
+        ``config.refine_final_lr_scale``) times them over the ``iters`` steps (1 = constant) and are restored
+        afterwards; ``densify`` False keeps the Gaussian set fixed."""
+        if not self.keyframes or iters <= 0:
+            return
+        if final_lr_scale is None:
+            final_lr_scale = self.config.refine_final_lr_scale
+        if not 0.0 < final_lr_scale <= 1.0:
+            raise MapperError(f"refine: final_lr_scale must be in (0, 1], got {final_lr_scale}")
+        opt = self._ensure_opt()
+        base = dict(opt.lrs)
+        try:
+            for i in range(iters):
+                f = final_lr_scale ** (i / max(1, iters - 1))
+                opt.lrs = {k: v * f for k, v in base.items()}
+                self.step(self.keyframes[int(self._rng.integers(0, len(self.keyframes)))], densify=densify)
+        finally:
+            opt.lrs = base

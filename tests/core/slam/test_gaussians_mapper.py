@@ -115,3 +115,22 @@ def test_exposure_learns_the_gain_of_a_darker_keyframe(seq):
     off.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
     off.step()
     assert float(off.keyframes[0].exposure.detach().abs().sum()) == 0.0  # not learnt when the option is off
+
+
+def test_refine_fits_all_keyframes_with_decaying_rates_and_restores_them(seq):
+    m = _mapper(seq, iters_per_keyframe=1)
+    frames = [seq.render_frame(k) for k in (20, 30, 40)]
+    for f in frames:
+        m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+
+    def fit() -> float:
+        return float(np.mean([psnr(m.render(f.T_world_cam).color.clamp(0, 1), kf.rgb)
+                              for f, kf in zip(frames, m.keyframes, strict=True)]))
+
+    before, n, lrs = fit(), len(m.model), dict(m._opt.lrs)
+    m.refine(40, final_lr_scale=0.1, densify=False)
+    assert len(m.model) == n  # no densification / pruning when asked not to
+    assert fit() > before + 0.5
+    assert m._opt.lrs == lrs  # the decay is undone afterwards
+    with pytest.raises(MapperError, match="final_lr_scale"):
+        m.refine(1, final_lr_scale=0.0)

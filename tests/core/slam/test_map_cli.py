@@ -39,7 +39,9 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
         assert res["psnr_db"] > res["before_refine"]["psnr_db"] + 0.2, (res["before_refine"], res["psnr_db"])
 
 
-def test_map_cli_refuses_a_bad_dense_ba_window(tmp_path):
+@pytest.mark.parametrize(("flags", "message"), [(["--ba-window", "1"], "--ba-window must be >= 2"),
+                                               (["--refine-final-lr", "0"], "--refine-final-lr in (0, 1]")])
+def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
-                           "--ba-window", "1"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "--ba-window must be >= 2" in proc.stderr, proc.stderr[-2000:]
+                           *flags], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr[-2000:]
