@@ -10,10 +10,10 @@ without ground-truth depth), ``num_gaussians``, ``seconds_per_keyframe`` and the
 |d − d*| / d* over the pixels the BA returned, averaged over keyframes) and ``dense_ba_depth_coverage`` (share of
 ground-truth pixels it returned); beside them, with ground-truth depth, ``vio_landmark_depth_abs_rel`` (the same
 median for the VIO's sparse landmarks in view of each keyframe) and ``vio_landmarks_per_keyframe``. With instance
-labels (synthetic presets) ``psnr_static_db`` scores only the pixels on no moving object (a static map cannot show
-those). ``--refine N`` runs N extra steps over all keyframes after the sequence (learning rates falling to
-``--refine-final-lr`` times their values); ``before_refine`` then holds the scores of the on-line map and
-``refine_seconds`` the extra time (not in ``seconds_per_keyframe``).
+labels (synthetic presets) ``psnr_static_db`` and ``depth_abs_rel_static`` score only the pixels on no moving object
+(a static map cannot show those). ``--refine N`` runs N extra steps over all keyframes after the sequence (learning
+rates falling to ``--refine-final-lr`` times their values); ``before_refine`` then holds the scores of the on-line
+map and ``refine_seconds`` the extra time (not in ``seconds_per_keyframe``).
 Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 """
 from __future__ import annotations
@@ -208,7 +208,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         ev_K = scaled_K(pin, ev_w, ev_h)
 
     def evaluate_holdout() -> dict:
-        psnrs, psnrs_exp, psnrs_static, rels, renders = [], [], [], [], []
+        psnrs, psnrs_exp, psnrs_static, rels, rels_static, renders = [], [], [], [], [], []
         for t_ns, img, T_wc in holdout:
             r = mapper.render(T_wc, ev_w, ev_h, ev_K)
             tgt = cv2.resize(to_rgb_float(img), (ev_w, ev_h), interpolation=cv2.INTER_AREA)
@@ -218,19 +218,24 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             A = np.c_[pred.ravel(), np.ones(pred.size)]
             gain, bias = np.linalg.lstsq(A, tgt.ravel(), rcond=None)[0]
             psnrs_exp.append(psnr(np.clip(pred * gain + bias, 0, 1), tgt))
+            st = None
             if t_ns in static_by_t:  # a static map cannot show the moving objects: also score the rest
-                st = cv2.resize(static_by_t[t_ns].astype(np.uint8), (ev_w, ev_h), interpolation=cv2.INTER_NEAREST)
+                st = cv2.resize(static_by_t[t_ns].astype(np.uint8), (ev_w, ev_h), interpolation=cv2.INTER_NEAREST) > 0
                 if st.any():
-                    psnrs_static.append(psnr(pred, tgt, st > 0))
+                    psnrs_static.append(psnr(pred, tgt, st))
             gd = gt_depth(t_ns, (ev_w, ev_h))
             if gd is not None:
                 ok = (gd > 0) & (r.alpha.numpy() > 0.5)
+                rel = np.abs(r.depth.numpy() - gd) / np.where(gd > 0, gd, 1.0)
                 if ok.any():
-                    rels.append(float(np.mean(np.abs(r.depth.numpy()[ok] - gd[ok]) / gd[ok])))
+                    rels.append(float(np.mean(rel[ok])))
+                if st is not None and (ok & st).any():
+                    rels_static.append(float(np.mean(rel[ok & st])))
             renders.append((t_ns, pred, tgt))
         mean = lambda v: float(np.mean(v)) if v else None  # noqa: E731
         return {"psnr_db": mean(psnrs), "psnr_exposure_aligned_db": mean(psnrs_exp),
-                "psnr_static_db": mean(psnrs_static), "depth_abs_rel": mean(rels), "renders": renders}
+                "psnr_static_db": mean(psnrs_static), "depth_abs_rel": mean(rels),
+                "depth_abs_rel_static": mean(rels_static), "renders": renders}
 
     before = evaluate_holdout() if args.refine else None
     t0 = time.perf_counter()
