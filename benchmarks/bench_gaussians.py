@@ -1,7 +1,7 @@
 """Benchmark of the Gaussian map (issue #6): held-out PSNR, depth AbsRel vs ground truth, dense-BA depth AbsRel,
 seconds per keyframe vs the keyframe interval, and a rasterizer throughput table (Gaussians × resolution → ms fwd/bwd).
 
-    .venv/bin/python benchmarks/bench_gaussians.py [--duration 30] [--seed 0] [--skip-map] [--iters 4] [--refine N]
+    .venv/bin/python benchmarks/bench_gaussians.py [--duration 30] [--seed 0] [--skip-map] [--iters 4] [--refine 1200]
 
 ``--refine N`` adds N optimisation steps over all keyframes after the sequence (``genie4d map --refine``); the
 on-line scores are then under ``before_refine`` and the extra time under ``refine_seconds``.
@@ -71,7 +71,8 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=4)
     ap.add_argument("--downscale", type=int, default=4)
     ap.add_argument("--skip-map", action="store_true")
-    ap.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes after the sequence")
+    ap.add_argument("--refine", type=int, default=1200,
+                    help="extra steps over all keyframes after the sequence (1200: chosen on dev seed 7; 0 = none)")
     a = ap.parse_args()
     out = Path("out/bench_gaussians")
     out.mkdir(parents=True, exist_ok=True)
