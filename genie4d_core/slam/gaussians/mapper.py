@@ -177,6 +177,8 @@ class GaussianMapper:
         c = self.config
         if c.downscale < 1 or c.iters_per_keyframe < 0 or c.seed_stride < 1 or c.window < 1:
             raise MapperError(f"invalid MapperConfig: {c}")
+        if not 0.0 < c.refine_final_lr_scale <= 1.0:  # checked here, not only when refine() runs after a sequence
+            raise MapperError(f"MapperConfig.refine_final_lr_scale must be in (0, 1], got {c.refine_final_lr_scale}")
         self.camera = camera
         self.width = max(8, round(camera.width / c.downscale))
         self.height = max(8, round(camera.height / c.downscale))

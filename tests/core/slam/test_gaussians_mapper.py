@@ -134,3 +134,5 @@ def test_refine_fits_all_keyframes_with_decaying_rates_and_restores_them(seq):
     assert m._opt.lrs == lrs  # the decay is undone afterwards
     with pytest.raises(MapperError, match="final_lr_scale"):
         m.refine(1, final_lr_scale=0.0)
+    with pytest.raises(MapperError, match="refine_final_lr_scale"):  # a bad config is refused before any mapping
+        _mapper(seq, refine_final_lr_scale=1.5)
