@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -104,6 +105,11 @@ class Launcher:
         self.log_dir = log_dir
         self.running: dict[str, _Running] = {}
         self.events: list[str] = []  # human-readable log of starts, crashes, restarts
+        # stop() may come from another thread while run() polls: once it is set, a child that exits (the stop's own
+        # signal) is not taken for a crash and restarted, and run() leaves its loop; the lock keeps a restart and
+        # the stop from interleaving.
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
 
     def command(self, spec: NodeSpec) -> list[str]:
         cmd = [sys.executable, "-m", spec.module, "--ros-args", "-r", f"__node:={spec.name}"]
@@ -134,7 +140,12 @@ class Launcher:
             self.running[spec.name] = _Running(spec, self._spawn(spec))
 
     def poll(self) -> bool:
-        """Check the children once; restart crashed ones. Returns False when the graph should stop."""
+        """Check the children once; restart crashed ones. Returns False when the graph should stop (also once
+        ``stop`` has begun)."""
+        with self._lock:
+            return not self._stopping.is_set() and self._poll_children()
+
+    def _poll_children(self) -> bool:
         keep_going = True
         for r in self.running.values():
             if r.finished or r.proc.poll() is None:
@@ -174,6 +185,8 @@ class Launcher:
             self.stop()
 
     def stop(self, grace_s: float = 10.0) -> None:
+        with self._lock:
+            self._stopping.set()
         for r in reversed(list(self.running.values())):
             for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
                 if r.proc.poll() is not None:
