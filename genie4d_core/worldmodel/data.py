@@ -12,7 +12,8 @@ Window layout (:class:`WindowSampler`): L consecutive steps of one object, step 
 "current" step t whose point centroid is the window's translation anchor (all L point sets are expressed relative to
 it; with ``canonical`` the window is also rotated about z so that the principal horizontal axis of the current
 step's points is the x axis, see :func:`canonical_yaw`; for ``motion_aligned_classes`` its sign follows the step
-t−1 -> t, see :func:`motion_aligned_yaw`), steps 2..L−1 = the future.
+t−1 -> t, see :func:`motion_aligned_yaw`; with ``heading_tracking`` the yaw is the object's heading tracked over
+its whole trajectory up to t, see :func:`heading_step`), steps 2..L−1 = the future.
 """
 from __future__ import annotations
 
@@ -153,6 +154,39 @@ def motion_aligned_yaw(yaw_rad: np.ndarray, step_m: np.ndarray, min_step_m: floa
     return np.where(along < -min_step_m, np.angle(np.exp(1j * (yaw_rad + np.pi))), yaw_rad)
 
 
+def heading_step(prev_yaw_rad: float | None, points: np.ndarray, step_m: np.ndarray | None, minor: bool,
+                 front_step_m: float | None = None) -> float:
+    """One update of a tracked object heading [rad] from the object's newest point set ``points`` (n, 3) and its
+    centroid step since the previous observation ``step_m`` (2 or 3,) [m, world axes; None on the first one].
+
+    The axis comes from the points (:func:`canonical_yaw`), its sign from continuity with ``prev_yaw_rad`` (a
+    flip by more than a quarter turn between two steps is taken for the axis's sign ambiguity, not a motion);
+    the first observation keeps the shape's third-moment sign. With ``front_step_m`` (objects symmetric under a
+    half turn, whose front cannot be read from one point set: pedestrians) a step along the axis longer than
+    ``front_step_m`` backwards flips the heading by a half turn: a fast step along the axis is taken as forward
+    (a pedestrian walks backwards slower than forwards)."""
+    yaw = float(canonical_yaw(points, minor))
+    if prev_yaw_rad is not None and abs(np.angle(np.exp(1j * (yaw - prev_yaw_rad)))) > np.pi / 2:
+        yaw = float(np.angle(np.exp(1j * (yaw + np.pi))))
+    if front_step_m is not None and step_m is not None:
+        along = np.cos(yaw) * step_m[0] + np.sin(yaw) * step_m[1]
+        if along < -front_step_m:
+            yaw = float(np.angle(np.exp(1j * (yaw + np.pi))))
+    return yaw
+
+
+def track_heading(points_m: np.ndarray, minor: bool, front_step_m: float | None = None) -> np.ndarray:
+    """(S, n, 3) point sets of one object, step by step -> (S,) tracked heading [rad] (causal: step k uses
+    steps 0..k only; :func:`heading_step` at every step)."""
+    cen = points_m.mean(axis=1)
+    out = np.zeros(len(points_m))
+    prev: float | None = None
+    for k in range(len(points_m)):
+        prev = heading_step(prev, points_m[k], cen[k] - cen[k - 1] if k else None, minor, front_step_m)
+        out[k] = prev
+    return out
+
+
 def rotate_yaw(points: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
     """Rotate (..., n, 3) points about z by yaw_rad (...,) (broadcast over the leading axes)."""
     c, s = np.cos(yaw_rad)[..., None], np.sin(yaw_rad)[..., None]
@@ -165,7 +199,9 @@ class WindowSampler:
 
     def __init__(self, trajectories: list[ObjectTrajectory], length: int, seed: int = 0,
                  augment: AugmentConfig | None = None, canonical: bool = False,
-                 minor_axis_classes: tuple[int, ...] = (), motion_aligned_classes: tuple[int, ...] = ()) -> None:
+                 minor_axis_classes: tuple[int, ...] = (), motion_aligned_classes: tuple[int, ...] = (),
+                 heading_tracking: bool = False, front_from_speed_classes: tuple[int, ...] = (),
+                 front_step_m: float = 0.2) -> None:
         if length < 3:
             raise ConfigError(f"window length {length} < 3 (context, current, next)")
         self.trajs = [o for o in trajectories if len(o.t_s) >= length]
@@ -180,9 +216,15 @@ class WindowSampler:
         self.minor_axis_classes = tuple(minor_axis_classes)
         self.motion_aligned_classes = tuple(motion_aligned_classes)
         self.n_windows = np.array([len(o.t_s) - length + 1 for o in self.trajs])
+        self.heading_tracking = bool(heading_tracking and canonical)
+        # Tracked headings over the whole trajectory (causal), from its full point sets.
+        self.tracked_yaw = [track_heading(o.points_m.astype(np.float64), o.class_id in self.minor_axis_classes,
+                                          front_step_m if o.class_id in front_from_speed_classes else None)
+                            for o in self.trajs] if self.heading_tracking else []
 
     def sample(self, batch: int) -> dict[str, np.ndarray]:
         """points (B, L, n, 3) float32 relative to the anchor (and, when ``canonical``, rotated by −yaw_rad about z),
+        points_full (B, L, N, 3) the same without augmentation (same anchor and frame),
         anchor_m (B, 3), yaw_rad (B,), action (B, L−1), pure (B, L−1), heading_rad (B, L), class_id (B,)."""
         p = self.n_windows / self.n_windows.sum()
         oi = self.rng.choice(len(self.trajs), size=batch, p=p)
@@ -192,6 +234,7 @@ class WindowSampler:
         """The windows (trajectory index, first step) as in :meth:`sample`."""
         L = self.length
         pts = np.stack([self.trajs[i].points_m[s:s + L] for i, s in picks])  # (B, L, N, 3)
+        full = pts
         if self.augment is not None:
             a = self.augment
             n_keep = int(self.rng.integers(a.min_points, pts.shape[2] + 1))
@@ -201,12 +244,16 @@ class WindowSampler:
         cls = np.array([self.trajs[i].class_id for i, _ in picks])
         yaw = canonical_yaw(rel[:, 1], np.isin(cls, self.minor_axis_classes)) if self.canonical else \
             np.zeros(len(rel))
-        if self.canonical and self.motion_aligned_classes:
+        if self.heading_tracking:
+            yaw = np.array([self.tracked_yaw[i][s + 1] for i, s in picks])
+        elif self.canonical and self.motion_aligned_classes:
             step = -rel[:, 0].mean(axis=1)  # centroid step t−1 -> t (the current centroid is the origin)
             yaw = np.where(np.isin(cls, self.motion_aligned_classes), motion_aligned_yaw(yaw, step), yaw)
+        rel_full = (full - anchor[:, None, None]).astype(np.float32)
         if self.canonical:
             rel = rotate_yaw(rel, -yaw[:, None])
-        return {"points": rel, "anchor_m": anchor, "yaw_rad": yaw,
+            rel_full = rotate_yaw(rel_full, -yaw[:, None])
+        return {"points": rel, "points_full": rel_full, "anchor_m": anchor, "yaw_rad": yaw,
                 "action": np.stack([self.trajs[i].action[s:s + L - 1] for i, s in picks]),
                 "pure": np.stack([self.trajs[i].pure[s:s + L - 1] for i, s in picks]),
                 "heading_rad": np.stack([self.trajs[i].heading_rad[s:s + L] for i, s in picks]),

@@ -93,9 +93,7 @@ class EncodedWindows:
 
 def encode_windows(model: WorldModel, trajs: list[ObjectTrajectory], window: int, stride: int,
                    chunk: int = 256) -> EncodedWindows:
-    sampler = WindowSampler(trajs, window, augment=None, canonical=model.cfg.canonical_yaw,
-                            minor_axis_classes=model.cfg.minor_axis_classes,
-                            motion_aligned_classes=model.cfg.motion_aligned_classes)
+    sampler = WindowSampler(trajs, window, augment=None, **model.cfg.frame_kwargs())
     picks = [(i, s) for i, n in enumerate(sampler.n_windows) for s in range(0, int(n), stride)]
     if not picks:
         raise ConfigError("no evaluation windows (sequences too short)")

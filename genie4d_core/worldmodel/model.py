@@ -56,9 +56,42 @@ class ModelConfig:
     """The latent-action model also sees the observed motion of the pair (:func:`pair_motion`: centroid
     displacement and the yaw change of the horizontal principal axis, from the two point sets), as Genie's
     latent-action model sees the observations themselves rather than only the encoder's latents."""
+    heading_tracking: bool = False
+    """With ``canonical_yaw``: the frame's yaw is tracked over the object's observations
+    (``data.heading_step``: sign continuity between steps, so a turn does not flip the frame) instead of being
+    chosen per step; overrides ``motion_aligned_classes``."""
+    front_from_speed_classes: tuple[int, ...] = ()
+    """With ``heading_tracking``: classes symmetric under a half turn (pedestrians) whose tracked front is set by a
+    fast step: one longer than ``front_step_m`` backwards along the axis flips the heading."""
+    front_step_m: float = 0.2
+    """[m per model step] (0.2 m per 0.2 s = 1 m/s: faster than a pedestrian walks backwards)."""
+    lam_latents: str = "pair"
+    """What the latent-action model sees of the latents: ``pair`` (z_t, z_{t+1}, z_{t+1} − z_t), ``current``
+    (z_t only: with ``lam_motion`` the code then quantises the observed rigid motion given the state, and the
+    articulation, e.g. a walker's limb swing, is left to the predictor) or ``none`` (the motion only)."""
+    action_motion_head: bool = False
+    """A head that decodes the observed motion (:func:`pair_motion`, scaled by ``motion_scale_m``) from the
+    quantised action and z_t (trained with ``TrainConfig.lambda_motion``): each code must then stand for a rigid
+    motion of the object, with its size free to depend on the object (z_t), so one code can mean the same
+    action for a cyclist and a walker."""
+    motion_head_sees_state: bool = True
+    """The action motion head also sees z_t (False: the motion is decoded from the code alone, so a code stands
+    for one motion whatever the object)."""
     motion_scale_m: float = 0.25
     """Centroid displacements are divided by this before the latent-action model [m] (yaw changes by the same
     number in rad): a walker's 0.2 s step is ~0.26 m."""
+    motion_sqrt: bool = False
+    """The translation part of the motion features (latent-action input and motion-head target) is the signed
+    square root of the scaled displacement, sign(d)·√|d / motion_scale_m|: fast motions (a cyclist's 0.7 m step)
+    are compressed, so that slow ones (a walker's 0.12 m side step against standing still) weigh as much in the
+    motion head's squared error. The yaw change stays linear (its small errors, from the principal axis of an
+    articulated body, would be amplified)."""
+
+    def frame_kwargs(self) -> dict:
+        """The object-frame options of :class:`~genie4d_core.worldmodel.data.WindowSampler`."""
+        return {"canonical": self.canonical_yaw, "minor_axis_classes": self.minor_axis_classes,
+                "motion_aligned_classes": self.motion_aligned_classes, "heading_tracking": self.heading_tracking,
+                "front_from_speed_classes": self.front_from_speed_classes, "front_step_m": self.front_step_m}
 
     @property
     def n_tokens(self) -> int:
@@ -118,6 +151,16 @@ def pair_motion(p_t: torch.Tensor, p_next: torch.Tensor) -> torch.Tensor:
     return torch.cat([d, dyaw[..., None]], dim=-1)
 
 
+def motion_features(motion: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
+    """(B, 4) :func:`pair_motion` -> (B, 4) what the latent-action model sees and its motion head decodes:
+    motion / motion_scale_m, with the displacement (first 3) as its signed square root under ``motion_sqrt``."""
+    m = motion / cfg.motion_scale_m
+    if not cfg.motion_sqrt:
+        return m
+    d = m[..., :3]
+    return torch.cat([torch.sign(d) * d.abs().sqrt(), m[..., 3:]], dim=-1)
+
+
 class LatentActionModel(nn.Module):
     """(z_t, z_{t+1}[, observed motion]) -> continuous latent action -> 8-entry codebook (straight-through)."""
 
@@ -125,18 +168,33 @@ class LatentActionModel(nn.Module):
         super().__init__()
         D = cfg.latent_dim
         self.cfg = cfg
-        self.net = _mlp(3 * D + (4 if cfg.lam_motion else 0), cfg.mlp_hidden, cfg.action_dim)
+        n_lat = {"pair": 3, "current": 1, "none": 0}.get(cfg.lam_latents)
+        if n_lat is None:
+            raise ValueError(f"lam_latents={cfg.lam_latents!r}: expected pair, current or none")
+        if n_lat == 0 and not cfg.lam_motion:
+            raise ValueError("lam_latents='none' needs lam_motion=True (the latent-action model would see nothing)")
+        self.net = _mlp(n_lat * D + (4 if cfg.lam_motion else 0), cfg.mlp_hidden, cfg.action_dim)
         self.vq = VectorQuantizer(cfg.n_codes, cfg.action_dim)
+        self.motion_head = _mlp(cfg.action_dim + (D if cfg.motion_head_sees_state else 0), cfg.mlp_hidden, 4) \
+            if cfg.action_motion_head else None
+
+    def decode_motion(self, action: torch.Tensor, z_t: torch.Tensor) -> torch.Tensor:
+        """action (B, A) quantised latent actions, z_t (B, T, d) -> (B, 4) the pair's motion as
+        :func:`motion_features` (needs ``action_motion_head``)."""
+        if self.motion_head is None:
+            raise ValueError("this model has no action motion head (action_motion_head=False)")
+        x = torch.cat([action, z_t.flatten(1)], dim=1) if self.cfg.motion_head_sees_state else action
+        return self.motion_head(x)
 
     def encode(self, z_t: torch.Tensor, z_next: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
         """z_t, z_next (B, T, d), motion (B, 4) from :func:`pair_motion` (required when ``lam_motion``) -> (B, A)
         continuous latent actions."""
         a, b = z_t.flatten(1), z_next.flatten(1)
-        x = [a, b, b - a]
+        x = {"pair": [a, b, b - a], "current": [a], "none": []}[self.cfg.lam_latents]
         if self.cfg.lam_motion:
             if motion is None:
                 raise ValueError("this latent-action model needs the pair's observed motion (lam_motion=True)")
-            x.append(motion / self.cfg.motion_scale_m)
+            x.append(motion_features(motion, self.cfg))
         return self.net(torch.cat(x, dim=1))
 
     def forward(self, z_t: torch.Tensor, z_next: torch.Tensor, motion: torch.Tensor | None = None) -> VQOutput:

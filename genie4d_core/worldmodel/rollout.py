@@ -21,7 +21,7 @@ import torch
 
 from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.synth.scene import CLASS_TABLE
-from genie4d_core.worldmodel.data import canonical_yaw, motion_aligned_yaw, rotate_yaw
+from genie4d_core.worldmodel.data import canonical_yaw, heading_step, motion_aligned_yaw, rotate_yaw
 from genie4d_core.worldmodel.model import pair_motion
 
 DYNAMIC_CLASS_IDS = frozenset(c.class_id for c in CLASS_TABLE if c.dynamic)
@@ -49,6 +49,8 @@ class _Object:
     history: list[np.ndarray] = field(default_factory=list)
     """Last observed point sets (n, 3) world [m], oldest first (at most 2)."""
     last_action: int | None = None
+    yaw_rad: float | None = None
+    """Tracked heading of the object frame (models with ``heading_tracking``), updated on every observation."""
 
 
 def _cluster(points: np.ndarray, link_m: float) -> np.ndarray:
@@ -162,7 +164,9 @@ class WorldModelRunner:
             hist = np.concatenate([hist, hist])  # no motion seen yet: the context repeats the only state
         minor = obj.label in self.model.cfg.minor_axis_classes
         yaw = float(canonical_yaw(hist[-1], minor)) if self.model.cfg.canonical_yaw else 0.0
-        if self.model.cfg.canonical_yaw and obj.label in self.model.cfg.motion_aligned_classes:
+        if self.model.cfg.canonical_yaw and self.model.cfg.heading_tracking and obj.yaw_rad is not None:
+            yaw = obj.yaw_rad
+        elif self.model.cfg.canonical_yaw and obj.label in self.model.cfg.motion_aligned_classes:
             yaw = float(motion_aligned_yaw(np.float64(yaw), hist[-1].mean(axis=0) - hist[-2].mean(axis=0)))
         if yaw:
             hist = rotate_yaw(hist, np.full(len(hist), -yaw))
@@ -192,6 +196,11 @@ class WorldModelRunner:
             obj.label = lab
             had_history = bool(obj.history)
             obj.history = [*obj.history, pts][-2:]
+            if self.model.cfg.canonical_yaw and self.model.cfg.heading_tracking:
+                c = self.model.cfg
+                step = obj.history[-1].mean(axis=0) - obj.history[-2].mean(axis=0) if had_history else None
+                obj.yaw_rad = heading_step(obj.yaw_rad, obj.history[-1], step, lab in c.minor_axis_classes,
+                                           c.front_step_m if lab in c.front_from_speed_classes else None)
             new[oid] = obj
             if had_history:
                 z, _, _, hist_pts = self._encode(obj)

@@ -30,7 +30,7 @@ import torch
 from genie4d_core.errors import ConfigError
 from genie4d_core.synth.scene import CLASS_IDS
 from genie4d_core.worldmodel.data import AugmentConfig, DataConfig, WindowSampler, build_dataset
-from genie4d_core.worldmodel.model import ModelConfig, WorldModel, chamfer_m, pair_motion
+from genie4d_core.worldmodel.model import ModelConfig, WorldModel, chamfer_m, motion_features, pair_motion
 from genie4d_core.worldmodel.sigreg import sigreg
 
 
@@ -62,6 +62,13 @@ class TrainConfig:
     carry the motion."""
     lambda_vq: float = 1.0
     lambda_dec: float = 1.0
+    motion_from_full: bool = False
+    """The pair motion is measured on the windows' un-augmented point sets: the principal axis of a partial or
+    subsampled set is too noisy for the yaw change (its spread under augmentation is as large as a turn's), and
+    evaluation and the runner measure it on the observed sets as they come."""
+    lambda_motion: float = 1.0
+    """Weight of the action motion head's loss (models with ``action_motion_head``): squared error of the decoded
+    pair motion (``model.motion_features``); z_t enters the head detached."""
     grad_clip: float = 1.0
     restart_every: int = 50
     """Steps between dead-code restarts (0 = never)."""
@@ -85,8 +92,12 @@ def preset_config(name: str = "default", **overrides: object) -> TrainConfig:
                           augment=AugmentConfig(min_points=16), steps=30, batch=8, window=6, log_every=5,
                           sigreg_projections=64, restart_every=10, warmup=0)
     elif name == "default":
-        cfg = TrainConfig(model=ModelConfig(canonical_yaw=True, minor_axis_classes=(CLASS_IDS["pedestrian"],)),
-                          data=DataConfig(seeds=tuple(range(32))))
+        ped = CLASS_IDS["pedestrian"]
+        cfg = TrainConfig(model=ModelConfig(canonical_yaw=True, minor_axis_classes=(ped,), heading_tracking=True,
+                                            front_from_speed_classes=(ped,), lam_motion=True, lam_latents="current",
+                                            action_motion_head=True, motion_sqrt=True,
+                                            motion_head_sees_state=False),
+                          data=DataConfig(seeds=tuple(range(32))), motion_from_full=True)
     else:
         raise ConfigError(f"unknown world-model config {name!r}; expected tiny or default")
     from dataclasses import replace
@@ -103,15 +114,19 @@ def preset_config(name: str = "default", **overrides: object) -> TrainConfig:
 
 
 def window_losses(model: WorldModel, points: torch.Tensor, cfg: TrainConfig,
-                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-    """points (B, L, n, 3) relative to the anchor -> loss terms (``total``, ``pred``, ``sigreg``, ``vq``, ``dec``) and
-    ``codes`` (B·(L−2),) of the pairs."""
+                  generator: torch.Generator | None = None,
+                  motion_points: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """points (B, L, n, 3) relative to the anchor -> loss terms (``total``, ``pred``, ``sigreg``, ``vq``, ``dec``,
+    and ``motion`` with an action motion head) and ``codes`` (B·(L−2),) of the pairs. The pair motion (latent-action
+    input, motion-head target) is measured on ``motion_points`` (B, L, m, 3) when given (``TrainConfig.
+    motion_from_full``: the un-augmented point sets), else on ``points``."""
     L = points.shape[1]
     z = model.encoder(points)  # (B, L, T, d)
     zt, zn = z[:, 1:-1].flatten(0, 1), z[:, 2:].flatten(0, 1)  # (B(L-2), T, d)
-    motion = pair_motion(points[:, 1:-1].flatten(0, 1), points[:, 2:].flatten(0, 1)) if model.cfg.lam_motion \
-        else None
-    vq = model.lam(zt, zn, motion)
+    need_motion = model.cfg.lam_motion or model.cfg.action_motion_head
+    mp = points if motion_points is None else motion_points
+    motion = pair_motion(mp[:, 1:-1].flatten(0, 1), mp[:, 2:].flatten(0, 1)) if need_motion else None
+    vq = model.lam(zt, zn, motion if model.cfg.lam_motion else None)
     ctx = torch.stack([z[:, j - 1:j + 1] for j in range(1, L - 1)], dim=1).flatten(0, 1)  # (B(L-2), 2, T, d)
     if model.training and cfg.context_dropout > 0:
         drop = torch.rand(len(ctx), generator=generator) < cfg.context_dropout
@@ -124,7 +139,14 @@ def window_losses(model: WorldModel, points: torch.Tensor, cfg: TrainConfig,
     tc = tgt.mean(dim=1)
     l_dec = chamfer_m(dec - cen[:, None], tgt - tc[:, None]).mean() + (cen - tc).abs().sum(dim=1).mean()
     total = l_pred + cfg.beta_sigreg * l_sig + cfg.lambda_vq * vq.loss + cfg.lambda_dec * l_dec
-    return {"total": total, "pred": l_pred, "sigreg": l_sig, "vq": vq.loss, "dec": l_dec, "codes": vq.index}
+    out = {"pred": l_pred, "sigreg": l_sig, "vq": vq.loss, "dec": l_dec, "codes": vq.index}
+    if model.cfg.action_motion_head:
+        assert motion is not None
+        target = motion_features(motion, model.cfg)
+        l_mot = (model.lam.decode_motion(vq.quantized, zt.detach()) - target).pow(2).mean()
+        total = total + cfg.lambda_motion * l_mot
+        out["motion"] = l_mot
+    return {"total": total, **out}
 
 
 def git_hash() -> str:
@@ -158,9 +180,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> Train
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     trajs = build_dataset(cfg.data)
-    sampler = WindowSampler(trajs, cfg.window, seed=cfg.seed, augment=cfg.augment, canonical=cfg.model.canonical_yaw,
-                            minor_axis_classes=cfg.model.minor_axis_classes,
-                            motion_aligned_classes=cfg.model.motion_aligned_classes)
+    sampler = WindowSampler(trajs, cfg.window, seed=cfg.seed, augment=cfg.augment, **cfg.model.frame_kwargs())
     model = WorldModel(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -181,7 +201,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> Train
             g["lr"] = _lr(cfg, step)
         b = sampler.sample(cfg.batch)
         model.train()
-        losses = window_losses(model, torch.from_numpy(b["points"]), cfg, gen)
+        losses = window_losses(model, torch.from_numpy(b["points"]), cfg, gen,
+                               torch.from_numpy(b["points_full"]) if cfg.motion_from_full else None)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -249,7 +270,8 @@ def _config_from_dict(d: dict) -> TrainConfig:
     data = dict(d["data"])
     data["seeds"] = tuple(data["seeds"])
     model = dict(d["model"])
-    model["minor_axis_classes"] = tuple(model.get("minor_axis_classes", ()))
+    for k in ("minor_axis_classes", "motion_aligned_classes", "front_from_speed_classes"):
+        model[k] = tuple(model.get(k, ()))
     return TrainConfig(**{**d, "model": ModelConfig(**model), "data": DataConfig(**data),
                           "augment": AugmentConfig(**d["augment"])})
 

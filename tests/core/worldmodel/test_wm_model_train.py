@@ -111,8 +111,27 @@ def test_a_few_training_steps_reduce_the_loss():
     assert float(after["dec"]) < float(before["dec"])
 
 
-def test_train_writes_checkpoint_that_loads(tmp_path):
-    cfg = preset_config("tiny", steps=6, log_every=3)
+def _tiny_with_default_options(**over):
+    """The tiny nets with the default config's object frame and latent-action options (the shipped path)."""
+    from dataclasses import fields, replace
+
+    tiny, default = preset_config("tiny", **over), preset_config("default")
+    sizes = {"token_dim", "n_shape_tokens", "point_hidden", "mlp_hidden", "cond_dim", "action_dim", "width",
+             "heads", "depth", "decoder_points"}
+    opts = {f.name: getattr(default.model, f.name) for f in fields(default.model) if f.name not in sizes}
+    return replace(tiny, model=replace(tiny.model, **opts), motion_from_full=default.motion_from_full)
+
+
+def test_default_config_uses_tracked_frames_and_motion_codes():
+    cfg = preset_config("default")
+    assert cfg.model.heading_tracking and cfg.model.lam_motion and cfg.model.action_motion_head
+    assert cfg.model.lam_latents == "current" and cfg.motion_from_full
+
+
+@pytest.mark.parametrize("options", ["tiny", "default"])
+def test_train_writes_checkpoint_that_loads(tmp_path, options):
+    cfg = preset_config("tiny", steps=6, log_every=3) if options == "tiny" else \
+        _tiny_with_default_options(steps=6, log_every=3)
     res = train(cfg, tmp_path / "run", progress=False)
     assert res.checkpoint.is_file() and (tmp_path / "run" / "metrics.csv").is_file()
     assert len(res.rows) == 2 and all(np.isfinite(r["total"]) for r in res.rows)
@@ -168,6 +187,59 @@ def test_latent_action_model_with_motion_needs_it():
     assert m.lam(z[:, 0], z[:, 1], torch.zeros(3, 4)).index.shape == (3,)
 
 
+def test_latent_action_model_inputs_and_their_validation():
+    from dataclasses import replace
+
+    cfg = preset_config("tiny")
+    z = WorldModel(cfg.model).encoder(torch.randn(3, 2, 17, 3))
+    motion = torch.randn(3, 4)
+    # "current": z_{t+1} does not reach the code (only z_t and the observed motion do)
+    m = WorldModel(replace(cfg.model, lam_motion=True, lam_latents="current"))
+    e1 = m.lam.encode(z[:, 0], z[:, 1], motion)
+    e2 = m.lam.encode(z[:, 0], torch.randn_like(z[:, 1]), motion)
+    assert torch.allclose(e1, e2) and not torch.allclose(e1, m.lam.encode(z[:, 0], z[:, 1], motion + 1.0))
+    m = WorldModel(replace(cfg.model, lam_motion=True, lam_latents="none"))
+    assert torch.allclose(m.lam.encode(z[:, 0], z[:, 1], motion), m.lam.encode(-z[:, 0], z[:, 0], motion))
+    with pytest.raises(ValueError, match="needs lam_motion"):
+        WorldModel(replace(cfg.model, lam_latents="none"))
+    with pytest.raises(ValueError, match="expected pair, current or none"):
+        WorldModel(replace(cfg.model, lam_latents="both"))
+
+
+def test_motion_features_scale_or_compress_the_motion():
+    from dataclasses import replace
+
+    from genie4d_core.worldmodel.model import ModelConfig, motion_features
+
+    m = torch.tensor([[0.25, -1.0, 0.0, 0.0625]])
+    assert torch.allclose(motion_features(m, ModelConfig()), torch.tensor([[1.0, -4.0, 0.0, 0.25]]))
+    assert torch.allclose(motion_features(m, replace(ModelConfig(), motion_sqrt=True)),
+                          torch.tensor([[1.0, -2.0, 0.0, 0.25]]))  # the yaw change stays linear
+
+
+def test_action_motion_head_is_trained_to_decode_the_pair_motion():
+    from dataclasses import replace
+
+    from genie4d_core.worldmodel.data import build_dataset
+
+    torch.manual_seed(0)
+    base = preset_config("tiny", lambda_motion=5.0)
+    with pytest.raises(ValueError, match="no action motion head"):
+        WorldModel(base.model).lam.decode_motion(torch.zeros(2, 4), torch.zeros(2, 2, 8))
+    cfg = replace(base, model=replace(base.model, lam_motion=True, lam_latents="current", action_motion_head=True))
+    model = WorldModel(cfg.model)
+    sampler = WindowSampler(build_dataset(cfg.data), cfg.window, seed=0, **cfg.model.frame_kwargs())
+    b = torch.from_numpy(sampler.sample(16)["points"])
+    first = window_losses(model, b, cfg)
+    assert {"motion", "pred", "total"} <= set(first) and first["motion"] > 0
+    opt = torch.optim.Adam(model.parameters(), 3e-3)
+    for _ in range(40):
+        opt.zero_grad()
+        window_losses(model, b, cfg)["total"].backward()
+        opt.step()
+    assert window_losses(model, b, cfg)["motion"] < 0.5 * first["motion"]
+
+
 def test_motion_aligned_yaw_turns_the_frame_to_the_direction_of_travel():
     from genie4d_core.worldmodel.data import motion_aligned_yaw
 
@@ -185,3 +257,54 @@ def test_motion_aligned_yaw_turns_the_frame_to_the_direction_of_travel():
     is_ped = b["class_id"] == ped
     assert is_ped.any() and (step_x[is_ped] >= -0.02 - 1e-6).all()
     assert (step_x[is_ped] > 0.1).any()
+
+
+def _box_walker(yaw_rad: float, centre_xy=(0.0, 0.0)) -> np.ndarray:
+    """A pedestrian-like box (0.24 m long along its heading, 0.44 m wide), 64 surface-ish points."""
+    rng = np.random.default_rng(3)
+    p = rng.uniform([-0.12, -0.22, 0.0], [0.12, 0.22, 1.7], (64, 3))
+    return rotate_yaw(p, np.float64(yaw_rad)) + np.array([*centre_xy, 0.0])
+
+
+def test_heading_step_keeps_the_sign_through_a_turn_and_takes_a_fast_step_as_forward():
+    from genie4d_core.worldmodel.data import heading_step
+
+    # an in-place turn of 0.24 rad per step through two full turns: the tracked heading never jumps by a half
+    # turn, although the symmetric shape's per-step canonical yaw does
+    yaw, prev = None, None
+    for k in range(52):
+        yaw = heading_step(yaw, _box_walker(0.24 * k), None if k == 0 else np.zeros(3), minor=True,
+                           front_step_m=0.2)
+        if prev is not None:
+            assert abs(np.angle(np.exp(1j * (yaw - prev)))) < 0.3
+        prev = yaw
+    # a slow step backwards along the axis keeps the heading, a fast one (> 0.2 m) flips it to the travel direction
+    y0 = heading_step(None, _box_walker(0.0), None, minor=True, front_step_m=0.2)
+    back = -np.array([np.cos(y0), np.sin(y0), 0.0])
+    assert abs(heading_step(y0, _box_walker(0.0), 0.14 * back, minor=True, front_step_m=0.2) - y0) < 1e-6
+    flipped = heading_step(y0, _box_walker(0.0), 0.26 * back, minor=True, front_step_m=0.2)
+    assert abs(np.angle(np.exp(1j * (flipped - y0 - np.pi)))) < 1e-6
+    # without front_step_m (shapes whose front can be read) the step never flips it
+    assert abs(heading_step(y0, _box_walker(0.0), 0.26 * back, minor=True) - y0) < 1e-6
+
+
+def test_tracked_heading_follows_the_true_heading_of_synthetic_walkers():
+    from genie4d_core.synth.scene import CLASS_IDS
+    from genie4d_core.worldmodel.data import track_heading
+
+    trajs = object_trajectories(5, DataConfig(seeds=(5,), duration_s=40.0, n_points=48))
+    for o in trajs:
+        walker = o.kind == "walker"
+        tracked = track_heading(o.points_m.astype(np.float64), minor=walker, front_step_m=0.2 if walker else None)
+        err = np.abs(np.angle(np.exp(1j * (tracked - o.heading_rad))))
+        per_step = np.abs(np.angle(np.exp(1j * (canonical_yaw(o.points_m, walker) - o.heading_rad))))
+        # the per-step canonical frame of a walker is half the time turned by π; the tracked one mostly is not
+        assert (err < np.pi / 4).mean() > 0.75, (o.kind, (err < np.pi / 4).mean())
+        if walker:
+            assert (err < np.pi / 4).mean() > (per_step < np.pi / 4).mean()
+    # the sampler rotates windows by the tracked heading
+    ped = CLASS_IDS["pedestrian"]
+    s = WindowSampler(trajs, 4, seed=0, canonical=True, minor_axis_classes=(ped,), heading_tracking=True,
+                      front_from_speed_classes=(ped,))
+    b = s.windows([(1, 10)])
+    assert b["yaw_rad"][0] == pytest.approx(s.tracked_yaw[1][11])

@@ -72,6 +72,33 @@ def test_runner_observe_and_rollout(runner, trajs):
     assert len(one) == 2
 
 
+def test_runner_tracks_the_heading_of_each_object_with_a_tracking_model():
+    from dataclasses import replace
+
+    from genie4d_core.synth.scene import CLASS_IDS
+    from genie4d_core.worldmodel.data import track_heading
+
+    torch.manual_seed(0)
+    cfg = preset_config("tiny")
+    ped = CLASS_IDS["pedestrian"]
+    # the default config's options on the tiny nets
+    model = WorldModel(replace(cfg.model, heading_tracking=True, front_from_speed_classes=(ped,), lam_motion=True,
+                               lam_latents="current", action_motion_head=True, motion_sqrt=True,
+                               motion_head_sees_state=False))
+    run = WorldModelRunner(model, cfg.data.step_s, cfg.data.n_points)
+    trajs = object_trajectories(4, DataConfig(seeds=(4,), duration_s=6.0, n_points=32))
+    for k in range(12):
+        run.observe(_cloud(trajs, k, True), 0.2 * k)
+    for o in trajs:
+        # the runner's per-observation updates give the same tracked heading as the training data's
+        want = track_heading(o.points_m[:12].astype(np.float64), o.class_id in cfg.model.minor_axis_classes,
+                             0.2 if o.class_id == ped else None)[-1]
+        assert run.objects[o.instance_id].yaw_rad == pytest.approx(want, abs=1e-6)
+    acts = run.observe(_cloud(trajs, 12, True), 2.4)
+    assert len(acts) == len(trajs) and all(0 <= a.action < 8 for a in acts)
+    assert len(run.rollout(1, 2)) == 2
+
+
 def test_runner_refuses_bad_actions_and_horizons(runner, trajs):
     runner.observe(_cloud(trajs, 2, True), 0.4)
     with pytest.raises(ConfigError, match=r"outside the codebook: valid latent actions are 0\.\.7"):
