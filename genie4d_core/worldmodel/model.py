@@ -70,10 +70,10 @@ class ModelConfig:
     (z_t only: with ``lam_motion`` the code then quantises the observed rigid motion given the state, and the
     articulation, e.g. a walker's limb swing, is left to the predictor) or ``none`` (the motion only)."""
     action_motion_head: bool = False
-    """A head that decodes the observed motion (:func:`pair_motion`, scaled by ``motion_scale_m``) from the
-    quantised action and z_t (trained with ``TrainConfig.lambda_motion``): each code must then stand for a rigid
-    motion of the object, with its size free to depend on the object (z_t), so one code can mean the same
-    action for a cyclist and a walker."""
+    """A head that decodes the observed motion (as :func:`motion_features`) from the quantised action (and z_t,
+    see ``motion_head_sees_state``), trained with ``TrainConfig.lambda_motion``: each code must then stand for a
+    rigid motion of the object; seeing z_t, the motion's size may depend on the object, so one code could mean
+    the same action for a cyclist and a walker."""
     motion_head_sees_state: bool = True
     """The action motion head also sees z_t (False: the motion is decoded from the code alone, so a code stands
     for one motion whatever the object)."""
@@ -162,7 +162,8 @@ def motion_features(motion: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
 
 
 class LatentActionModel(nn.Module):
-    """(z_t, z_{t+1}[, observed motion]) -> continuous latent action -> 8-entry codebook (straight-through)."""
+    """(z_t, z_{t+1} as ``lam_latents`` says[, observed motion]) -> continuous latent action -> 8-entry codebook
+    (straight-through); optional motion head (``action_motion_head``)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -293,6 +294,9 @@ class WorldModel(nn.Module):
     def __init__(self, cfg: ModelConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or ModelConfig()
+        if not self.cfg.front_step_m > 0 or not self.cfg.motion_scale_m > 0:
+            raise ValueError(f"front_step_m={self.cfg.front_step_m} and motion_scale_m={self.cfg.motion_scale_m} "
+                             "must be > 0 [m]")
         self.encoder = StateEncoder(self.cfg)
         self.lam = LatentActionModel(self.cfg)
         self.predictor = DynamicsPredictor(self.cfg)

@@ -204,6 +204,8 @@ def test_latent_action_model_inputs_and_their_validation():
         WorldModel(replace(cfg.model, lam_latents="none"))
     with pytest.raises(ValueError, match="expected pair, current or none"):
         WorldModel(replace(cfg.model, lam_latents="both"))
+    with pytest.raises(ValueError, match="must be > 0"):
+        WorldModel(replace(cfg.model, front_step_m=-0.2))
 
 
 def test_motion_features_scale_or_compress_the_motion():
