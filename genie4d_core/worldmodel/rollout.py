@@ -6,7 +6,10 @@ Objects: points whose ``label`` is a dynamic class (``CLASS_TABLE`` ``dynamic``)
 ``instance`` when the array has such a field (non-zero), else by label and 3D proximity (single-linkage clusters,
 1 m); groups are associated with the objects of the previous observation by nearest centroid (< 1.5 m) when no ids
 are given. Each object keeps its last two observed point sets; they are re-expressed relative to the newest
-centroid (the translation anchor) and encoded, so the latents of one object always share one frame.
+centroid (the translation anchor) and encoded, so the latents of one object always share one frame. For models
+with ``heading_tracking`` each object also keeps its tracked heading (``data.heading_step``, updated on every
+observation; an object that leaves the view and comes back starts a new track and a new heading), and the frame is
+rotated into it.
 
 Observations are expected about ``step_s`` apart (the model's time step); gaps that deviate by more than 50 % are
 accepted and counted in ``irregular_steps``.
