@@ -242,17 +242,23 @@ class WindowSampler:
         anchor = pts[:, 1].mean(axis=1)  # (B, 3)
         rel = (pts - anchor[:, None, None]).astype(np.float32)
         cls = np.array([self.trajs[i].class_id for i, _ in picks])
-        yaw = canonical_yaw(rel[:, 1], np.isin(cls, self.minor_axis_classes)) if self.canonical else \
-            np.zeros(len(rel))
         if self.heading_tracking:
             yaw = np.array([self.tracked_yaw[i][s + 1] for i, s in picks])
-        elif self.canonical and self.motion_aligned_classes:
-            step = -rel[:, 0].mean(axis=1)  # centroid step t−1 -> t (the current centroid is the origin)
-            yaw = np.where(np.isin(cls, self.motion_aligned_classes), motion_aligned_yaw(yaw, step), yaw)
-        rel_full = (full - anchor[:, None, None]).astype(np.float32)
+        elif self.canonical:
+            yaw = canonical_yaw(rel[:, 1], np.isin(cls, self.minor_axis_classes))
+            if self.motion_aligned_classes:
+                step = -rel[:, 0].mean(axis=1)  # centroid step t−1 -> t (the current centroid is the origin)
+                yaw = np.where(np.isin(cls, self.motion_aligned_classes), motion_aligned_yaw(yaw, step), yaw)
+        else:
+            yaw = np.zeros(len(rel))
         if self.canonical:
             rel = rotate_yaw(rel, -yaw[:, None])
-            rel_full = rotate_yaw(rel_full, -yaw[:, None])
+        if self.augment is None:
+            rel_full = rel  # nothing was dropped or perturbed
+        else:
+            rel_full = (full - anchor[:, None, None]).astype(np.float32)
+            if self.canonical:
+                rel_full = rotate_yaw(rel_full, -yaw[:, None])
         return {"points": rel, "points_full": rel_full, "anchor_m": anchor, "yaw_rad": yaw,
                 "action": np.stack([self.trajs[i].action[s:s + L - 1] for i, s in picks]),
                 "pure": np.stack([self.trajs[i].pure[s:s + L - 1] for i, s in picks]),

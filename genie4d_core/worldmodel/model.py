@@ -190,8 +190,12 @@ class LatentActionModel(nn.Module):
     def encode(self, z_t: torch.Tensor, z_next: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
         """z_t, z_next (B, T, d), motion (B, 4) from :func:`pair_motion` (required when ``lam_motion``) -> (B, A)
         continuous latent actions."""
-        a, b = z_t.flatten(1), z_next.flatten(1)
-        x = {"pair": [a, b, b - a], "current": [a], "none": []}[self.cfg.lam_latents]
+        a = z_t.flatten(1)
+        if self.cfg.lam_latents == "pair":
+            b = z_next.flatten(1)
+            x = [a, b, b - a]
+        else:
+            x = [a] if self.cfg.lam_latents == "current" else []
         if self.cfg.lam_motion:
             if motion is None:
                 raise ValueError("this latent-action model needs the pair's observed motion (lam_motion=True)")

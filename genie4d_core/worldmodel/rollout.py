@@ -159,18 +159,22 @@ class WorldModelRunner:
 
     @torch.no_grad()
     def _encode(self, obj: _Object) -> tuple[torch.Tensor, np.ndarray, float, torch.Tensor]:
-        """(z (C, T, d) of the history relative to the newest centroid (rotated into the newest step's canonical
-        frame when the model uses one), anchor (3,), yaw [rad], the history's points (C, n, 3) in that frame)."""
+        """(z (C, T, d) of the history relative to the newest centroid (rotated into the object's tracked heading,
+        or the newest step's canonical frame, when the model uses one), anchor (3,), yaw [rad], the history's points
+        (C, n, 3) in that frame)."""
         anchor = obj.history[-1].mean(axis=0)
         hist = np.stack([self._fixed_size(h) - anchor for h in obj.history])
         if len(hist) == 1:
             hist = np.concatenate([hist, hist])  # no motion seen yet: the context repeats the only state
-        minor = obj.label in self.model.cfg.minor_axis_classes
-        yaw = float(canonical_yaw(hist[-1], minor)) if self.model.cfg.canonical_yaw else 0.0
-        if self.model.cfg.canonical_yaw and self.model.cfg.heading_tracking and obj.yaw_rad is not None:
+        c = self.model.cfg
+        if not c.canonical_yaw:
+            yaw = 0.0
+        elif c.heading_tracking and obj.yaw_rad is not None:  # updated by observe()
             yaw = obj.yaw_rad
-        elif self.model.cfg.canonical_yaw and obj.label in self.model.cfg.motion_aligned_classes:
-            yaw = float(motion_aligned_yaw(np.float64(yaw), hist[-1].mean(axis=0) - hist[-2].mean(axis=0)))
+        else:
+            yaw = float(canonical_yaw(hist[-1], obj.label in c.minor_axis_classes))
+            if obj.label in c.motion_aligned_classes:
+                yaw = float(motion_aligned_yaw(np.float64(yaw), hist[-1].mean(axis=0) - hist[-2].mean(axis=0)))
         if yaw:
             hist = rotate_yaw(hist, np.full(len(hist), -yaw))
         pts = torch.as_tensor(hist, dtype=torch.float32)
