@@ -162,9 +162,10 @@ def heading_step(prev_yaw_rad: float | None, points: np.ndarray, step_m: np.ndar
     The axis comes from the points (:func:`canonical_yaw`), its sign from continuity with ``prev_yaw_rad`` (a
     flip by more than a quarter turn between two steps is taken for the axis's sign ambiguity, not a motion);
     the first observation keeps the shape's third-moment sign. With ``front_step_m`` (objects symmetric under a
-    half turn, whose front cannot be read from one point set: pedestrians) a step along the axis longer than
-    ``front_step_m`` backwards flips the heading by a half turn: a fast step along the axis is taken as forward
-    (a pedestrian walks backwards slower than forwards)."""
+    half turn, whose front cannot be read from one point set: pedestrians; and objects whose third-moment sign
+    may be wrong from the start: cyclists) a step along the axis longer than ``front_step_m`` backwards flips the
+    heading by a half turn: a fast step along the axis is taken as forward (pedestrians and cyclists move
+    backwards slower than forwards)."""
     yaw = float(canonical_yaw(points, minor))
     if prev_yaw_rad is not None and abs(np.angle(np.exp(1j * (yaw - prev_yaw_rad)))) > np.pi / 2:
         yaw = float(np.angle(np.exp(1j * (yaw + np.pi))))

@@ -61,8 +61,11 @@ class ModelConfig:
     (``data.heading_step``: sign continuity between steps, so a turn does not flip the frame) instead of being
     chosen per step; overrides ``motion_aligned_classes``."""
     front_from_speed_classes: tuple[int, ...] = ()
-    """With ``heading_tracking``: classes symmetric under a half turn (pedestrians) whose tracked front is set by a
-    fast step: one longer than ``front_step_m`` backwards along the axis flips the heading."""
+    """With ``heading_tracking``: classes whose tracked front is set by a fast step: one longer than
+    ``front_step_m`` backwards along the axis flips the heading. Needed for shapes symmetric under a half turn
+    (pedestrians, whose front cannot be read from one point set) and useful for any class that moves backwards
+    slower than forwards (cyclists: the third-moment sign of a sparse point sample can be wrong from the first
+    observation on, and continuity would keep it)."""
     front_step_m: float = 0.2
     """[m per model step] (0.2 m per 0.2 s = 1 m/s: faster than a pedestrian walks backwards)."""
     lam_latents: str = "pair"
@@ -86,6 +89,18 @@ class ModelConfig:
     are compressed, so that slow ones (a walker's 0.12 m side step against standing still) weigh as much in the
     motion head's squared error. The yaw change stays linear (its small errors, from the principal axis of an
     articulated body, would be amplified)."""
+    motion_saturate: bool = False
+    """The motion features are saturated instead (excludes ``motion_sqrt``): tanh(dx / s), tanh(dy / s),
+    tanh(|dz| / s) with s = ``saturate_step_m`` and tanh(Δyaw / ``saturate_yaw_rad``). A latent action then says
+    which way the object moves (forward, back, sideways, turning, up/down, not at all) and hardly how fast: a
+    cyclist's 0.7 m forward step and a walker's 0.26 m one give the same feature, each action is one tight cluster
+    of the same size, and the object's own pace is left to the predictor (it sees z_t). The vertical part is
+    unsigned: a hop is sampled at any phase, rising or falling."""
+    saturate_step_m: float = 0.06
+    """Displacement at which a saturated feature reaches tanh(1) = 0.76 [m per model step] (0.06 m per 0.2 s =
+    0.3 m/s: slower than any of the synthetic worlds' moving actions, faster than a standing body's jitter)."""
+    saturate_yaw_rad: float = 0.1
+    """Yaw change at which the saturated feature reaches tanh(1) [rad per model step] (0.5 rad/s)."""
 
     def frame_kwargs(self) -> dict:
         """The object-frame options of :class:`~genie4d_core.worldmodel.data.WindowSampler`."""
@@ -153,7 +168,12 @@ def pair_motion(p_t: torch.Tensor, p_next: torch.Tensor) -> torch.Tensor:
 
 def motion_features(motion: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
     """(B, 4) :func:`pair_motion` -> (B, 4) what the latent-action model sees and its motion head decodes:
-    motion / motion_scale_m, with the displacement (first 3) as its signed square root under ``motion_sqrt``."""
+    motion / motion_scale_m, with the displacement (first 3) as its signed square root under ``motion_sqrt``, or
+    the saturated features of ``motion_saturate`` (each in (−1, 1); the vertical one in [0, 1))."""
+    if cfg.motion_saturate:
+        d = motion[..., :3] / cfg.saturate_step_m
+        d = torch.cat([d[..., :2], d[..., 2:3].abs()], dim=-1)
+        return torch.tanh(torch.cat([d, motion[..., 3:] / cfg.saturate_yaw_rad], dim=-1))
     m = motion / cfg.motion_scale_m
     if not cfg.motion_sqrt:
         return m
@@ -298,9 +318,12 @@ class WorldModel(nn.Module):
     def __init__(self, cfg: ModelConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or ModelConfig()
-        if not self.cfg.front_step_m > 0 or not self.cfg.motion_scale_m > 0:
-            raise ValueError(f"front_step_m={self.cfg.front_step_m} and motion_scale_m={self.cfg.motion_scale_m} "
-                             "must be > 0 [m]")
+        c = self.cfg
+        if not (c.front_step_m > 0 and c.motion_scale_m > 0 and c.saturate_step_m > 0 and c.saturate_yaw_rad > 0):
+            raise ValueError(f"front_step_m={c.front_step_m}, motion_scale_m={c.motion_scale_m}, saturate_step_m="
+                             f"{c.saturate_step_m} and saturate_yaw_rad={c.saturate_yaw_rad} must be > 0")
+        if c.motion_saturate and c.motion_sqrt:
+            raise ValueError("motion_saturate and motion_sqrt are two codings of the same features: choose one")
         self.encoder = StateEncoder(self.cfg)
         self.lam = LatentActionModel(self.cfg)
         self.predictor = DynamicsPredictor(self.cfg)

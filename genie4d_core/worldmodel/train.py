@@ -92,10 +92,10 @@ def preset_config(name: str = "default", **overrides: object) -> TrainConfig:
                           augment=AugmentConfig(min_points=16), steps=30, batch=8, window=6, log_every=5,
                           sigreg_projections=64, restart_every=10, warmup=0)
     elif name == "default":
-        ped = CLASS_IDS["pedestrian"]
+        ped, cyc = CLASS_IDS["pedestrian"], CLASS_IDS["cyclist"]
         cfg = TrainConfig(model=ModelConfig(canonical_yaw=True, minor_axis_classes=(ped,), heading_tracking=True,
-                                            front_from_speed_classes=(ped,), lam_motion=True, lam_latents="current",
-                                            action_motion_head=True, motion_sqrt=True,
+                                            front_from_speed_classes=(ped, cyc), lam_motion=True,
+                                            lam_latents="current", action_motion_head=True, motion_saturate=True,
                                             motion_head_sees_state=False),
                           data=DataConfig(seeds=tuple(range(32))), motion_from_full=True)
     else:

@@ -1,10 +1,12 @@
 """World-model networks, data and training: shapes, true actions, a few steps reduce the loss, checkpoints."""
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from genie4d_core.errors import ConfigError
-from genie4d_core.synth.scene import ACTION_NAMES
+from genie4d_core.synth.scene import ACTION_NAMES, CLASS_IDS
 from genie4d_core.worldmodel.data import (
     DataConfig,
     WindowSampler,
@@ -126,6 +128,8 @@ def test_default_config_uses_tracked_frames_and_motion_codes():
     cfg = preset_config("default")
     assert cfg.model.heading_tracking and cfg.model.lam_motion and cfg.model.action_motion_head
     assert cfg.model.lam_latents == "current" and cfg.motion_from_full
+    assert cfg.model.motion_saturate and not cfg.model.motion_sqrt
+    assert set(cfg.model.front_from_speed_classes) == {CLASS_IDS["pedestrian"], CLASS_IDS["cyclist"]}
 
 
 @pytest.mark.parametrize("options", ["tiny", "default"])
@@ -219,6 +223,27 @@ def test_motion_features_scale_or_compress_the_motion():
                           torch.tensor([[1.0, -2.0, 0.0, 0.25]]))  # the yaw change stays linear
 
 
+def test_saturated_motion_features_keep_the_direction_and_drop_the_pace():
+    from dataclasses import replace
+
+    from genie4d_core.worldmodel.model import ModelConfig, WorldModel, motion_features
+
+    cfg = replace(ModelConfig(), motion_saturate=True)  # s = 0.06 m, 0.1 rad
+    f = motion_features(torch.tensor([[0.06, 0.0, -0.06, -0.1]]), cfg)
+    t1 = math.tanh(1.0)
+    assert torch.allclose(f, torch.tensor([[t1, 0.0, t1, -t1]]))  # vertical part unsigned (a hop at any phase)
+    # a cyclist's 0.7 m forward step and a walker's 0.26 m one: nearly the same feature; standing still: 0
+    cyc, walk, stand = motion_features(torch.tensor([[0.7, 0.0, 0.0, 0.0], [0.26, 0.0, 0.0, 0.0],
+                                                     [0.0, 0.0, 0.0, 0.0]]), cfg)
+    assert (cyc - walk).abs().max() < 0.03 and (walk - stand).abs().max() > 0.95
+    assert f.abs().max() < 1.0
+    with pytest.raises(ValueError, match="choose one"):
+        WorldModel(replace(cfg, motion_sqrt=True))
+    for bad in ({"saturate_step_m": 0.0}, {"saturate_yaw_rad": -0.1}):
+        with pytest.raises(ValueError, match="must be > 0"):
+            WorldModel(replace(cfg, **bad))
+
+
 def test_action_motion_head_is_trained_to_decode_the_pair_motion():
     from dataclasses import replace
 
@@ -288,6 +313,24 @@ def test_heading_step_keeps_the_sign_through_a_turn_and_takes_a_fast_step_as_for
     assert abs(np.angle(np.exp(1j * (flipped - y0 - np.pi)))) < 1e-6
     # without front_step_m (shapes whose front can be read) the step never flips it
     assert abs(heading_step(y0, _box_walker(0.0), 0.26 * back, minor=True) - y0) < 1e-6
+
+
+def test_fast_step_rule_mends_a_cyclist_whose_shape_sign_is_wrong():
+    from genie4d_core.worldmodel.data import track_heading
+
+    # an elongated set whose third moment points backwards (its heavy end in front, so the skew is negative
+    # along the travel direction +x): the shape alone gives yaw π and continuity keeps it
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-1.0, 1.0, 40), rng.uniform(0.6, 1.0, 24)])
+    body = np.stack([x, rng.uniform(-0.15, 0.15, len(x)), rng.uniform(0.0, 1.5, len(x))], axis=1)
+    pts = np.stack([body + np.array([0.6 * k, 0.0, 0.0]) for k in range(10)])  # 0.6 m per step forward (3 m/s)
+    err = lambda yaw: np.abs(np.angle(np.exp(1j * yaw)))  # noqa: E731  (true heading 0)
+    assert (err(track_heading(pts, minor=False)) > 3.0).all()
+    fixed = track_heading(pts, minor=False, front_step_m=0.2)
+    assert err(fixed[0]) > 3.0 and (err(fixed[1:]) < 0.05).all()  # mended at the first step (axis of a random set)
+    # riding backwards slowly (0.16 m per step) does not flip a right heading
+    slow_back = np.stack([body[::-1] * [-1, 1, 1] - np.array([0.16 * k, 0.0, 0.0]) for k in range(10)])
+    assert (err(track_heading(slow_back, minor=False, front_step_m=0.2)) < 0.05).all()
 
 
 def test_tracked_heading_follows_the_true_heading_of_synthetic_walkers():
