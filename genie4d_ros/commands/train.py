@@ -38,6 +38,25 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """'8-15' / '8,9,12' / '0-3,8' -> sorted unique seeds; ConfigError for anything else or a held-out seed."""
+    from genie4d_core.errors import ConfigError
+
+    seeds: set[int] = set()
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            a, b = int(lo), int(hi) if hi else int(lo)
+            if a < 0 or b < a:
+                raise ValueError(part)
+            seeds.update(range(a, b + 1))
+    except ValueError:
+        raise ConfigError(f"--data-seeds {text!r}: expected seeds like 8-15 or 8,9,12") from None
+    if max(seeds) >= 1000:
+        raise ConfigError(f"--data-seeds {text!r}: seeds >= 1000 are the held-out benchmark")
+    return tuple(sorted(seeds))
+
+
 def cmd_train_refiner(args: argparse.Namespace) -> int:
     from genie4d_core.semantic4d.refiner_train import DEFAULT_BACKBONE, preset_refiner_config, train_refiner
 
@@ -46,6 +65,8 @@ def cmd_train_refiner(args: argparse.Namespace) -> int:
         if getattr(args, name) is not None:
             over[name] = getattr(args, name)
     cfg = preset_refiner_config(args.config, **over)
+    if args.data_seeds is not None:
+        cfg = replace(cfg, data=replace(cfg.data, seeds=parse_seeds(args.data_seeds)))
     if args.init_noise_scale is not None:
         cfg = replace(cfg, refiner=replace(cfg.refiner, init_noise_scale=args.init_noise_scale))
     res = train_refiner(cfg, args.out, backbone=args.backbone or DEFAULT_BACKBONE, resume=args.resume,
@@ -89,6 +110,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--pairs", type=int, help="training pairs in the frozen-backbone cache (default 2400)")
     r.add_argument("--batch", type=int, help="pairs per step (default 8)")
     r.add_argument("--seed", type=int, default=0, help="seed of all RNGs, the pair sampler and the batch sampler")
+    r.add_argument("--data-seeds", metavar="SEEDS",
+                   help="synthetic sequences of the cache, e.g. 8-15 or 8,9,12 (default: the config's; < 1000)")
     r.add_argument("--resume", help="continue this run from its checkpoint")
     r.add_argument("--export", help="also write a float16 copy without optimizer state here (what ships)")
     r.add_argument("--init-noise-scale", type=float,

@@ -18,7 +18,7 @@ from pathlib import Path
 def cmd_train_world_model(args: argparse.Namespace) -> int:
     from genie4d_core.worldmodel.train import preset_config, train
 
-    over: dict = {"seed": args.seed}
+    over: dict = {} if args.seed is None else {"seed": args.seed}
     if args.steps is not None:
         over["steps"] = args.steps
     if args.lr is not None:
@@ -77,7 +77,8 @@ def register_train(sub) -> None:
     p.add_argument("--config", choices=("tiny", "default"), default="default", help="model/data size preset")
     p.add_argument("--steps", type=int, help="optimiser steps (default: the config's)")
     p.add_argument("--lr", type=float, help="AdamW peak learning rate")
-    p.add_argument("--seed", type=int, default=0, help="seed of all RNGs and of the window sampler")
+    p.add_argument("--seed", type=int, help="seed of all RNGs and of the window sampler (default: the config's; "
+                                            "the default config's, 1, gives the shipped checkpoint)")
     p.add_argument("--max-minutes", type=float, help="stop (and save) after this much wall time")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, metrics.csv, metrics.json)")
     p.add_argument("--ship", action="store_true", help="also copy the checkpoint to the shipped default")

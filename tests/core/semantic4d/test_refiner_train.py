@@ -84,6 +84,27 @@ def test_train_refiner_command(tiny_refiner, tiny_backbone, tmp_path, capsys):
     assert "checkpoint:" in capsys.readouterr().out and (tmp_path / "cli" / "checkpoint.pt").is_file()
 
 
+def test_train_refiner_data_seeds_option(tiny_backbone, tmp_path):
+    import pytest
+    import torch
+
+    from genie4d_core.errors import ConfigError
+    from genie4d_ros.commands.train import parse_seeds, register
+
+    assert parse_seeds("8-11") == (8, 9, 10, 11) and parse_seeds("3,1-2,3") == (1, 2, 3)
+    for bad, msg in (("x", "expected seeds"), ("5-2", "expected seeds"), ("", "expected seeds"),
+                     ("998-1000", "held-out")):
+        with pytest.raises(ConfigError, match=msg):
+            parse_seeds(bad)
+    p = argparse.ArgumentParser()
+    register(p)
+    a = p.parse_args(["refiner", "--out", str(tmp_path / "s"), "--config", "tiny", "--steps", "1",
+                      "--backbone", str(tiny_backbone), "--data-seeds", "1", "--quiet"])
+    assert a.func(a) == 0
+    blob = torch.load(tmp_path / "s" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert list(blob["train_config"]["data"]["seeds"]) == [1] and list(blob["cache"]["data"]["seeds"]) == [1]
+
+
 def test_evaluation_full_row_curve_and_no_refiner(tiny_refiner, tiny_backbone, tmp_path):
     from genie4d_core.eval.suite import SuiteContext
     from genie4d_core.semantic4d import evaluate as ev

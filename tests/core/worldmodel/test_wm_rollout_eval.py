@@ -16,7 +16,7 @@ from genie4d_core.worldmodel.evaluate import (
 )
 from genie4d_core.worldmodel.model import WorldModel
 from genie4d_core.worldmodel.rollout import ROLLOUT_DTYPE, WorldModelRunner
-from genie4d_core.worldmodel.train import preset_config, save_checkpoint
+from genie4d_core.worldmodel.train import load_checkpoint, preset_config, save_checkpoint
 
 torch.set_num_threads(1)
 
@@ -159,6 +159,12 @@ def test_cli_eval_world_model_writes_json(tmp_path, capsys):
     train_parser = argparse.ArgumentParser()
     register_train(train_parser.add_subparsers(dest="target"))
     assert train_parser.parse_args(["world-model", "--out", "x"]).func.__name__ == "cmd_train_world_model"
+    assert train_parser.parse_args(["world-model", "--out", "x"]).seed is None  # the config's seed
+    targs = train_parser.parse_args(["world-model", "--out", str(tmp_path / "t"), "--config", "tiny", "--steps", "2",
+                                     "--seed", "3", "--quiet"])
+    assert targs.func(targs) == 0
+    _, tcfg, _ = load_checkpoint(tmp_path / "t" / "checkpoint.pt")
+    assert tcfg.seed == 3 and tcfg.steps == 2 and preset_config("default").seed == 1
     parser = argparse.ArgumentParser()
     register_eval(parser.add_subparsers(dest="stage"))
     js = tmp_path / "wm.json"
