@@ -1,0 +1,178 @@
+"""The world model on perception output: a synthetic sequence rendered, run through the semantic-4D runner (the
+``semantic4d`` node's library), its newest 4D points fed to :class:`WorldModelRunner` (the ``world_model`` node's
+library) every model step, and the inferred latent actions scored against the true actions of the objects they are
+associated with. The same runner fed the objects' ground-truth points over the same steps is the reference.
+
+Per step k (every ``step_s`` of scene time; the nearest camera frame):
+
+* perception: ``Semantic4DRunner.process`` on the frame (image, ground-truth camera pose standing in for the VIO,
+  ground-truth depth for the metric scale when ``use_depth``); its newest slice (``t_s`` = 0: the reference
+  pixels' tracked positions at this frame) with labels is the observation, exactly what the node graph passes on;
+* association: every object the world-model runner infers an action for is matched to the true object (same scene,
+  ``data.object_trajectories``) whose point centroid at step k is nearest to the perceived centroid, if it is closer
+  than ``match_m``; the action of the true object's interval k−1 -> k (inside one action span) is the label;
+* reference: a second runner observes the true objects' 64 surface points (label = class, ``instance`` = object id).
+
+Result: purity / NMI over the matched pairs of each path, how many of the true objects' pairs got a matched code
+(``coverage``), the distance of matched centroids and the perceived against the true centroid step (does the
+perceived object move as the true one does?).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from genie4d_core.errors import ConfigError
+from genie4d_core.synth.scene import ACTION_NAMES
+from genie4d_core.worldmodel.data import DataConfig, object_trajectories
+from genie4d_core.worldmodel.evaluate import confusion, purity_nmi
+from genie4d_core.worldmodel.rollout import WorldModelRunner
+
+OBS_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("label", np.uint32),
+                      ("instance", np.uint32)])
+
+
+@dataclass(frozen=True)
+class PerceptionEvalConfig:
+    """Which sequences and how perception is run."""
+
+    preset: str = "tum-dynamic"
+    seeds: tuple[int, ...] = (1000, 1001)
+    duration_s: float = 30.0
+    resolution_scale: float = 0.25
+    """Rendered image scale (0.25 -> 160 x 120 for tum-dynamic: the semantic-4D model's training size)."""
+    use_depth: bool = True
+    """Give the semantic-4D runner the ground-truth depth (metric scale as with an RGB-D camera)."""
+    match_m: float = 1.0
+    """Largest perceived-to-true centroid distance of an association [m]."""
+    max_points: int = 4000
+    """Points the semantic-4D runner samples per reference."""
+    reanchor_every: int = 10
+    """Keyframes per semantic-4D reference."""
+
+
+def _gt_observation(trajs: list, k: int) -> np.ndarray:
+    pts = [o.points_m[k] for o in trajs]
+    out = np.zeros(sum(len(p) for p in pts), OBS_DTYPE)
+    i = 0
+    for o, p in zip(trajs, pts, strict=True):
+        out["x"][i:i + len(p)], out["y"][i:i + len(p)], out["z"][i:i + len(p)] = p.T
+        out["label"][i:i + len(p)] = o.class_id
+        out["instance"][i:i + len(p)] = o.instance_id
+        i += len(p)
+    return out
+
+
+def _perceived_observation(p4) -> np.ndarray:
+    sel = p4.t_s >= -1e-6
+    xyz = p4.xyz_odom_m[sel]
+    ok = np.isfinite(xyz).all(axis=1)
+    out = np.zeros(int(ok.sum()), OBS_DTYPE)
+    out["x"], out["y"], out["z"] = xyz[ok].T
+    out["label"] = p4.label[sel][ok]
+    return out
+
+
+class _Scorer:
+    """Collects (code, true action) of the associated, pure pairs of one path."""
+
+    def __init__(self) -> None:
+        self.codes: list[int] = []
+        self.actions: list[int] = []
+        self.inferred = 0
+        self.matched = 0
+        self.dist_m: list[float] = []
+        self.step_ratio: list[float] = []
+
+    def add(self, runner: WorldModelRunner, acts: list, trajs: list, k: int, match_m: float) -> None:
+        cen_gt = np.stack([o.points_m[k].mean(axis=0) for o in trajs])
+        prev_gt = np.stack([o.points_m[k - 1].mean(axis=0) for o in trajs])
+        for a in acts:
+            self.inferred += 1
+            hist = runner.objects[a.object_id].history
+            c = hist[-1].mean(axis=0)
+            d = np.linalg.norm(cen_gt - c, axis=1)
+            j = int(np.argmin(d))
+            if d[j] > match_m:
+                continue
+            self.matched += 1
+            self.dist_m.append(float(d[j]))
+            o = trajs[j]
+            true_step = float(np.linalg.norm((cen_gt[j] - prev_gt[j])[:2]))
+            if true_step > 0.05:  # moving: how much of the true step the perceived object made
+                self.step_ratio.append(float(np.linalg.norm((c - hist[-2].mean(axis=0))[:2])) / true_step)
+            if o.pure[k - 1]:
+                self.codes.append(int(a.action))
+                self.actions.append(int(o.action[k - 1]))
+
+    def metrics(self, n_true_pairs: int, n_codes: int) -> dict:
+        m: dict = {"inferred_pairs": self.inferred, "matched_pairs": self.matched,
+                   "scored_pairs": len(self.codes),
+                   "coverage": len(self.codes) / max(n_true_pairs, 1),
+                   "median_match_distance_m": float(np.median(self.dist_m)) if self.dist_m else None,
+                   "median_step_ratio": float(np.median(self.step_ratio)) if self.step_ratio else None}
+        if self.codes:
+            pur, nmi = purity_nmi(np.array(self.codes), np.array(self.actions))
+            m.update(purity=pur, nmi=nmi,
+                     confusion_codes_x_actions=confusion(np.array(self.codes), np.array(self.actions),
+                                                         n_codes).tolist())
+        else:
+            m.update(purity=None, nmi=None, confusion_codes_x_actions=None)
+        return m
+
+
+def evaluate_on_perception(checkpoint: str | None = None, cfg: PerceptionEvalConfig | None = None,
+                           runner_cfg: object | None = None, progress: bool = False) -> dict:
+    """Run both paths over ``cfg.seeds`` (see the module docstring). checkpoint: the world model (None = the shipped
+    one); runner_cfg: a ``semantic4d.infer.RunnerConfig`` (None = the shipped semantic-4D model, refiner as
+    shipped, ``cfg.max_points`` / ``cfg.reanchor_every``). Returns ``{"perception": M, "ground_truth_points": M,
+    "config": ..., "step_s": ..., "steps": N}``."""
+    from genie4d_core.semantic4d.infer import KeyframeInput, RunnerConfig, Semantic4DRunner
+    from genie4d_core.synth import generate
+
+    cfg = cfg or PerceptionEvalConfig()
+    if not cfg.seeds or min(cfg.seeds) < 0 or cfg.duration_s <= 0 or cfg.match_m <= 0:
+        raise ConfigError(f"perception evaluation: need seeds >= 0, duration_s > 0 and match_m > 0, got {cfg}")
+    probe = WorldModelRunner.from_checkpoint(checkpoint)
+    step_s = probe.step_s
+    n_codes = probe.codebook_size
+    per_path = {"perception": _Scorer(), "ground_truth_points": _Scorer()}
+    n_true = 0
+    steps = 0
+    for seed in cfg.seeds:
+        seq = generate(cfg.preset, int(seed), cfg.duration_s, resolution_scale=cfg.resolution_scale, distort=False)
+        trajs = object_trajectories(int(seed), DataConfig(preset=cfg.preset, seeds=(int(seed),),
+                                                          duration_s=cfg.duration_s, step_s=step_s))
+        n_steps = len(trajs[0].t_s) if trajs else 0
+        if n_steps < 2:
+            raise ConfigError(f"perception evaluation: seed {seed} has no dynamic objects or under 2 steps")
+        frame_t = seq.t_s(seq.frame_times_ns())
+        s4d = Semantic4DRunner(runner_cfg if runner_cfg is not None else
+                               RunnerConfig(max_points=cfg.max_points, reanchor_every=cfg.reanchor_every))
+        runners = {"perception": WorldModelRunner.from_checkpoint(checkpoint),
+                   "ground_truth_points": WorldModelRunner.from_checkpoint(checkpoint)}
+        bar = range(n_steps)
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(bar, desc=f"world model on perception, seed {seed}", unit="step")
+        for k in bar:
+            t = k * step_s
+            idx = int(np.argmin(np.abs(frame_t - t)))
+            if abs(frame_t[idx] - t) > 0.25 * step_s:
+                continue
+            f = seq.render_frame(idx)
+            p4 = s4d.process(KeyframeInput(int(f.t_ns), k, f.image, seq.camera.K, f.T_world_cam,
+                                           f.depth_m if cfg.use_depth else None))
+            for name, obs in (("perception", _perceived_observation(p4)),
+                              ("ground_truth_points", _gt_observation(trajs, k))):
+                acts = runners[name].observe(obs, t)
+                if k > 0:
+                    per_path[name].add(runners[name], acts, trajs, k, cfg.match_m)
+            if k > 0:
+                n_true += int(sum(bool(o.pure[k - 1]) for o in trajs))
+            steps += 1
+    return {name: s.metrics(n_true, n_codes) for name, s in per_path.items()} | {
+        "config": asdict(cfg), "step_s": step_s, "steps": steps, "true_pure_pairs": n_true,
+        "action_names": list(ACTION_NAMES)}
