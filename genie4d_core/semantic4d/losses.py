@@ -38,6 +38,9 @@ class LossConfig:
     """Weight of the pose-only reprojection loss (self-supervised adaptation with VIO poses; 0 = off)."""
     reproj_huber_px: float = 2.0
     """Huber threshold of the reprojection loss [px]."""
+    dynamic_weight: float = 1.0
+    """Weight of the tracking-head regression on pixels of moving objects (``dynamic_i``) relative to static ones
+    (1 = all pixels alike; movers are a few percent of the pixels, so the mean regression barely sees them)."""
 
 
 def _mean_norm(X: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -47,9 +50,10 @@ def _mean_norm(X: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 def conf_regression(X: torch.Tensor, conf: torch.Tensor, X_gt: torch.Tensor, valid: torch.Tensor,
-                    alpha: float) -> torch.Tensor:
-    """X, X_gt: [B,3,H,W]; conf: [B,H,W] (> 1); valid: [B,H,W] bool -> scalar mean over valid pixels."""
-    v = valid.float()
+                    alpha: float, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """X, X_gt: [B,3,H,W]; conf: [B,H,W] (> 1); valid: [B,H,W] bool; weight: optional [B,H,W] per-pixel weight
+    -> scalar weighted mean over valid pixels."""
+    v = valid.float() if weight is None else valid.float() * weight
     err = (X - X_gt).norm(dim=1)
     term = conf * err - alpha * torch.log(conf)
     return (term * v).sum() / v.sum().clamp(min=1)
@@ -150,7 +154,14 @@ def pair_loss(out: PairOutput, batch: dict[str, torch.Tensor], cfg: LossConfig,
     else:
         s_pred = s_gt = torch.ones(Xt.shape[0], 1, 1, 1)
         Xt_n, Xr_n, Gt_n, Gr_n = Xt, Xr, Gt, Gr
-    lt = conf_regression(Xt_n, out.conf_track, Gt_n, vi, cfg.alpha)
+    w_dyn = None
+    if cfg.dynamic_weight != 1.0:
+        if cfg.dynamic_weight <= 0:
+            raise ValueError(f"pair_loss: dynamic_weight must be > 0, got {cfg.dynamic_weight}")
+        if "dynamic_i" not in batch:
+            raise ValueError("pair_loss: dynamic_weight != 1 needs the batch's dynamic_i mask")
+        w_dyn = 1.0 + (cfg.dynamic_weight - 1.0) * batch["dynamic_i"].float()
+    lt = conf_regression(Xt_n, out.conf_track, Gt_n, vi, cfg.alpha, w_dyn)
     lr = conf_regression(Xr_n, out.conf_recon, Gr_n, vj, cfg.alpha)
     total = cfg.lambda_track * lt + cfg.lambda_recon * lr
     ls = torch.zeros(())

@@ -52,6 +52,33 @@ def test_conf_regression_known_values():
     assert float(conf_regression(G, torch.ones(1, 2, 2), G, valid, alpha=0.5)) == 0.0
 
 
+def test_dynamic_weight_weighs_the_moving_pixels_of_the_tracking_loss():
+    import pytest
+
+    from genie4d_core.semantic4d.losses import LossConfig, pair_loss
+    from genie4d_core.semantic4d.model import PairOutput
+
+    X = torch.zeros(1, 3, 2, 2)
+    G = torch.zeros(1, 3, 2, 2)
+    G[0, 0, 0, 0] = 2.0  # only the (moving) pixel (0, 0) has an error of 2 m
+    valid = torch.tensor([[[True, True], [False, False]]])
+    w = torch.tensor([[[3.0, 1.0], [1.0, 1.0]]])
+    # weighted mean over valid pixels: (3 · term(2 m) + 1 · term(0)) / 4 with term = c·err − α·log c, c = 1
+    assert abs(float(conf_regression(X, torch.ones(1, 2, 2), G, valid, 0.5, w)) - 3 * 2.0 / 4) < 1e-6
+    ones = torch.ones(1, 2, 2)
+    out = PairOutput(X_track=X + 1.0, conf_track=ones, X_recon=X + 1.0, conf_recon=ones)
+    G1 = G + 1.0
+    batch = {"X_track": G1, "X_recon": X + 1.0, "valid_i": valid, "valid_j": valid,
+             "dynamic_i": torch.tensor([[[True, False], [False, False]]])}
+    plain = pair_loss(out, batch, LossConfig(normalize=False)).track
+    heavy = pair_loss(out, batch, LossConfig(normalize=False, dynamic_weight=3.0)).track
+    assert abs(plain - 1.0) < 1e-6 and abs(heavy - 1.5) < 1e-6
+    with pytest.raises(ValueError, match="dynamic_weight must be > 0"):
+        pair_loss(out, batch, LossConfig(dynamic_weight=0.0))
+    with pytest.raises(ValueError, match="dynamic_i"):
+        pair_loss(out, {k: v for k, v in batch.items() if k != "dynamic_i"}, LossConfig(dynamic_weight=2.0))
+
+
 def test_reprojection_loss_zero_for_consistent_geometry_and_grows_with_error():
     from genie4d_core.semantic4d.losses import reprojection_loss
 
