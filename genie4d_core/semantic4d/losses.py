@@ -156,7 +156,7 @@ def pair_loss(out: PairOutput, batch: dict[str, torch.Tensor], cfg: LossConfig,
         Xt_n, Xr_n, Gt_n, Gr_n = Xt, Xr, Gt, Gr
     w_dyn = None
     if cfg.dynamic_weight != 1.0:
-        if cfg.dynamic_weight <= 0:
+        if not cfg.dynamic_weight > 0:  # also NaN
             raise ValueError(f"pair_loss: dynamic_weight must be > 0, got {cfg.dynamic_weight}")
         if "dynamic_i" not in batch:
             raise ValueError("pair_loss: dynamic_weight != 1 needs the batch's dynamic_i mask")

@@ -45,8 +45,8 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     seeds: set[int] = set()
     try:
         for part in text.split(","):
-            lo, _, hi = part.strip().partition("-")
-            a, b = int(lo), int(hi) if hi else int(lo)
+            lo, dash, hi = part.strip().partition("-")
+            a, b = int(lo), int(hi) if dash else int(lo)
             if a < 0 or b < a:
                 raise ValueError(part)
             seeds.update(range(a, b + 1))

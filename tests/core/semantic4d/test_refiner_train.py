@@ -92,7 +92,7 @@ def test_train_refiner_data_seeds_option(tiny_backbone, tmp_path):
     from genie4d_ros.commands.train import parse_seeds, register
 
     assert parse_seeds("8-11") == (8, 9, 10, 11) and parse_seeds("3,1-2,3") == (1, 2, 3)
-    for bad, msg in (("x", "expected seeds"), ("5-2", "expected seeds"), ("", "expected seeds"),
+    for bad, msg in (("x", "expected seeds"), ("5-2", "expected seeds"), ("", "expected seeds"), ("8-", "expected"),
                      ("998-1000", "held-out")):
         with pytest.raises(ConfigError, match=msg):
             parse_seeds(bad)

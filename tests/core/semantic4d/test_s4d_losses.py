@@ -73,8 +73,9 @@ def test_dynamic_weight_weighs_the_moving_pixels_of_the_tracking_loss():
     plain = pair_loss(out, batch, LossConfig(normalize=False)).track
     heavy = pair_loss(out, batch, LossConfig(normalize=False, dynamic_weight=3.0)).track
     assert abs(plain - 1.0) < 1e-6 and abs(heavy - 1.5) < 1e-6
-    with pytest.raises(ValueError, match="dynamic_weight must be > 0"):
-        pair_loss(out, batch, LossConfig(dynamic_weight=0.0))
+    for bad in (0.0, float("nan")):
+        with pytest.raises(ValueError, match="dynamic_weight must be > 0"):
+            pair_loss(out, batch, LossConfig(dynamic_weight=bad))
     with pytest.raises(ValueError, match="dynamic_i"):
         pair_loss(out, {k: v for k, v in batch.items() if k != "dynamic_i"}, LossConfig(dynamic_weight=2.0))
 
