@@ -46,6 +46,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ba-downscale", type=int, default=8, help="dense-BA depth grid = image / this")
     parser.add_argument("--exposure", action="store_true",
                         help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style)")
+    parser.add_argument("--fill-depth-px", type=int, default=0,
+                        help="fill depth holes within this many mapping pixels of a measured depth (nearest value, "
+                             "low confidence; 0 = off)")
     parser.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes at the end")
     parser.add_argument("--refine-final-lr", type=float, default=0.1,
                         help="the refinement's learning rates fall log-linearly to this fraction (0 < x <= 1)")
@@ -88,7 +91,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     vio = VioPipeline(camera, imu_noise)
     ba = DenseBA(pin, DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
-                                               exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr))
+                                               exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
+                                               fill_depth_px=args.fill_depth_px))
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -287,6 +291,8 @@ def run_map(args: argparse.Namespace) -> int:
     if args.refine < 0 or not 0.0 < args.refine_final_lr <= 1.0:
         raise ConfigError(f"--refine must be >= 0 and --refine-final-lr in (0, 1] (got {args.refine}, "
                           f"{args.refine_final_lr})")
+    if args.fill_depth_px < 0:
+        raise ConfigError(f"--fill-depth-px must be >= 0 (0 = off), got {args.fill_depth_px}")
     if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0 and --ba-downscale >= 1 (got {args.ba_window}, "
                           f"{args.ba_iters}, {args.ba_downscale})")

@@ -75,6 +75,13 @@ class MapperConfig:
     """Gaussians with a σ above this are removed [m]."""
     refine_final_lr_scale: float = 0.1
     """``refine`` lowers the learning rates log-linearly to this fraction over its steps (1 = constant)."""
+    fill_depth_px: int = 0
+    """Pixels without target depth (e.g. where the dense BA returned none) within this many mapping-resolution
+    pixels of a valid one take the nearest valid depth, at confidence ``fill_confidence``: they are then seeded and
+    weakly held by the depth loss instead of being shaped by colour alone (0 = off). Normals still come from the
+    measured depth only."""
+    fill_confidence: float = 0.3
+    """Depth-loss confidence of filled pixels (0..1; measured ones keep theirs, 1 without a confidence map)."""
     max_gaussians: int = 60_000
     """Hard cap on the map size (seeding and densification stop there)."""
     seed: int = 0
@@ -127,6 +134,26 @@ def to_rgb_float(image: np.ndarray) -> np.ndarray:
     return img
 
 
+def fill_depth(depth: torch.Tensor, conf: torch.Tensor | None, max_px: int, fill_conf: float
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """depth (H, W) [m], 0 = unknown; conf (H, W) in [0, 1] or None (= 1 where depth is known). Unknown pixels
+    within ``max_px`` (Euclidean, pixels) of a known one take the nearest known depth with confidence
+    ``fill_conf``; the rest stay unknown. Returns (depth, conf)."""
+    known = depth > 0
+    c = torch.where(known, torch.ones_like(depth), torch.zeros_like(depth)) if conf is None else conf.clone()
+    if bool(known.all()) or not bool(known.any()):
+        return depth, c
+    dist, labels = cv2.distanceTransformWithLabels((~known).numpy().astype(np.uint8), cv2.DIST_L2, 5,
+                                                   labelType=cv2.DIST_LABEL_PIXEL)
+    src = np.flatnonzero(known.numpy().ravel())  # label k (1-based) = the k-th zero pixel in row-major order
+    nearest = src[labels.ravel() - 1].reshape(depth.shape)
+    fill = torch.from_numpy((dist <= max_px) & ~known.numpy())
+    d = depth.flatten()[torch.from_numpy(nearest).flatten()].view_as(depth)
+    depth = torch.where(fill, d, depth)
+    c = torch.where(fill, torch.full_like(c, fill_conf), c)
+    return depth, c
+
+
 class _Adam:
     """Adam with per-row state, so that rows can be selected / appended when Gaussians are pruned / added."""
 
@@ -177,6 +204,9 @@ class GaussianMapper:
         c = self.config
         if c.downscale < 1 or c.iters_per_keyframe < 0 or c.seed_stride < 1 or c.window < 1:
             raise MapperError(f"invalid MapperConfig: {c}")
+        if c.fill_depth_px < 0 or not 0.0 <= c.fill_confidence <= 1.0:
+            raise MapperError(f"MapperConfig: fill_depth_px must be >= 0 and fill_confidence in [0, 1], got "
+                              f"{c.fill_depth_px} and {c.fill_confidence}")
         if not 0.0 < c.refine_final_lr_scale <= 1.0:  # checked here, not only when refine() runs after a sequence
             raise MapperError(f"MapperConfig.refine_final_lr_scale must be in (0, 1], got {c.refine_final_lr_scale}")
         self.camera = camera
@@ -222,6 +252,8 @@ class GaussianMapper:
                 cf = np.nan_to_num(np.asarray(confidence, dtype=np.float32), nan=0.0).clip(0, 1)
                 conf_t = torch.from_numpy(cv2.resize(cf, (self.width, self.height), interpolation=cv2.INTER_NEAREST))
                 depth_t = torch.where(conf_t > 0, depth_t, torch.zeros_like(depth_t))
+            if self.config.fill_depth_px > 0:
+                depth_t, conf_t = fill_depth(depth_t, conf_t, self.config.fill_depth_px, self.config.fill_confidence)
         T_cw = torch.from_numpy(np.linalg.inv(T)).float()
         return MapKeyframe(int(t_ns), torch.from_numpy(rgb), depth_t, conf_t, normals, T_cw)
 

@@ -136,3 +136,32 @@ def test_refine_fits_all_keyframes_with_decaying_rates_and_restores_them(seq):
         m.refine(1, final_lr_scale=0.0)
     with pytest.raises(MapperError, match="refine_final_lr_scale"):  # a bad config is refused before any mapping
         _mapper(seq, refine_final_lr_scale=1.5)
+
+
+def test_fill_depth_takes_the_nearest_measured_depth_within_reach():
+    from genie4d_core.slam.gaussians.mapper import fill_depth
+
+    d = torch.zeros(6, 8)
+    d[1, 1], d[4, 6] = 2.0, 5.0
+    fd, fc = fill_depth(d, None, 3, 0.3)
+    assert fd[1, 1] == 2.0 and fc[1, 1] == 1.0 and fd[4, 6] == 5.0  # measured pixels keep value and confidence
+    assert fd[1, 4] == 2.0 and fd[4, 3] == 5.0 and fc[1, 4] == pytest.approx(0.3)  # 3 px away: filled, nearest
+    assert fd[5, 0] == 0.0 and fc[5, 0] == 0.0  # farther than 3 px from both: still unknown
+    conf = torch.where(d > 0, torch.full_like(d, 0.8), torch.zeros_like(d))
+    _, fc2 = fill_depth(d, conf, 3, 0.3)
+    assert fc2[1, 1] == pytest.approx(0.8) and fc2[1, 4] == pytest.approx(0.3)
+    assert torch.equal(fill_depth(torch.zeros(4, 4), None, 3, 0.3)[0], torch.zeros(4, 4))  # nothing to fill from
+
+
+def test_filled_depth_seeds_where_the_measured_depth_has_holes(seq):
+    f = seq.render_frame(0)
+    holes = f.depth_m.copy()
+    holes[:, ::4] = 0.0  # every 4th column unmeasured
+    plain, filled = _mapper(seq, iters_per_keyframe=0), _mapper(seq, iters_per_keyframe=0, fill_depth_px=2)
+    plain.add_keyframe(f.t_ns, f.image, f.T_world_cam, holes)
+    filled.add_keyframe(f.t_ns, f.image, f.T_world_cam, holes)
+    assert int((filled.keyframes[0].depth > 0).sum()) > int((plain.keyframes[0].depth > 0).sum())
+    assert len(filled.model) >= len(plain.model)
+    for bad in ({"fill_depth_px": -1}, {"fill_confidence": 1.5}):
+        with pytest.raises(MapperError, match="fill_depth_px"):
+            _mapper(seq, **bad)
