@@ -41,7 +41,8 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
 
 
 @pytest.mark.parametrize(("flags", "message"), [(["--ba-window", "1"], "--ba-window must be >= 2"),
-                                               (["--refine-final-lr", "0"], "--refine-final-lr in (0, 1]")])
+                                               (["--refine-final-lr", "0"], "--refine-final-lr in (0, 1]"),
+                                               (["--fill-depth-px", "-2"], "--fill-depth-px must be >= 0")])
 def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
                            *flags], capture_output=True, text=True, timeout=120)
