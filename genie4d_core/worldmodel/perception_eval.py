@@ -27,10 +27,12 @@ from genie4d_core.errors import ConfigError
 from genie4d_core.synth.scene import ACTION_NAMES
 from genie4d_core.worldmodel.data import DataConfig, object_trajectories
 from genie4d_core.worldmodel.evaluate import confusion, purity_nmi
+from genie4d_core.worldmodel.observation import observed_state
 from genie4d_core.worldmodel.rollout import WorldModelRunner
 
-OBS_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("label", np.uint32),
-                      ("instance", np.uint32)])
+GT_OBS_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("label", np.uint32),
+                         ("instance", np.uint32)])
+"""The true objects' observation: ``observation.OBS_DTYPE`` plus the object id (each true object its own group)."""
 
 
 @dataclass(frozen=True)
@@ -54,23 +56,13 @@ class PerceptionEvalConfig:
 
 def _gt_observation(trajs: list, k: int) -> np.ndarray:
     pts = [o.points_m[k] for o in trajs]
-    out = np.zeros(sum(len(p) for p in pts), OBS_DTYPE)
+    out = np.zeros(sum(len(p) for p in pts), GT_OBS_DTYPE)
     i = 0
     for o, p in zip(trajs, pts, strict=True):
         out["x"][i:i + len(p)], out["y"][i:i + len(p)], out["z"][i:i + len(p)] = p.T
         out["label"][i:i + len(p)] = o.class_id
         out["instance"][i:i + len(p)] = o.instance_id
         i += len(p)
-    return out
-
-
-def _perceived_observation(p4) -> np.ndarray:
-    sel = p4.t_s >= -1e-6
-    xyz = p4.xyz_odom_m[sel]
-    ok = np.isfinite(xyz).all(axis=1)
-    out = np.zeros(int(ok.sum()), OBS_DTYPE)
-    out["x"], out["y"], out["z"] = xyz[ok].T
-    out["label"] = p4.label[sel][ok]
     return out
 
 
@@ -165,7 +157,7 @@ def evaluate_on_perception(checkpoint: str | None = None, cfg: PerceptionEvalCon
             f = seq.render_frame(idx)
             p4 = s4d.process(KeyframeInput(int(f.t_ns), k, f.image, seq.camera.K, f.T_world_cam,
                                            f.depth_m if cfg.use_depth else None))
-            for name, obs in (("perception", _perceived_observation(p4)),
+            for name, obs in (("perception", observed_state(p4.to_structured())),
                               ("ground_truth_points", _gt_observation(trajs, k))):
                 acts = runners[name].observe(obs, t)
                 if k > 0:

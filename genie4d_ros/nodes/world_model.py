@@ -29,29 +29,11 @@ from sensor_msgs.msg import PointCloud2
 
 from genie4d_core.config import WorldModelSettings
 from genie4d_core.errors import Genie4DError
+from genie4d_core.worldmodel.observation import observed_state
 from genie4d_ros import conversions as conv
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.nodes.semantic4d import lower_priority
 from genie4d_ros.params import declare_settings
-
-OBS_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "<u4")])
-
-
-def observed_state(cloud: np.ndarray) -> np.ndarray:
-    """A points4d structured array -> the observation the world model reads (x y z label), newest slice only when
-    the cloud has a ``t`` field. ValueError when x, y, z or label is missing."""
-    names = cloud.dtype.names or ()
-    missing = [f for f in ("x", "y", "z", "label") if f not in names]
-    if missing:
-        raise ValueError(f"points4d cloud lacks field(s) {', '.join(missing)} (has {', '.join(names)})")
-    if "t" in names and len(cloud):
-        cloud = cloud[cloud["t"] >= cloud["t"].max() - 1e-6]
-    ok = np.isfinite(cloud["x"]) & np.isfinite(cloud["y"]) & np.isfinite(cloud["z"])
-    cloud = cloud[ok]
-    out = np.zeros(len(cloud), OBS_DTYPE)
-    for f in ("x", "y", "z", "label"):
-        out[f] = cloud[f]
-    return out
 
 
 def rollout_cloud(steps: list[np.ndarray]) -> np.ndarray:

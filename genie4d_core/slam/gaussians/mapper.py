@@ -140,7 +140,7 @@ def fill_depth(depth: torch.Tensor, conf: torch.Tensor | None, max_px: int, fill
     within ``max_px`` (Euclidean, pixels) of a known one take the nearest known depth with confidence
     ``fill_conf``; the rest stay unknown. Returns (depth, conf)."""
     known = depth > 0
-    c = torch.where(known, torch.ones_like(depth), torch.zeros_like(depth)) if conf is None else conf.clone()
+    c = known.to(depth.dtype) if conf is None else conf.clone()
     if bool(known.all()) or not bool(known.any()):
         return depth, c
     dist, labels = cv2.distanceTransformWithLabels((~known).numpy().astype(np.uint8), cv2.DIST_L2, 5,

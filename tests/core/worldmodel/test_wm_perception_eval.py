@@ -38,3 +38,16 @@ def test_gt_observation_layout_and_bad_config(tiny_ckpt):
     for bad in ({"seeds": ()}, {"duration_s": 0.0}, {"match_m": -1.0}):
         with pytest.raises(ConfigError, match="perception evaluation"):
             evaluate_on_perception(str(tiny_ckpt), PerceptionEvalConfig(**bad))
+
+
+def test_observed_state_keeps_the_newest_finite_slice():
+    from genie4d_core.worldmodel.observation import observed_state
+
+    cloud = np.zeros(4, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t", "<f4"), ("label", "u1")])
+    cloud["x"] = [1.0, 2.0, np.nan, 4.0]
+    cloud["t"] = [-0.2, 0.0, 0.0, 0.0]
+    cloud["label"] = [3, 4, 5, 6]
+    obs = observed_state(cloud)
+    assert obs["x"].tolist() == [2.0, 4.0] and obs["label"].tolist() == [4, 6] and obs.dtype["label"] == np.uint32
+    with pytest.raises(ValueError, match="lacks field"):
+        observed_state(cloud[["x", "y", "t"]])
