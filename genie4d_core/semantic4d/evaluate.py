@@ -12,7 +12,9 @@ Metrics follow ``shared/reference/METRICS.md`` (St4RTrack protocol):
   distance clipped at 0.5 m, KD-tree (scipy) nearest neighbours; metres in, metres out.
 * :func:`klt_tracks`: the classical baseline, pyramidal Lucas-Kanade (OpenCV) chained frame to frame from the
   reference pixels, lifted to 3D with the GROUND-TRUTH depth and GROUND-TRUTH poses (so it is an upper-bound-ish
-  classical baseline; lost tracks hold their last 3D position).
+  classical baseline; lost tracks hold their last 3D position) — row ``classical`` — and, row
+  ``classical_model_depth``, the same 2D tracks lifted with the full model's reconstruction head (the same depth
+  and camera motion the model's own tracks have: what the tracking head adds over 2D tracking).
 """
 from __future__ import annotations
 
@@ -199,24 +201,21 @@ def ground_truth_clip(frames: SequenceFrames, clip: list[int]) -> dict[str, np.n
             "valid_ref": ps[0]["valid_i"].numpy()}
 
 
-def klt_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray) -> np.ndarray:
-    """(T, N, 3) classical KLT tracks of the query pixels uv0 (N, 2) in the reference camera frame [m], lifted
-    with ground-truth depth + poses; a lost track holds its last 3D position."""
+def klt_pixel_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pyramidal Lucas-Kanade (OpenCV) chained frame to frame from the query pixels uv0 (N, 2): (uv (T, N, 2)
+    pixel positions in every clip frame, alive (T, N) bool: tracked so far and inside the image). A lost track
+    keeps its last position."""
     import cv2
-
-    from genie4d_core.geometry import T_inverse
 
     def gray(k: int) -> np.ndarray:
         img = (frames.frame(k)["image"].transpose(1, 2, 0) * 255).astype(np.uint8)
         return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
-    T_ref_w = T_inverse(frames.frame(clip[0])["T_world_cam"])
-    K = frames.K
     pts = uv0.astype(np.float32).reshape(-1, 1, 2)
     alive = np.ones(len(uv0), bool)
-    out = np.zeros((len(clip), len(uv0), 3))
+    uvs = np.zeros((len(clip), len(uv0), 2))
+    oks = np.zeros((len(clip), len(uv0)), bool)
     prev = gray(clip[0])
-    last = None
     for t, k in enumerate(clip):
         if t > 0:
             cur = gray(k)
@@ -225,15 +224,38 @@ def klt_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray) -> np.n
             pts = np.where(alive[:, None, None], nxt, pts)
             prev = cur
         uv = pts.reshape(-1, 2)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= frames.W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= frames.H - 1)
+        alive &= inside
+        uvs[t], oks[t] = uv, alive
+    return uvs, oks
+
+
+def klt_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray, recon: np.ndarray | None = None,
+               pixel_tracks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(T, N, 3) classical KLT tracks of the query pixels uv0 (N, 2) in the reference camera frame, lifted with
+    ground-truth depth + poses [m], or, with ``recon`` (T, 3, H, W), with a model's reconstruction head ^0X^j_j
+    (frame j's geometry in the reference camera: the model's depth and camera motion, its scale); a lost track holds
+    its last 3D position. ``pixel_tracks``: ``klt_pixel_tracks`` of the same clip (computed when None)."""
+    from genie4d_core.geometry import T_inverse
+
+    uvs, oks = pixel_tracks if pixel_tracks is not None else klt_pixel_tracks(frames, clip, uv0)
+    T_ref_w = T_inverse(frames.frame(clip[0])["T_world_cam"])
+    K = frames.K
+    out = np.zeros((len(clip), len(uv0), 3))
+    last = None
+    for t, k in enumerate(clip):
+        uv = uvs[t]
         ui = np.clip(np.round(uv[:, 0]).astype(int), 0, frames.W - 1)
         vi = np.clip(np.round(uv[:, 1]).astype(int), 0, frames.H - 1)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= frames.W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= frames.H - 1)
-        z = frames.frame(k)["depth"][vi, ui]
-        ok = alive & inside & (z > 0)
-        alive &= inside
-        Xc = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
-        T = T_ref_w @ frames.frame(k)["T_world_cam"]
-        X = Xc @ T[:3, :3].T + T[:3, 3]
+        if recon is None:
+            z = frames.frame(k)["depth"][vi, ui]
+            ok = oks[t] & (z > 0)
+            Xc = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+            T = T_ref_w @ frames.frame(k)["T_world_cam"]
+            X = Xc @ T[:3, :3].T + T[:3, 3]
+        else:
+            ok = oks[t]
+            X = recon[t][:, vi, ui].T.astype(np.float64)
         if last is None:
             last = X.copy()
         X = np.where(ok[:, None], X, last)
@@ -322,7 +344,8 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
         ref, note = resolve_refiner(runners[full_base].model, refiner)
         runners[full_base].refiner = ref
     ks = sorted({check_steps(k) for k in refiner_steps} | ({ref.cfg.sample_steps} if ref is not None else set()))
-    per: dict[str, list[dict]] = {n: [] for n in [*(["classical"] if with_classical else []), *runners]}
+    classical = ["classical", *(["classical_model_depth"] if full_base in runners else [])] if with_classical else []
+    per: dict[str, list[dict]] = {n: [] for n in [*classical, *runners]}
     lat: dict[str, list[float]] = {n: [] for n in runners}
     curve: dict[int, list[dict]] = {k: [] for k in ks} if ref is not None else {}
     curve_lat: dict[int, list[float]] = {k: [] for k in curve}
@@ -345,12 +368,17 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
             gt = ground_truth_clip(frames, clip)
             uv = query_pixels(gt["valid_ref"], cfg.query_step)
             g = sample_at(gt["track"], uv)
+            px = klt_pixel_tracks(frames, clip, uv) if with_classical else None
             if with_classical:
-                per["classical"].append(apd_metrics(klt_tracks(frames, clip, uv), g))
+                per["classical"].append(apd_metrics(klt_tracks(frames, clip, uv, pixel_tracks=px), g))
+            model_recon = None  # the full model's reconstruction head (refined when the refiner is used)
             for name, r in runners.items():
                 outs, busy = r.coarse(frames, clip)
-                per[name].append(metrics(to_clip_prediction(outs, busy), gt, uv, g))
+                pr = to_clip_prediction(outs, busy)
+                per[name].append(metrics(pr, gt, uv, g))
                 lat[name].append(busy)
+                if name == full_base:
+                    model_recon = pr.recon
                 if name != full_base or r.refiner is None:
                     continue
                 base_lat.append(busy)
@@ -363,6 +391,10 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
                     if k == ref.cfg.sample_steps:
                         per["full"].append(m)
                         lat["full"].append(busy + ref_s)
+                        model_recon = pr.recon
+            if with_classical and model_recon is not None:
+                per["classical_model_depth"].append(
+                    apd_metrics(klt_tracks(frames, clip, uv, recon=model_recon, pixel_tracks=px), g))
     variants = {n: _merge(ms) for n, ms in per.items() if ms}
     runtime = {n: {"ms_per_frame": 1000.0 * float(np.mean(v)), "parameters": params[n]} for n, v in lat.items() if v}
     refiner_info: dict = {"used": ref is not None, "note": note}
@@ -392,7 +424,10 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
                           "clip_len": cfg.clip_len, "query_step": cfg.query_step,
                           "resolution_scale": cfg.resolution_scale, "alignment": "Sim(3) Umeyama over all T*N",
                           "apd_unit": "percent", "classical": "KLT (OpenCV pyramidal LK, chained) lifted with "
-                                                              "ground-truth depth and poses"}}
+                                                              "ground-truth depth and poses",
+                          "classical_model_depth": f"the same KLT tracks lifted with the reconstruction head of "
+                                                   f"{'full' if ref is not None else full_base} (the model's depth "
+                                                   f"and camera motion)"}}
 
 
 def refiner_curve_figure(result: dict, path: str | Path) -> Path | None:
@@ -446,6 +481,7 @@ def write_json(result: dict, path: str | Path) -> Path:
 # --- `genie4d eval all` stages (genie4d_core.eval.suite) -------------------------------------------------------------
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 VARIANT_ROWS = (("classical", "classical: KLT + ground-truth depth and poses"),
+                ("classical_model_depth", "classical: KLT + the model's depth (reconstruction head)"),
                 ("baseline", "baseline (St4RTrack-style pairwise, no adapter)"),
                 ("adapter", "+ Semantic Injection Adapter (EfficientNet-Lite0 features)"),
                 ("adapter_semloss", "+ semantic-consistency loss"),

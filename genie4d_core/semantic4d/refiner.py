@@ -20,9 +20,12 @@ scale first (both maps divided by their valid mean norm, exactly as ``losses.pai
 x0-parameterisation (the network predicts x̂0, ε̂ = (z_t − sqrt(ᾱ_t)·x̂0)/sqrt(1 − ᾱ_t)): a two-level GroupNorm conv
 U-Net over the pixel grid seen through u x u patches (level 0: H/4 x W/4, level 1: H/8 x W/8 = the backbone's token
 grid). The diffusion state lives in that patch space ([B, 6·16, H/4, W/4], a permutation of the pixels, so i.i.d.
-noise stays i.i.d.). A conditioning encoder runs ONCE per pair (X_coarse -> level-0 features; fused tokens ->
-level-1 features) and yields additive features and spatial FiLM maps; each of the K steps runs only a light trunk
-(one FiLM residual block at level 1, a FiLM'd output norm at level 0) modulated by
+noise stays i.i.d.). With ``residual_pool = p`` > 1 the diffused variable is the residual's validity-weighted mean
+over p x p pixel blocks ([B, 6·(4/p)², H/4, W/4]; for p = 4 the 1/4-resolution map itself), added back
+block-constant: the correction is coarser, every step far cheaper (the shipped default, p = 4, see the checkpoint
+README for the measured trade-off). A conditioning encoder runs ONCE per pair (X_coarse -> level-0 features; fused
+tokens -> level-1 features) and yields additive features and spatial FiLM maps; each of the K steps runs only a
+light trunk (one FiLM residual block at level 1, a FiLM'd output norm at level 0) modulated by
 ``GN(h)·(1 + γ_t + γ_c) + β_t + β_c`` (γ_t, β_t per channel from a sinusoidal timestep embedding; γ_c, β_c spatial
 from the conditioning). The output convolution is zero-initialised (an untrained refiner changes nothing).
 
@@ -59,6 +62,10 @@ class RefinerConfig:
     """Width D of the backbone's fused tokens (``ModelConfig.dim``)."""
     unshuffle: int = 4
     """Pixel-unshuffle factor of level 0 (H and W must be multiples of 2·unshuffle)."""
+    residual_pool: int = 1
+    """Resolution of the diffused residual: 1 = every pixel; p > 1 (a divisor of ``unshuffle``) = the residual's
+    (validity-weighted) mean over p x p pixel blocks, output block-constant (nearest upsampling). Fewer state
+    elements make every sampling step cheaper; the refiner then corrects only at 1/p resolution."""
     ch0: int = 32
     """Channels at level 0 (H/unshuffle x W/unshuffle)."""
     ch1: int = 48
@@ -145,11 +152,27 @@ def ddim_step(sched: Schedule, z_t: torch.Tensor, eps: torch.Tensor, t: int, t_p
     z_prev = sqrt(ᾱ_prev)·x̂0 + sqrt(1 − ᾱ_prev − σ²)·ε̂ + σ·n. With eta = 1 and t_prev = t − 1 this is exactly the
     DDPM posterior q(z_{t-1} | z_t, x̂0) (mean and variance β̃_t)."""
     ab_t = float(sched.alphas_bar[t])
-    ab_p = float(sched.alphas_bar[t_prev]) if t_prev >= 0 else 1.0
     x0 = (z_t - math.sqrt(1.0 - ab_t) * eps) / math.sqrt(ab_t)
+    if clip_x0 is None:
+        return _ddim_update(sched, z_t, x0, eps, t, t_prev, eta, noise)
+    return ddim_step_x0(sched, z_t, x0, t, t_prev, eta, noise, clip_x0)
+
+
+def ddim_step_x0(sched: Schedule, z_t: torch.Tensor, x0: torch.Tensor, t: int, t_prev: int, eta: float = 0.0,
+                 noise: torch.Tensor | None = None, clip_x0: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``ddim_step`` for a network that predicts x̂0 directly: x̂0 clipped, ε̂ = (z_t − sqrt(ᾱ_t)·x̂0)/sqrt(1 − ᾱ_t),
+    then the same update (no x0 -> ε -> x0 round trip)."""
+    ab_t = float(sched.alphas_bar[t])
     if clip_x0 is not None:
         x0 = x0.clamp(-clip_x0, clip_x0)
-        eps = (z_t - math.sqrt(ab_t) * x0) / math.sqrt(1.0 - ab_t)
+    eps = (z_t - math.sqrt(ab_t) * x0) / math.sqrt(1.0 - ab_t)
+    return _ddim_update(sched, z_t, x0, eps, t, t_prev, eta, noise)
+
+
+def _ddim_update(sched: Schedule, z_t: torch.Tensor, x0: torch.Tensor, eps: torch.Tensor, t: int, t_prev: int,
+                 eta: float, noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    ab_t = float(sched.alphas_bar[t])
+    ab_p = float(sched.alphas_bar[t_prev]) if t_prev >= 0 else 1.0
     sigma = eta * math.sqrt(max((1.0 - ab_p) / (1.0 - ab_t) * (1.0 - ab_t / ab_p), 0.0))
     z = math.sqrt(ab_p) * x0 + math.sqrt(max(1.0 - ab_p - sigma * sigma, 0.0)) * eps
     if sigma > 0.0:
@@ -161,9 +184,10 @@ def ddim_step(sched: Schedule, z_t: torch.Tensor, eps: torch.Tensor, t: int, t_p
 
 def sample(eps_fn: Callable[[torch.Tensor, int], torch.Tensor], sched: Schedule, shape: tuple[int, ...], K: int,
            eta: float = 0.0, generator: torch.Generator | None = None, clip_x0: float | None = None,
-           z_T: torch.Tensor | None = None, noise_scale: float = 1.0) -> torch.Tensor:
+           z_T: torch.Tensor | None = None, noise_scale: float = 1.0, predicts_x0: bool = False) -> torch.Tensor:
     """K-step reverse process from pure noise z_T ~ N(0, noise_scale²·I) (or the given z_T); eps_fn(z_t, t) -> ε̂
-    (same shape). Returns x̂0 [shape]."""
+    (same shape), or x̂0 with ``predicts_x0`` (same updates, see ``ddim_step_x0``). Returns x̂0 [shape]."""
+    step = ddim_step_x0 if predicts_x0 else ddim_step
     ts = sample_timesteps(sched.T, check_steps(K))
     if not (noise_scale >= 0.0 and eta >= 0.0):
         raise ConfigError(f"refiner: noise_scale and eta must be >= 0, got {noise_scale} and {eta}")
@@ -172,8 +196,7 @@ def sample(eps_fn: Callable[[torch.Tensor, int], torch.Tensor], sched: Schedule,
     for k, t in enumerate(ts):
         t_prev = ts[k + 1] if k + 1 < len(ts) else -1
         n = torch.randn(shape, generator=generator) if eta > 0 and t_prev >= 0 else None
-        z, x0 = ddim_step(sched, z, eps_fn(z, t), t, t_prev, eta=eta if t_prev >= 0 else 0.0, noise=n,
-                          clip_x0=clip_x0)
+        z, x0 = step(sched, z, eps_fn(z, t), t, t_prev, eta=eta if t_prev >= 0 else 0.0, noise=n, clip_x0=clip_x0)
     return x0
 
 
@@ -232,8 +255,16 @@ class Denoiser(nn.Module):
             raise ConfigError(f"refiner: groups {cfg.groups} must divide ch0 {cfg.ch0} and ch1 {cfg.ch1}")
         if cfg.blocks1 < 1:
             raise ConfigError(f"refiner: blocks1 must be >= 1, got {cfg.blocks1}")
+        p = cfg.residual_pool
+        if isinstance(p, bool) or not isinstance(p, int) or p < 1 or cfg.unshuffle % p:
+            raise ConfigError(f"refiner: residual_pool must be a positive divisor of unshuffle {cfg.unshuffle}, "
+                              f"got {p!r}")
         self.cfg = cfg
+        self._t_memo: dict[tuple[int, ...], torch.Tensor] = {}
         u, c0, c1, nb = cfg.unshuffle, cfg.ch0, cfg.ch1, cfg.blocks1
+        self.s = u // p
+        """Unshuffle factor of the state: the diffused [B, 6, H/p, W/p] residual is seen as [B, 6·s², H/u, W/u]."""
+        cs = 6 * self.s * self.s
         # conditioning encoder (once per pair); a u x u stride-u convolution = pixel-unshuffle + 1x1 conv
         self.cond_x = nn.Sequential(nn.Conv2d(6, c0, u, stride=u), nn.SiLU(), nn.Conv2d(c0, c0, 3, padding=1),
                                     nn.SiLU(), nn.Conv2d(c0, c0, 3, padding=1))
@@ -246,16 +277,29 @@ class Denoiser(nn.Module):
         # timestep -> per-channel FiLM of every norm
         self.t_mlp = nn.Sequential(nn.Linear(cfg.time_dim, 2 * cfg.time_dim), nn.SiLU(),
                                    nn.Linear(2 * cfg.time_dim, 4 * nb * c1 + 2 * c0))
-        # per-step trunk, on the patch-space state [B, 6·u², H/u, W/u] (no per-step (un)shuffle of full-res maps)
-        self.inp0 = nn.Conv2d(6 * u * u, c0, 1)
-        self.inp1 = nn.Conv2d(6 * u * u, c1, 2, stride=2)
+        # per-step trunk, on the patch-space state [B, 6·s², H/u, W/u] (no per-step (un)shuffle of full-res maps)
+        self.inp0 = nn.Conv2d(cs, c0, 1)
+        self.inp1 = nn.Conv2d(cs, c1, 2, stride=2)
         self.blocks = nn.ModuleList(FiLMBlock(c1, cfg.groups) for _ in range(nb))
         self.up = nn.Conv2d(c1, c0, 1)
         self.out_norm = nn.GroupNorm(cfg.groups, c0)
-        self.out = nn.Conv2d(c0, 6 * u * u, 1)
+        self.out = nn.Conv2d(c0, cs, 1)
         for m in (self.out, self.film0_c, self.film1_c, self.t_mlp[2]):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
+
+    def time_film(self, t: torch.Tensor) -> torch.Tensor:
+        """t [B] -> [B, 4·blocks1·ch1 + 2·ch0] per-channel FiLM of the timestep. At inference (eval mode, no grad)
+        memoised per timestep vector and weight version (a weight update or ``load_state_dict`` invalidates it):
+        the same K timesteps recur for every pair."""
+        if self.training or torch.is_grad_enabled():
+            self._t_memo = {}
+            return self.t_mlp(timestep_embedding(t, self.cfg.time_dim))
+        key = (tuple(t.tolist()), tuple(q._version for q in self.t_mlp.parameters()))
+        hit = self._t_memo.get(key)
+        if hit is None:
+            hit = self._t_memo[key] = self.t_mlp(timestep_embedding(t, self.cfg.time_dim))
+        return hit
 
     def check_grid(self, H: int, W: int) -> None:
         m = 2 * self.cfg.unshuffle
@@ -279,11 +323,11 @@ class Denoiser(nn.Module):
         return Conditioning(c0, self.c1_proj(f), film1, film0)
 
     def forward(self, z: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
-        """z [B, 6·u², H/u, W/u] patch-space state (``to_patches``), t [B] timesteps, cond from ``condition``
-        -> x̂0 [B, 6·u², H/u, W/u]."""
+        """z [B, 6·s², H/u, W/u] patch-space state (``to_patches``), t [B] timesteps, cond from ``condition``
+        -> x̂0 [B, 6·s², H/u, W/u]."""
         B = z.shape[0]
         c0, c1, nb = self.cfg.ch0, self.cfg.ch1, self.cfg.blocks1
-        ft = self.t_mlp(timestep_embedding(t, self.cfg.time_dim))
+        ft = self.time_film(t)
         f1 = ft[:, : 4 * nb * c1].view(B, 4 * nb, c1, 1, 1) + cond.film1
         f0 = ft[:, 4 * nb * c1:].view(B, 2, c0, 1, 1) + cond.film0
         h1 = self.inp1(z) + cond.c1
@@ -293,22 +337,53 @@ class Denoiser(nn.Module):
         h0 = nnf.silu(torch.addcmul(f0[:, 1], self.out_norm(h0), 1.0 + f0[:, 0]))
         return self.out(h0)
 
+    def state_shape(self, B: int, H: int, W: int) -> tuple[int, int, int, int]:
+        """Shape of the diffusion state of B pairs of H x W pointmaps: [B, 6·s², H/u, W/u]."""
+        u = self.cfg.unshuffle
+        return B, 6 * self.s * self.s, H // u, W // u
+
     def to_patches(self, x: torch.Tensor) -> torch.Tensor:
-        """[B, 6, H, W] pixel maps -> [B, 6·u², H/u, W/u] patch-space state (a permutation: i.i.d. noise stays
-        i.i.d.)."""
-        return nnf.pixel_unshuffle(x, self.cfg.unshuffle)
+        """[B, 6, H/p, W/p] maps at the state's resolution (p = residual_pool; for p = 1 the pixel maps) ->
+        [B, 6·s², H/u, W/u] patch-space state (a permutation: i.i.d. noise stays i.i.d.)."""
+        return nnf.pixel_unshuffle(x, self.s)
 
     def from_patches(self, x: torch.Tensor) -> torch.Tensor:
-        """Inverse of ``to_patches``."""
-        return nnf.pixel_shuffle(x, self.cfg.unshuffle)
+        """Patch-space state -> [B, 6, H, W] pixel maps (block-constant for residual_pool > 1)."""
+        y = x if self.s == 1 else nnf.pixel_shuffle(x, self.s)
+        p = self.cfg.residual_pool
+        return y if p == 1 else nnf.interpolate(y, scale_factor=float(p), mode="nearest")
+
+    def state_target(self, r: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Diffusion target and loss weights of a pixel residual r [B, 6, H, W] with pixel weights w [B, 6, H, W]
+        (> 0): for residual_pool p > 1 each p x p block's w-weighted mean of r (the best block-constant fit
+        under the w-weighted pixel MSE) and the block's mean weight; (x0, w_state), both [B, 6·s², H/u, W/u]."""
+        p = self.cfg.residual_pool
+        if p > 1:
+            wp = nnf.avg_pool2d(w, p)
+            r = nnf.avg_pool2d(r * w, p) / wp.clamp(min=1e-12)
+            w = wp
+        return self.to_patches(r), self.to_patches(w)
 
 
 # --- normalisation of the residual -----------------------------------------------------------------------------------
 def coarse_scale(X_track: torch.Tensor, X_recon: torch.Tensor) -> torch.Tensor:
     """s_c [B, 1, 1, 1]: mean point norm of both coarse maps [B, 3, H, W] over all pixels (no mask)."""
-    X = torch.cat([X_track, X_recon], dim=3)
-    n = (X * X).sum(dim=1).sqrt()  # (linalg norm over dim 1 takes a slow path on CPU)
-    return n.mean(dim=(1, 2)).clamp(min=1e-6).view(-1, 1, 1, 1)
+    return pointmap_scale(torch.cat([X_track, X_recon], dim=1))
+
+
+def pointmap_scale(xc: torch.Tensor) -> torch.Tensor:
+    """``coarse_scale`` of both maps stacked as xc [B, 6, H, W] (track | recon), without a copy."""
+    B, _, H, W = xc.shape
+    X = xc.reshape(B, 2, 3, H, W)
+    n = (X * X).sum(dim=2).sqrt()  # (linalg norm over dim 1 takes a slow path on CPU)
+    return n.mean(dim=(1, 2, 3)).clamp(min=1e-6).view(-1, 1, 1, 1)
+
+
+def add_blocks(X: torch.Tensor, d: torch.Tensor, p: int) -> torch.Tensor:
+    """X [B, C, H, W] + d [B, C, H/p, W/p] upsampled to p x p constant blocks, in one broadcast add (no upsampled
+    copy of d)."""
+    B, C, H, W = X.shape
+    return (X.reshape(B, C, H // p, p, W // p, p) + d[:, :, :, None, :, None]).view(B, C, H, W)
 
 
 def tokens_to_grid(F: torch.Tensor, H: int, W: int) -> torch.Tensor:
@@ -354,7 +429,7 @@ class Refiner:
         """The checkpoint it was loaded from."""
 
     def eps(self, z: torch.Tensor, t: int, cond: Conditioning) -> torch.Tensor:
-        """ε_θ(z_t, t, c) = (z_t − sqrt(ᾱ_t)·f_θ(z_t, t, c))/sqrt(1 − ᾱ_t); z [B, 6·u², H/u, W/u] patch space."""
+        """ε_θ(z_t, t, c) = (z_t − sqrt(ᾱ_t)·f_θ(z_t, t, c))/sqrt(1 − ᾱ_t); z [B, 6·s², H/u, W/u] patch space."""
         ab = float(self.schedule.alphas_bar[t])
         x0 = self.net(z, torch.full((z.shape[0],), t, dtype=torch.long), cond)
         return (z - math.sqrt(ab) * x0) / math.sqrt(1.0 - ab)
@@ -364,20 +439,27 @@ class Refiner:
                         eta: float | None = None, noise_scale: float | None = None) -> torch.Tensor:
         """xc [B, 6, H, W] coarse maps (track | recon) in the backbone's scale; F_i, F_j [B, D, h, w] token grids.
         Returns ΔX̂ [B, 6, H, W] in the same scale."""
+        return self.net.from_patches(self.refine_state(xc, F_i, F_j, steps, eta, noise_scale))
+
+    @torch.no_grad()
+    def refine_state(self, xc: torch.Tensor, F_i: torch.Tensor, F_j: torch.Tensor, steps: int | None = None,
+                     eta: float | None = None, noise_scale: float | None = None) -> torch.Tensor:
+        """``refine_residual`` before the final (un)patching: ΔX̂ in the backbone's scale as the patch-space state
+        [B, 6·s², H/u, W/u] (``Denoiser.from_patches`` gives the pixel map)."""
         K = check_steps(self.cfg.sample_steps if steps is None else steps)
-        s_c = coarse_scale(xc[:, :3], xc[:, 3:])
+        s_c = pointmap_scale(xc)
         cond = self.net.condition(xc / s_c, F_i, F_j)
         gen = torch.Generator().manual_seed(self.cfg.seed)
 
-        def eps_fn(z: torch.Tensor, t: int) -> torch.Tensor:
-            return self.eps(z, t, cond)
-
         B, _, H, W = xc.shape
-        u = self.cfg.unshuffle
-        x0 = sample(eps_fn, self.schedule, (B, 6 * u * u, H // u, W // u), K,
+
+        def x0_fn(z: torch.Tensor, t: int) -> torch.Tensor:
+            return self.net(z, torch.full((B,), t, dtype=torch.long), cond)
+
+        x0 = sample(x0_fn, self.schedule, self.net.state_shape(B, H, W), K,
                     eta=self.cfg.eta if eta is None else eta, generator=gen, clip_x0=self.cfg.clip_x0,
-                    noise_scale=self.cfg.init_noise_scale if noise_scale is None else noise_scale)
-        return self.net.from_patches(x0) * (self.cfg.residual_std * s_c)
+                    noise_scale=self.cfg.init_noise_scale if noise_scale is None else noise_scale, predicts_x0=True)
+        return x0 * (self.cfg.residual_std * s_c)
 
     def refine_outputs(self, out: PairOutput, fused_i: torch.Tensor | None = None,
                        fused_j: torch.Tensor | None = None, steps: int | None = None,
@@ -405,8 +487,13 @@ class Refiner:
             raise ConfigError(f"refiner: fused tokens have width {Fi.shape[1]}, the refiner was trained on "
                               f"{self.cfg.token_dim} (RefinerConfig.token_dim)")
         xc = torch.cat([Xt, Xr], dim=1).float()
-        d = self.refine_residual(xc, Fi, Fj, K, eta, noise_scale).to(Xt.dtype)
-        return replace(out, X_track=Xt + d[:, :3], X_recon=Xr + d[:, 3:])
+        d = self.refine_state(xc, Fi, Fj, K, eta, noise_scale).to(Xt.dtype)
+        p = self.cfg.residual_pool
+        if p == 1:
+            d = self.net.from_patches(d)
+            return replace(out, X_track=Xt + d[:, :3], X_recon=Xr + d[:, 3:])
+        d = nnf.pixel_shuffle(d, self.net.s) if self.net.s > 1 else d  # [B, 6, H/p, W/p] block residuals
+        return replace(out, X_track=add_blocks(Xt, d[:, :3], p), X_recon=add_blocks(Xr, d[:, 3:], p))
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.net.parameters())

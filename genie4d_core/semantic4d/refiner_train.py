@@ -29,8 +29,8 @@ from genie4d_core.semantic4d.refiner import (
     Denoiser,
     RefinerConfig,
     backbone_fingerprint,
-    coarse_scale,
     linear_schedule,
+    pointmap_scale,
     q_sample,
     refiner_checkpoint_blob,
     refiner_config_from_dict,
@@ -216,13 +216,15 @@ def residual_stats(cache: RefinerCache) -> tuple[float, float]:
 def denoise_loss(net: Denoiser, sched, b: dict[str, torch.Tensor], cfg: RefinerConfig, t: torch.Tensor,
                  noise: torch.Tensor) -> torch.Tensor:
     """Masked x0-MSE of a cache batch (the denoiser is x0-parameterised, see ``refiner.Denoiser``): valid pixels
-    weight 1, invalid ones ``invalid_weight``. t [B] int64, noise [B, 6·u², H/u, W/u] (patch space)."""
-    s_c = coarse_scale(b["xc"][:, :3], b["xc"][:, 3:])
+    weight 1, invalid ones ``invalid_weight`` (for ``residual_pool`` > 1: against the block means, each block
+    weighted by its mean pixel weight, see ``Denoiser.state_target``). t [B] int64, noise of the state's shape
+    [B, 6·s², H/u, W/u] (patch space)."""
+    s_c = pointmap_scale(b["xc"])
     cond = net.condition(b["xc"] / s_c, b["F_i"], b["F_j"])
-    x0 = net.to_patches(b["r"] / cfg.residual_std)
+    x0, w = net.state_target(b["r"] / cfg.residual_std,
+                             torch.where(b["valid6"], 1.0, max(cfg.invalid_weight, 1e-6)))
     z = q_sample(sched, x0, t, noise)
     x0_hat = net(z, t, cond)
-    w = net.to_patches(torch.where(b["valid6"], 1.0, cfg.invalid_weight))
     return ((x0_hat - x0).pow(2) * w).sum() / w.sum()
 
 
@@ -340,7 +342,8 @@ def train_refiner(cfg: RefinerTrainConfig, out_dir: str | Path, *, backbone: str
         idx = torch.from_numpy(rng.integers(0, n, size=cfg.batch))
         b = cache.batch(idx)
         t = torch.randint(0, rcfg.train_steps, (cfg.batch,))
-        noise = net.to_patches(torch.randn_like(b["r"]))
+        noise = (net.to_patches(torch.randn_like(b["r"])) if rcfg.residual_pool == 1
+                 else torch.randn(net.state_shape(cfg.batch, *b["r"].shape[-2:])))
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
         loss = denoise_loss(net, sched, b, rcfg, t, noise)

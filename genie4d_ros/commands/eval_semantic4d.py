@@ -35,9 +35,9 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
                               no_refiner=args.no_refiner, refiner=args.refiner,
                               refiner_steps=tuple(args.refiner_steps))
     cols = ("apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic", "chamfer_cm")
-    print(f"{'variant':<18}" + "".join(f"{c:>17}" for c in cols))
+    print(f"{'variant':<23}" + "".join(f"{c:>17}" for c in cols))
     for name, m in res["variants"].items():
-        print(f"{name:<18}" + "".join(f"{m.get(c, float('nan')):>17.3f}" for c in cols))
+        print(f"{name:<23}" + "".join(f"{m.get(c, float('nan')):>17.3f}" for c in cols))
     info = res["refiner"]
     if info["used"]:
         print(f"diffusion refiner on {info['base_variant']} ({info['checkpoint']}); backbone "

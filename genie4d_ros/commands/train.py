@@ -67,8 +67,10 @@ def cmd_train_refiner(args: argparse.Namespace) -> int:
     cfg = preset_refiner_config(args.config, **over)
     if args.data_seeds is not None:
         cfg = replace(cfg, data=replace(cfg.data, seeds=parse_seeds(args.data_seeds)))
-    if args.init_noise_scale is not None:
-        cfg = replace(cfg, refiner=replace(cfg.refiner, init_noise_scale=args.init_noise_scale))
+    net_over = {k: getattr(args, k) for k in ("init_noise_scale", "residual_pool", "ch0", "ch1")
+                if getattr(args, k) is not None}
+    if net_over:
+        cfg = replace(cfg, refiner=replace(cfg.refiner, **net_over))
     res = train_refiner(cfg, args.out, backbone=args.backbone or DEFAULT_BACKBONE, resume=args.resume,
                         export=args.export, progress=not args.quiet)
     last = res.rows[-1] if res.rows else {}
@@ -116,5 +118,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--export", help="also write a float16 copy without optimizer state here (what ships)")
     r.add_argument("--init-noise-scale", type=float,
                    help="default temperature of the initial sampling noise stored in the checkpoint (default 1)")
+    r.add_argument("--residual-pool", type=int, metavar="P",
+                   help="diffuse the residual at 1/P resolution (P x P block means; a divisor of the unshuffle 4)")
+    r.add_argument("--ch0", type=int, help="denoiser channels at 1/4 resolution")
+    r.add_argument("--ch1", type=int, help="denoiser channels at 1/8 resolution")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_train_refiner)

@@ -16,6 +16,7 @@ from genie4d_core.semantic4d.refiner import (
     RefinerConfig,
     coarse_scale,
     ddim_step,
+    ddim_step_x0,
     linear_schedule,
     load_refiner,
     q_sample,
@@ -108,6 +109,26 @@ def test_sampler_with_perfect_oracle_recovers_the_residual(K, eta):
         out = sample(oracle(s, x0), s, tuple(x0.shape), K, eta=eta, generator=torch.Generator().manual_seed(2),
                      noise_scale=tau)
         torch.testing.assert_close(out, x0, rtol=0, atol=2e-4)
+        # an x0-predicting network (the refiner's) gives the same chain without the x0 -> eps -> x0 round trip
+        out_x0 = sample(lambda z, t: x0, s, tuple(x0.shape), K, eta=eta, noise_scale=tau,
+                        generator=torch.Generator().manual_seed(2), predicts_x0=True)
+        torch.testing.assert_close(out_x0, out, rtol=0, atol=2e-4)
+
+
+def test_x0_and_eps_steps_agree_with_clipping():
+    s = linear_schedule()
+    g = torch.Generator().manual_seed(3)
+    z, x0 = torch.randn(2, 6, 4, 4, generator=g), 3.0 * torch.randn(2, 6, 4, 4, generator=g)
+    for t, t_prev in ((999, 799), (400, 0), (199, -1)):
+        ab = float(s.alphas_bar[t])
+        eps = (z - ab ** 0.5 * x0) / (1 - ab) ** 0.5
+        n = torch.randn(z.shape, generator=g)
+        for eta in (0.0, 1.0):
+            a = ddim_step(s, z, eps, t, t_prev, eta=eta, noise=n, clip_x0=2.0)
+            b = ddim_step_x0(s, z, x0, t, t_prev, eta=eta, noise=n, clip_x0=2.0)
+            torch.testing.assert_close(a[1], b[1], rtol=1e-4, atol=1e-4)
+            torch.testing.assert_close(a[0], b[0], rtol=1e-4, atol=1e-4)
+            assert float(b[1].abs().max()) <= 2.0
 
 
 def test_gaussian_toy_full_chain_reproduces_the_data_distribution():
@@ -237,3 +258,54 @@ def test_shipped_refiner_loads_when_present():
         pytest.skip("no shipped refiner checkpoint")
     assert r.cfg.sample_steps == 5 and r.cfg.eta == 0.0 and r.cfg.residual_std > 0
     assert rf.DEFAULT_CHECKPOINT.stat().st_size < 1_000_000
+
+
+def test_pooled_state_target_is_the_weighted_block_mean():
+    net = Denoiser(RefinerConfig(token_dim=32, ch0=16, ch1=32, residual_pool=2))
+    r = torch.arange(6 * 8 * 8, dtype=torch.float32).view(1, 6, 8, 8)
+    w = torch.ones_like(r)
+    w[:, :, 0, 0] = 0.0  # one pixel of the first block does not count
+    x0, ws = net.state_target(r, w)
+    assert x0.shape == ws.shape == net.state_shape(1, 8, 8) == (1, 6 * 2 * 2, 2, 2)
+    blocks = net.from_patches(x0)  # back to pixels: block-constant
+    assert blocks.shape == (1, 6, 8, 8)
+    c0 = r[0, 0]
+    assert float(blocks[0, 0, 0, 0]) == pytest.approx(float((c0[0, 1] + c0[1, 0] + c0[1, 1]) / 3))
+    assert float(blocks[0, 0, 1, 1]) == float(blocks[0, 0, 0, 0])
+    assert float(blocks[0, 0, 2, 2]) == pytest.approx(float(c0[2:4, 2:4].mean()))
+    assert float(net.from_patches(ws)[0, 0, 0, 0]) == pytest.approx(0.75)
+    # residual_pool = 1 is the identity (pixel state, unit weights)
+    net1 = Denoiser(RefinerConfig(token_dim=32, ch0=16, ch1=32))
+    x1, _ = net1.state_target(r, torch.ones_like(r))
+    torch.testing.assert_close(net1.from_patches(x1), r)
+    for bad in (0, 3, 8, 2.0, True):
+        with pytest.raises(ConfigError, match="residual_pool"):
+            Denoiser(RefinerConfig(token_dim=32, ch0=16, ch1=32, residual_pool=bad))
+
+
+def test_pooled_refiner_with_oracle_adds_the_block_residual():
+    cfg = RefinerConfig(token_dim=32, ch0=16, ch1=32, residual_std=0.05, clip_x0=1e6, residual_pool=4)
+    o = tiny_output()
+    blocks = torch.randn(2, 6, 12, 16) * 0.03
+    r = blocks.repeat_interleave(4, dim=2).repeat_interleave(4, dim=3)  # block-constant residual / s_c
+    net = OracleDenoiser(cfg, None)
+    net.x0 = net.state_target(r / cfg.residual_std, torch.ones_like(r))[0]
+    assert net.x0.shape == (2, 6, 12, 16)  # s = 1: the state is the 1/4-resolution map itself
+    out = Refiner(cfg, net).refine_outputs(o, steps=5)
+    s_c = coarse_scale(o.X_track, o.X_recon)
+    torch.testing.assert_close(out.X_track, o.X_track + r[:, :3] * s_c, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(out.X_recon, o.X_recon + r[:, 3:] * s_c, rtol=1e-4, atol=1e-4)
+
+
+def test_timestep_film_memo_follows_the_weights():
+    net = Denoiser(RefinerConfig(token_dim=32, ch0=16, ch1=32)).eval()
+    t = torch.tensor([500])
+    with torch.no_grad():
+        a = net.time_film(t)
+        assert net.time_film(t) is a  # memoised at inference
+        net.t_mlp[2].bias.add_(1.0)  # a weight update invalidates it
+        b = net.time_film(t)
+    assert float((b - a).abs().min()) == pytest.approx(1.0)
+    net.train()
+    c = net.time_film(t)  # training: computed afresh, with gradients
+    assert c.requires_grad

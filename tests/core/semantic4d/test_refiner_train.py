@@ -152,3 +152,27 @@ def test_a_refiner_of_another_backbone_is_refused(tiny_refiner, tmp_path):
     model, _, _ = load_checkpoint(other)
     with pytest.raises(ConfigError, match="different backbone"):
         ev.resolve_refiner(model, res.exported)
+
+
+def test_pooled_refiner_trains_from_the_command(tiny_refiner, tiny_backbone, tmp_path):
+    from genie4d_ros.commands.train import register
+
+    _, d = tiny_refiner
+    (tmp_path / "p").mkdir()
+    shutil.copy(d / "cache.pt", tmp_path / "p" / "cache.pt")
+    p = argparse.ArgumentParser()
+    register(p)
+    a = p.parse_args(["refiner", "--out", str(tmp_path / "p"), "--config", "tiny", "--steps", "24",
+                      "--backbone", str(tiny_backbone), "--residual-pool", "4", "--ch0", "8", "--ch1", "16",
+                      "--quiet"])
+    assert a.func(a) == 0
+    blob = torch.load(tmp_path / "p" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert (blob["config"]["residual_pool"], blob["config"]["ch0"], blob["config"]["ch1"]) == (4, 8, 16)
+    losses = [r["loss"] for r in json.loads((tmp_path / "p" / "metrics.json").read_text())["rows"]]
+    assert sum(losses[-4:]) / 4 < 0.8 * sum(losses[:4]) / 4, losses
+    ref = load_refiner(tmp_path / "p" / "checkpoint.pt")
+    assert ref.net.state_shape(1, 48, 64) == (1, 6, 12, 16)
+    bad = p.parse_args(["refiner", "--out", str(tmp_path / "q"), "--config", "tiny", "--steps", "1",
+                        "--backbone", str(tiny_backbone), "--residual-pool", "3", "--quiet"])
+    with pytest.raises(ConfigError, match="residual_pool"):
+        bad.func(bad)

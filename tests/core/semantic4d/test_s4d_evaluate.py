@@ -9,6 +9,7 @@ from genie4d_core.semantic4d.evaluate import (
     apd_metrics,
     chamfer,
     ground_truth_clip,
+    klt_pixel_tracks,
     klt_tracks,
     query_pixels,
     sample_at,
@@ -69,6 +70,15 @@ def test_klt_baseline_tracks_a_short_clip():
     m = apd_metrics(klt_tracks(frames, clip, uv), g)
     assert m["apd_0.5"] > 70.0  # ground-truth depth and poses: mostly right over a short clip
     np.testing.assert_allclose(klt_tracks(frames, clip[:1], uv)[0], g[0], atol=1e-4)
+    # lifted with a reconstruction map instead: the ground-truth ^0X^j_j maps give the same tracks as depth + poses
+    px = klt_pixel_tracks(frames, clip, uv)
+    assert px[0].shape == (8, len(uv), 2) and px[1].shape == (8, len(uv)) and px[1][0].all()
+    by_map = klt_tracks(frames, clip, uv, recon=gt["recon"], pixel_tracks=px)
+    np.testing.assert_allclose(by_map[0], g[0], atol=1e-4)
+    assert apd_metrics(by_map, g)["apd_0.5"] == pytest.approx(m["apd_0.5"], abs=3.0)
+    # a wrong map gives wrong tracks (the lifting really reads the map)
+    flipped = gt["recon"][:, :, ::-1].copy()
+    assert apd_metrics(klt_tracks(frames, clip, uv, recon=flipped, pixel_tracks=px), g)["apd_0.5"] < 50.0
 
 
 def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
@@ -83,7 +93,9 @@ def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
           for v in ("baseline", "adapter_semloss")}
     cfg = EvalConfig(seeds=(1000,), duration_s=1.0, resolution_scale=0.1, clip_len=4, clips=((0, 2),), query_step=8)
     res = evaluate_semantic4d(ck, cfg)
-    assert set(res["variants"]) == {"classical", "baseline", "adapter_semloss"}  # absent variants are absent
+    # absent variants are absent; the KLT tracks lifted with the full model's geometry are there
+    assert set(res["variants"]) == {"classical", "classical_model_depth", "baseline", "adapter_semloss"}
+    assert "classical_model_depth" in res["benchmark"]
     for m in res["variants"].values():
         for k in ("apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic"):
             assert k in m
