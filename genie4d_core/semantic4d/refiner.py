@@ -210,7 +210,8 @@ def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class FiLMBlock(nn.Module):
-    """h + conv(SiLU(FiLM(GN(conv(SiLU(FiLM(GN h))))))); FiLM (γ, β) arrive as tensors broadcastable to h."""
+    """h + conv(SiLU(FiLM(GN(conv(SiLU(FiLM(GN h))))))); FiLM(x) = x·s + β with the scale s = 1 + γ and β given as
+    tensors broadcastable to h."""
 
     def __init__(self, ch: int, groups: int) -> None:
         super().__init__()
@@ -218,10 +219,10 @@ class FiLMBlock(nn.Module):
         self.c1 = nn.Conv2d(ch, ch, 3, padding=1)
         self.c2 = nn.Conv2d(ch, ch, 3, padding=1)
 
-    def forward(self, x: torch.Tensor, g1: torch.Tensor, b1: torch.Tensor, g2: torch.Tensor,
+    def forward(self, x: torch.Tensor, s1: torch.Tensor, b1: torch.Tensor, s2: torch.Tensor,
                 b2: torch.Tensor) -> torch.Tensor:
-        h = self.c1(nnf.silu(torch.addcmul(b1, self.n1(x), 1.0 + g1)))
-        h = self.c2(nnf.silu(torch.addcmul(b2, self.n2(h), 1.0 + g2)))
+        h = self.c1(nnf.silu(torch.addcmul(b1, self.n1(x), s1)))
+        h = self.c2(nnf.silu(torch.addcmul(b2, self.n2(h), s2)))
         return x + h
 
 
@@ -234,9 +235,9 @@ class Conditioning:
     c1: torch.Tensor
     """[B, ch1, H/2u, W/2u] additive level-1 feature (from F_fused and X_coarse)."""
     film1: torch.Tensor
-    """[B, 4·blocks1, ch1, H/2u, W/2u] spatial (γ, β) of the level-1 blocks' norms."""
+    """[B, 4·blocks1, ch1, H/2u, W/2u] spatial (1 + γ, β, 1 + γ, β per block) of the level-1 blocks' norms."""
     film0: torch.Tensor
-    """[B, 2, ch0, H/u, W/u] spatial (γ, β) of the output norm."""
+    """[B, 2, ch0, H/u, W/u] spatial (1 + γ, β) of the output norm."""
 
 
 class Denoiser(nn.Module):
@@ -287,6 +288,10 @@ class Denoiser(nn.Module):
         for m in (self.out, self.film0_c, self.film1_c, self.t_mlp[2]):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
+        # the "1 +" of every FiLM scale, added once per pair to the conditioning maps (not stored in checkpoints)
+        self.register_buffer("_one1", (torch.arange(4 * nb) % 2 == 0).float().view(1, 4 * nb, 1, 1, 1),
+                             persistent=False)
+        self.register_buffer("_one0", torch.tensor([1.0, 0.0]).view(1, 2, 1, 1, 1), persistent=False)
 
     def time_film(self, t: torch.Tensor) -> torch.Tensor:
         """t [B] -> [B, 4·blocks1·ch1 + 2·ch0] per-channel FiLM of the timestep. At inference (eval mode, no grad)
@@ -317,9 +322,9 @@ class Denoiser(nn.Module):
         if F.shape[-2:] != (h1, w1):
             F = nnf.interpolate(F, size=(h1, w1), mode="bilinear", align_corners=False)
         f = self.cond_f(torch.cat([F, nnf.avg_pool2d(c0, 2)], dim=1))
-        film1 = self.film1_c(f).view(B, 4 * self.cfg.blocks1, self.cfg.ch1, h1, w1)
+        film1 = self.film1_c(f).view(B, 4 * self.cfg.blocks1, self.cfg.ch1, h1, w1) + self._one1
         f_up = nnf.interpolate(f, scale_factor=2.0, mode="nearest")
-        film0 = self.film0_c(torch.cat([f_up, c0], dim=1)).view(B, 2, self.cfg.ch0, H // u, W // u)
+        film0 = self.film0_c(torch.cat([f_up, c0], dim=1)).view(B, 2, self.cfg.ch0, H // u, W // u) + self._one0
         return Conditioning(c0, self.c1_proj(f), film1, film0)
 
     def forward(self, z: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
@@ -333,8 +338,8 @@ class Denoiser(nn.Module):
         h1 = self.inp1(z) + cond.c1
         for k, blk in enumerate(self.blocks):
             h1 = blk(h1, f1[:, 4 * k], f1[:, 4 * k + 1], f1[:, 4 * k + 2], f1[:, 4 * k + 3])
-        h0 = self.inp0(z) + cond.c0 + nnf.interpolate(self.up(h1), scale_factor=2.0, mode="nearest")
-        h0 = nnf.silu(torch.addcmul(f0[:, 1], self.out_norm(h0), 1.0 + f0[:, 0]))
+        h0 = add_blocks(self.inp0(z) + cond.c0, self.up(h1), 2)  # + level 1, nearest-upsampled
+        h0 = nnf.silu(torch.addcmul(f0[:, 1], self.out_norm(h0), f0[:, 0]))
         return self.out(h0)
 
     def state_shape(self, B: int, H: int, W: int) -> tuple[int, int, int, int]:

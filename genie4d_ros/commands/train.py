@@ -3,7 +3,7 @@
     genie4d train semantic4d --config default --variant adapter_semloss --steps 3000 --out runs/s4d
     genie4d train semantic4d --config default --variant adapter --init-from runs/base/checkpoint.pt --out runs/ad
     genie4d train semantic4d --out runs/s4d --resume runs/s4d/checkpoint.pt --steps 6000
-    genie4d train refiner --out runs/refiner --steps 6000 --export runs/refiner/refiner.pt
+    genie4d train refiner --out runs/refiner --export runs/refiner/refiner.pt   # the shipped refiner.pt recipe
 
 Writes OUT/checkpoint.pt (model, optimizer, config, git hash, RNG states), OUT/metrics.csv and OUT/metrics.json
 (the refiner also OUT/cache.pt: the frozen backbone's outputs on the training pairs, reused by later runs).
@@ -117,10 +117,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--resume", help="continue this run from its checkpoint")
     r.add_argument("--export", help="also write a float16 copy without optimizer state here (what ships)")
     r.add_argument("--init-noise-scale", type=float,
-                   help="default temperature of the initial sampling noise stored in the checkpoint (default 1)")
+                   help="default temperature of the initial sampling noise stored in the checkpoint (default: the "
+                        "config's, 0.5)")
     r.add_argument("--residual-pool", type=int, metavar="P",
-                   help="diffuse the residual at 1/P resolution (P x P block means; a divisor of the unshuffle 4)")
-    r.add_argument("--ch0", type=int, help="denoiser channels at 1/4 resolution")
-    r.add_argument("--ch1", type=int, help="denoiser channels at 1/8 resolution")
+                   help="diffuse the residual at 1/P resolution (P x P block means; a divisor of the unshuffle 4; "
+                        "default: the config's, 4; 1 = every pixel)")
+    r.add_argument("--ch0", type=int, help="denoiser channels at 1/4 resolution (default: the config's, 16)")
+    r.add_argument("--ch1", type=int, help="denoiser channels at 1/8 resolution (default: the config's, 32)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_train_refiner)
