@@ -261,7 +261,8 @@ class Denoiser(nn.Module):
             raise ConfigError(f"refiner: residual_pool must be a positive divisor of unshuffle {cfg.unshuffle}, "
                               f"got {p!r}")
         self.cfg = cfg
-        self._t_memo: dict[tuple[int, ...], torch.Tensor] = {}
+        self._t_memo: dict = {}
+        """Inference memo of ``time_film``: timestep tuple -> FiLM, plus "version" (of the t-MLP weights)."""
         u, c0, c1, nb = cfg.unshuffle, cfg.ch0, cfg.ch1, cfg.blocks1
         self.s = u // p
         """Unshuffle factor of the state: the diffused [B, 6, H/p, W/p] residual is seen as [B, 6·s², H/u, W/u]."""
@@ -300,7 +301,10 @@ class Denoiser(nn.Module):
         if self.training or torch.is_grad_enabled():
             self._t_memo = {}
             return self.t_mlp(timestep_embedding(t, self.cfg.time_dim))
-        key = (tuple(t.tolist()), tuple(q._version for q in self.t_mlp.parameters()))
+        version = tuple(q._version for q in self.t_mlp.parameters())
+        if self._t_memo.get("version") != version:  # weights changed: forget every entry
+            self._t_memo = {"version": version}
+        key = tuple(t.tolist())
         hit = self._t_memo.get(key)
         if hit is None:
             hit = self._t_memo[key] = self.t_mlp(timestep_embedding(t, self.cfg.time_dim))

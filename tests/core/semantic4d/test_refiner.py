@@ -306,6 +306,7 @@ def test_timestep_film_memo_follows_the_weights():
         net.t_mlp[2].bias.add_(1.0)  # a weight update invalidates it
         b = net.time_film(t)
     assert float((b - a).abs().min()) == pytest.approx(1.0)
+    assert len(net._t_memo) == 2  # the stale entry is gone: the version and the new entry
     net.train()
     c = net.time_film(t)  # training: computed afresh, with gradients
     assert c.requires_grad
