@@ -126,9 +126,9 @@ def evaluate_on_perception(checkpoint: str | None = None, cfg: PerceptionEvalCon
     cfg = cfg or PerceptionEvalConfig()
     if not cfg.seeds or min(cfg.seeds) < 0 or cfg.duration_s <= 0 or cfg.match_m <= 0:
         raise ConfigError(f"perception evaluation: need seeds >= 0, duration_s > 0 and match_m > 0, got {cfg}")
-    probe = WorldModelRunner.from_checkpoint(checkpoint)
-    step_s = probe.step_s
-    n_codes = probe.codebook_size
+    loaded = WorldModelRunner.from_checkpoint(checkpoint)  # loaded once; each path of each seed gets fresh state
+    step_s = loaded.step_s
+    n_codes = loaded.codebook_size
     per_path = {"perception": _Scorer(), "ground_truth_points": _Scorer()}
     n_true = 0
     steps = 0
@@ -142,8 +142,7 @@ def evaluate_on_perception(checkpoint: str | None = None, cfg: PerceptionEvalCon
         frame_t = seq.t_s(seq.frame_times_ns())
         s4d = Semantic4DRunner(runner_cfg if runner_cfg is not None else
                                RunnerConfig(max_points=cfg.max_points, reanchor_every=cfg.reanchor_every))
-        runners = {"perception": WorldModelRunner.from_checkpoint(checkpoint),
-                   "ground_truth_points": WorldModelRunner.from_checkpoint(checkpoint)}
+        runners = {name: WorldModelRunner(loaded.model, step_s, loaded.n_points) for name in per_path}
         bar = range(n_steps)
         if progress:
             from tqdm import tqdm
