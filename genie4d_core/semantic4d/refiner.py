@@ -240,6 +240,21 @@ class Conditioning:
     """[B, 2, ch0, H/u, W/u] spatial (1 + γ, β) of the output norm."""
 
 
+def check_config(cfg: RefinerConfig) -> RefinerConfig:
+    """ConfigError unless the denoiser's sizes fit together (widths, blocks, residual_pool); returns cfg."""
+    if cfg.groups < 1 or cfg.ch0 < cfg.groups or cfg.ch1 < cfg.groups or cfg.ch0 % cfg.groups \
+            or cfg.ch1 % cfg.groups:
+        raise ConfigError(f"refiner: ch0 {cfg.ch0} and ch1 {cfg.ch1} must be positive multiples of groups "
+                          f"{cfg.groups}")
+    if cfg.blocks1 < 1:
+        raise ConfigError(f"refiner: blocks1 must be >= 1, got {cfg.blocks1}")
+    p = cfg.residual_pool
+    if isinstance(p, bool) or not isinstance(p, int) or p < 1 or cfg.unshuffle % p:
+        raise ConfigError(f"refiner: residual_pool must be a positive divisor of unshuffle {cfg.unshuffle}, "
+                          f"got {p!r}")
+    return cfg
+
+
 class Denoiser(nn.Module):
     """ε_θ(z_t, t, c) in x0-parameterisation: the network f_θ predicts x̂0 and ε̂ = (z_t − sqrt(ᾱ_t)·x̂0)/sqrt(1 − ᾱ_t)
     (``Refiner.eps``). z_t [B, 6, H, W] -> x̂0 [B, 6, H, W].
@@ -252,14 +267,8 @@ class Denoiser(nn.Module):
 
     def __init__(self, cfg: RefinerConfig) -> None:
         super().__init__()
-        if cfg.ch0 % cfg.groups or cfg.ch1 % cfg.groups:
-            raise ConfigError(f"refiner: groups {cfg.groups} must divide ch0 {cfg.ch0} and ch1 {cfg.ch1}")
-        if cfg.blocks1 < 1:
-            raise ConfigError(f"refiner: blocks1 must be >= 1, got {cfg.blocks1}")
+        check_config(cfg)
         p = cfg.residual_pool
-        if isinstance(p, bool) or not isinstance(p, int) or p < 1 or cfg.unshuffle % p:
-            raise ConfigError(f"refiner: residual_pool must be a positive divisor of unshuffle {cfg.unshuffle}, "
-                              f"got {p!r}")
         self.cfg = cfg
         self._t_memo: dict = {}
         """Inference memo of ``time_film``: timestep tuple -> FiLM, plus "version" (of the t-MLP weights)."""

@@ -29,6 +29,7 @@ from genie4d_core.semantic4d.refiner import (
     Denoiser,
     RefinerConfig,
     backbone_fingerprint,
+    check_config,
     linear_schedule,
     pointmap_scale,
     q_sample,
@@ -300,6 +301,7 @@ def train_refiner(cfg: RefinerTrainConfig, out_dir: str | Path, *, backbone: str
     seed_everything(cfg.seed)
     if cfg.steps < 1 or cfg.batch < 1:
         raise ConfigError(f"refiner training needs steps >= 1 and batch >= 1, got {cfg.steps} and {cfg.batch}")
+    check_config(cfg.refiner)  # before the minutes-long cache build
     t_cache = time.perf_counter()
     cpath = out / "cache.pt"
     cache = load_cache(cpath) if not isinstance(backbone, tuple) else None

@@ -281,6 +281,9 @@ def test_pooled_state_target_is_the_weighted_block_mean():
     for bad in (0, 3, 8, 2.0, True):
         with pytest.raises(ConfigError, match="residual_pool"):
             Denoiser(RefinerConfig(token_dim=32, ch0=16, ch1=32, residual_pool=bad))
+    for ch0, ch1 in ((0, 32), (16, -8), (12, 32)):  # widths from --ch0 / --ch1
+        with pytest.raises(ConfigError, match="positive multiples of groups"):
+            Denoiser(RefinerConfig(token_dim=32, ch0=ch0, ch1=ch1))
 
 
 def test_pooled_refiner_with_oracle_adds_the_block_residual():

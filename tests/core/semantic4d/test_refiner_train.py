@@ -176,3 +176,8 @@ def test_pooled_refiner_trains_from_the_command(tiny_refiner, tiny_backbone, tmp
                         "--backbone", str(tiny_backbone), "--residual-pool", "3", "--quiet"])
     with pytest.raises(ConfigError, match="residual_pool"):
         bad.func(bad)
+    bad = p.parse_args(["refiner", "--out", str(tmp_path / "w"), "--config", "tiny", "--steps", "1",
+                        "--backbone", str(tiny_backbone), "--ch0", "0", "--quiet"])
+    with pytest.raises(ConfigError, match="positive multiples"):
+        bad.func(bad)
+    assert not (tmp_path / "q" / "cache.pt").exists() and not (tmp_path / "w" / "cache.pt").exists()  # refused first
