@@ -169,6 +169,7 @@ class DenseBA:
         self._dis = cv2.DISOpticalFlow_create(c.dis_preset)
         self._frames: deque[dict] = deque(maxlen=c.window)
         self._flow_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._dis_cache: dict[tuple[int, int], np.ndarray] = {}
         v, u = np.mgrid[0:self.h, 0:self.w].astype(np.float64)
         self._uv = np.stack([u.ravel(), v.ravel()], -1)  # (P, 2)
         Kinv = np.linalg.inv(self.K)
@@ -203,18 +204,26 @@ class DenseBA:
                              "rho": rho0, "rho_prior": rho0.copy()})
         live = {id(f) for f in self._frames}
         self._flow_cache = {k: v for k, v in self._flow_cache.items() if k[0] in live and k[1] in live}
+        self._dis_cache = {k: v for k, v in self._dis_cache.items() if k[0] in live and k[1] in live}
         if len(self._frames) < 2:
             return None
         return self.solve()
 
     # ------------------------------------------------------------------ graph and flow
+    def _dis_flow(self, fi: dict, fj: dict) -> np.ndarray:
+        """Raw DIS flow i→j at the flow resolution (fh, fw, 2), cached: edge (i, j) needs it forward and edge (j, i)
+        backward, so each ordered pair is computed once."""
+        key = (id(fi), id(fj))
+        if key not in self._dis_cache:
+            self._dis_cache[key] = self._dis.calc(fi["gray"], fj["gray"], None)
+        return self._dis_cache[key]
+
     def _flow(self, fi: dict, fj: dict) -> tuple[np.ndarray, np.ndarray]:
         """Flow i→j on the BA grid (P, 2) [grid px] and its forward–backward weight (P,)."""
         key = (id(fi), id(fj))
         if key in self._flow_cache:
             return self._flow_cache[key]
-        f_ij = self._dis.calc(fi["gray"], fj["gray"], None)
-        f_ji = self._dis.calc(fj["gray"], fi["gray"], None)
+        f_ij, f_ji = self._dis_flow(fi, fj), self._dis_flow(fj, fi)
         s = self.w / self.fw
         # Resample to the grid: grid pixel (u, v) sits at flow-res ((u + 0.5)/s - 0.5, ...).
         mx = ((self._uv[:, 0] + 0.5) / s - 0.5).astype(np.float32).reshape(self.h, self.w)

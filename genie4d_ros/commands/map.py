@@ -13,7 +13,11 @@ median for the VIO's sparse landmarks in view of each keyframe) and ``vio_landma
 labels (synthetic presets) ``psnr_static_db`` and ``depth_abs_rel_static`` score only the pixels on no moving object
 (a static map cannot show those). ``--refine N`` runs N extra steps over all keyframes after the sequence (learning
 rates falling to ``--refine-final-lr`` times their values); ``before_refine`` then holds the scores of the on-line
-map and ``refine_seconds`` the extra time (not in ``seconds_per_keyframe``).
+map and ``refine_seconds`` the extra time (not in ``seconds_per_keyframe``). With the per-keyframe exposure
+(``--exposure``, the default) a held-out frame is rendered at the exposure interpolated in time between the keyframes
+around it (``GaussianMapper.exposure_at``; its own image is not used) and ``psnr_neutral_exposure_db`` scores the
+render at the neutral exposure the colours are learnt in. The dense BA's flow is computed at full resolution by
+default (``--ba-flow-downscale``) and sampled on its 1/8 depth grid.
 Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 """
 from __future__ import annotations
@@ -30,6 +34,9 @@ from pathlib import Path
 import numpy as np
 
 PRESETS = ("euroc", "tum-dynamic", "phone")
+DEFAULT_FLOW_DOWNSCALE = 1
+"""Dense-BA flow at full resolution, sampled on the BA's 1/8 grid (dev seed 7, 20 s, BA depth median AbsRel at
+flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; README)."""
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -44,8 +51,13 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ba-window", type=int, default=6, help="dense-BA keyframe window (at least 2)")
     parser.add_argument("--ba-iters", type=int, default=6, help="dense-BA Gauss-Newton iterations per keyframe")
     parser.add_argument("--ba-downscale", type=int, default=8, help="dense-BA depth grid = image / this")
-    parser.add_argument("--exposure", action="store_true",
-                        help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style)")
+    parser.add_argument("--ba-flow-downscale", type=int, default=DEFAULT_FLOW_DOWNSCALE,
+                        help="dense-BA optical flow at image / this (finer flow: more accurate, slower BA)")
+    parser.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=True,
+                        help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style; on by "
+                             "default, --no-exposure: off); "
+                             "held-out frames are then rendered at the exposure interpolated in time between the "
+                             "keyframes around them (psnr_neutral_exposure_db: without it)")
     parser.add_argument("--fill-depth-px", type=int, default=0,
                         help="fill depth holes within this many mapping pixels of a measured depth (nearest value, "
                              "low confidence; 0 = off)")
@@ -89,7 +101,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
 
     pin, undistort = _undistorter(camera)
     vio = VioPipeline(camera, imu_noise)
-    ba = DenseBA(pin, DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale))
+    ba = DenseBA(pin, DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale,
+                                    flow_downscale=args.ba_flow_downscale))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
                                                exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
                                                fill_depth_px=args.fill_depth_px))
@@ -213,10 +226,13 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
 
     def evaluate_holdout() -> dict:
         psnrs, psnrs_exp, psnrs_static, rels, rels_static, renders = [], [], [], [], [], []
+        psnrs_neutral: list[float] = []
         for t_ns, img, T_wc in holdout:
             r = mapper.render(T_wc, ev_w, ev_h, ev_K)
             tgt = cv2.resize(to_rgb_float(img), (ev_w, ev_h), interpolation=cv2.INTER_AREA)
-            pred = r.color.clamp(0, 1).numpy()
+            if args.exposure:  # the colours are learnt at a neutral exposure: also score that render
+                psnrs_neutral.append(psnr(r.color.clamp(0, 1).numpy(), tgt))
+            pred = mapper.expose(r.color, t_ns).clamp(0, 1).numpy()
             psnrs.append(psnr(pred, tgt))
             # The map cannot know a held-out frame's auto-exposure: also score after the best gain + bias (2 numbers).
             A = np.c_[pred.ravel(), np.ones(pred.size)]
@@ -238,6 +254,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             renders.append((t_ns, pred, tgt))
         mean = lambda v: float(np.mean(v)) if v else None  # noqa: E731
         return {"psnr_db": mean(psnrs), "psnr_exposure_aligned_db": mean(psnrs_exp),
+                "psnr_neutral_exposure_db": mean(psnrs_neutral),
                 "psnr_static_db": mean(psnrs_static), "depth_abs_rel": mean(rels),
                 "depth_abs_rel_static": mean(rels_static), "renders": renders}
 
@@ -293,9 +310,9 @@ def run_map(args: argparse.Namespace) -> int:
                           f"{args.refine_final_lr})")
     if args.fill_depth_px < 0:
         raise ConfigError(f"--fill-depth-px must be >= 0 (0 = off), got {args.fill_depth_px}")
-    if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1:
-        raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0 and --ba-downscale >= 1 (got {args.ba_window}, "
-                          f"{args.ba_iters}, {args.ba_downscale})")
+    if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1 or args.ba_flow_downscale < 1:
+        raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0, --ba-downscale and --ba-flow-downscale >= 1 "
+                          f"(got {args.ba_window}, {args.ba_iters}, {args.ba_downscale}, {args.ba_flow_downscale})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.source in PRESETS:
@@ -322,7 +339,8 @@ def run_map(args: argparse.Namespace) -> int:
         both = (np.concatenate([tgt, pred], 1) * 255).astype(np.uint8)
         cv2.imwrite(str(out / "renders" / f"{t_ns}.png"), cv2.cvtColor(both, cv2.COLOR_RGB2BGR))
     res.update({"source": args.source, "wall_s": wall, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-                "dense_ba": {"window": args.ba_window, "iterations": args.ba_iters, "downscale": args.ba_downscale},
+                "dense_ba": {"window": args.ba_window, "iterations": args.ba_iters, "downscale": args.ba_downscale,
+                             "flow_downscale": args.ba_flow_downscale},
                 "command": "genie4d map " + " ".join(sys.argv[2:])})
     (out / "map.json").write_text(json.dumps(res, indent=2))
     fmt = lambda x, s: "-" if x is None else format(x, s)  # noqa: E731

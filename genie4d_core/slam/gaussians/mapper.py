@@ -257,6 +257,28 @@ class GaussianMapper:
         T_cw = torch.from_numpy(np.linalg.inv(T)).float()
         return MapKeyframe(int(t_ns), torch.from_numpy(rgb), depth_t, conf_t, normals, T_cw)
 
+    def exposure_at(self, t_ns: int) -> tuple[float, float]:
+        """(log-gain a, bias b) of the camera's exposure at ``t_ns``: linear in time between the learnt exposures of
+        the keyframes around it (the nearest one's outside their span); (0, 0) — the neutral exposure the colours
+        are learnt in — when ``config.exposure`` is off or no keyframe is in. Auto-exposure drifts slowly, so a
+        frame between two keyframes is rendered as the camera most likely exposed it (a held-out frame's own image
+        is not used)."""
+        if not self.config.exposure or not self.keyframes:
+            return 0.0, 0.0
+        t = np.array([k.t_ns for k in self.keyframes], dtype=np.float64)
+        ex = np.stack([k.exposure.detach().numpy() for k in self.keyframes]).astype(np.float64)
+        order = np.argsort(t, kind="stable")
+        t, ex = t[order], ex[order]
+        return float(np.interp(float(t_ns), t, ex[:, 0])), float(np.interp(float(t_ns), t, ex[:, 1]))
+
+    def expose(self, color: torch.Tensor, t_ns: int) -> torch.Tensor:
+        """A render's colour (..., 3) as the camera would record it at ``t_ns`` (``exposure_at``): e^a · colour + b;
+        unchanged when ``config.exposure`` is off."""
+        if not self.config.exposure:
+            return color
+        a, b = self.exposure_at(t_ns)
+        return math.exp(a) * color + b
+
     def render(self, T_world_cam: np.ndarray, width: int | None = None, height: int | None = None,
                K: np.ndarray | None = None) -> RenderOutput:
         """Render the map (no grad) from T_world_cam (4, 4), by default at the mapping resolution and intrinsics."""

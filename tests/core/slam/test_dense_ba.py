@@ -121,3 +121,31 @@ def test_consistency_filter_drops_depth_the_window_disagrees_with(seq):
     good = (depth[1] > 0) & ~block.ravel()
     assert (out[1][good] > 0).mean() > 0.5  # ... most of the rest of that keyframe survives
     np.testing.assert_array_equal(out[out > 0], bad[out > 0])  # kept depths are unchanged
+
+
+def test_dis_flow_runs_once_per_ordered_pair(seq):
+    """Edges (i, j) and (j, i) need the same two raw flows (forward and backward check): each ordered keyframe pair
+    is computed once per window, and the cache forgets keyframes that left the window."""
+    import cv2
+
+    ba = DenseBA(seq.camera, DenseBAConfig(window=3, iterations=1))
+    calls = []
+
+    class Counting:
+        def __init__(self, dis):
+            self.dis = dis
+
+        def calc(self, a, b, flow):
+            calls.append((a.tobytes().__hash__(), b.tobytes().__hash__()))
+            return self.dis.calc(a, b, flow)
+
+    ba._dis = Counting(cv2.DISOpticalFlow_create(ba.config.dis_preset))
+    for k in (100, 104, 108, 112):
+        f = seq.render_frame(k)
+        ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
+    assert len(calls) == len(set(calls))  # never the same ordered pair twice
+    live = {id(f) for f in ba._frames}
+    assert ba._dis_cache and all(i in live and j in live for i, j in ba._dis_cache)
+    fi, fj = ba._frames[0], ba._frames[1]
+    np.testing.assert_array_equal(ba._dis_flow(fi, fj), cv2.DISOpticalFlow_create(ba.config.dis_preset).calc(
+        fi["gray"], fj["gray"], None))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -165,3 +166,25 @@ def test_filled_depth_seeds_where_the_measured_depth_has_holes(seq):
     for bad in ({"fill_depth_px": -1}, {"fill_confidence": 1.5}):
         with pytest.raises(MapperError, match="fill_depth_px"):
             _mapper(seq, **bad)
+
+
+def test_exposure_at_interpolates_the_keyframes_exposure_in_time(seq):
+    """A frame between two keyframes is exposed as the linear blend of theirs (nearest outside their span); colours
+    pass unchanged when the option is off."""
+    m = _mapper(seq, iters_per_keyframe=0, densify_every=0, exposure=True)
+    f = seq.render_frame(30)
+    m.add_keyframe(1_000, f.image, f.T_world_cam, f.depth_m)
+    m.add_keyframe(3_000, f.image, f.T_world_cam, f.depth_m)
+    with torch.no_grad():
+        m.keyframes[0].exposure.copy_(torch.tensor([0.0, 0.1]))
+        m.keyframes[1].exposure.copy_(torch.tensor([math.log(2.0), -0.1]))
+    a, b = m.exposure_at(1_500)
+    assert a == pytest.approx(0.25 * math.log(2.0)) and b == pytest.approx(0.05)
+    assert m.exposure_at(0) == pytest.approx((0.0, 0.1))  # the nearest keyframe's outside their span
+    assert m.exposure_at(9_000) == pytest.approx((math.log(2.0), -0.1))
+    c = torch.full((2, 2, 3), 0.25)
+    assert torch.allclose(m.expose(c, 3_000), torch.full((2, 2, 3), 0.4))
+    off = _mapper(seq, iters_per_keyframe=0, densify_every=0)
+    assert off.exposure_at(5) == (0.0, 0.0)
+    off.add_keyframe(1_000, f.image, f.T_world_cam, f.depth_m)
+    assert off.expose(c, 1_000) is c

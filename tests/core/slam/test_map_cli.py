@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+from genie4d_ros.commands.map import DEFAULT_FLOW_DOWNSCALE
+
 SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--downscale", "8", "--iters", "1",
          "--holdout-every", "4"]
 
@@ -14,7 +16,8 @@ SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--dow
 @pytest.mark.parametrize("depth", ["dense_ba", "sensor"])
 def test_map_cli_writes_map_and_figures(tmp_path, depth):
     # the sensor run is also scored at twice the mapping resolution (--eval-downscale) and refined at the end
-    extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else []
+    # (with the default --exposure: held-out frames rendered at the exposure interpolated between keyframes)
+    extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else ["--no-exposure"]
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, *extra, "--depth", depth, "--out",
                            str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -27,22 +30,25 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     assert res["psnr_static_db"] > 5 and 0 < res["depth_abs_rel_static"] < 1
     assert res["seconds_per_keyframe"] > 0 and res["keyframe_interval_s"] > 0
     assert 0 < res["vio_landmark_depth_abs_rel"] < 1 and res["vio_landmarks_per_keyframe"] > 0
-    assert res["dense_ba"] == {"window": 6, "iterations": 6, "downscale": 8}
+    assert res["dense_ba"] == {"window": 6, "iterations": 6, "downscale": 8, "flow_downscale": DEFAULT_FLOW_DOWNSCALE}
     w, h = res["map_resolution"]
     assert res["eval_resolution"] == ([2 * w, 2 * h] if depth == "sensor" else [w, h])
     if depth == "dense_ba":  # scored against the synthetic ground-truth depth
         assert 0 < res["dense_ba_depth_abs_rel"] < 1 and 0 < res["dense_ba_depth_coverage"] <= 1
         assert res["before_refine"] is None and res["refine_steps"] == 0
+        assert res["psnr_neutral_exposure_db"] is None  # --no-exposure: one render per frame
     else:
         assert res["dense_ba_depth_abs_rel"] is None and res["dense_ba_depth_coverage"] is None
         # one step per keyframe leaves the map under-fitted: 30 more steps over all keyframes must show on held-out
         assert res["refine_steps"] == 30 and res["refine_seconds"] > 0
         assert res["psnr_db"] > res["before_refine"]["psnr_db"] + 0.2, (res["before_refine"], res["psnr_db"])
+        assert res["psnr_neutral_exposure_db"] > 5
 
 
 @pytest.mark.parametrize(("flags", "message"), [(["--ba-window", "1"], "--ba-window must be >= 2"),
                                                (["--refine-final-lr", "0"], "--refine-final-lr in (0, 1]"),
-                                               (["--fill-depth-px", "-2"], "--fill-depth-px must be >= 0")])
+                                               (["--fill-depth-px", "-2"], "--fill-depth-px must be >= 0"),
+                                               (["--ba-flow-downscale", "0"], "--ba-flow-downscale >= 1")])
 def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
                            *flags], capture_output=True, text=True, timeout=120)
