@@ -1,7 +1,7 @@
 """Benchmark of the Gaussian map (issue #6): held-out PSNR, depth AbsRel vs ground truth, dense-BA depth AbsRel,
 seconds per keyframe vs the keyframe interval, and a rasterizer throughput table (Gaussians × resolution → ms fwd/bwd).
 
-    .venv/bin/python benchmarks/bench_gaussians.py [--duration 30] [--seed 0] [--skip-map] [--iters 4] [--refine 1200]
+    .venv/bin/python benchmarks/bench_gaussians.py [--duration 30] [--seed 0] [--skip-map] [--iters 1] [--refine 1200]
 
 ``--refine N`` adds N optimisation steps over all keyframes after the sequence (``genie4d map --refine``); the
 on-line scores are then under ``before_refine`` and the extra time under ``refine_seconds``.
@@ -68,7 +68,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--iters", type=int, default=4)
+    ap.add_argument("--iters", type=int, default=1, help="on-line steps per keyframe (1: chosen on dev seed 7)")
     ap.add_argument("--downscale", type=int, default=4)
     ap.add_argument("--skip-map", action="store_true")
     ap.add_argument("--refine", type=int, default=1200,

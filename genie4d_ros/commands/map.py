@@ -47,7 +47,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth", choices=("dense_ba", "sensor"), default="dense_ba",
                         help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
-    parser.add_argument("--iters", type=int, default=4, help="mapper optimisation steps per keyframe")
+    parser.add_argument("--iters", type=int, default=1,
+                        help="mapper optimisation steps per keyframe (on-line; the final --refine does the fitting)")
     parser.add_argument("--ba-window", type=int, default=6, help="dense-BA keyframe window (at least 2)")
     parser.add_argument("--ba-iters", type=int, default=6, help="dense-BA Gauss-Newton iterations per keyframe")
     parser.add_argument("--ba-downscale", type=int, default=8, help="dense-BA depth grid = image / this")
@@ -61,7 +62,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fill-depth-px", type=int, default=0,
                         help="fill depth holes within this many mapping pixels of a measured depth (nearest value, "
                              "low confidence; 0 = off)")
-    parser.add_argument("--refine", type=int, default=0, help="extra steps over all keyframes at the end")
+    parser.add_argument("--refine", type=int, default=1200,
+                        help="extra steps over all keyframes at the end (0 = the on-line map only)")
     parser.add_argument("--refine-final-lr", type=float, default=0.1,
                         help="the refinement's learning rates fall log-linearly to this fraction (0 < x <= 1)")
     parser.add_argument("--eval-downscale", type=int, default=0,

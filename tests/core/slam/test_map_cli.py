@@ -17,7 +17,7 @@ SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--dow
 def test_map_cli_writes_map_and_figures(tmp_path, depth):
     # the sensor run is also scored at twice the mapping resolution (--eval-downscale) and refined at the end
     # (with the default --exposure: held-out frames rendered at the exposure interpolated between keyframes)
-    extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else ["--no-exposure"]
+    extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else ["--no-exposure", "--refine", "0"]
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, *extra, "--depth", depth, "--out",
                            str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
