@@ -257,7 +257,7 @@ def check_config(cfg: RefinerConfig) -> RefinerConfig:
 
 class Denoiser(nn.Module):
     """ε_θ(z_t, t, c) in x0-parameterisation: the network f_θ predicts x̂0 and ε̂ = (z_t − sqrt(ᾱ_t)·x̂0)/sqrt(1 − ᾱ_t)
-    (``Refiner.eps``). z_t [B, 6, H, W] -> x̂0 [B, 6, H, W].
+    (``ddim_step_x0``). z_t [B, 6, H, W] -> x̂0 [B, 6, H, W].
 
     Heavy part, once per pair (``condition``): X_coarse -> level-0 features (u x u patches, two 3x3 convs); fused
     tokens of both frames + pooled level-0 features -> level-1 features (two 3x3 convs) -> additive features and
@@ -365,9 +365,13 @@ class Denoiser(nn.Module):
         [B, 6·s², H/u, W/u] patch-space state (a permutation: i.i.d. noise stays i.i.d.)."""
         return nnf.pixel_unshuffle(x, self.s)
 
+    def state_maps(self, x: torch.Tensor) -> torch.Tensor:
+        """Patch-space state -> [B, 6, H/p, W/p] maps at the state's resolution (inverse of ``to_patches``)."""
+        return x if self.s == 1 else nnf.pixel_shuffle(x, self.s)
+
     def from_patches(self, x: torch.Tensor) -> torch.Tensor:
         """Patch-space state -> [B, 6, H, W] pixel maps (block-constant for residual_pool > 1)."""
-        y = x if self.s == 1 else nnf.pixel_shuffle(x, self.s)
+        y = self.state_maps(x)
         p = self.cfg.residual_pool
         return y if p == 1 else nnf.interpolate(y, scale_factor=float(p), mode="nearest")
 
@@ -446,12 +450,6 @@ class Refiner:
         self.path: Path | None = None
         """The checkpoint it was loaded from."""
 
-    def eps(self, z: torch.Tensor, t: int, cond: Conditioning) -> torch.Tensor:
-        """ε_θ(z_t, t, c) = (z_t − sqrt(ᾱ_t)·f_θ(z_t, t, c))/sqrt(1 − ᾱ_t); z [B, 6·s², H/u, W/u] patch space."""
-        ab = float(self.schedule.alphas_bar[t])
-        x0 = self.net(z, torch.full((z.shape[0],), t, dtype=torch.long), cond)
-        return (z - math.sqrt(ab) * x0) / math.sqrt(1.0 - ab)
-
     @torch.no_grad()
     def refine_residual(self, xc: torch.Tensor, F_i: torch.Tensor, F_j: torch.Tensor, steps: int | None = None,
                         eta: float | None = None, noise_scale: float | None = None) -> torch.Tensor:
@@ -505,12 +503,8 @@ class Refiner:
             raise ConfigError(f"refiner: fused tokens have width {Fi.shape[1]}, the refiner was trained on "
                               f"{self.cfg.token_dim} (RefinerConfig.token_dim)")
         xc = torch.cat([Xt, Xr], dim=1).float()
-        d = self.refine_state(xc, Fi, Fj, K, eta, noise_scale).to(Xt.dtype)
+        d = self.net.state_maps(self.refine_state(xc, Fi, Fj, K, eta, noise_scale).to(Xt.dtype))  # [B, 6, H/p, W/p]
         p = self.cfg.residual_pool
-        if p == 1:
-            d = self.net.from_patches(d)
-            return replace(out, X_track=Xt + d[:, :3], X_recon=Xr + d[:, 3:])
-        d = nnf.pixel_shuffle(d, self.net.s) if self.net.s > 1 else d  # [B, 6, H/p, W/p] block residuals
         return replace(out, X_track=add_blocks(Xt, d[:, :3], p), X_recon=add_blocks(Xr, d[:, 3:], p))
 
     def parameter_count(self) -> int:
