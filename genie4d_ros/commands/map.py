@@ -49,8 +49,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
     parser.add_argument("--iters", type=int, default=1,
                         help="mapper optimisation steps per keyframe (on-line; the final --refine does the fitting)")
+    parser.add_argument("--keyframe-stride", type=int, default=1,
+                        help="map every N-th VIO keyframe (dense BA and mapper; 1 = all): a longer mapping-keyframe "
+                             "interval for the same per-keyframe cost")
     parser.add_argument("--ba-window", type=int, default=6, help="dense-BA keyframe window (at least 2)")
-    parser.add_argument("--ba-iters", type=int, default=6, help="dense-BA Gauss-Newton iterations per keyframe")
+    parser.add_argument("--ba-iters", type=int, default=3, help="dense-BA Gauss-Newton iterations per keyframe")
     parser.add_argument("--ba-downscale", type=int, default=8, help="dense-BA depth grid = image / this")
     parser.add_argument("--ba-flow-downscale", type=int, default=DEFAULT_FLOW_DOWNSCALE,
                         help="dense-BA optical flow at image / this (finer flow: more accurate, slower BA)")
@@ -114,7 +117,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     waiting_depth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     holdout: list[tuple[int, np.ndarray, np.ndarray]] = []
     t_ba = t_map = 0.0
-    n_kf = n_frames = 0
+    n_kf = n_frames = n_map_kf = 0
     rejected = 0
     first_t = last_t = None
     count = 0
@@ -190,6 +193,9 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             T_cw = np.linalg.inv(T_wc)
             p_c = lm_w @ T_cw[:3, :3].T + T_cw[:3, 3]
             lm_by_t[s.t_ns] = p_c[p_c[:, 2] > 0.05]
+        if (n_kf - 1) % args.keyframe_stride:
+            continue  # not a mapping keyframe (--keyframe-stride)
+        n_map_kf += 1
         if args.depth == "sensor":
             d = depth_by_t.get(s.t_ns)
             if d is None:
@@ -288,12 +294,13 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             "vio_landmark_depth_abs_rel": float(np.mean(lm_rel)) if lm_rel else None,
             "vio_landmarks_per_keyframe": float(np.mean(lm_count)) if lm_count else None,
             "num_gaussians": len(mapper.model),
-            "keyframes": n_kf, "keyframes_mapped": len(mapper.keyframes), "keyframes_rejected": rejected,
+            "keyframes": n_kf, "map_keyframes": n_map_kf, "keyframe_stride": args.keyframe_stride,
+            "keyframes_mapped": len(mapper.keyframes), "keyframes_rejected": rejected,
             "frames": n_frames, "holdout_frames": len(holdout),
-            "seconds_per_keyframe": (t_ba + t_map) / max(1, n_kf),
-            "seconds_per_keyframe_dense_ba": t_ba / max(1, n_kf),
+            "seconds_per_keyframe": (t_ba + t_map) / max(1, n_map_kf),
+            "seconds_per_keyframe_dense_ba": t_ba / max(1, n_map_kf),
             "seconds_per_keyframe_mapper": t_map / max(1, len(mapper.keyframes)),
-            "keyframe_interval_s": duration / max(1, n_kf), "refine_steps": args.refine, "refine_seconds": t_refine,
+            "keyframe_interval_s": duration / max(1, n_map_kf), "refine_steps": args.refine, "refine_seconds": t_refine,
             "map_resolution": [mapper.width, mapper.height], "eval_resolution": [ev_w, ev_h],
             "depth_source": args.depth}
 
@@ -312,6 +319,8 @@ def run_map(args: argparse.Namespace) -> int:
                           f"{args.refine_final_lr})")
     if args.fill_depth_px < 0:
         raise ConfigError(f"--fill-depth-px must be >= 0 (0 = off), got {args.fill_depth_px}")
+    if args.keyframe_stride < 1:
+        raise ConfigError(f"--keyframe-stride must be >= 1 (1 = every VIO keyframe), got {args.keyframe_stride}")
     if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1 or args.ba_flow_downscale < 1:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0, --ba-downscale and --ba-flow-downscale >= 1 "
                           f"(got {args.ba_window}, {args.ba_iters}, {args.ba_downscale}, {args.ba_flow_downscale})")

@@ -149,3 +149,41 @@ def test_dis_flow_runs_once_per_ordered_pair(seq):
     fi, fj = ba._frames[0], ba._frames[1]
     np.testing.assert_array_equal(ba._dis_flow(fi, fj), cv2.DISOpticalFlow_create(ba.config.dis_preset).calc(
         fi["gray"], fj["gray"], None))
+
+
+def test_jacobians_match_finite_differences(seq):
+    """The closed-form ∂r/∂ξ_j, ∂r/∂ξ_i = −(∂r/∂ξ_j) Ad(T_ji) and ∂r/∂ρ_i of the solver against central differences of
+    the residual (left perturbation exp(ξ) · T_cam_world, ξ = (v, ω))."""
+    from genie4d_core.slam.dense_ba import _se3_left_update
+
+    ba = DenseBA(seq.camera, DenseBAConfig())
+    rng = np.random.default_rng(3)
+    fr = [seq.render_frame(k) for k in (100, 106)]
+    T_cw = np.stack([np.linalg.inv(f.T_world_cam) for f in fr])
+    P = ba.h * ba.w
+    rho = 1.0 / rng.uniform(2.0, 6.0, (2, P))
+    edges = np.array([[0, 1], [1, 0]])
+    targets = rng.normal(0, 5, (2, 2, P)) + ba._uv.T[None]
+    wflow = np.ones((2, P))
+    r, _, Jj, Ad, Jr, _ = ba._linearise(edges, targets, wflow, T_cw, rho)
+    px = rng.choice(P, 40, replace=False)
+    eps = 1e-6
+    for e, (i, j) in enumerate(edges):
+        Ji = -np.einsum("acp,ab->bcp", Jj[e], Ad[e])  # (6, 2, P)
+        for k in range(6):
+            xi = np.zeros(6)
+            xi[k] = eps
+            for frame, J in ((j, Jj[e]), (i, Ji)):
+                Tp, Tm = T_cw.copy(), T_cw.copy()
+                Tp[frame] = _se3_left_update(T_cw[frame], xi)
+                Tm[frame] = _se3_left_update(T_cw[frame], -xi)
+                rp = ba._linearise(edges[e:e + 1], targets[e:e + 1], wflow[e:e + 1], Tp, rho)[0][0]
+                rm = ba._linearise(edges[e:e + 1], targets[e:e + 1], wflow[e:e + 1], Tm, rho)[0][0]
+                np.testing.assert_allclose(J[k][:, px], ((rp - rm) / (2 * eps))[:, px], rtol=1e-4, atol=1e-4)
+        rp_, rm_ = rho.copy(), rho.copy()
+        rp_[i] += eps
+        rm_[i] -= eps
+        rp = ba._linearise(edges[e:e + 1], targets[e:e + 1], wflow[e:e + 1], T_cw, rp_)[0][0]
+        rm = ba._linearise(edges[e:e + 1], targets[e:e + 1], wflow[e:e + 1], T_cw, rm_)[0][0]
+        np.testing.assert_allclose(Jr[e][:, px], ((rp - rm) / (2 * eps))[:, px], rtol=1e-4, atol=1e-3)
+    assert np.isfinite(r).all()

@@ -17,7 +17,9 @@ SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--dow
 def test_map_cli_writes_map_and_figures(tmp_path, depth):
     # the sensor run is also scored at twice the mapping resolution (--eval-downscale) and refined at the end
     # (with the default --exposure: held-out frames rendered at the exposure interpolated between keyframes)
-    extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else ["--no-exposure", "--refine", "0"]
+    # the dense-BA run maps every second VIO keyframe (--keyframe-stride 2)
+    extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else \
+        ["--no-exposure", "--refine", "0", "--keyframe-stride", "2"]
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, *extra, "--depth", depth, "--out",
                            str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -30,9 +32,12 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     assert res["psnr_static_db"] > 5 and 0 < res["depth_abs_rel_static"] < 1
     assert res["seconds_per_keyframe"] > 0 and res["keyframe_interval_s"] > 0
     assert 0 < res["vio_landmark_depth_abs_rel"] < 1 and res["vio_landmarks_per_keyframe"] > 0
-    assert res["dense_ba"] == {"window": 6, "iterations": 6, "downscale": 8, "flow_downscale": DEFAULT_FLOW_DOWNSCALE}
+    assert res["dense_ba"] == {"window": 6, "iterations": 3, "downscale": 8, "flow_downscale": DEFAULT_FLOW_DOWNSCALE}
     w, h = res["map_resolution"]
     assert res["eval_resolution"] == ([2 * w, 2 * h] if depth == "sensor" else [w, h])
+    stride = 2 if depth == "dense_ba" else 1
+    assert res["keyframe_stride"] == stride and res["map_keyframes"] == -(-res["keyframes"] // stride)
+    assert 0 < res["keyframes_mapped"] <= res["map_keyframes"]
     if depth == "dense_ba":  # scored against the synthetic ground-truth depth
         assert 0 < res["dense_ba_depth_abs_rel"] < 1 and 0 < res["dense_ba_depth_coverage"] <= 1
         assert res["before_refine"] is None and res["refine_steps"] == 0
@@ -48,7 +53,8 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
 @pytest.mark.parametrize(("flags", "message"), [(["--ba-window", "1"], "--ba-window must be >= 2"),
                                                (["--refine-final-lr", "0"], "--refine-final-lr in (0, 1]"),
                                                (["--fill-depth-px", "-2"], "--fill-depth-px must be >= 0"),
-                                               (["--ba-flow-downscale", "0"], "--ba-flow-downscale >= 1")])
+                                               (["--ba-flow-downscale", "0"], "--ba-flow-downscale >= 1"),
+                                               (["--keyframe-stride", "0"], "--keyframe-stride must be >= 1")])
 def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
                            *flags], capture_output=True, text=True, timeout=120)
