@@ -4,11 +4,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from genie4d_ros.commands.map import DEFAULT_FLOW_DOWNSCALE
 
+BAG = Path(__file__).resolve().parents[3] / "bags" / "euroc_synth_10s.mcap"
 SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--downscale", "8", "--iters", "1",
          "--holdout-every", "4"]
 
@@ -59,3 +61,19 @@ def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
                            *flags], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and message in proc.stderr, proc.stderr[-2000:]
+
+
+def test_map_cli_on_a_recorded_bag(tmp_path):
+    """A real recording (the bundled MCAP: mono8 images, CameraInfo with radtan distortion, IMU, no depth stream):
+    the map is built from the dense BA alone and the depth scores are null, not invented."""
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", str(BAG), "--max-keyframes", "16",
+                           "--downscale", "8", "--refine", "30", "--holdout-every", "4", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads((tmp_path / "map.json").read_text())
+    assert (tmp_path / "map.ply").stat().st_size > 0 and res["source"] == str(BAG)
+    assert res["keyframes"] == 16 and 0 < res["keyframes_mapped"] <= 16 and res["num_gaussians"] > 0
+    assert res["holdout_frames"] > 0 and res["psnr_db"] > res["before_refine"]["psnr_db"]
+    for key in ("depth_abs_rel", "dense_ba_depth_abs_rel", "dense_ba_depth_coverage", "psnr_static_db",
+                "vio_landmark_depth_abs_rel"):
+        assert res[key] is None, key
