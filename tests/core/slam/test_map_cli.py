@@ -66,8 +66,9 @@ def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
 def test_map_cli_on_a_recorded_bag(tmp_path):
     """A real recording (the bundled MCAP: mono8 images, CameraInfo with radtan distortion, IMU, no depth stream):
     the map is built from the dense BA alone and the depth scores are null, not invented."""
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", str(BAG), "--max-keyframes", "16",
-                           "--downscale", "8", "--refine", "30", "--holdout-every", "4", "--out", str(tmp_path)],
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", str(BAG),
+                           "--max-keyframes", "16", "--downscale", "8", "--refine", "30", "--holdout-every", "4",
+                           "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "map.json").read_text())
