@@ -27,6 +27,7 @@ import numpy as np
 
 from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry.so3 import so3_exp, so3_log
+from genie4d_core.geometry.so3_batch import hat
 from genie4d_core.types import CameraModel
 
 
@@ -133,13 +134,6 @@ def _gray(image: np.ndarray) -> np.ndarray:
     if img.dtype != np.uint8:
         img = np.clip(img * (255.0 if img.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
     return img
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    z = np.zeros(v.shape[:-1])
-    x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([z, -w, y, w, z, -x, -y, x, z], -1).reshape((*v.shape[:-1], 3, 3))
 
 
 def _se3_left_update(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -306,7 +300,7 @@ class DenseBA:
         J[:, 3, 1], J[:, 4, 1], J[:, 5, 1] = y * m_ - z * s_, -x * m_, x * s_
         Ad = np.zeros((E, 6, 6))
         Ad[:, :3, :3] = Ad[:, 3:, 3:] = R
-        Ad[:, :3, 3:] = _skew(t) @ R
+        Ad[:, :3, 3:] = hat(t) @ R
         # ∂Xj/∂ρ_i = R_ji · (−Xi / ρ_i) = −(Xj − t_ji) / ρ_i
         inv_rho = 1.0 / rho[i]
         dx, dy, dz = (-(Xj[:, c] - t[:, c, None]) * inv_rho for c in range(3))
