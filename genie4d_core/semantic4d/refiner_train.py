@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from genie4d_core.errors import ConfigError
+from genie4d_core.lr_schedule import warmup_cosine
 from genie4d_core.semantic4d.data import DataConfig, PairSampler, collate
 from genie4d_core.semantic4d.refiner import (
     CHECKPOINT_DIR,
@@ -234,10 +235,7 @@ def denoise_loss(net: Denoiser, sched, b: dict[str, torch.Tensor], cfg: RefinerC
 
 
 def lr_at(step: int, cfg: RefinerTrainConfig) -> float:
-    if step <= cfg.warmup:
-        return cfg.lr * step / max(cfg.warmup, 1)
-    p = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
-    return cfg.lr * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(p, 1.0))))
+    return warmup_cosine(step, cfg.steps, cfg.lr, 0.05, cfg.warmup)
 
 
 @dataclass

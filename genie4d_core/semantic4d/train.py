@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from genie4d_core.errors import ConfigError
+from genie4d_core.lr_schedule import SCHEDULES, scheduled_lr
 from genie4d_core.semantic4d.data import DataConfig, PairSampler, collate
 from genie4d_core.semantic4d.encoders import EncoderConfig, FeatureCache, build_encoder
 from genie4d_core.semantic4d.losses import LossConfig, pair_loss
@@ -46,7 +47,12 @@ class TrainConfig:
     steps: int = 2000
     """Optimiser steps (batch 1 pair each)."""
     lr: float = 5e-5
-    """AdamW learning rate."""
+    """AdamW learning rate (the peak of ``lr_schedule``)."""
+    lr_schedule: str = "constant"
+    """``constant`` (``lr`` at every step) or ``cosine`` (half a cosine from ``lr`` down to ``lr * lr_final_scale``
+    at the last step, no warm-up: the schedule of a fine-tuning phase that starts from a trained checkpoint)."""
+    lr_final_scale: float = 0.1
+    """Final learning rate of the ``cosine`` schedule as a fraction of ``lr``."""
     weight_decay: float = 0.05
     """AdamW weight decay."""
     grad_clip: float = 1.0
@@ -174,6 +180,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
     init_from: a checkpoint whose weights initialise the model (e.g. a baseline for the adapter variants: the
     zero-initialised adapter then starts exactly at the baseline); step counting starts at 0.
     """
+    if cfg.lr_schedule not in SCHEDULES or not 0.0 < cfg.lr_final_scale <= 1.0:
+        raise ConfigError(f"lr_schedule must be one of {', '.join(SCHEDULES)} and lr_final_scale in (0, 1], got "
+                          f"{cfg.lr_schedule!r} and {cfg.lr_final_scale}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, cfg.threads))
@@ -225,10 +234,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
         opt.zero_grad(set_to_none=True)
         terms.total.backward()
         gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+        lr = scheduled_lr(cfg.lr_schedule, step, cfg.steps, cfg.lr, cfg.lr_final_scale)
+        for g in opt.param_groups:
+            g["lr"] = lr
         opt.step()
         d = terms.as_dict()
         if step % cfg.log_every == 0 or step == cfg.steps:
-            rows.append({"step": step, **{k: round(v, 6) for k, v in d.items()}, "grad_norm": round(gnorm, 4),
+            rows.append({"step": step, **{k: round(v, 6) for k, v in d.items()}, "lr": round(lr, 9),
+                         "grad_norm": round(gnorm, 4),
                          "wall_s": round(wall0 + time.perf_counter() - t0, 2)})
         if on_step is not None:
             on_step(step, d)

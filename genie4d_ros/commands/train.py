@@ -24,6 +24,10 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
         over["lr"] = args.lr
     if args.bf16:
         over["bf16"] = True
+    if args.lr_schedule is not None:
+        over["lr_schedule"] = args.lr_schedule
+    if args.lr_final_scale is not None:
+        over["lr_final_scale"] = args.lr_final_scale
     cfg = preset_config(args.config, args.variant, **over)
     if args.dinov3_dir:
         cfg = replace(cfg, encoder=replace(cfg.encoder, name="dinov3", dinov3_dir=args.dinov3_dir))
@@ -89,6 +93,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                    help="ablation variant: no adapter / + adapter / + adapter and semantic loss")
     p.add_argument("--steps", type=int, help="optimiser steps (default: the config's)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 5e-5)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"),
+                   help="constant (default) or cosine from --lr to --lr * --lr-final-scale at the last step")
+    p.add_argument("--lr-final-scale", type=float, help="final fraction of --lr of the cosine schedule (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="seed of all RNGs and of the pair sampler")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, metrics.csv, metrics.json)")
     p.add_argument("--resume", help="continue this run from its checkpoint")

@@ -52,3 +52,29 @@ def test_command_module_parses():
     register(p)
     a = p.parse_args(["semantic4d", "--steps", "3", "--out", "x", "--config", "tiny", "--seed", "2"])
     assert a.steps == 3 and a.config == "tiny" and a.seed == 2 and a.variant == "adapter_semloss" and a.func
+    assert a.lr_schedule is None and a.lr_final_scale is None
+    a = p.parse_args(["semantic4d", "--out", "x", "--lr-schedule", "cosine", "--lr-final-scale", "0.1"])
+    assert a.lr_schedule == "cosine" and a.lr_final_scale == 0.1
+
+
+def test_cosine_schedule_is_applied_and_logged(tmp_path):
+    cfg = preset_config("tiny", "baseline", steps=5, lr=1e-3, lr_schedule="cosine", lr_final_scale=0.2)
+    res = train(cfg, tmp_path / "cos", progress=False)
+    lrs = [r["lr"] for r in res.rows]
+    assert 0.9e-3 < lrs[0] < 1e-3 and abs(lrs[-1] - 2e-4) < 1e-12 and lrs == sorted(lrs, reverse=True)
+    blob = torch.load(res.checkpoint, weights_only=False)
+    assert blob["optimizer"]["param_groups"][0]["lr"] == lrs[-1]
+    const = train(preset_config("tiny", "baseline", steps=2), tmp_path / "const", progress=False)
+    assert {r["lr"] for r in const.rows} == {preset_config("tiny", "baseline").lr}
+
+
+def test_bad_schedule_is_refused(tmp_path):
+    import pytest
+
+    from genie4d_core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        train(preset_config("tiny", "baseline", steps=1, lr_schedule="step"), tmp_path / "a", progress=False)
+    with pytest.raises(ConfigError, match="lr_final_scale"):
+        train(preset_config("tiny", "baseline", steps=1, lr_schedule="cosine", lr_final_scale=0.0), tmp_path / "b",
+              progress=False)
