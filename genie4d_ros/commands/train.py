@@ -15,6 +15,7 @@ from dataclasses import replace
 
 
 def cmd_train_semantic4d(args: argparse.Namespace) -> int:
+    from genie4d_core.errors import ConfigError
     from genie4d_core.semantic4d.train import preset_config, train
 
     over: dict = {"seed": args.seed}
@@ -29,6 +30,11 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
     if args.lr_final_scale is not None:
         over["lr_final_scale"] = args.lr_final_scale
     cfg = preset_config(args.config, args.variant, **over)
+    if args.lambda_sem is not None:
+        if args.variant != "adapter_semloss" or args.lambda_sem <= 0:
+            raise ConfigError(f"--lambda-sem {args.lambda_sem}: only for --variant adapter_semloss, and > 0 (the other "
+                              "variants are defined by having no semantic loss)")
+        cfg = replace(cfg, loss=replace(cfg.loss, lambda_sem=args.lambda_sem))
     if args.dinov3_dir:
         cfg = replace(cfg, encoder=replace(cfg.encoder, name="dinov3", dinov3_dir=args.dinov3_dir))
         if cfg.model.use_adapter:
@@ -97,6 +103,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                    help="constant (default) or cosine from --lr to --lr * --lr-final-scale at the last step")
     p.add_argument("--lr-final-scale", type=float, help="final fraction of --lr of the cosine schedule (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="seed of all RNGs and of the pair sampler")
+    p.add_argument("--lambda-sem", type=float,
+                   help="weight of the semantic-consistency loss (adapter_semloss only; default 0.1)")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, metrics.csv, metrics.json)")
     p.add_argument("--resume", help="continue this run from its checkpoint")
     p.add_argument("--init-from", help="initialise weights from another checkpoint (e.g. a baseline)")

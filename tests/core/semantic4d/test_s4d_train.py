@@ -57,6 +57,25 @@ def test_command_module_parses():
     assert a.lr_schedule == "cosine" and a.lr_final_scale == 0.1
 
 
+def test_lambda_sem_option(tmp_path):
+    import pytest
+
+    from genie4d_core.errors import ConfigError
+
+    p = argparse.ArgumentParser()
+    register(p)
+    for bad in (["--variant", "baseline", "--lambda-sem", "0.5"], ["--lambda-sem", "0"]):
+        a = p.parse_args(["semantic4d", "--config", "tiny", "--out", str(tmp_path / "x"), *bad])
+        with pytest.raises(ConfigError, match="lambda-sem"):
+            a.func(a)
+    assert not (tmp_path / "x").exists()
+    a = p.parse_args(["semantic4d", "--config", "tiny", "--steps", "1", "--quiet", "--lambda-sem", "0.5",
+                      "--out", str(tmp_path / "ok")])
+    assert a.func(a) == 0
+    _, cfg, _ = load_checkpoint(tmp_path / "ok" / "checkpoint.pt")
+    assert cfg.loss.lambda_sem == 0.5 and cfg.model.use_adapter
+
+
 def test_cosine_schedule_is_applied_and_logged(tmp_path):
     cfg = preset_config("tiny", "baseline", steps=5, lr=1e-3, lr_schedule="cosine", lr_final_scale=0.2)
     res = train(cfg, tmp_path / "cos", progress=False)
