@@ -97,6 +97,13 @@ class RefinerConfig:
     """Loss weight of invalid pixels (target residual 0 there)."""
     seed: int = 0
     """Seed of the initial sampling noise (drawn afresh with this seed for every call)."""
+    heads: str = "both"
+    """Heads whose refined output is used (inference only; the denoiser always predicts both residuals):
+    ``both`` (tracking ^iX^i_j and reconstruction ^iX^j_j) or ``recon`` (reconstruction only; the tracking head
+    passes through unchanged)."""
+
+
+REFINE_HEADS = ("both", "recon")
 
 
 # --- schedule and sampler (pure functions of the schedule; the tests' oracle checks) ---------------------------------
@@ -480,7 +487,8 @@ class Refiner:
     def refine_outputs(self, out: PairOutput, fused_i: torch.Tensor | None = None,
                        fused_j: torch.Tensor | None = None, steps: int | None = None,
                        eta: float | None = None, noise_scale: float | None = None) -> PairOutput:
-        """Refined copy of a backbone output: X_track / X_recon + ΔX̂, confidences (and fused tokens) unchanged.
+        """Refined copy of a backbone output: X_track / X_recon + ΔX̂ (X_track unchanged when ``cfg.heads`` is
+        ``recon``), confidences (and fused tokens) unchanged.
 
         out: the ``PairwiseModel`` output (X_track, X_recon [B, 3, H, W]). fused_i, fused_j: the frames' fused tokens
         [B, h*w, D]; None takes ``out.F_fused_i`` / ``out.F_fused_j`` (set by ``PairwiseModel.forward``).
@@ -488,6 +496,8 @@ class Refiner:
         eta / init_noise_scale for this call. H, W must be multiples of 2·unshuffle (8); the refiner is only
         meaningful on the backbone it was trained on (``check_backbone``) at its training resolution."""
         K = check_steps(self.cfg.sample_steps if steps is None else steps)
+        if self.cfg.heads not in REFINE_HEADS:
+            raise ConfigError(f"refiner: heads must be one of {', '.join(REFINE_HEADS)}, got {self.cfg.heads!r}")
         fi = out.F_fused_i if fused_i is None else fused_i
         fj = out.F_fused_j if fused_j is None else fused_j
         if fi is None or fj is None:
@@ -505,7 +515,8 @@ class Refiner:
         xc = torch.cat([Xt, Xr], dim=1).float()
         d = self.net.state_maps(self.refine_state(xc, Fi, Fj, K, eta, noise_scale).to(Xt.dtype))  # [B, 6, H/p, W/p]
         p = self.cfg.residual_pool
-        return replace(out, X_track=add_blocks(Xt, d[:, :3], p), X_recon=add_blocks(Xr, d[:, 3:], p))
+        X_track = Xt if self.cfg.heads == "recon" else add_blocks(Xt, d[:, :3], p)
+        return replace(out, X_track=X_track, X_recon=add_blocks(Xr, d[:, 3:], p))
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.net.parameters())

@@ -264,13 +264,13 @@ def save_refiner_checkpoint(path: Path, net: Denoiser, opt: torch.optim.Optimize
     return path
 
 
-SAMPLING_FIELDS = ("sample_steps", "eta", "init_noise_scale", "seed")
+SAMPLING_FIELDS = ("sample_steps", "eta", "init_noise_scale", "seed", "heads")
 
 
 def export_refiner(src: str | Path, dst: str | Path, **sampling: object) -> Path:
     """Copy a refiner checkpoint without optimizer/RNG state, weights as float16 (``load_refiner`` casts back).
-    ``sampling``: new defaults of the inference-only fields (sample_steps, eta, init_noise_scale, seed); they do not
-    touch the trained weights."""
+    ``sampling``: new defaults of the inference-only fields (sample_steps, eta, init_noise_scale, seed, heads); they
+    do not touch the trained weights."""
     bad = set(sampling) - set(SAMPLING_FIELDS)
     if bad:
         raise ConfigError(f"export_refiner: only {', '.join(SAMPLING_FIELDS)} can be changed at export, got {bad}")

@@ -30,6 +30,11 @@ from genie4d_core.semantic4d.model import ModelConfig, PairwiseModel
 
 VARIANTS = ("baseline", "adapter", "adapter_semloss")
 SEM_CHANNELS = {"efficientnet-lite0": {8: 40, 16: 112}}
+LAMBDA_SEM = 2.0
+"""Weight of the semantic-consistency loss in the ``adapter_semloss`` variant. Chosen 2026-12-21 on validation
+seeds 2000-2001 among 0.1 / 0.5 / 2.0 (training seeds 0 and 1 of the shipped recipe): mean APD@0.3 61.25 / 61.36 /
+61.45 % (the adapter alone 61.26 %) and APD@0.3 on moving points 3.2 / 3.5 / 4.7 % (adapter 3.1 %); the
+checkpoints shipped before that day used 0.1."""
 
 
 @dataclass(frozen=True)
@@ -87,7 +92,7 @@ def preset_config(name: str = "default", variant: str = "adapter_semloss", **ove
     else:
         raise ConfigError(f"unknown config {name!r}; expected tiny or default")
     cfg = replace(cfg, model=replace(cfg.model, use_adapter=variant != "baseline"),
-                  loss=replace(cfg.loss, lambda_sem=0.1 if variant == "adapter_semloss" else 0.0))
+                  loss=replace(cfg.loss, lambda_sem=LAMBDA_SEM if variant == "adapter_semloss" else 0.0))
     return replace(cfg, **overrides) if overrides else cfg
 
 

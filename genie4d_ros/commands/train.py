@@ -77,7 +77,7 @@ def cmd_train_refiner(args: argparse.Namespace) -> int:
     cfg = preset_refiner_config(args.config, **over)
     if args.data_seeds is not None:
         cfg = replace(cfg, data=replace(cfg.data, seeds=parse_seeds(args.data_seeds)))
-    net_over = {k: getattr(args, k) for k in ("init_noise_scale", "residual_pool", "ch0", "ch1")
+    net_over = {k: getattr(args, k) for k in ("init_noise_scale", "residual_pool", "ch0", "ch1", "heads")
                 if getattr(args, k) is not None}
     if net_over:
         cfg = replace(cfg, refiner=replace(cfg.refiner, **net_over))
@@ -104,7 +104,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--lr-final-scale", type=float, help="final fraction of --lr of the cosine schedule (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="seed of all RNGs and of the pair sampler")
     p.add_argument("--lambda-sem", type=float,
-                   help="weight of the semantic-consistency loss (adapter_semloss only; default 0.1)")
+                   help="weight of the semantic-consistency loss (adapter_semloss only; default 2.0)")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, metrics.csv, metrics.json)")
     p.add_argument("--resume", help="continue this run from its checkpoint")
     p.add_argument("--init-from", help="initialise weights from another checkpoint (e.g. a baseline)")
@@ -134,6 +134,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--init-noise-scale", type=float,
                    help="default temperature of the initial sampling noise stored in the checkpoint (default: the "
                         "config's, 0.5)")
+    r.add_argument("--heads", choices=("both", "recon"),
+                   help="heads whose refined output is used at inference: both (default) or recon (the tracking "
+                        "head passes through unchanged); the denoiser is trained on both either way")
     r.add_argument("--residual-pool", type=int, metavar="P",
                    help="diffuse the residual at 1/P resolution (P x P block means; a divisor of the unshuffle 4; "
                         "default: the config's, 4; 1 = every pixel)")

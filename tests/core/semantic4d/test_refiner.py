@@ -3,6 +3,7 @@ a perfect denoiser oracle recovers the residual (sampler alone and through ``Ref
 refused; checkpoint loading errors; the backbone exposes its fused tokens without changing its outputs."""
 import itertools
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -186,6 +187,13 @@ def test_refine_outputs_with_oracle_recovers_the_ground_truth_residual():
         torch.testing.assert_close(out.X_track, o.X_track + r[:, :3] * s_c, rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(out.X_recon, o.X_recon + r[:, 3:] * s_c, rtol=1e-4, atol=1e-4)
         assert out.conf_track is o.conf_track and out.conf_recon is o.conf_recon
+    # heads = "recon": the same reconstruction correction, the tracking head passed through untouched
+    out = Refiner(replace(cfg, heads="recon"), net).refine_outputs(o, steps=5)
+    assert out.X_track is o.X_track
+    torch.testing.assert_close(out.X_recon, o.X_recon + r[:, 3:] * coarse_scale(o.X_track, o.X_recon), rtol=1e-4,
+                               atol=1e-4)
+    with pytest.raises(ConfigError, match="heads"):
+        Refiner(replace(cfg, heads="track"), net).refine_outputs(o)
     # the residual target is the ground truth in the prediction's scale minus the prediction
     s = (torch.cat([o.X_track, o.X_recon], 3).norm(dim=1).mean(dim=(1, 2))
          / torch.cat([Gt, Gr], 3).norm(dim=1).mean(dim=(1, 2))).view(-1, 1, 1, 1)
@@ -256,7 +264,7 @@ def test_shipped_refiner_loads_when_present():
     r = load_refiner()
     if r is None:
         pytest.skip("no shipped refiner checkpoint")
-    assert r.cfg.sample_steps == 5 and r.cfg.eta == 0.0 and r.cfg.residual_std > 0
+    assert r.cfg.sample_steps == 5 and r.cfg.eta == 0.0 and r.cfg.residual_std > 0 and r.cfg.heads in ("both", "recon")
     assert rf.DEFAULT_CHECKPOINT.stat().st_size < 1_000_000
 
 

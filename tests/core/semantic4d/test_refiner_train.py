@@ -9,7 +9,7 @@ import torch
 
 from genie4d_core.errors import ConfigError
 from genie4d_core.semantic4d.refiner import backbone_fingerprint, load_refiner
-from genie4d_core.semantic4d.refiner_train import preset_refiner_config, train_refiner
+from genie4d_core.semantic4d.refiner_train import export_refiner, preset_refiner_config, train_refiner
 from genie4d_core.semantic4d.train import load_checkpoint, preset_config, train
 
 
@@ -44,6 +44,11 @@ def test_few_training_steps_reduce_the_loss_and_checkpoint(tiny_refiner, tiny_ba
     assert r is not None and r.backbone_fingerprint == blob["backbone_fingerprint"]
     assert "optimizer" not in torch.load(res.exported, weights_only=False)
     assert res.exported.stat().st_size < res.checkpoint.stat().st_size
+    assert r.cfg.heads == "both"
+    recon = load_refiner(export_refiner(res.checkpoint, d / "recon.pt", heads="recon"))
+    assert recon.cfg.heads == "recon" and recon.backbone_fingerprint == r.backbone_fingerprint
+    with pytest.raises(ConfigError, match="can be changed at export"):
+        export_refiner(res.checkpoint, d / "bad.pt", ch0=8)
 
 
 def test_resume_matches_a_straight_run(tiny_refiner, tiny_backbone, tmp_path):
@@ -78,10 +83,11 @@ def test_train_refiner_command(tiny_refiner, tiny_backbone, tmp_path, capsys):
     p = argparse.ArgumentParser()
     register(p)
     a = p.parse_args(["refiner", "--out", str(tmp_path / "cli"), "--config", "tiny", "--steps", "2", "--lr", "1e-3",
-                      "--backbone", str(tiny_backbone), "--seed", "0", "--quiet"])
-    assert a.steps == 2 and a.lr == 1e-3 and a.quiet and a.resume is None
+                      "--backbone", str(tiny_backbone), "--seed", "0", "--quiet", "--heads", "recon"])
+    assert a.steps == 2 and a.lr == 1e-3 and a.quiet and a.resume is None and a.heads == "recon"
     assert a.func(a) == 0
     assert "checkpoint:" in capsys.readouterr().out and (tmp_path / "cli" / "checkpoint.pt").is_file()
+    assert torch.load(tmp_path / "cli" / "checkpoint.pt", weights_only=False)["config"]["heads"] == "recon"
 
 
 def test_train_refiner_data_seeds_option(tiny_backbone, tmp_path):
