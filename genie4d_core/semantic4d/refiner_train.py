@@ -86,14 +86,16 @@ class RefinerTrainConfig:
 
 def preset_refiner_config(name: str = "default", **overrides: object) -> RefinerTrainConfig:
     """``tiny`` (tests: 64 x 48 frames of one short sequence, a few pairs, small net) or ``default`` (what ships:
-    the residual diffused at 1/4 resolution, 16 / 32 channels, 28 800 steps, initial-noise temperature 0.5)."""
+    the residual diffused at 1/4 resolution, 16 / 32 channels, 28 800 steps, initial-noise temperature 0.5, the
+    refined output used on the reconstruction head only — chosen 2026-12-21 on validation for the 13,000-step
+    backbone, where refining the tracking head too cost APD)."""
     if name == "tiny":
         data = DataConfig(seeds=(0,), duration_s=1.0, resolution_scale=0.1, clip_len=4, strides=(1, 2), multiple=8)
         cfg = RefinerTrainConfig(refiner=RefinerConfig(token_dim=32, ch0=16, ch1=32), data=data, pairs=6, steps=20,
                                  batch=4, lr=3e-3, warmup=2, log_every=1, ckpt_every=10)
     elif name == "default":
-        cfg = RefinerTrainConfig(refiner=RefinerConfig(residual_pool=4, ch0=16, ch1=32, init_noise_scale=0.5),
-                                 steps=DEFAULT_STEPS)
+        cfg = RefinerTrainConfig(refiner=RefinerConfig(residual_pool=4, ch0=16, ch1=32, init_noise_scale=0.5,
+                                                       heads="recon"), steps=DEFAULT_STEPS)
     else:
         raise ConfigError(f"unknown refiner config {name!r}; expected tiny or default")
     return replace(cfg, **overrides) if overrides else cfg

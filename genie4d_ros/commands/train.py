@@ -135,8 +135,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                    help="default temperature of the initial sampling noise stored in the checkpoint (default: the "
                         "config's, 0.5)")
     r.add_argument("--heads", choices=("both", "recon"),
-                   help="heads whose refined output is used at inference: both (default) or recon (the tracking "
-                        "head passes through unchanged); the denoiser is trained on both either way")
+                   help="heads whose refined output is used at inference: both or recon (the tracking head passes "
+                        "through unchanged; the default config's); the denoiser is trained on both either way")
     r.add_argument("--residual-pool", type=int, metavar="P",
                    help="diffuse the residual at 1/P resolution (P x P block means; a divisor of the unshuffle 4; "
                         "default: the config's, 4; 1 = every pixel)")
