@@ -106,9 +106,12 @@ def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, rclpy_contex
 
     bag = REPO / "bags" / "euroc_synth_10s.mcap"
     out = tmp_path / "run"
+    # Half real time: four nodes share the 2 cores with the recorder, and a slow moment of a loaded CI machine made
+    # the VIO drop a sixth of the frames at 1x (ATE 0.37 m in one fresh-clone run of 2026-12-21, 0.02 m otherwise).
+    # Whether the graph keeps up at 1x is a benchmark figure (README, `make run`), not what this test checks.
     code, output = run_sending_action_tokens([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(bag),
-                                              "--out", str(out), "--quiet"], ros_env, rclpy_context, 300,
-                                             tmp_path / "run.log")
+                                              "--out", str(out), "--rate", "0.5", "--quiet"], ros_env, rclpy_context,
+                                             300, tmp_path / "run.log")
     assert code == 0, output
     summary = json.loads((out / "summary.json").read_text())
     odo, topics = summary["odometry"], summary["topics"]
