@@ -449,6 +449,8 @@ class Refiner:
     """A trained denoiser + schedule: ``refine_outputs`` turns a coarse ``PairOutput`` into a refined one."""
 
     def __init__(self, cfg: RefinerConfig, denoiser: Denoiser | None = None) -> None:
+        if cfg.heads not in REFINE_HEADS:
+            raise ConfigError(f"refiner: heads must be one of {', '.join(REFINE_HEADS)}, got {cfg.heads!r}")
         self.cfg = cfg
         self.net = (denoiser or Denoiser(cfg)).eval()
         self.schedule = linear_schedule(cfg.train_steps, cfg.beta_start, cfg.beta_end)
@@ -496,8 +498,6 @@ class Refiner:
         eta / init_noise_scale for this call. H, W must be multiples of 2·unshuffle (8); the refiner is only
         meaningful on the backbone it was trained on (``check_backbone``) at its training resolution."""
         K = check_steps(self.cfg.sample_steps if steps is None else steps)
-        if self.cfg.heads not in REFINE_HEADS:
-            raise ConfigError(f"refiner: heads must be one of {', '.join(REFINE_HEADS)}, got {self.cfg.heads!r}")
         fi = out.F_fused_i if fused_i is None else fused_i
         fj = out.F_fused_j if fused_j is None else fused_j
         if fi is None or fj is None:

@@ -90,6 +90,8 @@ def cmd_train_refiner(args: argparse.Namespace) -> int:
 
 
 def register(parser: argparse.ArgumentParser) -> None:
+    from genie4d_core.lr_schedule import SCHEDULES
+
     sub = parser.add_subparsers(dest="target", metavar="TARGET")
     sub.required = True
     p = sub.add_parser("semantic4d", help="pairwise 4D model (+ Semantic Injection Adapter, semantic loss)",
@@ -99,7 +101,7 @@ def register(parser: argparse.ArgumentParser) -> None:
                    help="ablation variant: no adapter / + adapter / + adapter and semantic loss")
     p.add_argument("--steps", type=int, help="optimiser steps (default: the config's)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 5e-5)")
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"),
+    p.add_argument("--lr-schedule", choices=SCHEDULES,
                    help="constant (default) or cosine from --lr to --lr * --lr-final-scale at the last step")
     p.add_argument("--lr-final-scale", type=float, help="final fraction of --lr of the cosine schedule (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="seed of all RNGs and of the pair sampler")
