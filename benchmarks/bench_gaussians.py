@@ -1,7 +1,11 @@
 """Benchmark of the Gaussian map (issue #6): held-out PSNR, depth AbsRel vs ground truth, dense-BA depth AbsRel,
 seconds per keyframe vs the keyframe interval, and a rasterizer throughput table (Gaussians × resolution → ms fwd/bwd).
 
-    .venv/bin/python benchmarks/bench_gaussians.py [--duration 30] [--seed 0] [--skip-map] [--iters 1] [--refine 1200]
+    .venv/bin/python benchmarks/bench_gaussians.py [--duration 30] [--seed 0] [--skip-map] [--profile quality]
+        [--iters N] [--refine 1200]
+
+``--profile quality|realtime`` is ``genie4d map --profile`` (realtime: the on-line part within the keyframe interval;
+its results go to ``out/bench_gaussians_realtime/``); ``--iters`` overrides the profile's on-line steps per keyframe.
 
 ``--refine N`` adds N optimisation steps over all keyframes after the sequence (``genie4d map --refine``); the
 on-line scores are then under ``before_refine`` and the extra time under ``refine_seconds``.
@@ -52,14 +56,15 @@ def raster_table(sizes=(1000, 5000, 20000), resolutions=((94, 60), (188, 120), (
     return rows
 
 
-def run_map(duration: float, seed: int, depth: str, iters: int, downscale: int, out: Path, refine: int = 0) -> dict:
+def run_map(duration: float, seed: int, depth: str, iters: int | None, downscale: int, out: Path, refine: int = 0,
+            profile: str = "quality") -> dict:
     from genie4d_ros.commands.map import register
 
     p = argparse.ArgumentParser()
     register(p)
     args = p.parse_args(["--source", "euroc", "--out", str(out / f"map_{depth}"), "--duration", str(duration),
-                         "--seed", str(seed), "--depth", depth, "--iters", str(iters), "--downscale", str(downscale),
-                         "--refine", str(refine)])
+                         "--seed", str(seed), "--depth", depth, "--downscale", str(downscale), "--refine", str(refine),
+                         "--profile", profile] + ([] if iters is None else ["--iters", str(iters)]))
     args.func(args)
     return json.loads((out / f"map_{depth}" / "map.json").read_text())
 
@@ -68,28 +73,36 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--iters", type=int, default=1, help="on-line steps per keyframe (1: chosen on dev seed 7)")
+    ap.add_argument("--profile", choices=("quality", "realtime"), default="quality",
+                    help="genie4d map --profile (the defaults of the dense BA and the on-line mapping)")
+    ap.add_argument("--iters", type=int, default=None,
+                    help="on-line steps per keyframe (default: the profile's, quality 1, realtime 0)")
     ap.add_argument("--downscale", type=int, default=4)
     ap.add_argument("--skip-map", action="store_true")
     ap.add_argument("--refine", type=int, default=1200,
                     help="extra steps over all keyframes after the sequence (1200: chosen on dev seed 7; 0 = none)")
     a = ap.parse_args()
-    out = Path("out/bench_gaussians")
+    out = Path("out/bench_gaussians" if a.profile == "quality" else f"out/bench_gaussians_{a.profile}")
     out.mkdir(parents=True, exist_ok=True)
-    res = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch": torch.__version__,
+    res = {"profile": a.profile,
+           "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch": torch.__version__,
                        "torch_threads": torch.get_num_threads()}}
     res["rasterizer"] = raster_table()
     if not a.skip_map:
         targets = {"psnr_db": 25.0, "depth_abs_rel": 0.05}
         res["targets"] = targets
         for depth in ("dense_ba", "sensor"):
-            m = run_map(a.duration, a.seed, depth, a.iters, a.downscale, out, a.refine)
+            m = run_map(a.duration, a.seed, depth, a.iters, a.downscale, out, a.refine, a.profile)
+            m["meets"] = {"psnr": m["psnr_db"] >= targets["psnr_db"],
+                          "depth_abs_rel": m["depth_abs_rel"] is not None and
+                          m["depth_abs_rel"] <= targets["depth_abs_rel"],
+                          "keeps_up": m["seconds_per_keyframe"] <= m["keyframe_interval_s"]}
             res[f"map_{depth}"] = m
             on_line = (f"; on-line {m['before_refine']}, refine {m['refine_seconds']:.0f} s" if m["before_refine"]
                        else "")
             print(f"map ({depth} depth): PSNR {m['psnr_db']} dB (target >= 25; static pixels {m['psnr_static_db']}), "
                   f"AbsRel {m['depth_abs_rel']} (target <= 0.05), {m['seconds_per_keyframe']:.3f} s/kf vs interval "
-                  f"{m['keyframe_interval_s']:.3f} s, {m['num_gaussians']} Gaussians{on_line}")
+                  f"{m['keyframe_interval_s']:.3f} s, {m['num_gaussians']} Gaussians{on_line}; meets {m['meets']}")
     (out / "bench_gaussians.json").write_text(json.dumps(res, indent=2))
     try:
         import matplotlib

@@ -47,6 +47,11 @@ class DenseBAConfig:
     10 / 44 ms): ``genie4d map`` uses 1, the ``vigs_slam`` node's on-line budget keeps 4."""
     dis_preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM
     """OpenCV DIS preset (ULTRAFAST / FAST / MEDIUM)."""
+    dis_refine_iters: int | None = None
+    """Variational-refinement iterations of DIS at each scale (None = the preset's, 5 for MEDIUM). The refinement is
+    most of a MEDIUM call's time (half resolution: 10.5 ms at 5, 7.1 at 1, 5.2 at 0); on the synthetic EuRoC dev seed
+    7 (flow 1/2) the BA depth median AbsRel was 0.030 / 0.025 / 0.029 / 0.026 / 0.029 / 0.029 at 0 / 1 / 2 / 3 / 4 / 5
+    (odd counts better, with coverage 48 / 50 / 51 / 51 / 52 / 52 %)."""
     window: int = 6
     """Keyframes kept in the sliding window."""
     frame_gap: int = 2
@@ -157,7 +162,8 @@ class DenseBA:
     def __init__(self, camera: CameraModel, config: DenseBAConfig | None = None) -> None:
         self.config = config or DenseBAConfig()
         c = self.config
-        if c.downscale < 1 or c.flow_downscale < 1 or c.window < 2 or c.iterations < 0:
+        if c.downscale < 1 or c.flow_downscale < 1 or c.window < 2 or c.iterations < 0 or \
+                (c.dis_refine_iters is not None and c.dis_refine_iters < 0):
             raise DenseBAError(f"invalid DenseBAConfig: {c}")
         self.camera = camera
         self.w = max(4, round(camera.width / c.downscale))
@@ -166,6 +172,8 @@ class DenseBA:
         self.fh = max(8, round(camera.height / c.flow_downscale))
         self.K = scaled_K(camera, self.w, self.h)
         self._dis = cv2.DISOpticalFlow_create(c.dis_preset)
+        if c.dis_refine_iters is not None:
+            self._dis.setVariationalRefinementIterations(int(c.dis_refine_iters))
         self._frames: deque[dict] = deque(maxlen=c.window)
         self._flow_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._dis_cache: dict[tuple[int, int], np.ndarray] = {}
@@ -268,7 +276,7 @@ class DenseBA:
 
     # ------------------------------------------------------------------ solver
     def _linearise(self, edges: np.ndarray, targets: np.ndarray, wflow: np.ndarray, T_cw: np.ndarray,
-                   rho: np.ndarray, gate: bool = False) -> tuple:
+                   rho: np.ndarray, gate: bool = False, pose_jacobians: bool = True) -> tuple:
         """Residuals and Jacobians of every edge × pixel, in closed form and in planes (edge, component, pixel) so
         every product is a contiguous vector operation (this runs for every pixel of every edge, every iteration).
         targets (E, 2, P). Returns r (E, 2, P), w (E, P), Jj (E, 6, 2, P) = ∂r/∂ξ_j, Ad (E, 6, 6), Jr (E, 2, P) =
@@ -276,7 +284,9 @@ class DenseBA:
 
         Only frame j's pose Jacobian is formed per pixel: r depends on the poses through T_ji = T_j T_i⁻¹, and
         perturbing T_i on the left is T_ji exp(−ξ_i) = exp(−Ad(T_ji) ξ_i) T_ji, so ∂r/∂ξ_i = −(∂r/∂ξ_j) Ad(T_ji)
-        with Ad = [[R, [t]× R], [0, R]]; the solver applies Ad to the 6 × 6 sums (half the per-pixel work)."""
+        with Ad = [[R, [t]× R], [0, R]]; the solver applies Ad to the 6 × 6 sums (half the per-pixel work).
+        pose_jacobians False (the evaluation after the last update: cost and depth information only) returns None
+        for J and Ad."""
         K = self.K
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         i, j = edges[:, 0], edges[:, 1]
@@ -291,16 +301,9 @@ class DenseBA:
         # ∂(u, v)/∂Xj rows: (p, 0, q) and (0, s, m)
         p_, q_ = fx * iz, -fx * x * iz * iz
         s_, m_ = fy * iz, -fy * y * iz * iz
-        E, P = z.shape
-        J = np.empty((E, 6, 2, P))
-        # [∂uv/∂Xj, ∂uv/∂Xj · (−[Xj]x)]; a row a gives a·(−[X]x) = (X × a)
-        J[:, 0, 0], J[:, 1, 0], J[:, 2, 0] = p_, 0.0, q_
-        J[:, 3, 0], J[:, 4, 0], J[:, 5, 0] = y * q_, z * p_ - x * q_, -y * p_
-        J[:, 0, 1], J[:, 1, 1], J[:, 2, 1] = 0.0, s_, m_
-        J[:, 3, 1], J[:, 4, 1], J[:, 5, 1] = y * m_ - z * s_, -x * m_, x * s_
-        Ad = np.zeros((E, 6, 6))
-        Ad[:, :3, :3] = Ad[:, 3:, 3:] = R
-        Ad[:, :3, 3:] = hat(t) @ R
+        J = Ad = None
+        if pose_jacobians:
+            J, Ad = self._pose_jacobians(x, y, z, p_, q_, s_, m_, R, t)
         # ∂Xj/∂ρ_i = R_ji · (−Xi / ρ_i) = −(Xj − t_ji) / ρ_i
         inv_rho = 1.0 / rho[i]
         dx, dy, dz = (-(Xj[:, c] - t[:, c, None]) * inv_rho for c in range(3))
@@ -313,29 +316,46 @@ class DenseBA:
             w = w * (nr <= self.config.outlier_px)
         return r, w, J, Ad, Jr, nr
 
+    @staticmethod
+    def _pose_jacobians(x, y, z, p_, q_, s_, m_, R, t) -> tuple[np.ndarray, np.ndarray]:
+        """J (E, 6, 2, P) = ∂r/∂ξ_j from the point Xj = (x, y, z) (E, P) and the projection derivatives (p, q, s, m)
+        (see :meth:`_linearise`), and Ad (E, 6, 6) of T_ji = (R, t)."""
+        E, P = z.shape
+        J = np.empty((E, 6, 2, P))
+        # [∂uv/∂Xj, ∂uv/∂Xj · (−[Xj]x)]; a row a gives a·(−[X]x) = (X × a)
+        J[:, 0, 0], J[:, 1, 0], J[:, 2, 0] = p_, 0.0, q_
+        J[:, 3, 0], J[:, 4, 0], J[:, 5, 0] = y * q_, z * p_ - x * q_, -y * p_
+        J[:, 0, 1], J[:, 1, 1], J[:, 2, 1] = 0.0, s_, m_
+        J[:, 3, 1], J[:, 4, 1], J[:, 5, 1] = y * m_ - z * s_, -x * m_, x * s_
+        Ad = np.zeros((E, 6, 6))
+        Ad[:, :3, :3] = Ad[:, 3:, 3:] = R
+        Ad[:, :3, 3:] = hat(t) @ R
+        return J, Ad
+
     def _cost(self, nr: np.ndarray, wflow: np.ndarray, front_ok: np.ndarray | None = None) -> float:
         k = self.config.huber_px
         rho_h = np.where(nr <= k, 0.5 * nr ** 2, k * (nr - 0.5 * k))
         return float((wflow * rho_h).sum()) / self.config.flow_sigma_px ** 2
 
     def _consistent(self, depth: np.ndarray, T_cw: np.ndarray) -> np.ndarray:
-        """depth (n, P) with pixels that fewer than ``consistency_min_views`` other keyframes agree with set to 0."""
+        """depth (n, P) with pixels that fewer than ``consistency_min_views`` other keyframes agree with set to 0
+        (every ordered pair of the window at once)."""
         c = self.config
-        n = depth.shape[0]
-        votes = np.zeros(depth.shape, dtype=np.int32)
-        for i in range(n):
-            ok_i = depth[i] > 0
-            Xi = self._rays * depth[i][:, None]
-            for j in range(n):
-                if j == i:
-                    continue
-                p, z = self._transfer(Xi, T_cw[j] @ np.linalg.inv(T_cw[i]))
-                u, v = np.rint(p[:, 0]).astype(int), np.rint(p[:, 1]).astype(int)
-                inside = ok_i & (z > 0.05) & (u >= 0) & (u < self.w) & (v >= 0) & (v < self.h)
-                d_j = np.zeros_like(z)
-                d_j[inside] = depth[j][v[inside] * self.w + u[inside]]
-                agree = inside & (d_j > 0) & (np.abs(z - d_j) <= c.consistency_rel * d_j)
-                votes[i] += agree
+        n, P = depth.shape
+        ii, jj = np.nonzero(~np.eye(n, dtype=bool))  # (n(n-1),) ordered pairs i != j
+        T_ji = T_cw[jj] @ np.linalg.inv(T_cw[ii])  # (Q, 4, 4)
+        Xi = self._rays.T[None] * depth[ii][:, None, :]  # (Q, 3, P)
+        Xj = T_ji[:, :3, :3] @ Xi + T_ji[:, :3, 3:]
+        z = Xj[:, 2]
+        zs = np.where(z > 0.05, z, 1.0)
+        u = np.rint(Xj[:, 0] / zs * self.K[0, 0] + self.K[0, 2]).astype(np.int64)
+        v = np.rint(Xj[:, 1] / zs * self.K[1, 1] + self.K[1, 2]).astype(np.int64)
+        inside = (depth[ii] > 0) & (z > 0.05) & (u >= 0) & (u < self.w) & (v >= 0) & (v < self.h)
+        flat = np.where(inside, jj[:, None] * P + v * self.w + u, 0)
+        d_j = np.where(inside, depth.ravel()[flat], 0.0)
+        agree = inside & (d_j > 0) & (np.abs(z - d_j) <= c.consistency_rel * d_j)
+        votes = np.zeros(depth.shape, dtype=np.int64)
+        np.add.at(votes, ii, agree.astype(np.int64))
         return np.where(votes >= c.consistency_min_views, depth, 0.0)
 
     def solve(self) -> DenseBAResult:
@@ -358,7 +378,8 @@ class DenseBA:
         gate_from = max(1, c.iterations // 2)
         didx = (edges[:, 0][:, None] * P + np.arange(P)[None]).ravel()  # (E*P,) depth index of each measurement
         for it in range(c.iterations + 1):
-            r, w, J, Ad, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho, gate=it >= gate_from)
+            r, w, J, Ad, Jr, nr = self._linearise(edges, targets, wflow, T_cw, rho, gate=it >= gate_from,
+                                                  pose_jacobians=it < c.iterations)
             prior_res = np.stack([_pose_log(T_cw[k] @ np.linalg.inv(T_prior[k])) for k in range(n)])
             cost = self._cost(nr, wflow) + 0.5 * float(np.einsum("ka,ab,kb->", prior_res, Lam, prior_res)) + \
                 0.5 * c.depth_prior_weight * float(((rho - rho_prior) ** 2).sum())

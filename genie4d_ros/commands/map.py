@@ -34,9 +34,24 @@ from pathlib import Path
 import numpy as np
 
 PRESETS = ("euroc", "tum-dynamic", "phone")
+SEED_VISIBILITY = ("render", "points")
+"""``--seed-visibility`` choices (``genie4d_core.slam.gaussians.mapper.SEED_VISIBILITY``; not imported here so that
+``--help`` does not load torch)."""
+DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
+"""``--ba-dis-preset`` names -> ``cv2.DISOPTICAL_FLOW_PRESET_*`` values."""
 DEFAULT_FLOW_DOWNSCALE = 1
 """Dense-BA flow at full resolution, sampled on the BA's 1/8 grid (dev seed 7, 20 s, BA depth median AbsRel at
 flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; README)."""
+PROFILES: dict[str, dict] = {
+    "quality": {"ba_flow_downscale": DEFAULT_FLOW_DOWNSCALE, "ba_iters": 3, "iters": 1, "seed_visibility": "render",
+                "ba_dis_refine_iters": None},
+    "realtime": {"ba_flow_downscale": 2, "ba_iters": 2, "iters": 0, "seed_visibility": "points",
+                 "ba_dis_refine_iters": 1},
+}
+"""``--profile``: values of the options left unset. ``quality`` (default): the best map found; ``realtime``: the
+on-line part (dense BA + seeding) within the keyframe interval of the synthetic EuRoC benchmark on a 2-core CPU —
+flow at half resolution with one DIS refinement iteration, 2 Gauss–Newton iterations, no on-line optimisation step
+(the final ``--refine`` fits the map) and the centre z-buffer for seeding (README)."""
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -47,16 +62,30 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth", choices=("dense_ba", "sensor"), default="dense_ba",
                         help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
-    parser.add_argument("--iters", type=int, default=1,
-                        help="mapper optimisation steps per keyframe (on-line; the final --refine does the fitting)")
+    parser.add_argument("--profile", choices=tuple(PROFILES), default="quality",
+                        help="defaults of --ba-flow-downscale, --ba-iters, --iters, --seed-visibility and "
+                             "--ba-dis-refine-iters (quality: the best map; realtime: the on-line part keeps up with "
+                             "the keyframe rate on a 2-core CPU); an option given explicitly wins")
+    parser.add_argument("--iters", type=int, default=None,
+                        help="mapper optimisation steps per keyframe (on-line; the final --refine does the fitting; "
+                             "quality 1, realtime 0)")
     parser.add_argument("--keyframe-stride", type=int, default=1,
                         help="map every N-th VIO keyframe (dense BA and mapper; 1 = all): a longer mapping-keyframe "
                              "interval for the same per-keyframe cost")
     parser.add_argument("--ba-window", type=int, default=6, help="dense-BA keyframe window (at least 2)")
-    parser.add_argument("--ba-iters", type=int, default=3, help="dense-BA Gauss-Newton iterations per keyframe")
+    parser.add_argument("--ba-iters", type=int, default=None,
+                        help="dense-BA Gauss-Newton iterations per keyframe (quality 3, realtime 2)")
     parser.add_argument("--ba-downscale", type=int, default=8, help="dense-BA depth grid = image / this")
-    parser.add_argument("--ba-flow-downscale", type=int, default=DEFAULT_FLOW_DOWNSCALE,
-                        help="dense-BA optical flow at image / this (finer flow: more accurate, slower BA)")
+    parser.add_argument("--ba-flow-downscale", type=int, default=None,
+                        help="dense-BA optical flow at image / this (finer flow: more accurate, slower BA; "
+                             "quality 1, realtime 2)")
+    parser.add_argument("--ba-dis-preset", choices=tuple(DIS_PRESETS), default="medium",
+                        help="OpenCV DIS optical-flow preset of the dense BA (fast: ~4x cheaper a call)")
+    parser.add_argument("--ba-dis-refine-iters", type=int, default=None,
+                        help="DIS variational-refinement iterations per scale (most of a call's time; quality: the "
+                             "preset's, realtime 1)")
+    parser.add_argument("--ba-min-views", type=int, default=2,
+                        help="dense-BA multi-view consistency: other keyframes a depth pixel must agree with")
     parser.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=True,
                         help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style; on by "
                              "default, --no-exposure: off); "
@@ -65,6 +94,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fill-depth-px", type=int, default=0,
                         help="fill depth holes within this many mapping pixels of a measured depth (nearest value, "
                              "low confidence; 0 = off)")
+    parser.add_argument("--seed-visibility", choices=SEED_VISIBILITY, default=None,
+                        help="how the mapper finds the pixels its map already covers before seeding a keyframe "
+                             "(points: a z-buffer of the Gaussian centres, ~20x cheaper than a render; quality "
+                             "render, realtime points)")
     parser.add_argument("--refine", type=int, default=1200,
                         help="extra steps over all keyframes at the end (0 = the on-line map only)")
     parser.add_argument("--refine-final-lr", type=float, default=0.1,
@@ -93,9 +126,19 @@ def _undistorter(camera):
     return pin, undistort
 
 
+def apply_profile(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill the options left unset (None) from ``PROFILES[args.profile]``; explicit values are kept."""
+    for key, value in PROFILES[getattr(args, "profile", "quality")].items():
+        if getattr(args, key, None) is None:
+            setattr(args, key, value)
+    return args
+
+
 def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> dict:
     """Run VIO → dense BA → mapper over ``samples`` (an iterable of ImuSample / ImageFrame)."""
     import cv2
+
+    apply_profile(args)
 
     from genie4d_core.errors import Genie4DError
     from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig, scaled_K
@@ -107,10 +150,13 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     pin, undistort = _undistorter(camera)
     vio = VioPipeline(camera, imu_noise)
     ba = DenseBA(pin, DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale,
-                                    flow_downscale=args.ba_flow_downscale))
+                                    flow_downscale=args.ba_flow_downscale, dis_preset=DIS_PRESETS[args.ba_dis_preset],
+                                    dis_refine_iters=args.ba_dis_refine_iters,
+                                    consistency_min_views=args.ba_min_views))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
                                                exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
-                                               fill_depth_px=args.fill_depth_px))
+                                               fill_depth_px=args.fill_depth_px,
+                                               seed_visibility=args.seed_visibility))
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -312,6 +358,7 @@ def run_map(args: argparse.Namespace) -> int:
     from genie4d_core.slam.gaussians import write_ply
     from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
 
+    apply_profile(args)
     if args.eval_downscale < 0:
         raise ConfigError(f"--eval-downscale must be >= 0 (0 = the mapping resolution), got {args.eval_downscale}")
     if args.refine < 0 or not 0.0 < args.refine_final_lr <= 1.0:
@@ -324,6 +371,10 @@ def run_map(args: argparse.Namespace) -> int:
     if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1 or args.ba_flow_downscale < 1:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0, --ba-downscale and --ba-flow-downscale >= 1 "
                           f"(got {args.ba_window}, {args.ba_iters}, {args.ba_downscale}, {args.ba_flow_downscale})")
+    if args.iters < 0 or (args.ba_dis_refine_iters is not None and args.ba_dis_refine_iters < 0) or \
+            args.ba_min_views < 1:
+        raise ConfigError(f"--iters and --ba-dis-refine-iters must be >= 0 and --ba-min-views >= 1 (got {args.iters}, "
+                          f"{args.ba_dis_refine_iters}, {args.ba_min_views})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.source in PRESETS:
@@ -352,6 +403,8 @@ def run_map(args: argparse.Namespace) -> int:
     res.update({"source": args.source, "wall_s": wall, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                 "dense_ba": {"window": args.ba_window, "iterations": args.ba_iters, "downscale": args.ba_downscale,
                              "flow_downscale": args.ba_flow_downscale},
+                "profile": args.profile, "settings": {k: getattr(args, k) for k in PROFILES[args.profile]} |
+                {"ba_dis_preset": args.ba_dis_preset, "ba_min_views": args.ba_min_views},
                 "command": "genie4d map " + " ".join(sys.argv[2:])})
     (out / "map.json").write_text(json.dumps(res, indent=2))
     fmt = lambda x, s: "-" if x is None else format(x, s)  # noqa: E731

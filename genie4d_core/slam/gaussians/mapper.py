@@ -26,6 +26,9 @@ from genie4d_core.slam.gaussians.model import PARAM_NAMES, GaussianModel
 from genie4d_core.slam.gaussians.rasterizer import RasterConfig, RenderOutput, render
 from genie4d_core.types import CameraModel
 
+SEED_VISIBILITY = ("render", "points")
+"""Values of ``MapperConfig.seed_visibility``."""
+
 
 class MapperError(Genie4DError):
     """A keyframe was rejected (non-finite or non-rigid pose, empty / invalid depth, wrong image size)."""
@@ -53,6 +56,14 @@ class MapperConfig:
     """Pixels whose rendered alpha is below this get new Gaussians."""
     seed_front_ratio: float = 0.85
     """... and so do pixels whose target depth is below this fraction of the rendered depth (new surface in front)."""
+    seed_visibility: str = "render"
+    """How seeding finds what the map already covers. ``"render"``: a full render's alpha and depth (the two tests
+    above). ``"points"``: a z-buffer of the Gaussian centres on the seed grid (one cell per ``seed_stride`` block):
+    the centres of Gaussians with opacity >= ``seed_alpha_max / 2`` are binned into cells, a cell is covered when at
+    least 2 of the 3 x 3 cells around it hold one (a seeded Gaussian's footprint spans about a cell; one cell alone
+    seeded 20 % fewer Gaussians than the render on the dev seed, 2 of 9 15 % more, the cell itself 3x more), and its
+    depth is the nearest centre in those 9 cells. No compositing: ~3 ms instead of a render (50–60 ms at 188x120 and
+    10k Gaussians), but blind to Gaussians grown far wider than a cell by the optimisation."""
     lr_means_rel: float = 2e-3
     """Learning rate of positions, relative to the median seed depth [m / m]."""
     lr_f_dc: float = 0.02
@@ -202,7 +213,8 @@ class GaussianMapper:
     def __init__(self, camera: CameraModel, config: MapperConfig | None = None) -> None:
         self.config = config or MapperConfig()
         c = self.config
-        if c.downscale < 1 or c.iters_per_keyframe < 0 or c.seed_stride < 1 or c.window < 1:
+        if c.downscale < 1 or c.iters_per_keyframe < 0 or c.seed_stride < 1 or c.window < 1 or \
+                c.seed_visibility not in SEED_VISIBILITY:
             raise MapperError(f"invalid MapperConfig: {c}")
         if c.fill_depth_px < 0 or not 0.0 <= c.fill_confidence <= 1.0:
             raise MapperError(f"MapperConfig: fill_depth_px must be >= 0 and fill_confidence in [0, 1], got "
@@ -289,12 +301,43 @@ class GaussianMapper:
                           height or self.height, self.config.raster)
 
     # ------------------------------------------------------------------ seeding
+    @torch.no_grad()
+    def _centre_zbuffer(self, T_cam_world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(covered, depth [m]), both (h, w), of the ``seed_visibility="points"`` test (see ``MapperConfig``); depth
+        is inf where no centre is near."""
+        c = self.config
+        s = c.seed_stride
+        hb, wb = -(-self.height // s), -(-self.width // s)
+        T = T_cam_world.to(self.model.means.dtype)
+        p = self.model.means.detach() @ T[:3, :3].T + T[:3, 3]
+        z = p[:, 2]
+        zs = torch.where(z > c.raster.near_m, z, torch.ones_like(z))
+        K = self.K
+        u = K[0, 0] * p[:, 0] / zs + K[0, 2]
+        v = K[1, 1] * p[:, 1] / zs + K[1, 2]
+        ok = (z > c.raster.near_m) & (self.model.opacities.detach() >= 0.5 * c.seed_alpha_max) & \
+            (u > -0.5) & (u < self.width - 0.5) & (v > -0.5) & (v < self.height - 0.5)
+        cell = torch.div(v[ok] + 0.5, s, rounding_mode="floor").long() * wb + \
+            torch.div(u[ok] + 0.5, s, rounding_mode="floor").long()
+        zb = torch.full((hb * wb,), math.inf, dtype=z.dtype).scatter_reduce(0, cell, z[ok], "amin")
+        zb = zb.view(hb, wb)
+        near = -torch.nn.functional.max_pool2d(-zb[None, None], 3, stride=1, padding=1)[0, 0]
+        up = lambda a: a.repeat_interleave(s, 0).repeat_interleave(s, 1)[:self.height, :self.width]  # noqa: E731
+        occupied = torch.isfinite(zb).to(z.dtype)[None, None]
+        # Counts of occupied cells in each 3 x 3 neighbourhood (zero padding: the border counts what is inside).
+        count = torch.nn.functional.avg_pool2d(occupied, 3, stride=1, padding=1, count_include_pad=True)[0, 0] * 9
+        cov = count > 1.5
+        return up(cov), up(near)
+
     def _seed(self, kf: MapKeyframe) -> int:
         c = self.config
         if kf.depth is None:
             return 0
         need = kf.depth > 0
-        if len(self.model) > 0:
+        if len(self.model) > 0 and c.seed_visibility == "points":
+            covered, depth = self._centre_zbuffer(kf.T_cam_world)
+            need &= ~covered | (kf.depth < c.seed_front_ratio * depth)
+        elif len(self.model) > 0:
             with torch.no_grad():
                 r = render(self.model, kf.T_cam_world, self.K, self.width, self.height, c.raster)
             need &= (r.alpha < c.seed_alpha_max) | (kf.depth < c.seed_front_ratio * r.depth)

@@ -187,3 +187,50 @@ def test_jacobians_match_finite_differences(seq):
         rm = ba._linearise(edges[e:e + 1], targets[e:e + 1], wflow[e:e + 1], T_cw, rm_)[0][0]
         np.testing.assert_allclose(Jr[e][:, px], ((rp - rm) / (2 * eps))[:, px], rtol=1e-4, atol=1e-3)
     assert np.isfinite(r).all()
+
+
+def test_consistency_votes_match_a_per_pair_loop(seq):
+    """The all-pairs vectorised filter against the plain definition: a pixel of keyframe i is kept when, moved into
+    at least ``consistency_min_views`` other keyframes j, its depth there agrees with j's within ``consistency_rel``."""
+    ba = DenseBA(seq.camera, DenseBAConfig(consistency_rel=0.05, consistency_min_views=2))
+    _, depth, T_cw, _ = _gt_window(seq, ba, [100, 103, 106, 109, 112])
+    rng = np.random.default_rng(5)
+    noisy = depth * rng.uniform(0.93, 1.07, depth.shape) * (rng.random(depth.shape) > 0.2)
+    n, P = noisy.shape
+    votes = np.zeros((n, P), int)
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            X = ba._rays * noisy[i][:, None]
+            T = T_cw[j] @ np.linalg.inv(T_cw[i])
+            Xj = X @ T[:3, :3].T + T[:3, 3]
+            for p in range(P):
+                z = Xj[p, 2]
+                if noisy[i, p] <= 0 or z <= 0.05:
+                    continue
+                u = int(np.rint(Xj[p, 0] / z * ba.K[0, 0] + ba.K[0, 2]))
+                v = int(np.rint(Xj[p, 1] / z * ba.K[1, 1] + ba.K[1, 2]))
+                if 0 <= u < ba.w and 0 <= v < ba.h:
+                    d = noisy[j, v * ba.w + u]
+                    votes[i, p] += d > 0 and abs(z - d) <= 0.05 * d
+    expect = np.where(votes >= 2, noisy, 0.0)
+    out = ba._consistent(noisy, T_cw)
+    np.testing.assert_array_equal(out, expect)
+    assert 0 < (out > 0).sum() < (noisy > 0).sum()  # the check keeps some and drops some
+
+
+def test_last_evaluation_skips_pose_jacobians_only(seq):
+    ba = DenseBA(seq.camera, DenseBAConfig())
+    rng = np.random.default_rng(4)
+    fr = [seq.render_frame(k) for k in (100, 106)]
+    T_cw = np.stack([np.linalg.inv(f.T_world_cam) for f in fr])
+    P = ba.h * ba.w
+    rho = 1.0 / rng.uniform(2.0, 6.0, (2, P))
+    edges = np.array([[0, 1], [1, 0]])
+    targets = rng.normal(0, 5, (2, 2, P)) + ba._uv.T[None]
+    full = ba._linearise(edges, targets, np.ones((2, P)), T_cw, rho, gate=True)
+    lean = ba._linearise(edges, targets, np.ones((2, P)), T_cw, rho, gate=True, pose_jacobians=False)
+    assert lean[2] is None and lean[3] is None
+    for a, b in zip(full[:2] + full[4:], lean[:2] + lean[4:], strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -188,3 +188,35 @@ def test_exposure_at_interpolates_the_keyframes_exposure_in_time(seq):
     assert off.exposure_at(5) == (0.0, 0.0)
     off.add_keyframe(1_000, f.image, f.T_world_cam, f.depth_m)
     assert off.expose(c, 1_000) is c
+
+
+@pytest.mark.parametrize("visibility", ["render", "points"])
+def test_seeding_skips_what_the_map_covers_and_adds_a_surface_in_front(seq, visibility):
+    """The same keyframe twice seeds (almost) nothing the second time; a depth map half a metre nearer seeds again
+    (new surface in front). Both visibility tests agree on it."""
+    m = _mapper(seq, iters_per_keyframe=0, densify_every=0, seed_visibility=visibility)
+    f = seq.render_frame(30)
+    first = m.add_keyframe(1_000, f.image, f.T_world_cam, f.depth_m)["seeded"]
+    again = m.add_keyframe(2_000, f.image, f.T_world_cam, f.depth_m)["seeded"]
+    assert first > 100 and again < 0.1 * first, (first, again)
+    nearer = np.where(f.depth_m > 0, 0.5 * f.depth_m, 0.0).astype(np.float32)
+    front = m.add_keyframe(3_000, f.image, f.T_world_cam, nearer)["seeded"]
+    assert front > 0.8 * first, (first, front)
+
+
+def test_centre_zbuffer_marks_cells_with_nearby_centres_and_their_nearest_depth(seq):
+    m = _mapper(seq, iters_per_keyframe=0, densify_every=0, seed_visibility="points", seed_stride=2)
+    f = seq.render_frame(30)
+    m.add_keyframe(1_000, f.image, f.T_world_cam, f.depth_m)
+    covered, depth = m._centre_zbuffer(m.keyframes[0].T_cam_world)
+    assert covered.shape == depth.shape == (m.height, m.width)
+    known = m.keyframes[0].depth > 0
+    assert covered[known].float().mean() > 0.9  # seeded from every other pixel of the known depth
+    ok = covered & known
+    rel = (depth[ok] - m.keyframes[0].depth[ok]).abs() / m.keyframes[0].depth[ok]
+    assert float(rel.median()) < 0.1  # the nearest centre in 3 x 3 cells: the surface there
+    away = torch.diag(torch.tensor([-1.0, 1.0, -1.0, 1.0])) @ m.keyframes[0].T_cam_world  # turned around
+    covered, depth = m._centre_zbuffer(away)
+    assert not bool(covered.any()) and bool(torch.isinf(depth).all())
+    with pytest.raises(MapperError, match="MapperConfig"):
+        _mapper(seq, seed_visibility="splat")
