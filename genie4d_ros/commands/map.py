@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import platform
 import sys
@@ -44,9 +45,9 @@ DEFAULT_FLOW_DOWNSCALE = 1
 flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; README)."""
 PROFILES: dict[str, dict] = {
     "quality": {"ba_flow_downscale": DEFAULT_FLOW_DOWNSCALE, "ba_iters": 3, "iters": 1, "seed_visibility": "render",
-                "ba_dis_refine_iters": None},
+                "ba_dis_refine_iters": None, "ba_frame_gap": 2, "ba_covisibility": True},
     "realtime": {"ba_flow_downscale": 2, "ba_iters": 2, "iters": 0, "seed_visibility": "points",
-                 "ba_dis_refine_iters": 1},
+                 "ba_dis_refine_iters": 1, "ba_frame_gap": 2, "ba_covisibility": True},
 }
 """``--profile``: values of the options left unset. ``quality`` (default): the best map found; ``realtime``: the
 on-line part (dense BA + seeding) within the keyframe interval of the synthetic EuRoC benchmark on a 2-core CPU —
@@ -84,6 +85,13 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ba-dis-refine-iters", type=int, default=None,
                         help="DIS variational-refinement iterations per scale (most of a call's time; quality: the "
                              "preset's, realtime 1)")
+    parser.add_argument("--ba-frame-gap", type=int, default=None,
+                        help="dense-BA edges between all keyframes this close in keyframe order (quality 2, "
+                             "realtime 3)")
+    parser.add_argument("--ba-covisibility", action=argparse.BooleanOptionalAction, default=None,
+                        help="dense-BA edges also between farther keyframes that see each other (co-visibility "
+                             "graph; quality on, realtime off: flow between distant keyframes costs DIS calls and "
+                             "is the least accurate)")
     parser.add_argument("--ba-min-views", type=int, default=2,
                         help="dense-BA multi-view consistency: other keyframes a depth pixel must agree with")
     parser.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=True,
@@ -151,7 +159,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     vio = VioPipeline(camera, imu_noise)
     ba = DenseBA(pin, DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale,
                                     flow_downscale=args.ba_flow_downscale, dis_preset=DIS_PRESETS[args.ba_dis_preset],
-                                    dis_refine_iters=args.ba_dis_refine_iters,
+                                    dis_refine_iters=args.ba_dis_refine_iters, frame_gap=args.ba_frame_gap,
+                                    min_overlap=DenseBAConfig.min_overlap if args.ba_covisibility else math.inf,
                                     consistency_min_views=args.ba_min_views))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
                                                exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
@@ -372,9 +381,9 @@ def run_map(args: argparse.Namespace) -> int:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0, --ba-downscale and --ba-flow-downscale >= 1 "
                           f"(got {args.ba_window}, {args.ba_iters}, {args.ba_downscale}, {args.ba_flow_downscale})")
     if args.iters < 0 or (args.ba_dis_refine_iters is not None and args.ba_dis_refine_iters < 0) or \
-            args.ba_min_views < 1:
-        raise ConfigError(f"--iters and --ba-dis-refine-iters must be >= 0 and --ba-min-views >= 1 (got {args.iters}, "
-                          f"{args.ba_dis_refine_iters}, {args.ba_min_views})")
+            args.ba_min_views < 1 or args.ba_frame_gap < 1:
+        raise ConfigError(f"--iters and --ba-dis-refine-iters must be >= 0, --ba-min-views and --ba-frame-gap >= 1 "
+                          f"(got {args.iters}, {args.ba_dis_refine_iters}, {args.ba_min_views}, {args.ba_frame_gap})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.source in PRESETS:

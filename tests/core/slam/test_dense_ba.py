@@ -234,3 +234,15 @@ def test_last_evaluation_skips_pose_jacobians_only(seq):
     assert lean[2] is None and lean[3] is None
     for a, b in zip(full[:2] + full[4:], lean[:2] + lean[4:], strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_dis_refinement_iterations_and_gap_only_edges(seq):
+    ba = DenseBA(seq.camera, DenseBAConfig(dis_refine_iters=1, frame_gap=1, min_overlap=float("inf"), iterations=1))
+    assert ba._dis.getVariationalRefinementIterations() == 1
+    assert DenseBA(seq.camera, DenseBAConfig())._dis.getVariationalRefinementIterations() == 5  # MEDIUM's
+    for k in (100, 103, 106, 109):
+        f = seq.render_frame(k)
+        res = ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
+    assert sorted(map(tuple, res.edges)) == [(0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)]  # neighbours only
+    with pytest.raises(DenseBAError, match="invalid DenseBAConfig"):
+        DenseBA(seq.camera, DenseBAConfig(dis_refine_iters=-1))

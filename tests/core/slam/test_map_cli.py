@@ -59,7 +59,8 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
                                                (["--keyframe-stride", "0"], "--keyframe-stride must be >= 1"),
                                                (["--ba-min-views", "0"], "--ba-min-views >= 1"),
                                                (["--ba-dis-refine-iters", "-1"], "--ba-dis-refine-iters must be >= 0"),
-                                               (["--iters", "-1"], "--iters and")])
+                                               (["--iters", "-1"], "--iters and"),
+                                               (["--ba-frame-gap", "0"], "--ba-frame-gap >= 1")])
 def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
                            *flags], capture_output=True, text=True, timeout=120)
@@ -90,7 +91,8 @@ def test_profiles_fill_only_the_options_left_unset():
     register(p)
     quality = apply_profile(p.parse_args(["--source", "euroc", "--out", "x"]))
     assert (quality.ba_flow_downscale, quality.ba_iters, quality.iters, quality.seed_visibility,
-            quality.ba_dis_refine_iters) == (DEFAULT_FLOW_DOWNSCALE, 3, 1, "render", None)
+            quality.ba_dis_refine_iters, quality.ba_frame_gap, quality.ba_covisibility) == \
+        (DEFAULT_FLOW_DOWNSCALE, 3, 1, "render", None, 2, True)
     rt = apply_profile(p.parse_args(["--source", "euroc", "--out", "x", "--profile", "realtime", "--ba-iters", "4"]))
     assert (rt.ba_flow_downscale, rt.ba_iters, rt.iters, rt.seed_visibility, rt.ba_dis_refine_iters) == \
         (2, 4, 0, "points", 1)  # --ba-iters given: kept
@@ -106,12 +108,13 @@ def test_seed_visibility_choices_are_the_mappers():
 def test_map_cli_realtime_profile_records_its_settings(tmp_path):
     no_iters = [a for k, a in enumerate(SHORT) if "--iters" not in SHORT[max(0, k - 1):k + 1]]  # the profile's
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *no_iters, "--profile", "realtime",
-                           "--ba-dis-preset", "fast", "--refine", "20", "--out", str(tmp_path)],
+                           "--ba-dis-preset", "fast", "--no-ba-covisibility", "--refine", "20", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "map.json").read_text())
     assert res["profile"] == "realtime" and res["num_gaussians"] > 0 and res["keyframes_mapped"] > 0
     assert res["settings"] == {"ba_flow_downscale": 2, "ba_iters": 2, "iters": 0, "seed_visibility": "points",
-                               "ba_dis_refine_iters": 1, "ba_dis_preset": "fast", "ba_min_views": 2}
+                               "ba_dis_refine_iters": 1, "ba_frame_gap": 2, "ba_covisibility": False,
+                               "ba_dis_preset": "fast", "ba_min_views": 2}
     assert res["dense_ba"]["flow_downscale"] == 2 and res["dense_ba"]["iterations"] == 2
     assert res["psnr_db"] > res["before_refine"]["psnr_db"]  # no on-line step: the refinement fits the map
