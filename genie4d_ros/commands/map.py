@@ -17,7 +17,8 @@ map and ``refine_seconds`` the extra time (not in ``seconds_per_keyframe``). Wit
 (``--exposure``, the default) a held-out frame is rendered at the exposure interpolated in time between the keyframes
 around it (``GaussianMapper.exposure_at``; its own image is not used) and ``psnr_neutral_exposure_db`` scores the
 render at the neutral exposure the colours are learnt in. The dense BA's flow is computed at full resolution by
-default (``--ba-flow-downscale``) and sampled on its 1/8 depth grid.
+default (``--ba-flow-downscale``) and sampled on its 1/8 depth grid. ``--profile realtime`` picks the settings whose
+on-line part keeps up with the keyframe rate on a 2-core CPU (``PROFILES``).
 Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 """
 from __future__ import annotations
@@ -52,7 +53,9 @@ PROFILES: dict[str, dict] = {
 """``--profile``: values of the options left unset. ``quality`` (default): the best map found; ``realtime``: the
 on-line part (dense BA + seeding) within the keyframe interval of the synthetic EuRoC benchmark on a 2-core CPU —
 flow at half resolution with one DIS refinement iteration, 2 Gauss–Newton iterations, no on-line optimisation step
-(the final ``--refine`` fits the map) and the centre z-buffer for seeding (README)."""
+(the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC benchmark, seed 0, 30 s
+(2026-12-21): quality 0.86–1.01 s per keyframe, 26.6 dB, depth AbsRel 0.054; realtime 0.21–0.22 s against a 0.25 s
+keyframe interval, 26.6 dB, AbsRel 0.060 (README)."""
 
 
 def register(parser: argparse.ArgumentParser) -> None:
