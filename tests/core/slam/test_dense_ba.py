@@ -151,19 +151,26 @@ def test_dis_flow_runs_once_per_ordered_pair(seq):
         fi["gray"], fj["gray"], None))
 
 
+def _two_frame_problem(seq, seed: int):
+    """Two keyframes at their true poses with random inverse depths and random flow targets: (ba, T_cw (2, 4, 4),
+    rho (2, P), edges both ways, targets (2, 2, P), the random generator)."""
+    ba = DenseBA(seq.camera, DenseBAConfig())
+    rng = np.random.default_rng(seed)
+    fr = [seq.render_frame(k) for k in (100, 106)]
+    T_cw = np.stack([np.linalg.inv(f.T_world_cam) for f in fr])
+    P = ba.h * ba.w
+    rho = 1.0 / rng.uniform(2.0, 6.0, (2, P))
+    targets = rng.normal(0, 5, (2, 2, P)) + ba._uv.T[None]
+    return ba, T_cw, rho, np.array([[0, 1], [1, 0]]), targets, rng
+
+
 def test_jacobians_match_finite_differences(seq):
     """The closed-form ∂r/∂ξ_j, ∂r/∂ξ_i = −(∂r/∂ξ_j) Ad(T_ji) and ∂r/∂ρ_i of the solver against central differences of
     the residual (left perturbation exp(ξ) · T_cam_world, ξ = (v, ω))."""
     from genie4d_core.slam.dense_ba import _se3_left_update
 
-    ba = DenseBA(seq.camera, DenseBAConfig())
-    rng = np.random.default_rng(3)
-    fr = [seq.render_frame(k) for k in (100, 106)]
-    T_cw = np.stack([np.linalg.inv(f.T_world_cam) for f in fr])
+    ba, T_cw, rho, edges, targets, rng = _two_frame_problem(seq, 3)
     P = ba.h * ba.w
-    rho = 1.0 / rng.uniform(2.0, 6.0, (2, P))
-    edges = np.array([[0, 1], [1, 0]])
-    targets = rng.normal(0, 5, (2, 2, P)) + ba._uv.T[None]
     wflow = np.ones((2, P))
     r, _, Jj, Ad, Jr, _ = ba._linearise(edges, targets, wflow, T_cw, rho)
     px = rng.choice(P, 40, replace=False)
@@ -221,14 +228,8 @@ def test_consistency_votes_match_a_per_pair_loop(seq):
 
 
 def test_last_evaluation_skips_pose_jacobians_only(seq):
-    ba = DenseBA(seq.camera, DenseBAConfig())
-    rng = np.random.default_rng(4)
-    fr = [seq.render_frame(k) for k in (100, 106)]
-    T_cw = np.stack([np.linalg.inv(f.T_world_cam) for f in fr])
+    ba, T_cw, rho, edges, targets, _ = _two_frame_problem(seq, 4)
     P = ba.h * ba.w
-    rho = 1.0 / rng.uniform(2.0, 6.0, (2, P))
-    edges = np.array([[0, 1], [1, 0]])
-    targets = rng.normal(0, 5, (2, 2, P)) + ba._uv.T[None]
     full = ba._linearise(edges, targets, np.ones((2, P)), T_cw, rho, gate=True)
     lean = ba._linearise(edges, targets, np.ones((2, P)), T_cw, rho, gate=True, pose_jacobians=False)
     assert lean[2] is None and lean[3] is None
