@@ -57,7 +57,7 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
                                                (["--fill-depth-px", "-2"], "--fill-depth-px must be >= 0"),
                                                (["--ba-flow-downscale", "0"], "--ba-flow-downscale >= 1"),
                                                (["--keyframe-stride", "0"], "--keyframe-stride must be >= 1"),
-                                               (["--ba-min-views", "0"], "--ba-min-views >= 1"),
+                                               (["--ba-min-views", "0"], "--ba-min-views and --ba-frame-gap >= 1"),
                                                (["--ba-dis-refine-iters", "-1"], "--ba-dis-refine-iters must be >= 0"),
                                                (["--iters", "-1"], "--iters and"),
                                                (["--ba-frame-gap", "0"], "--ba-frame-gap >= 1")])
