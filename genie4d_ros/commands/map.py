@@ -67,9 +67,10 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
     parser.add_argument("--profile", choices=tuple(PROFILES), default="quality",
-                        help="defaults of --ba-flow-downscale, --ba-iters, --iters, --seed-visibility and "
-                             "--ba-dis-refine-iters (quality: the best map; realtime: the on-line part keeps up with "
-                             "the keyframe rate on a 2-core CPU); an option given explicitly wins")
+                        help="defaults of --ba-flow-downscale, --ba-iters, --iters, --seed-visibility, "
+                             "--ba-dis-refine-iters, --ba-frame-gap and --ba-covisibility (quality: the best map; "
+                             "realtime: the on-line part keeps up with the keyframe rate on a 2-core CPU); an option "
+                             "given explicitly wins")
     parser.add_argument("--iters", type=int, default=None,
                         help="mapper optimisation steps per keyframe (on-line; the final --refine does the fitting; "
                              "quality 1, realtime 0)")
@@ -89,12 +90,10 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="DIS variational-refinement iterations per scale (most of a call's time; quality: the "
                              "preset's, realtime 1)")
     parser.add_argument("--ba-frame-gap", type=int, default=None,
-                        help="dense-BA edges between all keyframes this close in keyframe order (quality 2, "
-                             "realtime 3)")
+                        help="dense-BA edges between all keyframes this close in keyframe order (both profiles: 2)")
     parser.add_argument("--ba-covisibility", action=argparse.BooleanOptionalAction, default=None,
                         help="dense-BA edges also between farther keyframes that see each other (co-visibility "
-                             "graph; quality on, realtime off: flow between distant keyframes costs DIS calls and "
-                             "is the least accurate)")
+                             "graph; both profiles: on; off saves DIS calls, but the map's depth was worse)")
     parser.add_argument("--ba-min-views", type=int, default=2,
                         help="dense-BA multi-view consistency: other keyframes a depth pixel must agree with")
     parser.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=True,

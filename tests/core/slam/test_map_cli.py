@@ -99,10 +99,15 @@ def test_profiles_fill_only_the_options_left_unset():
     assert set(PROFILES["quality"]) == set(PROFILES["realtime"])
 
 
-def test_seed_visibility_choices_are_the_mappers():
+def test_seed_visibility_and_dis_preset_choices_are_the_librarys():
+    import cv2
+
     from genie4d_core.slam.gaussians import mapper
+    from genie4d_ros.commands.map import DIS_PRESETS
 
     assert SEED_VISIBILITY == mapper.SEED_VISIBILITY
+    assert DIS_PRESETS == {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                           "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
 
 def test_map_cli_realtime_profile_records_its_settings(tmp_path):
