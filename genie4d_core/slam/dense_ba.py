@@ -57,7 +57,8 @@ class DenseBAConfig:
     frame_gap: int = 2
     """Keyframes within this distance in keyframe order are always connected."""
     min_overlap: float = 0.4
-    """Co-visibility: fraction of frame i's grid landing in frame j (and in front of it) needed for an edge."""
+    """Co-visibility: fraction of frame i's grid landing in frame j (and in front of it) needed for an edge
+    (``math.inf``: no co-visibility edges, only those within ``frame_gap``)."""
     iterations: int = 3
     """Gauss–Newton iterations per solve. The window is re-solved at every keyframe from the previous solution, so
     few are needed: on the synthetic EuRoC dev seed 7 (flow at 1/1) 2, 3 and 6 iterations gave the same depth (median
@@ -354,8 +355,7 @@ class DenseBA:
         flat = np.where(inside, jj[:, None] * P + v * self.w + u, 0)
         d_j = np.where(inside, depth.ravel()[flat], 0.0)
         agree = inside & (d_j > 0) & (np.abs(z - d_j) <= c.consistency_rel * d_j)
-        votes = np.zeros(depth.shape, dtype=np.int64)
-        np.add.at(votes, ii, agree.astype(np.int64))
+        votes = agree.reshape(n, n - 1, P).sum(1)  # the pairs come in row-major order: n - 1 per keyframe i
         return np.where(votes >= c.consistency_min_views, depth, 0.0)
 
     def solve(self) -> DenseBAResult:

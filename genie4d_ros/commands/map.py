@@ -46,9 +46,9 @@ DEFAULT_FLOW_DOWNSCALE = 1
 flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; README)."""
 PROFILES: dict[str, dict] = {
     "quality": {"ba_flow_downscale": DEFAULT_FLOW_DOWNSCALE, "ba_iters": 3, "iters": 1, "seed_visibility": "render",
-                "ba_dis_refine_iters": None, "ba_frame_gap": 2, "ba_covisibility": True},
+                "ba_dis_refine_iters": None},
     "realtime": {"ba_flow_downscale": 2, "ba_iters": 2, "iters": 0, "seed_visibility": "points",
-                 "ba_dis_refine_iters": 1, "ba_frame_gap": 2, "ba_covisibility": True},
+                 "ba_dis_refine_iters": 1},
 }
 """``--profile``: values of the options left unset. ``quality`` (default): the best map found; ``realtime``: the
 on-line part (dense BA + seeding) within the keyframe interval of the synthetic EuRoC benchmark on a 2-core CPU —
@@ -56,6 +56,8 @@ flow at half resolution with one DIS refinement iteration, 2 Gauss–Newton iter
 (the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC benchmark, seed 0, 30 s
 (2026-12-21): quality 0.86–1.01 s per keyframe, 26.6 dB, depth AbsRel 0.054; realtime 0.21–0.22 s against a 0.25 s
 keyframe interval, 26.6 dB, AbsRel 0.060 (README)."""
+SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_min_views")
+"""Dense-BA options with one default for both profiles, recorded in ``map.json``'s ``settings`` beside theirs."""
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -67,10 +69,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
     parser.add_argument("--profile", choices=tuple(PROFILES), default="quality",
-                        help="defaults of --ba-flow-downscale, --ba-iters, --iters, --seed-visibility, "
-                             "--ba-dis-refine-iters, --ba-frame-gap and --ba-covisibility (quality: the best map; "
-                             "realtime: the on-line part keeps up with the keyframe rate on a 2-core CPU); an option "
-                             "given explicitly wins")
+                        help="defaults of --ba-flow-downscale, --ba-iters, --iters, --seed-visibility and "
+                             "--ba-dis-refine-iters (quality: the best map; realtime: the on-line part keeps up with "
+                             "the keyframe rate on a 2-core CPU); an option given explicitly wins")
     parser.add_argument("--iters", type=int, default=None,
                         help="mapper optimisation steps per keyframe (on-line; the final --refine does the fitting; "
                              "quality 1, realtime 0)")
@@ -89,11 +90,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ba-dis-refine-iters", type=int, default=None,
                         help="DIS variational-refinement iterations per scale (most of a call's time; quality: the "
                              "preset's, realtime 1)")
-    parser.add_argument("--ba-frame-gap", type=int, default=None,
-                        help="dense-BA edges between all keyframes this close in keyframe order (both profiles: 2)")
-    parser.add_argument("--ba-covisibility", action=argparse.BooleanOptionalAction, default=None,
+    parser.add_argument("--ba-frame-gap", type=int, default=2,
+                        help="dense-BA edges between all keyframes this close in keyframe order")
+    parser.add_argument("--ba-covisibility", action=argparse.BooleanOptionalAction, default=True,
                         help="dense-BA edges also between farther keyframes that see each other (co-visibility "
-                             "graph; both profiles: on; off saves DIS calls, but the map's depth was worse)")
+                             "graph; on by default; off saves DIS calls, but the map's depth was worse)")
     parser.add_argument("--ba-min-views", type=int, default=2,
                         help="dense-BA multi-view consistency: other keyframes a depth pixel must agree with")
     parser.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=True,
@@ -414,8 +415,8 @@ def run_map(args: argparse.Namespace) -> int:
     res.update({"source": args.source, "wall_s": wall, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                 "dense_ba": {"window": args.ba_window, "iterations": args.ba_iters, "downscale": args.ba_downscale,
                              "flow_downscale": args.ba_flow_downscale},
-                "profile": args.profile, "settings": {k: getattr(args, k) for k in PROFILES[args.profile]} |
-                {"ba_dis_preset": args.ba_dis_preset, "ba_min_views": args.ba_min_views},
+                "profile": args.profile, "settings": {k: getattr(args, k) for k in (*PROFILES[args.profile],
+                                                                       *SETTINGS_OUTSIDE_PROFILES)},
                 "command": "genie4d map " + " ".join(sys.argv[2:])})
     (out / "map.json").write_text(json.dumps(res, indent=2))
     fmt = lambda x, s: "-" if x is None else format(x, s)  # noqa: E731

@@ -136,7 +136,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--init-noise-scale", type=float,
                    help="default temperature of the initial sampling noise stored in the checkpoint (default: the "
                         "config's, 0.5)")
-    r.add_argument("--heads", choices=("both", "recon"),
+    r.add_argument("--heads", choices=("both", "recon"),  # refiner.REFINE_HEADS (not imported: --help loads no torch)
                    help="heads whose refined output is used at inference: both or recon (the tracking head passes "
                         "through unchanged; the default config's); the denoiser is trained on both either way")
     r.add_argument("--residual-pool", type=int, metavar="P",

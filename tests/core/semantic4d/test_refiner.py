@@ -264,7 +264,7 @@ def test_shipped_refiner_loads_when_present():
     r = load_refiner()
     if r is None:
         pytest.skip("no shipped refiner checkpoint")
-    assert r.cfg.sample_steps == 5 and r.cfg.eta == 0.0 and r.cfg.residual_std > 0 and r.cfg.heads in ("both", "recon")
+    assert r.cfg.sample_steps == 5 and r.cfg.eta == 0.0 and r.cfg.residual_std > 0 and r.cfg.heads in rf.REFINE_HEADS
     assert rf.DEFAULT_CHECKPOINT.stat().st_size < 1_000_000
 
 

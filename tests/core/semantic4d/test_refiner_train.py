@@ -88,6 +88,10 @@ def test_train_refiner_command(tiny_refiner, tiny_backbone, tmp_path, capsys):
     assert a.func(a) == 0
     assert "checkpoint:" in capsys.readouterr().out and (tmp_path / "cli" / "checkpoint.pt").is_file()
     assert torch.load(tmp_path / "cli" / "checkpoint.pt", weights_only=False)["config"]["heads"] == "recon"
+    from genie4d_core.semantic4d.refiner import REFINE_HEADS
+
+    heads = next(act for act in p._subparsers._group_actions[0].choices["refiner"]._actions if act.dest == "heads")
+    assert tuple(heads.choices) == REFINE_HEADS  # the CLI's copy of the library's values
 
 
 def test_train_refiner_data_seeds_option(tiny_backbone, tmp_path):

@@ -11,8 +11,9 @@ import pytest
 from genie4d_ros.commands.map import DEFAULT_FLOW_DOWNSCALE, PROFILES, SEED_VISIBILITY, apply_profile, register
 
 BAG = Path(__file__).resolve().parents[3] / "bags" / "euroc_synth_10s.mcap"
-SHORT = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--downscale", "8", "--iters", "1",
-         "--holdout-every", "4"]
+SHORT_NO_ITERS = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--downscale", "8",
+                  "--holdout-every", "4"]
+SHORT = [*SHORT_NO_ITERS, "--iters", "1"]
 
 
 @pytest.mark.parametrize("depth", ["dense_ba", "sensor"])
@@ -93,6 +94,9 @@ def test_profiles_fill_only_the_options_left_unset():
     assert (quality.ba_flow_downscale, quality.ba_iters, quality.iters, quality.seed_visibility,
             quality.ba_dis_refine_iters, quality.ba_frame_gap, quality.ba_covisibility) == \
         (DEFAULT_FLOW_DOWNSCALE, 3, 1, "render", None, 2, True)
+    from genie4d_core.slam.dense_ba import DenseBAConfig
+
+    assert quality.ba_frame_gap == DenseBAConfig.frame_gap  # the library's default
     rt = apply_profile(p.parse_args(["--source", "euroc", "--out", "x", "--profile", "realtime", "--ba-iters", "4"]))
     assert (rt.ba_flow_downscale, rt.ba_iters, rt.iters, rt.seed_visibility, rt.ba_dis_refine_iters) == \
         (2, 4, 0, "points", 1)  # --ba-iters given: kept
@@ -111,8 +115,7 @@ def test_seed_visibility_and_dis_preset_choices_are_the_librarys():
 
 
 def test_map_cli_realtime_profile_records_its_settings(tmp_path):
-    no_iters = [a for k, a in enumerate(SHORT) if "--iters" not in SHORT[max(0, k - 1):k + 1]]  # the profile's
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *no_iters, "--profile", "realtime",
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT_NO_ITERS, "--profile", "realtime",
                            "--ba-dis-preset", "fast", "--no-ba-covisibility", "--refine", "20", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
