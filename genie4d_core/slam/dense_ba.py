@@ -104,6 +104,12 @@ class DenseBAConfig:
     with 40 % fewer Gaussians."""
     consistency_min_views: int = 2
     """See ``consistency_rel``."""
+    edge_rel: float = 0.0
+    """Depth-discontinuity filter (0 = off): a depth pixel is returned as 0 when a returned depth within
+    ``edge_px`` grid pixels of it is nearer or farther by more than this relative amount. DIS flow is smoothed across
+    occlusion boundaries, so depths on both sides of a silhouette are the least reliable ones."""
+    edge_px: int = 1
+    """Radius of the depth-discontinuity filter [BA-grid px] (see ``edge_rel``)."""
 
 
 @dataclass(frozen=True)
@@ -358,6 +364,22 @@ class DenseBA:
         votes = agree.reshape(n, n - 1, P).sum(1)  # the pairs come in row-major order: n - 1 per keyframe i
         return np.where(votes >= c.consistency_min_views, depth, 0.0)
 
+    def _drop_discontinuities(self, depth: np.ndarray) -> np.ndarray:
+        """depth (n, P) with the pixels within ``edge_px`` of a relative depth jump above ``edge_rel`` set to 0."""
+        c = self.config
+        ok = depth > 0
+        log_d = np.log(np.where(ok, depth, 1.0)).reshape(-1, self.h, self.w).astype(np.float32)
+        ok3 = ok.reshape(log_d.shape)
+        kernel = np.ones((2 * c.edge_px + 1, 2 * c.edge_px + 1), np.uint8)
+        jump = np.float32(np.log1p(c.edge_rel))
+        out = depth.copy()
+        for k in range(log_d.shape[0]):
+            far = cv2.dilate(np.where(ok3[k], log_d[k], np.float32(-1e9)), kernel)  # borders: replicate = no jump
+            near = cv2.erode(np.where(ok3[k], log_d[k], np.float32(1e9)), kernel)
+            bad = ok3[k] & ((far - log_d[k] > jump) | (log_d[k] - near > jump))
+            out[k][bad.ravel()] = 0.0
+        return out
+
     def solve(self) -> DenseBAResult:
         """Gauss–Newton on the current window; updates the stored poses and depths and returns the result."""
         c = self.config
@@ -445,6 +467,8 @@ class DenseBA:
         depth = np.where(conf >= c.min_confidence, 1.0 / rho, 0.0)
         if c.consistency_rel > 0:
             depth = self._consistent(depth, T_cw)
+        if c.edge_rel > 0:
+            depth = self._drop_discontinuities(depth)
         return DenseBAResult(
             t_ns=np.array([f["t_ns"] for f in frames], np.int64),
             T_world_cam=np.stack([np.linalg.inv(T) for T in T_cw]),

@@ -16,7 +16,10 @@ rates falling to ``--refine-final-lr`` times their values); ``before_refine`` th
 map and ``refine_seconds`` the extra time (not in ``seconds_per_keyframe``). With the per-keyframe exposure
 (``--exposure``, the default) a held-out frame is rendered at the exposure interpolated in time between the keyframes
 around it (``GaussianMapper.exposure_at``; its own image is not used) and ``psnr_neutral_exposure_db`` scores the
-render at the neutral exposure the colours are learnt in. The dense BA's flow is computed at full resolution by
+render at the neutral exposure the colours are learnt in. With ``--transient`` (the default) the Gaussians seeded in
+front of what the map already holds fade in time around their keyframe (``MapperConfig.transient_front``), a
+held-out frame is rendered at its time, and ``map.ply`` holds the static Gaussians (``num_transient_gaussians``
+counts the others). The dense BA's flow is computed at full resolution by
 default (``--ba-flow-downscale``) and sampled on its 1/8 depth grid. ``--profile realtime`` picks the settings whose
 on-line part keeps up with the keyframe rate on a 2-core CPU (``PROFILES``).
 Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
@@ -109,6 +112,11 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="how the mapper finds the pixels its map already covers before seeding a keyframe "
                              "(points: a z-buffer of the Gaussian centres, ~20x cheaper than a render; quality "
                              "render, realtime points)")
+    parser.add_argument("--transient", action=argparse.BooleanOptionalAction, default=True,
+                        help="Gaussians seeded in front of what the map holds (moving objects, depth outliers) fade "
+                             "in time around their keyframe's time, with a learnt temporal extent (on by default; "
+                             "--no-transient: a static map); held-out frames are rendered at their time; map.ply "
+                             "holds the static Gaussians only")
     parser.add_argument("--refine", type=int, default=1200,
                         help="extra steps over all keyframes at the end (0 = the on-line map only)")
     parser.add_argument("--refine-final-lr", type=float, default=0.1,
@@ -168,7 +176,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
                                                exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
                                                fill_depth_px=args.fill_depth_px,
-                                               seed_visibility=args.seed_visibility))
+                                               seed_visibility=args.seed_visibility,
+                                               transient_front=args.transient))
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -294,7 +303,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         psnrs, psnrs_exp, psnrs_static, rels, rels_static, renders = [], [], [], [], [], []
         psnrs_neutral: list[float] = []
         for t_ns, img, T_wc in holdout:
-            r = mapper.render(T_wc, ev_w, ev_h, ev_K)
+            r = mapper.render(T_wc, ev_w, ev_h, ev_K, t_ns=t_ns)
             tgt = cv2.resize(to_rgb_float(img), (ev_w, ev_h), interpolation=cv2.INTER_AREA)
             if args.exposure:  # the colours are learnt at a neutral exposure: also score that render
                 psnrs_neutral.append(psnr(r.color.clamp(0, 1).numpy(), tgt))
@@ -352,6 +361,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             "vio_landmark_depth_abs_rel": float(np.mean(lm_rel)) if lm_rel else None,
             "vio_landmarks_per_keyframe": float(np.mean(lm_count)) if lm_count else None,
             "num_gaussians": len(mapper.model),
+            "num_transient_gaussians": mapper.num_transient,
             "keyframes": n_kf, "map_keyframes": n_map_kf, "keyframe_stride": args.keyframe_stride,
             "keyframes_mapped": len(mapper.keyframes), "keyframes_rejected": rejected,
             "frames": n_frames, "holdout_frames": len(holdout),
@@ -407,7 +417,7 @@ def run_map(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     res = build_map(samples, camera, noise or ImuNoise(), args, image_sensor=sensor)
     wall = time.perf_counter() - t0
-    write_ply(res.pop("mapper").model, out / "map.ply")
+    write_ply(res.pop("mapper").static_model(), out / "map.ply")
     (out / "renders").mkdir(exist_ok=True)
     for t_ns, pred, tgt in res.pop("renders"):
         both = (np.concatenate([tgt, pred], 1) * 255).astype(np.uint8)
@@ -415,8 +425,8 @@ def run_map(args: argparse.Namespace) -> int:
     res.update({"source": args.source, "wall_s": wall, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                 "dense_ba": {"window": args.ba_window, "iterations": args.ba_iters, "downscale": args.ba_downscale,
                              "flow_downscale": args.ba_flow_downscale},
-                "profile": args.profile, "settings": {k: getattr(args, k) for k in (*PROFILES[args.profile],
-                                                                       *SETTINGS_OUTSIDE_PROFILES)},
+                "profile": args.profile, "transient": args.transient,
+                "settings": {k: getattr(args, k) for k in (*PROFILES[args.profile], *SETTINGS_OUTSIDE_PROFILES)},
                 "command": "genie4d map " + " ".join(sys.argv[2:])})
     (out / "map.json").write_text(json.dumps(res, indent=2))
     fmt = lambda x, s: "-" if x is None else format(x, s)  # noqa: E731

@@ -147,8 +147,9 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
             img = undistort(image)
             if ba is None:  # map.depth = landmarks
                 mapper.add_keyframe(t_ns, img, T_wc, sparse_depth(p_cam_m), None)
-                raw = {k: v.numpy().copy() for k, v in mapper.model.detached().items()}
-                results.put(("mapped", (t_ns, to_pointcloud_array(mapper.model), raw, time.perf_counter() - t0)))
+                static = mapper.static_model()  # what is published leaves transient Gaussians out
+                raw = {k: v.numpy().copy() for k, v in static.detached().items()}
+                results.put(("mapped", (t_ns, to_pointcloud_array(static), raw, time.perf_counter() - t0)))
                 continue
             res = ba.add_keyframe(t_ns, img, T_wc)
             pending.append((t_ns, img, T_wc, p_cam_m))
@@ -176,8 +177,9 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
             if mapped_t is None:
                 results.put(("pending", None))
                 continue
-            raw = {k: v.numpy().copy() for k, v in mapper.model.detached().items()}
-            results.put(("mapped", (mapped_t, to_pointcloud_array(mapper.model), raw, time.perf_counter() - t0)))
+            static = mapper.static_model()
+            raw = {k: v.numpy().copy() for k, v in static.detached().items()}
+            results.put(("mapped", (mapped_t, to_pointcloud_array(static), raw, time.perf_counter() - t0)))
         except Genie4DError as exc:
             results.put(("rejected", f"keyframe {t_ns}: {exc}"))
         except Exception as exc:  # keep mapping later keyframes; reported, counted

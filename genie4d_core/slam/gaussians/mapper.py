@@ -102,6 +102,17 @@ class MapperConfig:
     with it (MonoGS-style), so that auto-exposure changes are not baked into the Gaussians' colours."""
     lr_exposure: float = 0.01
     """Learning rate of the exposure parameters (Adam)."""
+    transient_front: bool = False
+    """Gaussians seeded by the front rule (``seed_front_ratio``: a surface in front of what the map holds there —
+    mostly a moving object, or a depth outlier) are transient: rendered at time t with their opacity times
+    exp(−½ ((t − t_seed) / σ_t)²), σ_t learnt per Gaussian from ``transient_sigma_s``; the others are static. A
+    static map either keeps a walker's Gaussians, which then occlude the background in every view, or loses them;
+    with this they show only around the time they were seen. Renders for training and for ``render(..., t_ns=)``
+    use the time; ``static_model()`` (what the exports hold) leaves the transient ones out."""
+    transient_sigma_s: float = 0.5
+    """Initial temporal std. dev. σ_t of a transient Gaussian [s]."""
+    lr_transient: float = 0.05
+    """Learning rate (Adam) of the transient Gaussians' log σ_t."""
     raster: RasterConfig = field(default_factory=RasterConfig)
     """Rasterizer settings."""
     loss: LossConfig = field(default_factory=LossConfig)
@@ -232,6 +243,15 @@ class GaussianMapper:
         self._opt: _Adam | None = None
         self._grad_acc = torch.zeros(0)
         self._grad_cnt = torch.zeros(0)
+        # Per-Gaussian time attributes (``transient_front``): seed time [s after the first keyframe], whether the
+        # Gaussian is transient, and log σ_t [log s] with its own Adam moments (rows follow the model's).
+        self._t0_ns: int | None = None
+        self._t_seed_s = torch.zeros(0)
+        self._transient = torch.zeros(0, dtype=torch.bool)
+        self._log_sigma_t = torch.zeros(0, requires_grad=True)
+        self._ls_m = torch.zeros(0)
+        self._ls_v = torch.zeros(0)
+        self._ls_steps = torch.zeros(0)
         self._steps = 0
         self.timings_s: list[float] = []
         self.history: list[dict] = []
@@ -292,17 +312,42 @@ class GaussianMapper:
         return math.exp(a) * color + b
 
     def render(self, T_world_cam: np.ndarray, width: int | None = None, height: int | None = None,
-               K: np.ndarray | None = None) -> RenderOutput:
-        """Render the map (no grad) from T_world_cam (4, 4), by default at the mapping resolution and intrinsics."""
+               K: np.ndarray | None = None, t_ns: int | None = None) -> RenderOutput:
+        """Render the map (no grad) from T_world_cam (4, 4), by default at the mapping resolution and intrinsics;
+        at time ``t_ns`` the transient Gaussians show as they were then (``transient_front``), without a time
+        only the static ones."""
         T = _check_pose(T_world_cam, "render")
         Kt = self.K if K is None else torch.as_tensor(K, dtype=torch.float32)
         with torch.no_grad():
+            scale = self._opacity_scale(t_ns)
+            if t_ns is None and scale is not None:
+                scale = (~self._transient).to(scale.dtype)
             return render(self.model, torch.from_numpy(np.linalg.inv(T)).float(), Kt, width or self.width,
-                          height or self.height, self.config.raster)
+                          height or self.height, self.config.raster, opacity_scale=scale)
+
+    def _opacity_scale(self, t_ns: int | None) -> torch.Tensor | None:
+        """(N,) visibility of each Gaussian at time t_ns (1 for static ones), or None when no Gaussian is transient."""
+        if not bool(self._transient.any()):
+            return None
+        t = 0.0 if t_ns is None or self._t0_ns is None else (t_ns - self._t0_ns) * 1e-9
+        dt = (t - self._t_seed_s) * torch.exp(-self._log_sigma_t)
+        return torch.where(self._transient, torch.exp(-0.5 * dt * dt), torch.ones_like(dt))
+
+    @property
+    def num_transient(self) -> int:
+        """How many Gaussians are transient (``transient_front``)."""
+        return int(self._transient.sum())
+
+    def static_model(self) -> GaussianModel:
+        """The map without its transient Gaussians (the model itself when there are none): what a static consumer
+        (PLY, PointCloud2) should get."""
+        if not bool(self._transient.any()):
+            return self.model
+        return GaussianModel(**self.model.select(~self._transient))
 
     # ------------------------------------------------------------------ seeding
     @torch.no_grad()
-    def _centre_zbuffer(self, T_cam_world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _centre_zbuffer(self, T_cam_world: torch.Tensor, t_ns: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(covered, depth [m]), both (h, w), of the ``seed_visibility="points"`` test (see ``MapperConfig``); depth
         is inf where no centre is near."""
         c = self.config
@@ -315,7 +360,10 @@ class GaussianMapper:
         K = self.K
         u = K[0, 0] * p[:, 0] / zs + K[0, 2]
         v = K[1, 1] * p[:, 1] / zs + K[1, 2]
-        ok = (z > c.raster.near_m) & (self.model.opacities.detach() >= 0.5 * c.seed_alpha_max) & \
+        op = self.model.opacities.detach()
+        scale = self._opacity_scale(t_ns)
+        op = op if scale is None else op * scale.detach()
+        ok = (z > c.raster.near_m) & (op >= 0.5 * c.seed_alpha_max) & \
             (u > -0.5) & (u < self.width - 0.5) & (v > -0.5) & (v < self.height - 0.5)
         cell = torch.div(v[ok] + 0.5, s, rounding_mode="floor").long() * wb + \
             torch.div(u[ok] + 0.5, s, rounding_mode="floor").long()
@@ -334,13 +382,18 @@ class GaussianMapper:
         if kf.depth is None:
             return 0
         need = kf.depth > 0
+        front = torch.zeros_like(need)
         if len(self.model) > 0 and c.seed_visibility == "points":
-            covered, depth = self._centre_zbuffer(kf.T_cam_world)
-            need &= ~covered | (kf.depth < c.seed_front_ratio * depth)
+            covered, depth = self._centre_zbuffer(kf.T_cam_world, kf.t_ns)
+            front = covered & (kf.depth < c.seed_front_ratio * depth)
+            need &= ~covered | front
         elif len(self.model) > 0:
             with torch.no_grad():
-                r = render(self.model, kf.T_cam_world, self.K, self.width, self.height, c.raster)
-            need &= (r.alpha < c.seed_alpha_max) | (kf.depth < c.seed_front_ratio * r.depth)
+                r = render(self.model, kf.T_cam_world, self.K, self.width, self.height, c.raster,
+                           opacity_scale=self._opacity_scale(kf.t_ns))
+            hole = r.alpha < c.seed_alpha_max
+            front = ~hole & (kf.depth < c.seed_front_ratio * r.depth)
+            need &= hole | front
         s = c.seed_stride
         off = int(self._rng.integers(0, s))
         grid = torch.zeros_like(need)
@@ -361,22 +414,51 @@ class GaussianMapper:
         new = GaussianModel.from_points(pw, kf.rgb[vv, uu], scale, c.seed_opacity)
         if self._lr_means is None:
             self._lr_means = c.lr_means_rel * float(z.median())
-        self._add(new.detached())
-        return int(vv.numel())
+        n = int(vv.numel())
+        transient = front[vv, uu] if c.transient_front else torch.zeros(n, dtype=torch.bool)
+        self._add(new.detached(), torch.full((n,), (kf.t_ns - self._t0_ns) * 1e-9), transient,
+                  torch.full((n,), math.log(c.transient_sigma_s)))
+        return n
 
     _lr_means: float | None = None
 
-    def _add(self, raw: dict[str, torch.Tensor]) -> None:
+    def _add(self, raw: dict[str, torch.Tensor], t_seed_s: torch.Tensor, transient: torch.Tensor,
+             log_sigma_t: torch.Tensor) -> None:
+        """Append Gaussians ``raw`` with their time attributes (n,) each."""
         n_new = raw["means"].shape[0]
         self.model.extend(raw)
         self._ensure_opt().resize(self.model, None, n_new)
         self._grad_acc = torch.cat([self._grad_acc, torch.zeros(n_new)])
         self._grad_cnt = torch.cat([self._grad_cnt, torch.zeros(n_new)])
+        self._t_seed_s = torch.cat([self._t_seed_s, t_seed_s.float()])
+        self._transient = torch.cat([self._transient, transient.bool()])
+        self._log_sigma_t = torch.cat([self._log_sigma_t.detach(), log_sigma_t.float()]).requires_grad_(True)
+        self._ls_m, self._ls_v, self._ls_steps = (torch.cat([a, torch.zeros(n_new)])
+                                                  for a in (self._ls_m, self._ls_v, self._ls_steps))
 
     def _keep(self, keep: torch.Tensor) -> None:
         self.model.replace(**self.model.select(keep))
         self._ensure_opt().resize(self.model, keep, 0)
         self._grad_acc, self._grad_cnt = self._grad_acc[keep], self._grad_cnt[keep]
+        self._t_seed_s, self._transient = self._t_seed_s[keep], self._transient[keep]
+        self._log_sigma_t = self._log_sigma_t.detach()[keep].requires_grad_(True)
+        self._ls_m, self._ls_v, self._ls_steps = self._ls_m[keep], self._ls_v[keep], self._ls_steps[keep]
+
+    @torch.no_grad()
+    def _step_sigma_t(self) -> None:
+        """One Adam step on the transient Gaussians' log σ_t (the static ones get no gradient)."""
+        g = self._log_sigma_t.grad
+        if g is None:
+            return
+        b1, b2 = 0.9, 0.999
+        live = g != 0
+        self._ls_steps += live.float()
+        self._ls_m = torch.where(live, b1 * self._ls_m + (1 - b1) * g, self._ls_m)
+        self._ls_v = torch.where(live, b2 * self._ls_v + (1 - b2) * g * g, self._ls_v)
+        n = self._ls_steps.clamp_min(1)
+        upd = self.config.lr_transient * (self._ls_m / (1 - b1 ** n)) / ((self._ls_v / (1 - b2 ** n)).sqrt() + 1e-15)
+        self._log_sigma_t -= torch.where(live, upd, torch.zeros_like(upd))
+        self._log_sigma_t.grad = None
 
     def _ensure_opt(self) -> _Adam:
         c = self.config
@@ -403,7 +485,8 @@ class GaussianMapper:
             return {}
         kf = kf or self._pick()
         c = self.config
-        r = render(self.model, kf.T_cam_world, self.K, self.width, self.height, c.raster)
+        r = render(self.model, kf.T_cam_world, self.K, self.width, self.height, c.raster,
+                   opacity_scale=self._opacity_scale(kf.t_ns))
         color = r.color
         if c.exposure:
             if kf.exposure_opt is None:
@@ -421,6 +504,7 @@ class GaussianMapper:
                 self._grad_acc[vis] += r.means2d.grad[vis].norm(dim=1)
                 self._grad_cnt[vis] += 1
         self._ensure_opt().step(self.model)
+        self._step_sigma_t()
         self._steps += 1
         if densify and c.densify_every and self._steps % c.densify_every == 0:
             self.densify_and_prune()
@@ -457,7 +541,8 @@ class GaussianMapper:
             new = {k: torch.cat([new[k], sp[k]]) for k in PARAM_NAMES}
         self.model.replace(**raw)
         if new["means"].shape[0]:
-            self._add(new)
+            parents = torch.cat([clone, split])  # the new rows copy their parents' time attributes
+            self._add(new, self._t_seed_s[parents], self._transient[parents], self._log_sigma_t.detach()[parents])
         self._grad_acc.zero_()
         self._grad_cnt.zero_()
         op = self.model.opacities.detach()
@@ -479,6 +564,8 @@ class GaussianMapper:
         Raises MapperError (map unchanged) for a NaN / non-rigid pose or an empty depth map."""
         t0 = time.perf_counter()
         kf = self._prepare(t_ns, image, T_world_cam, depth_m, confidence)
+        if self._t0_ns is None:
+            self._t0_ns = int(t_ns)
         if kf.depth is None and len(self.model) == 0:
             raise MapperError(f"keyframe {t_ns}: the first keyframe needs a depth map to seed the map")
         self.keyframes.append(kf)

@@ -225,9 +225,11 @@ class _TileComposite(torch.autograd.Function):
 
 
 def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, width: int, height: int,
-           config: RasterConfig | None = None, background: torch.Tensor | None = None) -> RenderOutput:
+           config: RasterConfig | None = None, background: torch.Tensor | None = None,
+           opacity_scale: torch.Tensor | None = None) -> RenderOutput:
     """Render colour, depth, alpha and normals of ``model`` seen from ``T_cam_world`` (4, 4) with intrinsics K (3, 3)
-    at width × height. background: (3,) colour behind the Gaussians (default black). Differentiable w.r.t. every
+    at width × height. background: (3,) colour behind the Gaussians (default black); opacity_scale: (N,) factor in
+    [0, 1] on each Gaussian's opacity (e.g. a time-dependent visibility; default 1). Differentiable w.r.t. every
     model parameter (and T_cam_world if it requires grad)."""
     config = config or RasterConfig()
     dt = model.means.dtype
@@ -247,7 +249,7 @@ def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, wid
         order = torch.argsort(counts)
         py, px = torch.meshgrid(torch.arange(tile, dtype=dt), torch.arange(tile, dtype=dt), indexing="ij")
         local = torch.stack([px.reshape(-1), py.reshape(-1)], -1)  # (P, 2)
-        opac_all = model.opacities
+        opac_all = model.opacities if opacity_scale is None else model.opacities * opacity_scale.to(dt)
         results, tile_ids = [], []
         i = 0
         n_t = int(order.numel())

@@ -247,3 +247,20 @@ def test_dis_refinement_iterations_and_gap_only_edges(seq):
     assert sorted(map(tuple, res.edges)) == [(0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)]  # neighbours only
     with pytest.raises(DenseBAError, match="invalid DenseBAConfig"):
         DenseBA(seq.camera, DenseBAConfig(dis_refine_iters=-1))
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+def test_discontinuity_filter_drops_both_sides_of_a_depth_step_only(seq, radius):
+    ba = DenseBA(seq.camera, DenseBAConfig(edge_rel=0.1, edge_px=radius))
+    h, w = ba.h, ba.w
+    d = np.full((h, w), 2.0)
+    d[:, w // 2:] = 4.0  # a step between columns w/2 - 1 and w/2
+    d *= np.random.default_rng(0).uniform(0.98, 1.02, d.shape)  # noise below the threshold
+    d[5, 5] = 0.0  # an unknown pixel is no discontinuity
+    out = ba._drop_discontinuities(d.reshape(1, -1)).reshape(h, w)
+    dropped = (out == 0) & (d > 0)
+    cols = np.nonzero(dropped.any(0))[0]
+    assert cols.tolist() == list(range(w // 2 - radius, w // 2 + radius))  # radius columns on each side
+    assert dropped[:, cols].all()
+    np.testing.assert_array_equal(out[~dropped], d[~dropped])
+    assert DenseBAConfig().edge_rel == 0.0  # off by default

@@ -4,6 +4,7 @@ from __future__ import annotations
 import itertools
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -220,3 +221,58 @@ def test_centre_zbuffer_marks_cells_with_nearby_centres_and_their_nearest_depth(
     assert not bool(covered.any()) and bool(torch.isinf(depth).all())
     with pytest.raises(MapperError, match="MapperConfig"):
         _mapper(seq, seed_visibility="splat")
+
+
+@pytest.mark.parametrize("visibility", ["render", "points"])
+def test_transient_front_seeds_show_only_around_their_time(seq, visibility):
+    """With ``transient_front``, a surface seeded in front of the map (here: the same view at 0.6x depth, 1 s later)
+    is transient: rendered at its own time it hides the first surface, 5 s later (many σ_t) and without a time it
+    does not, and the static model leaves it out. Densification and pruning keep the time attributes aligned."""
+    m = _mapper(seq, iters_per_keyframe=0, densify_every=0, seed_visibility=visibility, transient_front=True,
+                transient_sigma_s=0.5)
+    f = seq.render_frame(30)
+    t0 = 1_000_000_000
+    m.add_keyframe(t0, f.image, f.T_world_cam, f.depth_m)
+    assert m.num_transient == 0  # the first surface is static
+    nearer = np.where(f.depth_m > 0, 0.6 * f.depth_m, 0.0).astype(np.float32)
+    n_static = len(m.model)
+    m.add_keyframe(t0 + 1_000_000_000, f.image, f.T_world_cam, nearer)
+    assert m.num_transient == len(m.model) - n_static > 0.8 * n_static
+    gt = torch.from_numpy(cv2.resize(f.depth_m, (m.width, m.height), interpolation=cv2.INTER_NEAREST))
+    ok = gt > 0
+
+    def depth_ratio(**kw):
+        r = m.render(f.T_world_cam, **kw)
+        hit = ok & (r.alpha > 0.5)
+        return float((r.depth[hit] / gt[hit]).median())
+
+    assert depth_ratio(t_ns=t0 + 1_000_000_000) < 0.7  # the front surface, at its time
+    assert abs(depth_ratio(t_ns=t0 + 6_000_000_000) - 1.0) < 0.05  # faded: the static surface
+    assert abs(depth_ratio() - 1.0) < 0.05  # no time: static Gaussians only
+    assert len(m.static_model()) == n_static
+    before = m._log_sigma_t.detach().clone()
+    for _ in range(3):
+        m.step(m.keyframes[0])  # the static view: the transient Gaussians there should fade faster
+    assert float(m._log_sigma_t.detach()[m._transient].mean()) < float(before[m._transient].mean())
+    assert torch.equal(m._log_sigma_t.detach()[~m._transient], before[~m._transient])  # static ones untouched
+    m.config = MapperConfig(**{**m.config.__dict__, "prune_opacity": 0.5, "densify_grad_px": 0.0})
+    m.densify_and_prune()
+    n = len(m.model)
+    assert n > 0 and len(m._t_seed_s) == len(m._transient) == len(m._log_sigma_t) == len(m._ls_m) == n
+
+
+def test_render_opacity_scale_multiplies_each_gaussians_opacity(seq):
+    m = _mapper(seq, iters_per_keyframe=0, densify_every=0)
+    f = seq.render_frame(30)
+    m.add_keyframe(1_000, f.image, f.T_world_cam, f.depth_m)
+    from genie4d_core.slam.gaussians.model import GaussianModel
+    from genie4d_core.slam.gaussians.rasterizer import render
+
+    T = m.keyframes[0].T_cam_world
+    half = torch.full((len(m.model),), 0.5)
+    a = render(m.model, T, m.K, m.width, m.height, opacity_scale=half)
+    raw = m.model.detached()
+    raw["opacity_logits"] = torch.logit(0.5 * torch.sigmoid(raw["opacity_logits"]))
+    b = render(GaussianModel(**raw), T, m.K, m.width, m.height)
+    torch.testing.assert_close(a.color, b.color, atol=1e-5, rtol=0)
+    assert float(render(m.model, T, m.K, m.width, m.height, opacity_scale=torch.zeros(len(m.model))).alpha.max()) == 0

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from genie4d_core.slam.gaussians import read_ply
 from genie4d_ros.commands.map import DEFAULT_FLOW_DOWNSCALE, PROFILES, SEED_VISIBILITY, apply_profile, register
 
 BAG = Path(__file__).resolve().parents[3] / "bags" / "euroc_synth_10s.mcap"
@@ -22,7 +23,7 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     # (with the default --exposure: held-out frames rendered at the exposure interpolated between keyframes)
     # the dense-BA run maps every second VIO keyframe (--keyframe-stride 2)
     extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else \
-        ["--no-exposure", "--refine", "0", "--keyframe-stride", "2"]
+        ["--no-exposure", "--refine", "0", "--keyframe-stride", "2", "--no-transient"]
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, *extra, "--depth", depth, "--out",
                            str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -45,6 +46,7 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
         assert 0 < res["dense_ba_depth_abs_rel"] < 1 and 0 < res["dense_ba_depth_coverage"] <= 1
         assert res["before_refine"] is None and res["refine_steps"] == 0
         assert res["psnr_neutral_exposure_db"] is None  # --no-exposure: one render per frame
+        assert res["transient"] is False and res["num_transient_gaussians"] == 0
     else:
         assert res["dense_ba_depth_abs_rel"] is None and res["dense_ba_depth_coverage"] is None
         # one step per keyframe leaves the map under-fitted: 30 more steps over all keyframes must show on held-out
@@ -121,6 +123,9 @@ def test_map_cli_realtime_profile_records_its_settings(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "map.json").read_text())
     assert res["profile"] == "realtime" and res["num_gaussians"] > 0 and res["keyframes_mapped"] > 0
+    # --transient (default): the PLY holds the static Gaussians only
+    assert res["transient"] is True and 0 <= res["num_transient_gaussians"] < res["num_gaussians"]
+    assert len(read_ply(tmp_path / "map.ply")) == res["num_gaussians"] - res["num_transient_gaussians"]
     assert res["settings"] == {"ba_flow_downscale": 2, "ba_iters": 2, "iters": 0, "seed_visibility": "points",
                                "ba_dis_refine_iters": 1, "ba_frame_gap": 2, "ba_covisibility": False,
                                "ba_dis_preset": "fast", "ba_min_views": 2}
