@@ -170,7 +170,7 @@ class DenseBA:
         self.config = config or DenseBAConfig()
         c = self.config
         if c.downscale < 1 or c.flow_downscale < 1 or c.window < 2 or c.iterations < 0 or \
-                (c.dis_refine_iters is not None and c.dis_refine_iters < 0):
+                (c.dis_refine_iters is not None and c.dis_refine_iters < 0) or not c.edge_rel >= 0 or c.edge_px < 1:
             raise DenseBAError(f"invalid DenseBAConfig: {c}")
         self.camera = camera
         self.w = max(4, round(camera.width / c.downscale))

@@ -57,9 +57,10 @@ PROFILES: dict[str, dict] = {
 on-line part (dense BA + seeding) within the keyframe interval of the synthetic EuRoC benchmark on a 2-core CPU —
 flow at half resolution with one DIS refinement iteration, 2 Gauss–Newton iterations, no on-line optimisation step
 (the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC benchmark, seed 0, 30 s
-(2026-12-21): quality 0.86–1.01 s per keyframe, 26.6 dB, depth AbsRel 0.054; realtime 0.21–0.22 s against a 0.25 s
-keyframe interval, 26.6 dB, AbsRel 0.060 (README)."""
-SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_min_views")
+(2026-12-21, static map): quality 0.86–1.01 s per keyframe, 26.6 dB, depth AbsRel 0.054; realtime 0.21–0.22 s
+against a 0.25 s keyframe interval, 26.6 dB, AbsRel 0.060. With ``--transient`` (default, later the same day): quality
+27.1 dB / 0.051 at 0.73 s; realtime 26.9 dB / 0.057 at 0.19–0.34 s as the machine's speed varied (README)."""
+SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_min_views", "ba_edge_rel")
 """Dense-BA options with one default for both profiles, recorded in ``map.json``'s ``settings`` beside theirs."""
 
 
@@ -100,6 +101,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                              "graph; on by default; off saves DIS calls, but the map's depth was worse)")
     parser.add_argument("--ba-min-views", type=int, default=2,
                         help="dense-BA multi-view consistency: other keyframes a depth pixel must agree with")
+    parser.add_argument("--ba-edge-rel", type=float, default=0.0,
+                        help="dense-BA depth-discontinuity filter: drop depth pixels next to a relative depth jump "
+                             "above this (0 = off)")
     parser.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=True,
                         help="learn a per-keyframe affine exposure (gain, bias) with the map (MonoGS-style; on by "
                              "default, --no-exposure: off); "
@@ -172,7 +176,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                                     flow_downscale=args.ba_flow_downscale, dis_preset=DIS_PRESETS[args.ba_dis_preset],
                                     dis_refine_iters=args.ba_dis_refine_iters, frame_gap=args.ba_frame_gap,
                                     min_overlap=DenseBAConfig.min_overlap if args.ba_covisibility else math.inf,
-                                    consistency_min_views=args.ba_min_views))
+                                    consistency_min_views=args.ba_min_views, edge_rel=args.ba_edge_rel))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
                                                exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
                                                fill_depth_px=args.fill_depth_px,
@@ -393,6 +397,8 @@ def run_map(args: argparse.Namespace) -> int:
     if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1 or args.ba_flow_downscale < 1:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0, --ba-downscale and --ba-flow-downscale >= 1 "
                           f"(got {args.ba_window}, {args.ba_iters}, {args.ba_downscale}, {args.ba_flow_downscale})")
+    if not args.ba_edge_rel >= 0:  # also refuses NaN
+        raise ConfigError(f"--ba-edge-rel must be >= 0 (0 = off), got {args.ba_edge_rel}")
     if args.iters < 0 or (args.ba_dis_refine_iters is not None and args.ba_dis_refine_iters < 0) or \
             args.ba_min_views < 1 or args.ba_frame_gap < 1:
         raise ConfigError(f"--iters and --ba-dis-refine-iters must be >= 0, --ba-min-views and --ba-frame-gap >= 1 "

@@ -264,3 +264,6 @@ def test_discontinuity_filter_drops_both_sides_of_a_depth_step_only(seq, radius)
     assert dropped[:, cols].all()
     np.testing.assert_array_equal(out[~dropped], d[~dropped])
     assert DenseBAConfig().edge_rel == 0.0  # off by default
+    for bad in ({"edge_rel": -0.1}, {"edge_rel": float("nan")}, {"edge_px": 0}):
+        with pytest.raises(DenseBAError, match="invalid DenseBAConfig"):
+            DenseBA(seq.camera, DenseBAConfig(**bad))
