@@ -59,7 +59,7 @@ flow at half resolution with one DIS refinement iteration, 2 Gauss–Newton iter
 (the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC benchmark, seed 0, 30 s
 (2026-12-21, static map): quality 0.86–1.01 s per keyframe, 26.6 dB, depth AbsRel 0.054; realtime 0.21–0.22 s
 against a 0.25 s keyframe interval, 26.6 dB, AbsRel 0.060. With ``--transient`` (default, later the same day): quality
-27.1 dB / 0.051 at 0.73 s; realtime 26.9 dB / 0.057 at 0.19–0.34 s as the machine's speed varied (README)."""
+27.1 dB / 0.051 at 0.73 s; realtime 26.9 dB / 0.057 at 0.21 s (0.34 s in a slow phase of the machine; README)."""
 SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_min_views", "ba_edge_rel")
 """Dense-BA options with one default for both profiles, recorded in ``map.json``'s ``settings`` beside theirs."""
 
