@@ -230,6 +230,9 @@ class GaussianMapper:
         if c.fill_depth_px < 0 or not 0.0 <= c.fill_confidence <= 1.0:
             raise MapperError(f"MapperConfig: fill_depth_px must be >= 0 and fill_confidence in [0, 1], got "
                               f"{c.fill_depth_px} and {c.fill_confidence}")
+        if not (c.transient_sigma_s > 0 and c.lr_transient >= 0):
+            raise MapperError(f"MapperConfig: transient_sigma_s must be > 0 and lr_transient >= 0, got "
+                              f"{c.transient_sigma_s} and {c.lr_transient}")
         if not 0.0 < c.refine_final_lr_scale <= 1.0:  # checked here, not only when refine() runs after a sequence
             raise MapperError(f"MapperConfig.refine_final_lr_scale must be in (0, 1], got {c.refine_final_lr_scale}")
         self.camera = camera

@@ -259,6 +259,9 @@ def test_transient_front_seeds_show_only_around_their_time(seq, visibility):
     m.densify_and_prune()
     n = len(m.model)
     assert n > 0 and len(m._t_seed_s) == len(m._transient) == len(m._log_sigma_t) == len(m._ls_m) == n
+    for bad in ({"transient_sigma_s": 0.0}, {"transient_sigma_s": float("nan")}, {"lr_transient": -1.0}):
+        with pytest.raises(MapperError, match="transient_sigma_s"):
+            _mapper(seq, **bad)
 
 
 def test_render_opacity_scale_multiplies_each_gaussians_opacity(seq):
@@ -275,4 +278,6 @@ def test_render_opacity_scale_multiplies_each_gaussians_opacity(seq):
     raw["opacity_logits"] = torch.logit(0.5 * torch.sigmoid(raw["opacity_logits"]))
     b = render(GaussianModel(**raw), T, m.K, m.width, m.height)
     torch.testing.assert_close(a.color, b.color, atol=1e-5, rtol=0)
-    assert float(render(m.model, T, m.K, m.width, m.height, opacity_scale=torch.zeros(len(m.model))).alpha.max()) == 0
+    with torch.no_grad():
+        none = render(m.model, T, m.K, m.width, m.height, opacity_scale=torch.zeros(len(m.model)))
+    assert float(none.alpha.max()) == 0
