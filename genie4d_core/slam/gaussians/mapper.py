@@ -323,17 +323,17 @@ class GaussianMapper:
         Kt = self.K if K is None else torch.as_tensor(K, dtype=torch.float32)
         with torch.no_grad():
             scale = self._opacity_scale(t_ns)
-            if t_ns is None and scale is not None:
-                scale = (~self._transient).to(scale.dtype)
             return render(self.model, torch.from_numpy(np.linalg.inv(T)).float(), Kt, width or self.width,
                           height or self.height, self.config.raster, opacity_scale=scale)
 
     def _opacity_scale(self, t_ns: int | None) -> torch.Tensor | None:
-        """(N,) visibility of each Gaussian at time t_ns (1 for static ones), or None when no Gaussian is transient."""
+        """(N,) visibility of each Gaussian at time t_ns (1 for static ones; without a time 0 for the transient ones),
+        or None when no Gaussian is transient."""
         if not bool(self._transient.any()):
             return None
-        t = 0.0 if t_ns is None or self._t0_ns is None else (t_ns - self._t0_ns) * 1e-9
-        dt = (t - self._t_seed_s) * torch.exp(-self._log_sigma_t)
+        if t_ns is None:
+            return (~self._transient).to(self._t_seed_s.dtype)
+        dt = ((t_ns - self._t0_ns) * 1e-9 - self._t_seed_s) * torch.exp(-self._log_sigma_t)
         return torch.where(self._transient, torch.exp(-0.5 * dt * dt), torch.ones_like(dt))
 
     @property
@@ -352,7 +352,7 @@ class GaussianMapper:
     @torch.no_grad()
     def _centre_zbuffer(self, T_cam_world: torch.Tensor, t_ns: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(covered, depth [m]), both (h, w), of the ``seed_visibility="points"`` test (see ``MapperConfig``); depth
-        is inf where no centre is near."""
+        is inf where no centre is near. Opacities are taken at time ``t_ns`` (``_opacity_scale``)."""
         c = self.config
         s = c.seed_stride
         hb, wb = -(-self.height // s), -(-self.width // s)
