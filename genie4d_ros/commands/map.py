@@ -121,6 +121,12 @@ def register(parser: argparse.ArgumentParser) -> None:
                              "in time around their keyframe's time, with a learnt temporal extent (on by default; "
                              "--no-transient: a static map); held-out frames are rendered at their time; map.ply "
                              "holds the static Gaussians only")
+    parser.add_argument("--transient-velocity", action=argparse.BooleanOptionalAction, default=False,
+                        help="transient Gaussians also move, with a learnt constant velocity each (needs "
+                             "--transient)")
+    parser.add_argument("--lr-velocity", type=float, default=None,
+                        help="learning rate of the transient Gaussians' velocities [m/s per step] (default: "
+                             "MapperConfig.lr_velocity)")
     parser.add_argument("--refine", type=int, default=1200,
                         help="extra steps over all keyframes at the end (0 = the on-line map only)")
     parser.add_argument("--refine-final-lr", type=float, default=0.1,
@@ -181,7 +187,10 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                                                exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
                                                fill_depth_px=args.fill_depth_px,
                                                seed_visibility=args.seed_visibility,
-                                               transient_front=args.transient))
+                                               transient_front=args.transient,
+                                               transient_velocity=args.transient_velocity,
+                                               **({} if args.lr_velocity is None else
+                                                  {"lr_velocity": args.lr_velocity})))
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -305,9 +314,10 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
 
     def evaluate_holdout() -> dict:
         psnrs, psnrs_exp, psnrs_static, rels, rels_static, renders = [], [], [], [], [], []
+        rels_med, rels_med_static = [], []
         psnrs_neutral: list[float] = []
         for t_ns, img, T_wc in holdout:
-            r = mapper.render(T_wc, ev_w, ev_h, ev_K, t_ns=t_ns)
+            r = mapper.render(T_wc, ev_w, ev_h, ev_K, t_ns=t_ns, median_depth=True)
             tgt = cv2.resize(to_rgb_float(img), (ev_w, ev_h), interpolation=cv2.INTER_AREA)
             if args.exposure:  # the colours are learnt at a neutral exposure: also score that render
                 psnrs_neutral.append(psnr(r.color.clamp(0, 1).numpy(), tgt))
@@ -330,12 +340,20 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                     rels.append(float(np.mean(rel[ok])))
                 if st is not None and (ok & st).any():
                     rels_static.append(float(np.mean(rel[ok & st])))
+                dm = r.depth_median.numpy()
+                okm = ok & (dm > 0)
+                relm = np.abs(dm - gd) / np.where(gd > 0, gd, 1.0)
+                if okm.any():
+                    rels_med.append(float(np.mean(relm[okm])))
+                if st is not None and (okm & st).any():
+                    rels_med_static.append(float(np.mean(relm[okm & st])))
             renders.append((t_ns, pred, tgt))
         mean = lambda v: float(np.mean(v)) if v else None  # noqa: E731
         return {"psnr_db": mean(psnrs), "psnr_exposure_aligned_db": mean(psnrs_exp),
                 "psnr_neutral_exposure_db": mean(psnrs_neutral),
                 "psnr_static_db": mean(psnrs_static), "depth_abs_rel": mean(rels),
-                "depth_abs_rel_static": mean(rels_static), "renders": renders}
+                "depth_abs_rel_static": mean(rels_static), "depth_abs_rel_median": mean(rels_med),
+                "depth_abs_rel_median_static": mean(rels_med_static), "renders": renders}
 
     before = evaluate_holdout() if args.refine else None
     t0 = time.perf_counter()
@@ -432,6 +450,7 @@ def run_map(args: argparse.Namespace) -> int:
                 "dense_ba": {"window": args.ba_window, "iterations": args.ba_iters, "downscale": args.ba_downscale,
                              "flow_downscale": args.ba_flow_downscale},
                 "profile": args.profile, "transient": args.transient,
+                "transient_velocity": args.transient_velocity,
                 "settings": {k: getattr(args, k) for k in (*PROFILES[args.profile], *SETTINGS_OUTSIDE_PROFILES)},
                 "command": "genie4d map " + " ".join(sys.argv[2:])})
     (out / "map.json").write_text(json.dumps(res, indent=2))

@@ -57,6 +57,10 @@ class RenderOutput:
     """(N, 2) projected centres [px] (grad retained: used for densification statistics)."""
     radii: torch.Tensor
     """(N,) screen radius [px]; 0 = culled / not visible."""
+    depth_median: torch.Tensor | None = None
+    """(H, W) median depth [m]: camera z of the Gaussian at which the transmittance first falls below 0.5 (0 where
+    the accumulated opacity stays below 0.5); only with ``render(..., median_depth=True)``, not differentiable.
+    Unlike the expected depth it does not blend a silhouette's front and back surfaces into a depth neither has."""
 
 
 @dataclass
@@ -152,9 +156,12 @@ class _TileComposite(torch.autograd.Function):
     """Alpha compositing of a padded batch of tiles with a hand-written backward (the 3DGS gradient, vectorised).
 
     Inputs: pix (Tc, P, 2) pixel centres; mean (Tc, K, 2); conic (Tc, K, 3); opac (Tc, K) (0 on padding);
-    feats (Tc, K, C). Output (Tc, P, C + 1): composited features and the accumulated alpha. Autograd through the
-    (Tc, P, K) intermediates costs ~5x more time and memory on the CPU, hence the explicit backward (checked against
-    autograd on the reference renderer and by finite differences in the tests). The exponent of every
+    feats (Tc, K, C); median_col: index of the feature (camera z) whose median is wanted, or -1. Outputs
+    (Tc, P, C + 1): composited features and the accumulated alpha; (Tc, P) that feature of the Gaussian at which the
+    transmittance first falls below 0.5 (0 where it never does; an empty tensor for median_col -1; no gradient).
+    Autograd through the (Tc, P, K) intermediates costs ~5x more time and memory on the CPU, hence the explicit
+    backward (checked against autograd on the reference renderer and by finite differences in the tests). The
+    exponent of every
     (pixel, Gaussian) pair is one batched matmul of a per-pixel quadratic basis with per-Gaussian coefficients, and
     its gradients are moments of the same basis (another matmul); the forward keeps alpha, transmittance and weights
     for the backward when a gradient is needed (2x faster than recomputing them with element-wise offsets, and less
@@ -184,19 +191,25 @@ class _TileComposite(torch.autograd.Function):
         return alpha, live & (raw < ALPHA_MAX), g
 
     @staticmethod
-    def forward(ctx, pix, mean, conic, opac, feats):
+    def forward(ctx, pix, mean, conic, opac, feats, median_col):
         B, coef, mx, my = _TileComposite._basis(pix, mean, conic)
         alpha, free, g = _TileComposite._alpha(B, coef, opac)
         T_incl = torch.cumprod(1.0 - alpha, dim=-1)
+        median = feats.new_zeros(0)
+        if median_col >= 0:
+            below = T_incl < 0.5
+            first = torch.argmax(below.to(torch.uint8), dim=-1)  # first index at which it holds (0 if never)
+            median = torch.gather(feats[..., median_col], 1, first) * below.any(-1)
+        ctx.mark_non_differentiable(median)
         T_excl = torch.cat([torch.ones_like(T_incl[..., :1]), T_incl[..., :-1]], dim=-1)
         keep = T_incl >= T_MIN  # 3DGS early termination
         w = alpha * T_excl * keep
         if any(ctx.needs_input_grad):  # keep the (Tc, P, K) intermediates: cheaper than computing them again
             ctx.save_for_backward(conic, opac, feats, B, mx, my, alpha, free, g, T_excl, keep, w)
-        return torch.cat([torch.bmm(w, feats), w.sum(-1, keepdim=True)], -1)
+        return torch.cat([torch.bmm(w, feats), w.sum(-1, keepdim=True)], -1), median
 
     @staticmethod
-    def backward(ctx, grad_out):
+    def backward(ctx, grad_out, _grad_median):
         conic, opac, feats, B, mx, my, alpha, free, g, T_excl, keep, w = ctx.saved_tensors
         one_minus = 1.0 - alpha
         C = feats.shape[-1]
@@ -221,16 +234,17 @@ class _TileComposite(torch.autograd.Function):
         a, b, c = conic.unbind(-1)
         grad_conic = torch.stack([-0.5 * S_xx, -S_xy, -0.5 * S_yy], -1)
         grad_mean = torch.stack([a * S_x + b * S_y, b * S_x + c * S_y], -1)
-        return None, grad_mean, grad_conic, grad_opac, grad_feats
+        return None, grad_mean, grad_conic, grad_opac, grad_feats, None
 
 
 def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, width: int, height: int,
            config: RasterConfig | None = None, background: torch.Tensor | None = None,
-           opacity_scale: torch.Tensor | None = None) -> RenderOutput:
+           opacity_scale: torch.Tensor | None = None, median_depth: bool = False) -> RenderOutput:
     """Render colour, depth, alpha and normals of ``model`` seen from ``T_cam_world`` (4, 4) with intrinsics K (3, 3)
     at width × height. background: (3,) colour behind the Gaussians (default black); opacity_scale: (N,) factor in
-    [0, 1] on each Gaussian's opacity (e.g. a time-dependent visibility; default 1). Differentiable w.r.t. every
-    model parameter (and T_cam_world if it requires grad)."""
+    [0, 1] on each Gaussian's opacity (e.g. a time-dependent visibility; default 1); median_depth: also render
+    ``RenderOutput.depth_median``. Differentiable w.r.t. every model parameter (and T_cam_world if it requires
+    grad), except the median depth."""
     config = config or RasterConfig()
     dt = model.means.dtype
     proj = project(model, T_cam_world, K, width, height, config)
@@ -243,6 +257,8 @@ def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, wid
     C = feats.shape[1]
     P = tile * tile
     out = torch.zeros(n_ty * n_tx, P, C + 1, dtype=dt)
+    med = torch.zeros(n_ty * n_tx, P, dtype=dt)
+    median_col = 3 if median_depth else -1
     if tid.numel() > 0:
         tiles, counts = torch.unique_consecutive(tid, return_counts=True)
         starts = torch.cumsum(counts, 0) - counts
@@ -250,7 +266,7 @@ def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, wid
         py, px = torch.meshgrid(torch.arange(tile, dtype=dt), torch.arange(tile, dtype=dt), indexing="ij")
         local = torch.stack([px.reshape(-1), py.reshape(-1)], -1)  # (P, 2)
         opac_all = model.opacities if opacity_scale is None else model.opacities * opacity_scale.to(dt)
-        results, tile_ids = [], []
+        results, medians, tile_ids = [], [], []
         i = 0
         n_t = int(order.numel())
         cnt_sorted = counts[order]
@@ -272,14 +288,22 @@ def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, wid
             origin = torch.stack([(t_sel % n_tx) * tile, torch.div(t_sel, n_tx, rounding_mode="floor") * tile], -1)
             pix = origin[:, None, :].to(dt) + local[None]  # (Tc, P, 2)
             op = torch.where(pad, torch.zeros_like(g, dtype=dt), opac_all[g])
-            results.append(_TileComposite.apply(pix, proj.means2d[g], proj.conics[g], op, feats[g]))
+            res, res_med = _TileComposite.apply(pix, proj.means2d[g], proj.conics[g], op, feats[g], median_col)
+            results.append(res)
+            medians.append(res_med)
             tile_ids.append(t_sel)
             i = j
         out = out.index_copy(0, torch.cat(tile_ids), torch.cat(results))
+        if median_depth:
+            med = med.index_copy(0, torch.cat(tile_ids), torch.cat(medians))
     img = out.reshape(n_ty, n_tx, tile, tile, C + 1).permute(0, 2, 1, 3, 4).reshape(n_ty * tile, n_tx * tile, C + 1)
     img = img[:height, :width]
     alpha_img = img[..., C]
     bg = torch.zeros(3, dtype=dt) if background is None else background.to(dt)
     color = img[..., :3] + (1.0 - alpha_img)[..., None] * bg
     depth = img[..., 3] / alpha_img.clamp_min(1e-6) * (alpha_img > 1e-6).to(dt)
-    return RenderOutput(color, depth, alpha_img, img[..., 4:7], proj.means2d, proj.radii)
+    depth_median = None
+    if median_depth:
+        depth_median = med.reshape(n_ty, n_tx, tile, tile).permute(0, 2, 1, 3).reshape(n_ty * tile, n_tx * tile)
+        depth_median = depth_median[:height, :width]
+    return RenderOutput(color, depth, alpha_img, img[..., 4:7], proj.means2d, proj.radii, depth_median)

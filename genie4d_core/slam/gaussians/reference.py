@@ -17,7 +17,7 @@ def render_reference(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.T
                      config: RasterConfig | None = None, background: torch.Tensor | None = None
                      ) -> dict[str, torch.Tensor]:
     """Dense render. Returns ``color`` (H, W, 3), ``depth`` (H, W) alpha-normalised z, ``alpha`` (H, W),
-    ``normal`` (H, W, 3) — the same quantities as :class:`~.rasterizer.RenderOutput`."""
+    ``normal`` (H, W, 3), ``depth_median`` (H, W) — the same quantities as :class:`~.rasterizer.RenderOutput`."""
     config = config or RasterConfig()
     dt = model.means.dtype
     T = T_cam_world.to(dt)
@@ -65,5 +65,13 @@ def render_reference(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.T
     zsum = w @ z_s
     depth = torch.where(acc > 1e-6, zsum / acc.clamp_min(1e-6), torch.zeros_like(acc))
     normal = w @ n_cam
+    # Median depth: z of the first Gaussian after which less than half the light passes (a loop, not an argmax).
+    depth_median = torch.zeros(height * width, dtype=dt)
+    T_np = T_incl.detach()
+    for i in range(T_np.shape[0]):
+        crossed = torch.nonzero(T_np[i] < 0.5)
+        if crossed.numel():
+            depth_median[i] = z_s.detach()[crossed[0, 0]]
     return {"color": color.reshape(height, width, 3), "depth": depth.reshape(height, width),
-            "alpha": acc.reshape(height, width), "normal": normal.reshape(height, width, 3)}
+            "alpha": acc.reshape(height, width), "normal": normal.reshape(height, width, 3),
+            "depth_median": depth_median.reshape(height, width)}

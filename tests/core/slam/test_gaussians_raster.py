@@ -55,6 +55,27 @@ def test_tiled_equals_reference(tile):
     b = render_reference(g, T, K, W, H)
     for k in ("color", "depth", "alpha", "normal"):
         torch.testing.assert_close(getattr(a, k), b[k], atol=1e-10, rtol=0)
+    assert a.depth_median is None  # only on request
+    m = render(g, T, K, W, H, RasterConfig(tile_px=tile, max_batch_elems=5000), median_depth=True)
+    torch.testing.assert_close(m.depth_median, b["depth_median"], atol=1e-10, rtol=0)
+    torch.testing.assert_close(m.color, a.color, atol=0, rtol=0)  # asking for it changes nothing else
+    assert ((m.depth_median > 0) == (m.alpha > 0.5)).float().mean() > 0.97  # defined where half the light stops
+
+
+def test_median_depth_picks_the_surface_in_front_of_a_silhouette_where_the_mean_blends():
+    """A small opaque disc at 2 m over a wide plane at 4 m: along the disc's soft rim the expected depth lies between
+    the two surfaces; the median depth is one of them (the disc where it stops half the light)."""
+    g = GaussianModel(torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 4.0]], dtype=D),
+                      torch.tensor([[1.0, 0, 0, 0]] * 2, dtype=D),
+                      torch.log(torch.tensor([[0.3, 0.3, 0.01], [5.0, 5.0, 0.01]], dtype=D)),
+                      torch.logit(torch.tensor([0.99, 0.99], dtype=D)), torch.zeros(2, 3, dtype=D))
+    out = render(g, torch.eye(4, dtype=D), K, W, H, median_depth=True)
+    mixed = (out.depth > 2.2) & (out.depth < 3.8)
+    assert mixed.sum() >= 4
+    med = out.depth_median[mixed]
+    on_disc = (med - 2.0).abs() < 1e-9
+    assert bool((on_disc | ((med - 4.0).abs() < 1e-9)).all())
+    assert on_disc.any() and not on_disc.all()  # the rim splits between the two surfaces
 
 
 def test_backward_matches_autograd_of_reference():
