@@ -4,13 +4,16 @@ Runs the VIO (``genie4d_core.slam.vio``) for metric keyframe poses, the dense BA
 (or the recording's depth stream with ``--depth sensor``), and the incremental Gaussian mapper; writes ``map.ply``
 (standard 3DGS layout), renders of held-out (non-keyframe) frames at their VIO pose beside the real image
 (``renders/*.png``) and ``map.json`` with ``psnr_db`` (and ``psnr_exposure_aligned_db``: after the least-squares
-gain + bias of each render, since a map cannot know a held-out frame's auto-exposure), ``depth_abs_rel`` (null
-without ground-truth depth), ``num_gaussians``, ``seconds_per_keyframe`` and the keyframe interval; with
-``--depth dense_ba`` and a ground-truth depth stream also ``dense_ba_depth_abs_rel`` (per keyframe the median
-|d − d*| / d* over the pixels the BA returned, averaged over keyframes) and ``dense_ba_depth_coverage`` (share of
-ground-truth pixels it returned); beside them, with ground-truth depth, ``vio_landmark_depth_abs_rel`` (the same
-median for the VIO's sparse landmarks in view of each keyframe) and ``vio_landmarks_per_keyframe``. With instance
-labels (synthetic presets) ``psnr_static_db`` and ``depth_abs_rel_static`` score only the pixels on no moving object
+gain + bias of each render, since a map cannot know a held-out frame's auto-exposure), ``depth_abs_rel`` (mean
+|d − d*| / d* of the render's alpha-blended expected depth over the pixels with ground truth and alpha > 0.5; null
+without ground-truth depth; ``depth_abs_rel_median`` the same for the median depth — the camera z at which the
+transmittance falls below 0.5, one surface even at a silhouette), ``num_gaussians``, ``seconds_per_keyframe`` and
+the keyframe interval; with ``--depth dense_ba`` and a ground-truth depth stream also ``dense_ba_depth_abs_rel``
+(per keyframe the median |d − d*| / d* over the pixels the BA returned, averaged over keyframes) and
+``dense_ba_depth_coverage`` (share of ground-truth pixels it returned); beside them, with ground-truth depth,
+``vio_landmark_depth_abs_rel`` (the same median for the VIO's sparse landmarks in view of each keyframe) and
+``vio_landmarks_per_keyframe``. With instance labels (synthetic presets) ``psnr_static_db`` and
+``depth_abs_rel_static`` (``depth_abs_rel_median_static``) score only the pixels on no moving object
 (a static map cannot show those). ``--refine N`` runs N extra steps over all keyframes after the sequence (learning
 rates falling to ``--refine-final-lr`` times their values); ``before_refine`` then holds the scores of the on-line
 map and ``refine_seconds`` the extra time (not in ``seconds_per_keyframe``). With the per-keyframe exposure
@@ -121,12 +124,6 @@ def register(parser: argparse.ArgumentParser) -> None:
                              "in time around their keyframe's time, with a learnt temporal extent (on by default; "
                              "--no-transient: a static map); held-out frames are rendered at their time; map.ply "
                              "holds the static Gaussians only")
-    parser.add_argument("--transient-velocity", action=argparse.BooleanOptionalAction, default=False,
-                        help="transient Gaussians also move, with a learnt constant velocity each (needs "
-                             "--transient)")
-    parser.add_argument("--lr-velocity", type=float, default=None,
-                        help="learning rate of the transient Gaussians' velocities [m/s per step] (default: "
-                             "MapperConfig.lr_velocity)")
     parser.add_argument("--refine", type=int, default=1200,
                         help="extra steps over all keyframes at the end (0 = the on-line map only)")
     parser.add_argument("--refine-final-lr", type=float, default=0.1,
@@ -187,10 +184,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                                                exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
                                                fill_depth_px=args.fill_depth_px,
                                                seed_visibility=args.seed_visibility,
-                                               transient_front=args.transient,
-                                               transient_velocity=args.transient_velocity,
-                                               **({} if args.lr_velocity is None else
-                                                  {"lr_velocity": args.lr_velocity})))
+                                               transient_front=args.transient))
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     pending: list[tuple[int, np.ndarray, np.ndarray]] = []
@@ -314,7 +308,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
 
     def evaluate_holdout() -> dict:
         psnrs, psnrs_exp, psnrs_static, rels, rels_static, renders = [], [], [], [], [], []
-        rels_med, rels_med_static = [], []
+        rels_med, rels_med_static = [], []  # the median depth's
         psnrs_neutral: list[float] = []
         for t_ns, img, T_wc in holdout:
             r = mapper.render(T_wc, ev_w, ev_h, ev_K, t_ns=t_ns, median_depth=True)
@@ -334,19 +328,14 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                     psnrs_static.append(psnr(pred, tgt, st))
             gd = gt_depth(t_ns, (ev_w, ev_h))
             if gd is not None:
-                ok = (gd > 0) & (r.alpha.numpy() > 0.5)
-                rel = np.abs(r.depth.numpy() - gd) / np.where(gd > 0, gd, 1.0)
-                if ok.any():
-                    rels.append(float(np.mean(rel[ok])))
-                if st is not None and (ok & st).any():
-                    rels_static.append(float(np.mean(rel[ok & st])))
-                dm = r.depth_median.numpy()
-                okm = ok & (dm > 0)
-                relm = np.abs(dm - gd) / np.where(gd > 0, gd, 1.0)
-                if okm.any():
-                    rels_med.append(float(np.mean(relm[okm])))
-                if st is not None and (okm & st).any():
-                    rels_med_static.append(float(np.mean(relm[okm & st])))
+                ok = (gd > 0) & (r.alpha.numpy() > 0.5)  # alpha > 0.5: the median depth is defined
+                for d_m, out_all, out_static in ((r.depth, rels, rels_static),
+                                                 (r.depth_median, rels_med, rels_med_static)):
+                    rel = np.abs(d_m.numpy() - gd) / np.where(gd > 0, gd, 1.0)
+                    if ok.any():
+                        out_all.append(float(np.mean(rel[ok])))
+                    if st is not None and (ok & st).any():
+                        out_static.append(float(np.mean(rel[ok & st])))
             renders.append((t_ns, pred, tgt))
         mean = lambda v: float(np.mean(v)) if v else None  # noqa: E731
         return {"psnr_db": mean(psnrs), "psnr_exposure_aligned_db": mean(psnrs_exp),
@@ -450,7 +439,6 @@ def run_map(args: argparse.Namespace) -> int:
                 "dense_ba": {"window": args.ba_window, "iterations": args.ba_iters, "downscale": args.ba_downscale,
                              "flow_downscale": args.ba_flow_downscale},
                 "profile": args.profile, "transient": args.transient,
-                "transient_velocity": args.transient_velocity,
                 "settings": {k: getattr(args, k) for k in (*PROFILES[args.profile], *SETTINGS_OUTSIDE_PROFILES)},
                 "command": "genie4d map " + " ".join(sys.argv[2:])})
     (out / "map.json").write_text(json.dumps(res, indent=2))

@@ -11,7 +11,6 @@ Resolution trade-off: cost per step is roughly linear in rendered pixels and in 
 """
 from __future__ import annotations
 
-import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -114,12 +113,6 @@ class MapperConfig:
     """Initial temporal std. dev. σ_t of a transient Gaussian [s]."""
     lr_transient: float = 0.05
     """Learning rate (Adam) of the transient Gaussians' log σ_t."""
-    transient_velocity: bool = False
-    """Transient Gaussians also move: at time t their mean is mean + v · (t − t_seed), the velocity v [m/s] (world
-    frame) learnt per Gaussian from 0 (a first-order motion model, as in dynamic 3DGS) — a walker between two
-    keyframes is then rendered where it is, not where it was seen. Needs ``transient_front``."""
-    lr_velocity: float = 0.05
-    """Learning rate (Adam) of the transient Gaussians' velocity [m/s per step]."""
     raster: RasterConfig = field(default_factory=RasterConfig)
     """Rasterizer settings."""
     loss: LossConfig = field(default_factory=LossConfig)
@@ -184,19 +177,18 @@ def fill_depth(depth: torch.Tensor, conf: torch.Tensor | None, max_px: int, fill
 
 
 class _RowAdam:
-    """Adam on one per-Gaussian tensor (N, *tail) the mapper holds beside the model (log σ_t, velocity): a row's
-    moments and step count advance only on a step that gave it a non-zero gradient (the static Gaussians get none);
-    ``append`` / ``keep`` follow the model's rows."""
+    """Adam on one per-Gaussian tensor (N,) the mapper holds beside the model (log σ_t): a row's moments and step
+    count advance only on a step that gave it a non-zero gradient (the static Gaussians get none); ``append`` /
+    ``keep`` follow the model's rows."""
 
-    def __init__(self, lr: float, tail: tuple[int, ...] = ()) -> None:
-        self.lr, self.tail = lr, tail
-        self.m = torch.zeros((0, *tail))
-        self.v = torch.zeros((0, *tail))
+    def __init__(self, lr: float) -> None:
+        self.lr = lr
+        self.m = torch.zeros(0)
+        self.v = torch.zeros(0)
         self.steps = torch.zeros(0)
 
     def append(self, n: int) -> None:
-        self.m, self.v = (torch.cat([a, torch.zeros((n, *self.tail))]) for a in (self.m, self.v))
-        self.steps = torch.cat([self.steps, torch.zeros(n)])
+        self.m, self.v, self.steps = (torch.cat([a, torch.zeros(n)]) for a in (self.m, self.v, self.steps))
 
     def keep(self, keep: torch.Tensor) -> None:
         self.m, self.v, self.steps = self.m[keep], self.v[keep], self.steps[keep]
@@ -207,15 +199,13 @@ class _RowAdam:
         if g is None:
             return
         b1, b2 = 0.9, 0.999
-        live = (g != 0).reshape(g.shape[0], -1).any(1)
+        live = g != 0
         self.steps += live.float()
-        rows = (-1,) + (1,) * len(self.tail)
-        lv = live.view(rows)
-        self.m = torch.where(lv, b1 * self.m + (1 - b1) * g, self.m)
-        self.v = torch.where(lv, b2 * self.v + (1 - b2) * g * g, self.v)
-        n = self.steps.clamp_min(1).view(rows)
+        self.m = torch.where(live, b1 * self.m + (1 - b1) * g, self.m)
+        self.v = torch.where(live, b2 * self.v + (1 - b2) * g * g, self.v)
+        n = self.steps.clamp_min(1)
         upd = self.lr * (self.m / (1 - b1 ** n)) / ((self.v / (1 - b2 ** n)).sqrt() + 1e-15)
-        p -= torch.where(lv, upd, torch.zeros_like(upd))
+        p -= torch.where(live, upd, torch.zeros_like(upd))
         p.grad = None
 
 
@@ -273,12 +263,9 @@ class GaussianMapper:
         if c.fill_depth_px < 0 or not 0.0 <= c.fill_confidence <= 1.0:
             raise MapperError(f"MapperConfig: fill_depth_px must be >= 0 and fill_confidence in [0, 1], got "
                               f"{c.fill_depth_px} and {c.fill_confidence}")
-        if not (c.transient_sigma_s > 0 and c.lr_transient >= 0 and c.lr_velocity >= 0):
-            raise MapperError(f"MapperConfig: transient_sigma_s must be > 0, lr_transient and lr_velocity >= 0, got "
-                              f"{c.transient_sigma_s}, {c.lr_transient} and {c.lr_velocity}")
-        if c.transient_velocity and not c.transient_front:
-            raise MapperError("MapperConfig: transient_velocity moves the transient Gaussians; it needs "
-                              "transient_front (there are none without it)")
+        if not (c.transient_sigma_s > 0 and c.lr_transient >= 0):
+            raise MapperError(f"MapperConfig: transient_sigma_s must be > 0 and lr_transient >= 0, got "
+                              f"{c.transient_sigma_s} and {c.lr_transient}")
         if not 0.0 < c.refine_final_lr_scale <= 1.0:  # checked here, not only when refine() runs after a sequence
             raise MapperError(f"MapperConfig.refine_final_lr_scale must be in (0, 1], got {c.refine_final_lr_scale}")
         self.camera = camera
@@ -293,15 +280,12 @@ class GaussianMapper:
         self._grad_acc = torch.zeros(0)
         self._grad_cnt = torch.zeros(0)
         # Per-Gaussian time attributes (``transient_front``): seed time [s after the first keyframe], whether the
-        # Gaussian is transient, log σ_t [log s] and velocity [m/s] (``transient_velocity``), each with its own Adam
-        # (rows follow the model's).
+        # Gaussian is transient, and log σ_t [log s] with its own Adam (rows follow the model's).
         self._t0_ns: int | None = None
         self._t_seed_s = torch.zeros(0)
         self._transient = torch.zeros(0, dtype=torch.bool)
         self._log_sigma_t = torch.zeros(0, requires_grad=True)
         self._sigma_opt = _RowAdam(c.lr_transient)
-        self._velocity = torch.zeros(0, 3, requires_grad=True)
-        self._velocity_opt = _RowAdam(c.lr_velocity, (3,))
         self._steps = 0
         self.timings_s: list[float] = []
         self.history: list[dict] = []
@@ -370,7 +354,7 @@ class GaussianMapper:
         Kt = self.K if K is None else torch.as_tensor(K, dtype=torch.float32)
         with torch.no_grad():
             scale = self._opacity_scale(t_ns)
-            return render(self._model_at(t_ns), torch.from_numpy(np.linalg.inv(T)).float(), Kt, width or self.width,
+            return render(self.model, torch.from_numpy(np.linalg.inv(T)).float(), Kt, width or self.width,
                           height or self.height, self.config.raster, opacity_scale=scale, median_depth=median_depth)
 
     def _opacity_scale(self, t_ns: int | None) -> torch.Tensor | None:
@@ -382,21 +366,6 @@ class GaussianMapper:
             return (~self._transient).to(self._t_seed_s.dtype)
         dt = ((t_ns - self._t0_ns) * 1e-9 - self._t_seed_s) * torch.exp(-self._log_sigma_t)
         return torch.where(self._transient, torch.exp(-0.5 * dt * dt), torch.ones_like(dt))
-
-    def _model_at(self, t_ns: int | None) -> GaussianModel:
-        """The model as it is at time t_ns: the model itself, or (``transient_velocity``, with a time) a shallow
-        copy whose transient means moved by v · (t − t_seed) — differentiable w.r.t. the means and the velocities."""
-        if t_ns is None or not self.config.transient_velocity or not bool(self._transient.any()):
-            return self.model
-        dt = ((t_ns - self._t0_ns) * 1e-9 - self._t_seed_s) * self._transient.to(self._t_seed_s.dtype)
-        moved = copy.copy(self.model)
-        moved.means = self.model.means + dt[:, None] * self._velocity
-        return moved
-
-    @property
-    def velocities(self) -> torch.Tensor:
-        """(N, 3) velocity of each Gaussian [m/s, world frame]; 0 for static ones (``transient_velocity``)."""
-        return self._velocity.detach().clone()
 
     @property
     def num_transient(self) -> int:
@@ -419,7 +388,7 @@ class GaussianMapper:
         s = c.seed_stride
         hb, wb = -(-self.height // s), -(-self.width // s)
         T = T_cam_world.to(self.model.means.dtype)
-        p = self._model_at(t_ns).means.detach() @ T[:3, :3].T + T[:3, 3]
+        p = self.model.means.detach() @ T[:3, :3].T + T[:3, 3]
         z = p[:, 2]
         zs = torch.where(z > c.raster.near_m, z, torch.ones_like(z))
         K = self.K
@@ -454,7 +423,7 @@ class GaussianMapper:
             need &= ~covered | front
         elif len(self.model) > 0:
             with torch.no_grad():
-                r = render(self._model_at(kf.t_ns), kf.T_cam_world, self.K, self.width, self.height, c.raster,
+                r = render(self.model, kf.T_cam_world, self.K, self.width, self.height, c.raster,
                            opacity_scale=self._opacity_scale(kf.t_ns))
             hole = r.alpha < c.seed_alpha_max
             front = ~hole & (kf.depth < c.seed_front_ratio * r.depth)
@@ -482,14 +451,14 @@ class GaussianMapper:
         n = int(vv.numel())
         transient = front[vv, uu] if c.transient_front else torch.zeros(n, dtype=torch.bool)
         self._add(new.detached(), torch.full((n,), (kf.t_ns - self._t0_ns) * 1e-9), transient,
-                  torch.full((n,), math.log(c.transient_sigma_s)), torch.zeros(n, 3))
+                  torch.full((n,), math.log(c.transient_sigma_s)))
         return n
 
     _lr_means: float | None = None
 
     def _add(self, raw: dict[str, torch.Tensor], t_seed_s: torch.Tensor, transient: torch.Tensor,
-             log_sigma_t: torch.Tensor, velocity: torch.Tensor) -> None:
-        """Append Gaussians ``raw`` with their time attributes: (n,) each, velocity (n, 3)."""
+             log_sigma_t: torch.Tensor) -> None:
+        """Append Gaussians ``raw`` with their time attributes (n,) each."""
         n_new = raw["means"].shape[0]
         self.model.extend(raw)
         self._ensure_opt().resize(self.model, None, n_new)
@@ -498,9 +467,7 @@ class GaussianMapper:
         self._t_seed_s = torch.cat([self._t_seed_s, t_seed_s.float()])
         self._transient = torch.cat([self._transient, transient.bool()])
         self._log_sigma_t = torch.cat([self._log_sigma_t.detach(), log_sigma_t.float()]).requires_grad_(True)
-        self._velocity = torch.cat([self._velocity.detach(), velocity.float()]).requires_grad_(True)
         self._sigma_opt.append(n_new)
-        self._velocity_opt.append(n_new)
 
     def _keep(self, keep: torch.Tensor) -> None:
         self.model.replace(**self.model.select(keep))
@@ -508,9 +475,7 @@ class GaussianMapper:
         self._grad_acc, self._grad_cnt = self._grad_acc[keep], self._grad_cnt[keep]
         self._t_seed_s, self._transient = self._t_seed_s[keep], self._transient[keep]
         self._log_sigma_t = self._log_sigma_t.detach()[keep].requires_grad_(True)
-        self._velocity = self._velocity.detach()[keep].requires_grad_(True)
         self._sigma_opt.keep(keep)
-        self._velocity_opt.keep(keep)
 
     def _ensure_opt(self) -> _Adam:
         c = self.config
@@ -537,7 +502,7 @@ class GaussianMapper:
             return {}
         kf = kf or self._pick()
         c = self.config
-        r = render(self._model_at(kf.t_ns), kf.T_cam_world, self.K, self.width, self.height, c.raster,
+        r = render(self.model, kf.T_cam_world, self.K, self.width, self.height, c.raster,
                    opacity_scale=self._opacity_scale(kf.t_ns))
         color = r.color
         if c.exposure:
@@ -556,8 +521,7 @@ class GaussianMapper:
                 self._grad_acc[vis] += r.means2d.grad[vis].norm(dim=1)
                 self._grad_cnt[vis] += 1
         self._ensure_opt().step(self.model)
-        self._sigma_opt.step(self._log_sigma_t)  # transient Gaussians' σ_t and velocity (static ones: no gradient)
-        self._velocity_opt.step(self._velocity)
+        self._sigma_opt.step(self._log_sigma_t)  # transient Gaussians' σ_t (the static ones get no gradient)
         self._steps += 1
         if densify and c.densify_every and self._steps % c.densify_every == 0:
             self.densify_and_prune()
@@ -595,8 +559,7 @@ class GaussianMapper:
         self.model.replace(**raw)
         if new["means"].shape[0]:
             parents = torch.cat([clone, split])  # the new rows copy their parents' time attributes
-            self._add(new, self._t_seed_s[parents], self._transient[parents], self._log_sigma_t.detach()[parents],
-                      self._velocity.detach()[parents])
+            self._add(new, self._t_seed_s[parents], self._transient[parents], self._log_sigma_t.detach()[parents])
         self._grad_acc.zero_()
         self._grad_cnt.zero_()
         op = self.model.opacities.detach()

@@ -258,41 +258,10 @@ def test_transient_front_seeds_show_only_around_their_time(seq, visibility):
     m.config = MapperConfig(**{**m.config.__dict__, "prune_opacity": 0.5, "densify_grad_px": 0.0})
     m.densify_and_prune()
     n = len(m.model)
-    assert n > 0 and len(m._transient) == len(m._log_sigma_t) == len(m._sigma_opt.m) == len(m._velocity) == n
-    for bad in ({"transient_sigma_s": 0.0}, {"transient_sigma_s": float("nan")}, {"lr_transient": -1.0},
-                {"lr_velocity": -1.0}):
+    assert n > 0 and len(m._transient) == len(m._log_sigma_t) == len(m._sigma_opt.m) == n
+    for bad in ({"transient_sigma_s": 0.0}, {"transient_sigma_s": float("nan")}, {"lr_transient": -1.0}):
         with pytest.raises(MapperError, match="transient_sigma_s"):
             _mapper(seq, **bad)
-    with pytest.raises(MapperError, match="needs transient_front"):
-        _mapper(seq, transient_velocity=True)
-
-
-def test_transient_velocity_moves_transient_gaussians_and_is_learnt_from_a_later_keyframe(seq):
-    """With ``transient_velocity``, a transient surface seen at 0.6x depth and 0.2 s later at 0.55x depth (it came
-    nearer) learns a velocity towards the camera; the static Gaussians keep velocity 0, and the model at a time has
-    the transient means moved by v · (t − t_seed) and the static ones where they are."""
-    m = _mapper(seq, iters_per_keyframe=0, densify_every=0, transient_front=True, transient_velocity=True,
-                lr_velocity=0.05)
-    f = seq.render_frame(30)
-    t0 = 1_000_000_000
-    m.add_keyframe(t0, f.image, f.T_world_cam, f.depth_m)
-    near = lambda k: np.where(f.depth_m > 0, k * f.depth_m, 0.0).astype(np.float32)  # noqa: E731
-    m.add_keyframe(2 * t0, f.image, f.T_world_cam, near(0.6))
-    m.add_keyframe(2 * t0 + 200_000_000, f.image, f.T_world_cam, near(0.55))  # not in front enough to seed
-    tr = m._transient
-    assert m.num_transient > 0 and torch.equal(m.velocities, torch.zeros(len(m.model), 3))
-    for i in range(40):
-        m.step(m.keyframes[1 + i % 2])
-    v = m.velocities
-    assert torch.equal(v[~tr], torch.zeros_like(v[~tr]))
-    R_wc = torch.from_numpy(f.T_world_cam[:3, :3]).float()
-    v_cam_z = (v[tr] @ R_wc)[:, 2]  # velocity along the optical axis: negative = towards the camera
-    assert float(v_cam_z.median()) < -0.1, float(v_cam_z.median())
-    moved = m._model_at(2 * t0 + 500_000_000).means.detach()
-    dt = 1.5 - m._t_seed_s[tr]  # seed times in seconds after the first keyframe (most at 1 s)
-    torch.testing.assert_close(moved[tr], m.model.means.detach()[tr] + dt[:, None] * v[tr])
-    assert torch.equal(moved[~tr], m.model.means.detach()[~tr])
-    assert m._model_at(None) is m.model
 
 
 def test_render_opacity_scale_multiplies_each_gaussians_opacity(seq):
