@@ -161,11 +161,10 @@ class _TileComposite(torch.autograd.Function):
     transmittance first falls below 0.5 (0 where it never does; an empty tensor for median_col -1; no gradient).
     Autograd through the (Tc, P, K) intermediates costs ~5x more time and memory on the CPU, hence the explicit
     backward (checked against autograd on the reference renderer and by finite differences in the tests). The
-    exponent of every
-    (pixel, Gaussian) pair is one batched matmul of a per-pixel quadratic basis with per-Gaussian coefficients, and
-    its gradients are moments of the same basis (another matmul); the forward keeps alpha, transmittance and weights
-    for the backward when a gradient is needed (2x faster than recomputing them with element-wise offsets, and less
-    peak memory than the element-wise version's temporaries)."""
+    exponent of every (pixel, Gaussian) pair is one batched matmul of a per-pixel quadratic basis with per-Gaussian
+    coefficients, and its gradients are moments of the same basis (another matmul); the forward keeps alpha,
+    transmittance and weights for the backward when a gradient is needed (2x faster than recomputing them with
+    element-wise offsets, and less peak memory than the element-wise version's temporaries)."""
 
     @staticmethod
     def _basis(pix, mean, conic):

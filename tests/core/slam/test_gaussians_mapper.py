@@ -258,7 +258,7 @@ def test_transient_front_seeds_show_only_around_their_time(seq, visibility):
     m.config = MapperConfig(**{**m.config.__dict__, "prune_opacity": 0.5, "densify_grad_px": 0.0})
     m.densify_and_prune()
     n = len(m.model)
-    assert n > 0 and len(m._transient) == len(m._log_sigma_t) == len(m._sigma_opt.m) == n
+    assert n > 0 and len(m._t_seed_s) == len(m._transient) == len(m._log_sigma_t) == len(m._sigma_opt.m) == n
     for bad in ({"transient_sigma_s": 0.0}, {"transient_sigma_s": float("nan")}, {"lr_transient": -1.0}):
         with pytest.raises(MapperError, match="transient_sigma_s"):
             _mapper(seq, **bad)

@@ -59,7 +59,8 @@ def test_tiled_equals_reference(tile):
     m = render(g, T, K, W, H, RasterConfig(tile_px=tile, max_batch_elems=5000), median_depth=True)
     torch.testing.assert_close(m.depth_median, b["depth_median"], atol=1e-10, rtol=0)
     torch.testing.assert_close(m.color, a.color, atol=0, rtol=0)  # asking for it changes nothing else
-    assert ((m.depth_median > 0) == (m.alpha > 0.5)).float().mean() > 0.97  # defined where half the light stops
+    band = (m.alpha - 0.5).abs() > 1e-9  # defined exactly where more than half the light stops (up to rounding)
+    assert torch.equal((m.depth_median > 0)[band], (m.alpha > 0.5)[band])
 
 
 def test_median_depth_picks_the_surface_in_front_of_a_silhouette_where_the_mean_blends():
