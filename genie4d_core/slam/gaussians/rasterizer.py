@@ -256,8 +256,8 @@ def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, wid
     C = feats.shape[1]
     P = tile * tile
     out = torch.zeros(n_ty * n_tx, P, C + 1, dtype=dt)
-    med = torch.zeros(n_ty * n_tx, P, dtype=dt)
-    median_col = 3 if median_depth else -1
+    med = torch.zeros(n_ty * n_tx, P, dtype=dt) if median_depth else None  # only on request: off the training path
+    median_col = 3 if median_depth else -1  # feats column 3: camera z
     if tid.numel() > 0:
         tiles, counts = torch.unique_consecutive(tid, return_counts=True)
         starts = torch.cumsum(counts, 0) - counts
@@ -293,7 +293,7 @@ def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, wid
             tile_ids.append(t_sel)
             i = j
         out = out.index_copy(0, torch.cat(tile_ids), torch.cat(results))
-        if median_depth:
+        if med is not None:
             med = med.index_copy(0, torch.cat(tile_ids), torch.cat(medians))
     img = out.reshape(n_ty, n_tx, tile, tile, C + 1).permute(0, 2, 1, 3, 4).reshape(n_ty * tile, n_tx * tile, C + 1)
     img = img[:height, :width]
@@ -302,7 +302,7 @@ def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, wid
     color = img[..., :3] + (1.0 - alpha_img)[..., None] * bg
     depth = img[..., 3] / alpha_img.clamp_min(1e-6) * (alpha_img > 1e-6).to(dt)
     depth_median = None
-    if median_depth:
+    if med is not None:
         depth_median = med.reshape(n_ty, n_tx, tile, tile).permute(0, 2, 1, 3).reshape(n_ty * tile, n_tx * tile)
         depth_median = depth_median[:height, :width]
     return RenderOutput(color, depth, alpha_img, img[..., 4:7], proj.means2d, proj.radii, depth_median)
