@@ -55,6 +55,7 @@ import torch
 
 from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.geometry import T_inverse
+from genie4d_core.geometry.resample import resize_nearest
 from genie4d_core.semantic4d.model import PairOutput
 
 log = logging.getLogger("genie4d.semantic4d")
@@ -237,8 +238,8 @@ def prepare_image(image: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None, 
                    [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5 - y0], [0.0, 0.0, 1.0]])
     depth = None
     if depth_m is not None:
-        d = cv2.resize(np.nan_to_num(np.asarray(depth_m, np.float32), nan=0.0, posinf=0.0, neginf=0.0),
-                       (w_s, h_s), interpolation=cv2.INTER_NEAREST)
+        d = resize_nearest(np.nan_to_num(np.asarray(depth_m, np.float32), nan=0.0, posinf=0.0, neginf=0.0),
+                           (w_s, h_s))
         depth = d[y0:y0 + h_c, x0:x0 + w_c]
     tensor = torch.from_numpy(rgb.transpose(2, 0, 1).copy()).float().div_(255.0)[None]
     return PreparedImage(tensor, rgb, K2, depth)

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from genie4d_core.errors import Genie4DError
+from genie4d_core.geometry.resample import resize_nearest
 from genie4d_core.geometry.so3 import so3_exp, so3_log
 from genie4d_core.geometry.so3_batch import hat
 from genie4d_core.types import CameraModel
@@ -211,7 +212,7 @@ class DenseBA:
         else:
             rho0 = np.full(self.h * self.w, 1.0 / self.config.init_depth_m)
         if depth_init_m is not None:
-            d = cv2.resize(np.asarray(depth_init_m, np.float32), (self.w, self.h), interpolation=cv2.INTER_NEAREST)
+            d = resize_nearest(np.asarray(depth_init_m, np.float32), (self.w, self.h))
             ok = np.isfinite(d.ravel()) & (d.ravel() > 0)
             rho0[ok] = 1.0 / d.ravel()[ok]
         self._frames.append({"t_ns": int(t_ns), "gray": g, "T_cw": np.linalg.inv(T), "T_cw_prior": np.linalg.inv(T),

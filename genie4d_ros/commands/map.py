@@ -167,6 +167,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     apply_profile(args)
 
     from genie4d_core.errors import Genie4DError
+    from genie4d_core.geometry.resample import resize_nearest
     from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig, scaled_K
     from genie4d_core.slam.gaussians import GaussianMapper, MapperConfig, psnr
     from genie4d_core.slam.gaussians.mapper import to_rgb_float
@@ -206,7 +207,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         if t_ns not in depth_by_t:
             return None
         d = undistort(depth_by_t[t_ns], nearest=True)
-        return d if size is None else cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
+        return d if size is None else resize_nearest(d, size)
 
     def score_ba_depth(t_ns, depth):
         """Median AbsRel and coverage of one dense-BA depth map against the ground-truth depth (when there is one)."""
@@ -323,7 +324,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             psnrs_exp.append(psnr(np.clip(pred * gain + bias, 0, 1), tgt))
             st = None
             if t_ns in static_by_t:  # a static map cannot show the moving objects: also score the rest
-                st = cv2.resize(static_by_t[t_ns].astype(np.uint8), (ev_w, ev_h), interpolation=cv2.INTER_NEAREST) > 0
+                st = resize_nearest(static_by_t[t_ns], (ev_w, ev_h))
                 if st.any():
                     psnrs_static.append(psnr(pred, tgt, st))
             gd = gt_depth(t_ns, (ev_w, ev_h))

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from genie4d_core.errors import Genie4DError
+from genie4d_core.geometry.resample import resize_nearest
 from genie4d_core.slam.dense_ba import scaled_K
 from genie4d_core.slam.gaussians.losses import LossConfig, depth_to_normals, mapping_loss
 from genie4d_core.slam.gaussians.model import PARAM_NAMES, GaussianModel
@@ -311,12 +312,12 @@ class GaussianMapper:
             if not np.any(d > 0):
                 raise MapperError(f"keyframe {t_ns}: depth map is empty (no finite positive value); "
                                   "the keyframe was not added to the map")
-            d = cv2.resize(d, (self.width, self.height), interpolation=cv2.INTER_NEAREST)
+            d = resize_nearest(d, (self.width, self.height))
             depth_t = torch.from_numpy(d)
             normals = depth_to_normals(depth_t, self.K)
             if confidence is not None:
                 cf = np.nan_to_num(np.asarray(confidence, dtype=np.float32), nan=0.0).clip(0, 1)
-                conf_t = torch.from_numpy(cv2.resize(cf, (self.width, self.height), interpolation=cv2.INTER_NEAREST))
+                conf_t = torch.from_numpy(resize_nearest(cf, (self.width, self.height)))
                 depth_t = torch.where(conf_t > 0, depth_t, torch.zeros_like(depth_t))
             if self.config.fill_depth_px > 0:
                 depth_t, conf_t = fill_depth(depth_t, conf_t, self.config.fill_depth_px, self.config.fill_confidence)

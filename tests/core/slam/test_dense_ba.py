@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from genie4d_core.geometry.resample import resize_nearest
 from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig, DenseBAError
 from genie4d_core.synth import generate
 
@@ -14,9 +15,7 @@ def seq():
 
 
 def _gt_depth(seq, k, ba):
-    import cv2
-
-    return cv2.resize(seq.render_frame(k, with_image=False).depth_m, (ba.w, ba.h), interpolation=cv2.INTER_NEAREST)
+    return resize_nearest(seq.render_frame(k, with_image=False).depth_m, (ba.w, ba.h))
 
 
 def test_converges_from_perturbed_poses_and_depth(seq):

@@ -4,12 +4,12 @@ from __future__ import annotations
 import itertools
 import math
 
-import cv2
 import numpy as np
 import pytest
 import torch
 
 from genie4d_core.errors import Genie4DError
+from genie4d_core.geometry.resample import resize_nearest
 from genie4d_core.slam.gaussians import (
     GaussianMapper,
     MapperConfig,
@@ -53,9 +53,7 @@ def test_incremental_mapping_renders_held_out_view(seq):
         assert info["gaussians"] == len(m.model) > 0
     f = seq.render_frame(42)  # not a keyframe
     r = m.render(f.T_world_cam)
-    import cv2
-
-    gd = cv2.resize(f.depth_m, (m.width, m.height), interpolation=cv2.INTER_NEAREST)
+    gd = resize_nearest(f.depth_m, (m.width, m.height))
     ok = (gd > 0) & (r.alpha.numpy() > 0.5)
     assert ok.mean() > 0.5
     assert np.median(np.abs(r.depth.numpy()[ok] - gd[ok]) / gd[ok]) < 0.1
@@ -158,7 +156,7 @@ def test_fill_depth_takes_the_nearest_measured_depth_within_reach():
 def test_filled_depth_seeds_where_the_measured_depth_has_holes(seq):
     f = seq.render_frame(0)
     holes = f.depth_m.copy()
-    holes[:, ::4] = 0.0  # every 4th column unmeasured
+    holes[:, (np.arange(holes.shape[1]) // 16) % 4 == 0] = 0.0  # bands of 16 columns unmeasured, at any resampling
     plain, filled = _mapper(seq, iters_per_keyframe=0), _mapper(seq, iters_per_keyframe=0, fill_depth_px=2)
     plain.add_keyframe(f.t_ns, f.image, f.T_world_cam, holes)
     filled.add_keyframe(f.t_ns, f.image, f.T_world_cam, holes)
@@ -238,7 +236,7 @@ def test_transient_front_seeds_show_only_around_their_time(seq, visibility):
     n_static = len(m.model)
     m.add_keyframe(t0 + 1_000_000_000, f.image, f.T_world_cam, nearer)
     assert m.num_transient == len(m.model) - n_static > 0.8 * n_static
-    gt = torch.from_numpy(cv2.resize(f.depth_m, (m.width, m.height), interpolation=cv2.INTER_NEAREST))
+    gt = torch.from_numpy(resize_nearest(f.depth_m, (m.width, m.height)))
     ok = gt > 0
 
     def depth_ratio(**kw):

@@ -1,0 +1,56 @@
+"""resize_nearest: the sample under each destination pixel's centre, in scaled_K's pixel convention."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from genie4d_core.geometry.resample import resize_nearest
+from genie4d_core.slam.dense_ba import scaled_K
+from genie4d_core.types import CameraModel
+
+
+@pytest.mark.parametrize("factor", [2, 4, 8])
+def test_picks_the_source_pixel_under_the_destination_centre(factor) -> None:
+    W, H = 64, 48
+    col = np.tile(np.arange(W, dtype=np.float32), (H, 1))
+    row = np.tile(np.arange(H, dtype=np.float32)[:, None], (1, W))
+    w, h = W // factor, H // factor
+    centre_u = factor * np.arange(w) + (factor - 1) / 2  # source x of destination pixel centres
+    centre_v = factor * np.arange(h) + (factor - 1) / 2
+    assert np.all(np.abs(resize_nearest(col, (w, h))[0] - centre_u) <= 0.5)
+    assert np.all(np.abs(resize_nearest(row, (w, h))[:, 0] - centre_v) <= 0.5)
+    # OpenCV's INTER_NEAREST takes the block's top-left pixel, (factor - 1) / 2 px off (what this function replaces).
+    old = cv2.resize(col, (w, h), interpolation=cv2.INTER_NEAREST)[0]
+    assert np.allclose(centre_u - old, (factor - 1) / 2)
+
+
+def test_depth_of_a_slanted_floor_matches_scaled_K_rays() -> None:
+    """A floor 1.5 m below the camera, seen at 752x480: the depth resampled to 1/4 equals the floor's depth along
+    scaled_K's ray through each pixel centre (to the 0.5 px an even factor leaves); the top-left sample does not."""
+    cam = CameraModel("cam0", 752, 480, 458.0, 457.0, 367.0, 248.0)
+    v = np.mgrid[0:cam.height, 0:cam.width][0].astype(np.float64)
+    ray_y = (v - cam.cy) / cam.fy
+    depth = np.where(ray_y > 0.05, 1.5 / np.maximum(ray_y, 1e-9), 0.0).astype(np.float32)  # y down = floor
+    w, h = cam.width // 4, cam.height // 4
+    K = scaled_K(cam, w, h)
+    vv = np.arange(h, dtype=np.float64)[:, None].repeat(w, 1)
+    ry = (vv - K[1, 2]) / K[1, 1]
+    ok = ry > 0.1
+    truth = 1.5 / ry[ok]
+    rel_new = np.abs(resize_nearest(depth, (w, h))[ok] - truth) / truth
+    rel_old = np.abs(cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)[ok] - truth) / truth
+    # 0.5 source px on a floor at ray slope r: relative depth change 0.5 / (fy r); the top-left sample is 1.5 px off.
+    assert np.all(rel_new <= 0.5 / (cam.fy * ry[ok]) * 1.05 + 1e-6)
+    assert rel_old.mean() > 2.5 * rel_new.mean()
+
+
+def test_bool_and_ids_stay_unblended_and_bad_size_is_refused() -> None:
+    mask = np.zeros((8, 8), bool)
+    mask[4:, 4:] = True
+    out = resize_nearest(mask, (4, 4))
+    assert out.dtype == bool and out[3, 3] and not out[0, 0]
+    ids = np.arange(64, dtype=np.uint16).reshape(8, 8)
+    assert set(np.unique(resize_nearest(ids, (3, 5)))) <= set(range(64))
+    with pytest.raises(ValueError, match="size must be positive"):
+        resize_nearest(ids, (0, 4))
