@@ -5,7 +5,8 @@ Runs the VIO (``genie4d_core.slam.vio``) for metric keyframe poses, the dense BA
 (standard 3DGS layout), renders of held-out (non-keyframe) frames at their VIO pose beside the real image
 (``renders/*.png``) and ``map.json`` with ``psnr_db`` (and ``psnr_exposure_aligned_db``: after the least-squares
 gain + bias of each render, since a map cannot know a held-out frame's auto-exposure), ``depth_abs_rel`` (mean
-|d − d*| / d* of the render's alpha-blended expected depth over the pixels with ground truth and alpha > 0.5; null
+|d − d*| / d* of the render's alpha-blended expected depth over the pixels with ground truth and alpha > 0.5, the
+ground truth taken under each render pixel's centre (``genie4d_core.geometry.resample.resize_nearest``); null
 without ground-truth depth; ``depth_abs_rel_median`` the same for the median depth — the camera z at which the
 transmittance falls below 0.5, one surface even at a silhouette), ``num_gaussians``, ``seconds_per_keyframe`` and
 the keyframe interval; with ``--depth dense_ba`` and a ground-truth depth stream also ``dense_ba_depth_abs_rel``
@@ -49,7 +50,8 @@ DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
 """``--ba-dis-preset`` names -> ``cv2.DISOPTICAL_FLOW_PRESET_*`` values."""
 DEFAULT_FLOW_DOWNSCALE = 1
 """Dense-BA flow at full resolution, sampled on the BA's 1/8 grid (dev seed 7, 20 s, BA depth median AbsRel at
-flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; README)."""
+flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; README; scored before
+the 2026-12-22 fix of the ground truth's sampling, which lowers the BA's figures by about a quarter)."""
 PROFILES: dict[str, dict] = {
     "quality": {"ba_flow_downscale": DEFAULT_FLOW_DOWNSCALE, "ba_iters": 3, "iters": 1, "seed_visibility": "render",
                 "ba_dis_refine_iters": None},
@@ -62,7 +64,8 @@ flow at half resolution with one DIS refinement iteration, 2 Gauss–Newton iter
 (the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC benchmark, seed 0, 30 s
 (2026-12-21, static map): quality 0.86–1.01 s per keyframe, 26.6 dB, depth AbsRel 0.054; realtime 0.21–0.22 s
 against a 0.25 s keyframe interval, 26.6 dB, AbsRel 0.060. With ``--transient`` (default, later the same day): quality
-27.1 dB / 0.051 at 0.73 s; realtime 26.9 dB / 0.057 at 0.21 s (0.34 s in a slow phase of the machine; README)."""
+27.1 dB / 0.051 at 0.73 s; realtime 26.9 dB / 0.057 at 0.21 s (0.34 s in a slow phase of the machine; README;
+scored before the 2026-12-22 fix of the ground truth's sampling)."""
 SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_min_views", "ba_edge_rel")
 """Dense-BA options with one default for both profiles, recorded in ``map.json``'s ``settings`` beside theirs."""
 
