@@ -152,6 +152,14 @@ def _tile_pairs(proj: Projection, n_tx: int, n_ty: int, tile: int) -> tuple[torc
     return tid[srt], gid[srt]
 
 
+def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[idx]`` for an integer index with repeats (a Gaussian in many tiles), by ``index_select``: its backward
+    sums the repeats with ``index_add_``, in a fixed order, where ``x[idx]``'s (``index_put_(accumulate=True)``) adds
+    them from several threads in any order on the CPU — two runs of the same map then differ in the last bits, and
+    the optimisation carries that into visibly different maps."""
+    return x.index_select(0, idx.reshape(-1)).reshape(*idx.shape, *x.shape[1:])
+
+
 class _TileComposite(torch.autograd.Function):
     """Alpha compositing of a padded batch of tiles with a hand-written backward (the 3DGS gradient, vectorised).
 
@@ -286,8 +294,9 @@ def render(model: GaussianModel, T_cam_world: torch.Tensor, K: torch.Tensor, wid
             t_sel = tiles[sel]
             origin = torch.stack([(t_sel % n_tx) * tile, torch.div(t_sel, n_tx, rounding_mode="floor") * tile], -1)
             pix = origin[:, None, :].to(dt) + local[None]  # (Tc, P, 2)
-            op = torch.where(pad, torch.zeros_like(g, dtype=dt), opac_all[g])
-            res, res_med = _TileComposite.apply(pix, proj.means2d[g], proj.conics[g], op, feats[g], median_col)
+            op = torch.where(pad, torch.zeros_like(g, dtype=dt), _take(opac_all, g))
+            res, res_med = _TileComposite.apply(pix, _take(proj.means2d, g), _take(proj.conics, g), op,
+                                                _take(feats, g), median_col)
             results.append(res)
             medians.append(res_med)
             tile_ids.append(t_sel)

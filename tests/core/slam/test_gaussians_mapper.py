@@ -221,6 +221,26 @@ def test_centre_zbuffer_marks_cells_with_nearby_centres_and_their_nearest_depth(
         _mapper(seq, seed_visibility="splat")
 
 
+def test_mapping_twice_gives_the_same_map_to_the_last_bit(seq):
+    """Same keyframes, same config: the same map, bit for bit, with torch's threads on (a Gaussian's gradient is
+    summed over its tiles in a fixed order; with ``x[idx]`` gathers the CPU added them in thread order, and two
+    benchmark runs differed by ~0.001 AbsRel)."""
+    frames = [seq.render_frame(k) for k in range(0, 60, 6)]
+
+    def build():
+        m = _mapper(seq, iters_per_keyframe=3, transient_front=True, exposure=True)
+        for f in frames:
+            m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+        m.refine(20)
+        return m
+
+    a, b = build(), build()
+    assert len(a.model) == len(b.model) > 0
+    for name in ("means", "quats_wxyz", "log_scales", "opacity_logits", "f_dc"):
+        assert torch.equal(getattr(a.model, name), getattr(b.model, name)), name
+    assert torch.equal(a._log_sigma_t, b._log_sigma_t)
+
+
 @pytest.mark.parametrize("visibility", ["render", "points"])
 def test_transient_front_seeds_show_only_around_their_time(seq, visibility):
     """With ``transient_front``, a surface seeded in front of the map (here: the same view at 0.6x depth, 1 s later)
