@@ -45,12 +45,25 @@ def test_depth_of_a_slanted_floor_matches_scaled_K_rays() -> None:
     assert rel_old.mean() > 2.5 * rel_new.mean()
 
 
-def test_bool_and_ids_stay_unblended_and_bad_size_is_refused() -> None:
+def test_any_dtype_matches_opencv_exact_nearest_and_bad_input_is_refused() -> None:
     mask = np.zeros((8, 8), bool)
     mask[4:, 4:] = True
     out = resize_nearest(mask, (4, 4))
     assert out.dtype == bool and out[3, 3] and not out[0, 0]
-    ids = np.arange(64, dtype=np.uint16).reshape(8, 8)
-    assert set(np.unique(resize_nearest(ids, (3, 5)))) <= set(range(64))
+    ids = np.arange(64, dtype=np.int64).reshape(8, 8)  # a dtype OpenCV's resize does not take
+    out = resize_nearest(ids, (3, 5))
+    assert out.dtype == np.int64 and set(np.unique(out)) <= set(range(64))
+    depth = np.random.default_rng(0).random((48, 64)).astype(np.float32)
+    for size in ((16, 12), (32, 24), (128, 96)):  # integer factors: the pixels OpenCV's exact nearest takes
+        exact = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST_EXACT)
+        assert np.array_equal(resize_nearest(depth, size), exact), size
+    col = np.tile(np.arange(64, dtype=np.float32), (4, 1))
+    for w in (13, 47, 100):  # any factor: within half a pixel of the centre (OpenCV may pick the other one at a tie)
+        centre = (np.arange(w) + 0.5) * 64 / w - 0.5
+        assert np.all(np.abs(resize_nearest(col, (w, 4))[0] - centre) <= 0.5 + 1e-9), w
+    rgb = np.zeros((8, 8, 3), np.uint8)
+    assert resize_nearest(rgb, (4, 4)).shape == (4, 4, 3)
     with pytest.raises(ValueError, match="size must be positive"):
         resize_nearest(ids, (0, 4))
+    with pytest.raises(ValueError, match="at least 2-D"):
+        resize_nearest(np.zeros(5), (2, 2))
