@@ -15,7 +15,8 @@ import numpy as np
 def resize_nearest(image: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
     """``image`` (H, W, ...) resampled to ``size_wh`` = (width, height) by the source pixel under each destination
     pixel's centre, ``floor((u + 0.5) · W / w)`` (no blending: depth stays a measured value, ids stay ids; the same
-    pixels as OpenCV's ``INTER_NEAREST_EXACT``). Any dtype and channel count; same dtype as ``image``."""
+    pixels as OpenCV's ``INTER_NEAREST_EXACT`` at integer factors, at other factors up to the pick at a tie). Any
+    dtype and channel count; same dtype as ``image``."""
     a = np.asarray(image)
     w, h = int(size_wh[0]), int(size_wh[1])
     if w < 1 or h < 1 or a.ndim < 2 or a.shape[0] < 1 or a.shape[1] < 1:
