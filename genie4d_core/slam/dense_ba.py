@@ -53,6 +53,10 @@ class DenseBAConfig:
     most of a MEDIUM call's time (half resolution: 10.5 ms at 5, 7.1 at 1, 5.2 at 0); on the synthetic EuRoC dev seed
     7 (flow 1/2) the BA depth median AbsRel was 0.030 / 0.025 / 0.029 / 0.026 / 0.029 / 0.029 at 0 / 1 / 2 / 3 / 4 / 5
     (odd counts better, with coverage 48 / 50 / 51 / 51 / 52 / 52 %)."""
+    dis_patch_stride: int | None = None
+    """DIS patch stride [px at the finest scale] (None = the preset's, 3 for MEDIUM; 4: ~30 % cheaper a call)."""
+    dis_grad_iters: int | None = None
+    """DIS gradient-descent iterations per patch (None = the preset's, 25 for MEDIUM)."""
     window: int = 6
     """Keyframes kept in the sliding window."""
     frame_gap: int = 2
@@ -171,7 +175,9 @@ class DenseBA:
         self.config = config or DenseBAConfig()
         c = self.config
         if c.downscale < 1 or c.flow_downscale < 1 or c.window < 2 or c.iterations < 0 or \
-                (c.dis_refine_iters is not None and c.dis_refine_iters < 0) or not c.edge_rel >= 0 or c.edge_px < 1:
+                (c.dis_refine_iters is not None and c.dis_refine_iters < 0) or \
+                (c.dis_patch_stride is not None and c.dis_patch_stride < 1) or \
+                (c.dis_grad_iters is not None and c.dis_grad_iters < 1) or not c.edge_rel >= 0 or c.edge_px < 1:
             raise DenseBAError(f"invalid DenseBAConfig: {c}")
         self.camera = camera
         self.w = max(4, round(camera.width / c.downscale))
@@ -182,6 +188,10 @@ class DenseBA:
         self._dis = cv2.DISOpticalFlow_create(c.dis_preset)
         if c.dis_refine_iters is not None:
             self._dis.setVariationalRefinementIterations(int(c.dis_refine_iters))
+        if c.dis_patch_stride is not None:
+            self._dis.setPatchStride(int(c.dis_patch_stride))
+        if c.dis_grad_iters is not None:
+            self._dis.setGradientDescentIterations(int(c.dis_grad_iters))
         self._frames: deque[dict] = deque(maxlen=c.window)
         self._flow_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._dis_cache: dict[tuple[int, int], np.ndarray] = {}

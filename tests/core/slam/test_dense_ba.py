@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from genie4d_core.geometry.resample import resize_nearest
-from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig, DenseBAError
+from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig, DenseBAError, _gray
 from genie4d_core.synth import generate
 
 
@@ -246,6 +246,19 @@ def test_dis_refinement_iterations_and_gap_only_edges(seq):
     assert sorted(map(tuple, res.edges)) == [(0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)]  # neighbours only
     with pytest.raises(DenseBAError, match="invalid DenseBAConfig"):
         DenseBA(seq.camera, DenseBAConfig(dis_refine_iters=-1))
+
+
+def test_dis_patch_stride_and_gradient_iterations_reach_the_flow(seq):
+    preset = DenseBA(seq.camera, DenseBAConfig())._dis
+    assert (preset.getPatchStride(), preset.getGradientDescentIterations()) == (3, 25)  # MEDIUM's
+    ba = DenseBA(seq.camera, DenseBAConfig(dis_patch_stride=4, dis_grad_iters=12))
+    assert (ba._dis.getPatchStride(), ba._dis.getGradientDescentIterations()) == (4, 12)
+    a, b = (_gray(seq.render_frame(k).image) for k in (100, 102))
+    np.testing.assert_array_equal(ba._dis.calc(a, b, None), ba._dis.calc(a, b, None))
+    assert not np.array_equal(ba._dis.calc(a, b, None), preset.calc(a, b, None))  # the settings change the flow
+    for bad in ({"dis_patch_stride": 0}, {"dis_grad_iters": 0}):
+        with pytest.raises(DenseBAError, match="invalid DenseBAConfig"):
+            DenseBA(seq.camera, DenseBAConfig(**bad))
 
 
 @pytest.mark.parametrize("radius", [1, 2])
