@@ -4,8 +4,9 @@ Structure (as the dense BA layer of DROID-SLAM, Teed & Deng 2021, with classical
 
 * a window of keyframes with a **co-visibility graph**: an edge i→j when enough of frame i's pixels, back-projected with
   the current depth and poses, land inside frame j (plus all pairs within ``frame_gap`` in keyframe order);
-* **dense correspondence** per edge from OpenCV DIS optical flow at ``1/flow_downscale`` resolution, resampled to the
-  BA grid (``1/downscale``), with a forward–backward consistency weight (the "confidence" of the flow);
+* **dense correspondence** per edge from OpenCV DIS optical flow at ``1/flow_downscale`` resolution, started from the
+  flow the current depth and poses predict (``flow_guided``), resampled to the BA grid (``1/downscale``), with a
+  forward–backward consistency weight (the "confidence" of the flow);
 * **Gauss–Newton** over the keyframe poses (6 DoF each, left perturbation of ``T_cam_world``) and one inverse depth per
   BA pixel and keyframe, minimising the robust (Huber) reprojection error against the flow targets; the pose block is
   solved through the **Schur complement on the depths** (the depth block is diagonal), then depths are back-substituted;
@@ -57,6 +58,17 @@ class DenseBAConfig:
     """DIS patch stride [px at the finest scale] (None = the preset's, 3 for MEDIUM; 4: ~30 % cheaper a call)."""
     dis_grad_iters: int | None = None
     """DIS gradient-descent iterations per patch (None = the preset's, 25 for MEDIUM)."""
+    flow_guided: bool = True
+    """Start the DIS flow of an edge i→j from the flow that frame i's current depth and the window's poses predict
+    (once frame i has been solved; the newest keyframe's own edges start from zero), as DROID-SLAM revises its flow
+    around the current geometry instead of matching from scratch. Between keyframes far apart DIS from zero can be
+    consistent forward–backward and still wrong by many pixels, and those edges carry the most parallax: on the
+    synthetic EuRoC dev seed 7 (flow 1/1) the depth median AbsRel of keyframes 3–5 behind the newest went from
+    0.022–0.027 to 0.012, and of the mapped one (1 behind) from 0.0150 to 0.0127 at the same coverage. The newest
+    keyframe's edges stay unguided on purpose, so that one flow of each pair is independent of the geometry and the
+    forward–backward check still tests it: guiding them too (from the previous keyframe's depth moved into the
+    newest) raised the coverage from 54 to 67 % with those extra pixels wrong more often (map depth AbsRel 0.035 ->
+    0.038)."""
     window: int = 6
     """Keyframes kept in the sliding window."""
     frame_gap: int = 2
@@ -213,7 +225,7 @@ class DenseBA:
         if img.shape[:2] != (self.camera.height, self.camera.width):
             raise DenseBAError(f"keyframe {t_ns}: image is {img.shape[1]}x{img.shape[0]}, the camera is "
                                f"{self.camera.width}x{self.camera.height}")
-        g = cv2.resize(_gray(img), (self.fw, self.fh), interpolation=cv2.INTER_AREA)
+        g = self._dis_input(img)
         if self._frames:
             prev = self._frames[-1]
             # Warm start: the previous keyframe's depth, rendered as a median (cheap and robust).
@@ -226,7 +238,7 @@ class DenseBA:
             ok = np.isfinite(d.ravel()) & (d.ravel() > 0)
             rho0[ok] = 1.0 / d.ravel()[ok]
         self._frames.append({"t_ns": int(t_ns), "gray": g, "T_cw": np.linalg.inv(T), "T_cw_prior": np.linalg.inv(T),
-                             "rho": rho0, "rho_prior": rho0.copy()})
+                             "rho": rho0, "rho_prior": rho0.copy(), "solved": False})
         live = {id(f) for f in self._frames}
         self._flow_cache = {k: v for k, v in self._flow_cache.items() if k[0] in live and k[1] in live}
         self._dis_cache = {k: v for k, v in self._dis_cache.items() if k[0] in live and k[1] in live}
@@ -235,13 +247,28 @@ class DenseBA:
         return self.solve()
 
     # ------------------------------------------------------------------ graph and flow
+    def _dis_input(self, image: np.ndarray) -> np.ndarray:
+        """An image at the camera's size -> the grey image DIS runs on, (fh, fw) uint8."""
+        return cv2.resize(_gray(image), (self.fw, self.fh), interpolation=cv2.INTER_AREA)
+
     def _dis_flow(self, fi: dict, fj: dict) -> np.ndarray:
         """Raw DIS flow i→j at the flow resolution (fh, fw, 2), cached: edge (i, j) needs it forward and edge (j, i)
-        backward, so each ordered pair is computed once."""
+        backward, so each ordered pair is computed once. With ``config.flow_guided`` and frame i solved before, DIS
+        starts from the flow frame i's depth and the poses predict."""
         key = (id(fi), id(fj))
         if key not in self._dis_cache:
-            self._dis_cache[key] = self._dis.calc(fi["gray"], fj["gray"], None)
+            # OpenCV 5's DIS takes a non-empty flow argument as its initial flow.
+            init = self._predicted_flow(fi, fj) if self.config.flow_guided and fi["solved"] else None
+            self._dis_cache[key] = self._dis.calc(fi["gray"], fj["gray"], init)
         return self._dis_cache[key]
+
+    def _predicted_flow(self, fi: dict, fj: dict) -> np.ndarray:
+        """Flow i→j at the flow resolution (fh, fw, 2) [flow px] predicted by frame i's current depth and the two
+        current poses (0 where a point lands behind camera j)."""
+        p, z = self._transfer(self._rays / fi["rho"][:, None], fj["T_cw"] @ np.linalg.inv(fi["T_cw"]))
+        d = np.where((z > 0.05)[:, None], p - self._uv, 0.0).reshape(self.h, self.w, 2).astype(np.float32)
+        s = self.fw / self.w
+        return np.ascontiguousarray(cv2.resize(d, (self.fw, self.fh), interpolation=cv2.INTER_LINEAR) * s)
 
     def _flow(self, fi: dict, fj: dict) -> tuple[np.ndarray, np.ndarray]:
         """Flow i→j on the BA grid (P, 2) [grid px] and its forward–backward weight (P,)."""
@@ -471,6 +498,7 @@ class DenseBA:
             rho = np.clip(rho + drho.reshape(n, P), lo, hi)
         for k, f in enumerate(frames):
             f["T_cw"], f["rho"] = T_cw[k], rho[k]
+            f["solved"] = True
         sigma_rho = 1.0 / np.sqrt(Hrr_data + c.depth_prior_weight)
         rel = (sigma_rho / rho.ravel()).reshape(n, P)
         conf = 1.0 / (1.0 + (rel / c.conf_rel_std) ** 2)

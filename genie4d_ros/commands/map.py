@@ -67,7 +67,7 @@ against a 0.25 s keyframe interval, 26.6 dB, AbsRel 0.060. With ``--transient`` 
 27.1 dB / 0.051 at 0.73 s; realtime 26.9 dB / 0.057 at 0.21 s (0.34 s in a slow phase of the machine; README;
 scored before the 2026-12-22 fix of the ground truth's sampling)."""
 SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_dis_patch_stride",
-                             "ba_dis_grad_iters", "ba_min_views", "ba_edge_rel")
+                             "ba_dis_grad_iters", "ba_flow_guided", "ba_min_views", "ba_edge_rel")
 """Dense-BA options with one default for both profiles, recorded in ``map.json``'s ``settings`` beside theirs."""
 
 
@@ -105,6 +105,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="DIS patch stride (the preset's: 3 for medium; 4 is ~30 %% cheaper a call)")
     parser.add_argument("--ba-dis-grad-iters", type=int, default=None,
                         help="DIS gradient-descent iterations per patch (the preset's: 25 for medium)")
+    parser.add_argument("--ba-flow-guided", action=argparse.BooleanOptionalAction, default=True,
+                        help="start each dense-BA DIS flow from the flow the current depth and poses predict (on by "
+                             "default; --no-ba-flow-guided: from zero)")
     parser.add_argument("--ba-frame-gap", type=int, default=2,
                         help="dense-BA edges between all keyframes this close in keyframe order")
     parser.add_argument("--ba-covisibility", action=argparse.BooleanOptionalAction, default=True,
@@ -188,6 +191,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                                     flow_downscale=args.ba_flow_downscale, dis_preset=DIS_PRESETS[args.ba_dis_preset],
                                     dis_refine_iters=args.ba_dis_refine_iters, frame_gap=args.ba_frame_gap,
                                     dis_patch_stride=args.ba_dis_patch_stride, dis_grad_iters=args.ba_dis_grad_iters,
+                                    flow_guided=args.ba_flow_guided,
                                     min_overlap=DenseBAConfig.min_overlap if args.ba_covisibility else math.inf,
                                     consistency_min_views=args.ba_min_views, edge_rel=args.ba_edge_rel))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,

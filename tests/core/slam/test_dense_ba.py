@@ -41,7 +41,8 @@ def test_converges_from_perturbed_poses_and_depth(seq):
     for i, k in enumerate(frames):
         gd = _gt_depth(seq, k, ba)
         ok = (gd > 0) & (res.depth_m[i] > 0)
-        errs.append(np.median(np.abs(res.depth_m[i][ok] - gd[ok]) / gd[ok]))
+        # the newest keyframe may keep no depth (its flows are not guided, the check can drop them: README)
+        errs.append(np.median(np.abs(res.depth_m[i][ok] - gd[ok]) / gd[ok]) if ok.any() else np.nan)
     print("dense-BA depth median AbsRel init", np.round(init_err, 3), "-> refined", np.round(errs, 3))
     assert np.mean(errs[:-1]) < np.mean(init_err[:-1])
     t_err = [np.linalg.norm(res.T_world_cam[i][:3, 3] - gt_T[i][:3, 3]) for i in range(4)]
@@ -127,7 +128,7 @@ def test_dis_flow_runs_once_per_ordered_pair(seq):
     is computed once per window, and the cache forgets keyframes that left the window."""
     import cv2
 
-    ba = DenseBA(seq.camera, DenseBAConfig(window=3, iterations=1))
+    ba = DenseBA(seq.camera, DenseBAConfig(window=3, iterations=1, flow_guided=False))
     calls = []
 
     class Counting:
@@ -148,6 +149,65 @@ def test_dis_flow_runs_once_per_ordered_pair(seq):
     fi, fj = ba._frames[0], ba._frames[1]
     np.testing.assert_array_equal(ba._dis_flow(fi, fj), cv2.DISOpticalFlow_create(ba.config.dis_preset).calc(
         fi["gray"], fj["gray"], None))
+
+
+def test_guided_flow_starts_from_the_predicted_flow(seq):
+    """flow_guided (default): DIS for an edge i→j starts from the flow that frame i's solved depth and the poses
+    predict; the newest keyframe's own edges (depth not solved yet) start from zero."""
+    import cv2
+
+    ba = DenseBA(seq.camera, DenseBAConfig(window=3, iterations=1))
+    assert DenseBAConfig().flow_guided
+    inits = []
+
+    class Recording:
+        def __init__(self, dis):
+            self.dis = dis
+
+        def calc(self, a, b, flow):
+            inits.append((a.tobytes(), None if flow is None else flow.copy()))
+            return self.dis.calc(a, b, flow)
+
+    ba._dis = Recording(cv2.DISOpticalFlow_create(ba.config.dis_preset))
+    for k in (100, 104):
+        f = seq.render_frame(k)
+        ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
+    assert [flow is None for _, flow in inits] == [True, True]  # neither keyframe was solved before
+    f0, f1 = ba._frames
+    inits.clear()
+    f = seq.render_frame(108)
+    ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
+    by_source = {}
+    for a, flow in inits:
+        by_source.setdefault(a, []).append(flow)
+    f2 = ba._frames[-1]
+    assert all(flow is None for flow in by_source[f2["gray"].tobytes()])  # the newest: from zero
+    old = [flow for src in (f0, f1) for flow in by_source.get(src["gray"].tobytes(), [])]
+    assert old and all(flow is not None and flow.shape == (ba.fh, ba.fw, 2) and np.isfinite(flow).all()
+                       for flow in old)
+    assert np.abs(old[0]).max() > 1.0  # the camera moved: a real prediction, not zeros
+
+
+def test_guided_flow_holds_over_a_wide_baseline(seq):
+    """Between keyframes 0.5 s apart (median flow ~40 px at this size) DIS from zero goes wrong by many pixels; started
+    from the flow that a depth with ±20 % error predicts, it stays near the true flow."""
+    ba = DenseBA(seq.camera, DenseBAConfig(flow_downscale=1))
+    rng = np.random.default_rng(0)
+    fr = [seq.render_frame(k) for k in (100, 110)]
+    gd = [_gt_depth(seq, k, ba).ravel() for k in (100, 110)]
+    fs = [{"gray": ba._dis_input(f.image), "T_cw": np.linalg.inv(f.T_world_cam), "rho": 1 / np.where(g > 0, g, 3.0)}
+          for f, g in zip(fr, gd, strict=True)]
+    true = ba._predicted_flow(fs[0], fs[1])
+    noisy = dict(fs[0], rho=fs[0]["rho"] * rng.uniform(0.8, 1.2, fs[0]["rho"].shape))
+    valid = resize_nearest(fr[0].depth_m, (ba.fw, ba.fh)) > 0
+
+    def epe(flow):
+        return float(np.median(np.linalg.norm(flow - true, axis=2)[valid]))
+
+    from_zero = epe(ba._dis.calc(fs[0]["gray"], fs[1]["gray"], None))
+    guided = epe(ba._dis.calc(fs[0]["gray"], fs[1]["gray"], ba._predicted_flow(noisy, fs[1])))
+    print(f"median end-point error vs the true flow: DIS from zero {from_zero:.2f} px, guided {guided:.2f} px")
+    assert guided < 0.5 * from_zero
 
 
 def _two_frame_problem(seq, seed: int):

@@ -131,6 +131,7 @@ def test_map_cli_realtime_profile_records_its_settings(tmp_path):
     assert res["settings"] == {"ba_flow_downscale": 2, "ba_iters": 2, "iters": 0, "seed_visibility": "points",
                                "ba_dis_refine_iters": 1, "ba_frame_gap": 2, "ba_covisibility": False,
                                "ba_dis_preset": "fast", "ba_dis_patch_stride": None, "ba_dis_grad_iters": None,
+                               "ba_flow_guided": True,
                                "ba_min_views": 2, "ba_edge_rel": 0.0}
     assert res["dense_ba"]["flow_downscale"] == 2 and res["dense_ba"]["iterations"] == 2
     assert res["psnr_db"] > res["before_refine"]["psnr_db"]  # no on-line step: the refinement fits the map
