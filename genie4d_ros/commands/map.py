@@ -418,6 +418,9 @@ def run_map(args: argparse.Namespace) -> int:
     if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1 or args.ba_flow_downscale < 1:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0, --ba-downscale and --ba-flow-downscale >= 1 "
                           f"(got {args.ba_window}, {args.ba_iters}, {args.ba_downscale}, {args.ba_flow_downscale})")
+    if any(v is not None and v < 1 for v in (args.ba_dis_patch_stride, args.ba_dis_grad_iters)):
+        raise ConfigError(f"--ba-dis-patch-stride and --ba-dis-grad-iters must be >= 1 (got "
+                          f"{args.ba_dis_patch_stride}, {args.ba_dis_grad_iters})")
     if not args.ba_edge_rel >= 0:  # also refuses NaN
         raise ConfigError(f"--ba-edge-rel must be >= 0 (0 = off), got {args.ba_edge_rel}")
     if args.iters < 0 or (args.ba_dis_refine_iters is not None and args.ba_dis_refine_iters < 0) or \

@@ -65,7 +65,9 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
                                                (["--ba-dis-refine-iters", "-1"], "--ba-dis-refine-iters must be >= 0"),
                                                (["--iters", "-1"], "--iters and"),
                                                (["--ba-frame-gap", "0"], "--ba-frame-gap >= 1"),
-                                               (["--ba-edge-rel", "-0.1"], "--ba-edge-rel must be >= 0")])
+                                               (["--ba-edge-rel", "-0.1"], "--ba-edge-rel must be >= 0"),
+                                               (["--ba-dis-patch-stride", "0"], "--ba-dis-grad-iters must be >= 1"),
+                                               (["--ba-dis-grad-iters", "-3"], "--ba-dis-patch-stride and")])
 def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
                            *flags], capture_output=True, text=True, timeout=120)
