@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from genie4d_core.blas import single_threaded_blas
 from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry.resample import resize_nearest
 from genie4d_core.geometry.so3 import so3_exp, so3_log
@@ -217,7 +218,15 @@ class DenseBA:
                      depth_init_m: np.ndarray | None = None) -> DenseBAResult | None:
         """Add a keyframe (image at the camera's size, (4, 4) prior pose from the VIO) and solve the window.
 
-        depth_init_m: optional (h', w') initial depth (any size; 0 = unknown), e.g. from sparse VIO landmarks."""
+        depth_init_m: optional (h', w') initial depth (any size; 0 = unknown), e.g. from sparse VIO landmarks.
+
+        Runs with one BLAS thread (:func:`genie4d_core.blas.single_threaded_blas`: OpenBLAS threads left spinning
+        by a multi-threaded product slow the DIS calls down, and the BA's products gain nothing from two)."""
+        with single_threaded_blas():
+            return self._add_keyframe(t_ns, image, T_world_cam_prior, depth_init_m)
+
+    def _add_keyframe(self, t_ns: int, image: np.ndarray, T_world_cam_prior: np.ndarray,
+                      depth_init_m: np.ndarray | None) -> DenseBAResult | None:
         T = np.asarray(T_world_cam_prior, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DenseBAError(f"keyframe {t_ns}: prior pose must be a finite (4, 4) matrix")
@@ -244,7 +253,7 @@ class DenseBA:
         self._dis_cache = {k: v for k, v in self._dis_cache.items() if k[0] in live and k[1] in live}
         if len(self._frames) < 2:
             return None
-        return self.solve()
+        return self._solve()
 
     # ------------------------------------------------------------------ graph and flow
     def _dis_input(self, image: np.ndarray) -> np.ndarray:
@@ -420,6 +429,10 @@ class DenseBA:
 
     def solve(self) -> DenseBAResult:
         """Gauss–Newton on the current window; updates the stored poses and depths and returns the result."""
+        with single_threaded_blas():
+            return self._solve()
+
+    def _solve(self) -> DenseBAResult:
         c = self.config
         frames = list(self._frames)
         n, P = len(frames), self.h * self.w

@@ -177,6 +177,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
 
     apply_profile(args)
 
+    from genie4d_core.blas import single_threaded_blas
     from genie4d_core.errors import Genie4DError
     from genie4d_core.geometry.resample import resize_nearest
     from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig, scaled_K
@@ -244,71 +245,74 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             print(f"keyframe {t_ns} skipped: {exc}", file=sys.stderr)
         t_map += time.perf_counter() - t0
 
-    for s in samples:
-        if isinstance(s, ImuSample):
-            vio.add_imu(s)
-            continue
-        if not isinstance(s, ImageFrame):
-            continue
-        if s.sensor == "instances":
-            if holdout and holdout[-1][0] == s.t_ns:  # only the held-out frames' masks are kept
-                static_by_t[s.t_ns] = undistort(s.image, nearest=True) == 0
-            continue
-        if s.sensor == "depth":
-            depth_by_t[s.t_ns] = s.image
-            if s.t_ns in waiting_depth:  # a keyframe whose depth image comes after it in the stream
-                img_k, T_k = waiting_depth.pop(s.t_ns)
-                feed(s.t_ns, img_k, T_k, undistort(s.image, nearest=True), None)
-            continue
-        if s.sensor != image_sensor:
-            continue
-        out = vio.add_image(ImageFrame(s.t_ns, s.image, s.encoding, "cam0", s.frame_id))
-        n_frames += 1
-        if out is None or out.T_world_body is None:
-            continue
-        first_t = first_t if first_t is not None else s.t_ns
-        last_t = s.t_ns
-        T_wc = out.T_world_body @ T_bc
-        img = undistort(s.image)
-        if not out.is_keyframe:
-            count += 1
-            if count % args.holdout_every == 0:
-                holdout.append((s.t_ns, img, T_wc))
-            continue
-        n_kf += 1
-        lm_w = vio.estimator.landmarks_world
-        if len(lm_w):  # the VIO's own sparse depth at this keyframe, scored against ground truth at the end
-            T_cw = np.linalg.inv(T_wc)
-            p_c = lm_w @ T_cw[:3, :3].T + T_cw[:3, 3]
-            lm_by_t[s.t_ns] = p_c[p_c[:, 2] > 0.05]
-        if (n_kf - 1) % args.keyframe_stride:
-            continue  # not a mapping keyframe (--keyframe-stride)
-        n_map_kf += 1
-        if args.depth == "sensor":
-            d = depth_by_t.get(s.t_ns)
-            if d is None:
-                waiting_depth[s.t_ns] = (img, T_wc)  # fed when the depth image with this stamp arrives
+    # The on-line part with one BLAS thread: OpenBLAS threads left spinning after a product take the cores from
+    # OpenCV's DIS and slow the mapper (genie4d_core.blas; on-line time 0.302 -> 0.275 s per keyframe).
+    with single_threaded_blas():
+        for s in samples:
+            if isinstance(s, ImuSample):
+                vio.add_imu(s)
+                continue
+            if not isinstance(s, ImageFrame):
+                continue
+            if s.sensor == "instances":
+                if holdout and holdout[-1][0] == s.t_ns:  # only the held-out frames' masks are kept
+                    static_by_t[s.t_ns] = undistort(s.image, nearest=True) == 0
+                continue
+            if s.sensor == "depth":
+                depth_by_t[s.t_ns] = s.image
+                if s.t_ns in waiting_depth:  # a keyframe whose depth image comes after it in the stream
+                    img_k, T_k = waiting_depth.pop(s.t_ns)
+                    feed(s.t_ns, img_k, T_k, undistort(s.image, nearest=True), None)
+                continue
+            if s.sensor != image_sensor:
+                continue
+            out = vio.add_image(ImageFrame(s.t_ns, s.image, s.encoding, "cam0", s.frame_id))
+            n_frames += 1
+            if out is None or out.T_world_body is None:
+                continue
+            first_t = first_t if first_t is not None else s.t_ns
+            last_t = s.t_ns
+            T_wc = out.T_world_body @ T_bc
+            img = undistort(s.image)
+            if not out.is_keyframe:
+                count += 1
+                if count % args.holdout_every == 0:
+                    holdout.append((s.t_ns, img, T_wc))
+                continue
+            n_kf += 1
+            lm_w = vio.estimator.landmarks_world
+            if len(lm_w):  # the VIO's own sparse depth at this keyframe, scored against ground truth at the end
+                T_cw = np.linalg.inv(T_wc)
+                p_c = lm_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+                lm_by_t[s.t_ns] = p_c[p_c[:, 2] > 0.05]
+            if (n_kf - 1) % args.keyframe_stride:
+                continue  # not a mapping keyframe (--keyframe-stride)
+            n_map_kf += 1
+            if args.depth == "sensor":
+                d = depth_by_t.get(s.t_ns)
+                if d is None:
+                    waiting_depth[s.t_ns] = (img, T_wc)  # fed when the depth image with this stamp arrives
+                else:
+                    feed(s.t_ns, img, T_wc, undistort(d, nearest=True), None)
             else:
-                feed(s.t_ns, img, T_wc, undistort(d, nearest=True), None)
-        else:
-            t0 = time.perf_counter()
-            res = ba.add_keyframe(s.t_ns, img, T_wc)
-            t_ba += time.perf_counter() - t0
-            pending.append((s.t_ns, img, T_wc))
-            if res is not None and len(pending) >= 2:
-                # Map the keyframe one behind the newest: it is observed from both sides, so its depth is better.
-                t_k, im_k, _ = pending.pop(0)
+                t0 = time.perf_counter()
+                res = ba.add_keyframe(s.t_ns, img, T_wc)
+                t_ba += time.perf_counter() - t0
+                pending.append((s.t_ns, img, T_wc))
+                if res is not None and len(pending) >= 2:
+                    # Map the keyframe one behind the newest: it is observed from both sides, so its depth is better.
+                    t_k, im_k, _ = pending.pop(0)
+                    idx = int(np.searchsorted(res.t_ns, t_k))
+                    if idx < len(res.t_ns) and res.t_ns[idx] == t_k:
+                        feed(t_k, im_k, res.T_world_cam[idx], res.depth_m[idx], res.confidence[idx])
+            if args.max_keyframes and n_kf >= args.max_keyframes:
+                break
+        if args.depth == "dense_ba" and pending and ba._frames:
+            res = ba.solve()
+            for t_k, im_k, _ in pending:
                 idx = int(np.searchsorted(res.t_ns, t_k))
                 if idx < len(res.t_ns) and res.t_ns[idx] == t_k:
                     feed(t_k, im_k, res.T_world_cam[idx], res.depth_m[idx], res.confidence[idx])
-        if args.max_keyframes and n_kf >= args.max_keyframes:
-            break
-    if args.depth == "dense_ba" and pending and ba._frames:
-        res = ba.solve()
-        for t_k, im_k, _ in pending:
-            idx = int(np.searchsorted(res.t_ns, t_k))
-            if idx < len(res.t_ns) and res.t_ns[idx] == t_k:
-                feed(t_k, im_k, res.T_world_cam[idx], res.depth_m[idx], res.confidence[idx])
     if args.depth == "sensor" and waiting_depth and not mapper.keyframes:
         raise Genie4DError("--depth sensor: the recording has no 'depth' stream at the keyframe stamps")
     if len(mapper.model) == 0:
