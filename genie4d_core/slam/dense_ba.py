@@ -59,6 +59,15 @@ class DenseBAConfig:
     """DIS patch stride [px at the finest scale] (None = the preset's, 3 for MEDIUM; 4: ~30 % cheaper a call)."""
     dis_grad_iters: int | None = None
     """DIS gradient-descent iterations per patch (None = the preset's, 25 for MEDIUM)."""
+    covis_flow_downscale: int | None = None
+    """Flow resolution divisor of one of the two DIS calls of a co-visibility pair (keyframes more than
+    ``frame_gap`` apart; None = ``flow_downscale``): the one from the older keyframe to the newer. Each pair's flows
+    are computed once, when its newer keyframe arrives; the newer one's own flow (from zero, unguided) gives the depth
+    of the keyframe mapped next and stays at ``flow_downscale``; the older one's (guided) is the backward half of its
+    forward–backward check, a test at ~``flow_fb_px`` grid pixels, and otherwise constrains the depth of a keyframe
+    mapped some keyframes ago. A DIS call at half resolution costs about a quarter. On the synthetic EuRoC benchmark
+    (seed 0, BA alone, the middle setting of the README) 2: BA depth median AbsRel 0.0119 -> 0.0125 at coverage 42 ->
+    42 %, BA time -17 %; both calls of those pairs at 1/2 instead: 0.0147 / 41 %, -24 %."""
     flow_guided: bool = True
     """Start the DIS flow of an edge i→j from the flow that frame i's current depth and the window's poses predict
     (once frame i has been solved; the newest keyframe's own edges start from zero), as DROID-SLAM revises its flow
@@ -190,7 +199,8 @@ class DenseBA:
         if c.downscale < 1 or c.flow_downscale < 1 or c.window < 2 or c.iterations < 0 or \
                 (c.dis_refine_iters is not None and c.dis_refine_iters < 0) or \
                 (c.dis_patch_stride is not None and c.dis_patch_stride < 1) or \
-                (c.dis_grad_iters is not None and c.dis_grad_iters < 1) or not c.edge_rel >= 0 or c.edge_px < 1:
+                (c.dis_grad_iters is not None and c.dis_grad_iters < 1) or not c.edge_rel >= 0 or c.edge_px < 1 or \
+                (c.covis_flow_downscale is not None and c.covis_flow_downscale < 1):
             raise DenseBAError(f"invalid DenseBAConfig: {c}")
         self.camera = camera
         self.w = max(4, round(camera.width / c.downscale))
@@ -198,13 +208,15 @@ class DenseBA:
         self.fw = max(8, round(camera.width / c.flow_downscale))
         self.fh = max(8, round(camera.height / c.flow_downscale))
         self.K = scaled_K(camera, self.w, self.h)
-        self._dis = cv2.DISOpticalFlow_create(c.dis_preset)
-        if c.dis_refine_iters is not None:
-            self._dis.setVariationalRefinementIterations(int(c.dis_refine_iters))
-        if c.dis_patch_stride is not None:
-            self._dis.setPatchStride(int(c.dis_patch_stride))
-        if c.dis_grad_iters is not None:
-            self._dis.setGradientDescentIterations(int(c.dis_grad_iters))
+        self._dis = self._make_dis()
+        # Flow level 1: the co-visibility pairs (more than frame_gap apart) at their own resolution, if one is set.
+        self._covis = c.covis_flow_downscale is not None and c.covis_flow_downscale != c.flow_downscale
+        self._fsize = [(self.fw, self.fh)]
+        self._dis_covis = None
+        if self._covis:
+            self._fsize.append((max(8, round(camera.width / c.covis_flow_downscale)),
+                                max(8, round(camera.height / c.covis_flow_downscale))))
+            self._dis_covis = self._make_dis()
         self._frames: deque[dict] = deque(maxlen=c.window)
         self._flow_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._dis_cache: dict[tuple[int, int], np.ndarray] = {}
@@ -212,6 +224,17 @@ class DenseBA:
         self._uv = np.stack([u.ravel(), v.ravel()], -1)  # (P, 2)
         Kinv = np.linalg.inv(self.K)
         self._rays = np.c_[self._uv, np.ones(len(self._uv))] @ Kinv.T  # (P, 3), z = 1
+
+    def _make_dis(self) -> cv2.DISOpticalFlow:
+        c = self.config
+        dis = cv2.DISOpticalFlow_create(c.dis_preset)
+        if c.dis_refine_iters is not None:
+            dis.setVariationalRefinementIterations(int(c.dis_refine_iters))
+        if c.dis_patch_stride is not None:
+            dis.setPatchStride(int(c.dis_patch_stride))
+        if c.dis_grad_iters is not None:
+            dis.setGradientDescentIterations(int(c.dis_grad_iters))
+        return dis
 
     # ------------------------------------------------------------------ input
     def add_keyframe(self, t_ns: int, image: np.ndarray, T_world_cam_prior: np.ndarray,
@@ -235,6 +258,7 @@ class DenseBA:
             raise DenseBAError(f"keyframe {t_ns}: image is {img.shape[1]}x{img.shape[0]}, the camera is "
                                f"{self.camera.width}x{self.camera.height}")
         g = self._dis_input(img)
+        gray = [g, self._dis_input(img, 1)] if self._covis else [g]
         if self._frames:
             prev = self._frames[-1]
             # Warm start: the previous keyframe's depth, rendered as a median (cheap and robust).
@@ -246,7 +270,7 @@ class DenseBA:
             d = resize_nearest(np.asarray(depth_init_m, np.float32), (self.w, self.h))
             ok = np.isfinite(d.ravel()) & (d.ravel() > 0)
             rho0[ok] = 1.0 / d.ravel()[ok]
-        self._frames.append({"t_ns": int(t_ns), "gray": g, "T_cw": np.linalg.inv(T), "T_cw_prior": np.linalg.inv(T),
+        self._frames.append({"t_ns": int(t_ns), "gray": gray, "T_cw": np.linalg.inv(T), "T_cw_prior": np.linalg.inv(T),
                              "rho": rho0, "rho_prior": rho0.copy(), "solved": False})
         live = {id(f) for f in self._frames}
         self._flow_cache = {k: v for k, v in self._flow_cache.items() if k[0] in live and k[1] in live}
@@ -256,46 +280,58 @@ class DenseBA:
         return self._solve()
 
     # ------------------------------------------------------------------ graph and flow
-    def _dis_input(self, image: np.ndarray) -> np.ndarray:
-        """An image at the camera's size -> the grey image DIS runs on, (fh, fw) uint8."""
-        return cv2.resize(_gray(image), (self.fw, self.fh), interpolation=cv2.INTER_AREA)
+    def _dis_input(self, image: np.ndarray, level: int = 0) -> np.ndarray:
+        """An image at the camera's size -> the grey image DIS runs on at a flow level (0: ``flow_downscale``, 1:
+        ``covis_flow_downscale``), (fh, fw) uint8."""
+        return cv2.resize(_gray(image), self._fsize[level], interpolation=cv2.INTER_AREA)
 
-    def _dis_flow(self, fi: dict, fj: dict) -> np.ndarray:
-        """Raw DIS flow i→j at the flow resolution (fh, fw, 2), cached: edge (i, j) needs it forward and edge (j, i)
-        backward, so each ordered pair is computed once. With ``config.flow_guided`` and frame i solved before, DIS
-        starts from the flow frame i's depth and the poses predict."""
+    def _dis_flow(self, fi: dict, fj: dict, level: int = 0) -> np.ndarray:
+        """Raw DIS flow i→j at the flow level's resolution (fh, fw, 2), cached: edge (i, j) needs it forward and edge
+        (j, i) backward, so each ordered pair is computed once (a pair's level never changes: it is set by the two
+        keyframes' distance in keyframe order). With ``config.flow_guided`` and frame i solved before, DIS starts from
+        the flow frame i's depth and the poses predict."""
         key = (id(fi), id(fj))
         if key not in self._dis_cache:
             # OpenCV 5's DIS takes a non-empty flow argument as its initial flow.
-            init = self._predicted_flow(fi, fj) if self.config.flow_guided and fi["solved"] else None
-            self._dis_cache[key] = self._dis.calc(fi["gray"], fj["gray"], init)
+            init = self._predicted_flow(fi, fj, level) if self.config.flow_guided and fi["solved"] else None
+            dis = self._dis_covis if level else self._dis
+            self._dis_cache[key] = dis.calc(fi["gray"][level], fj["gray"][level], init)
         return self._dis_cache[key]
 
-    def _predicted_flow(self, fi: dict, fj: dict) -> np.ndarray:
-        """Flow i→j at the flow resolution (fh, fw, 2) [flow px] predicted by frame i's current depth and the two
-        current poses (0 where a point lands behind camera j)."""
+    def _predicted_flow(self, fi: dict, fj: dict, level: int = 0) -> np.ndarray:
+        """Flow i→j at the flow level's resolution (fh, fw, 2) [flow px] predicted by frame i's current depth and the
+        two current poses (0 where a point lands behind camera j)."""
         p, z = self._transfer(self._rays / fi["rho"][:, None], fj["T_cw"] @ np.linalg.inv(fi["T_cw"]))
         d = np.where((z > 0.05)[:, None], p - self._uv, 0.0).reshape(self.h, self.w, 2).astype(np.float32)
-        s = self.fw / self.w
-        return np.ascontiguousarray(cv2.resize(d, (self.fw, self.fh), interpolation=cv2.INTER_LINEAR) * s)
+        fw, fh = self._fsize[level]
+        return np.ascontiguousarray(cv2.resize(d, (fw, fh), interpolation=cv2.INTER_LINEAR) * (fw / self.w))
 
-    def _flow(self, fi: dict, fj: dict) -> tuple[np.ndarray, np.ndarray]:
-        """Flow i→j on the BA grid (P, 2) [grid px] and its forward–backward weight (P,)."""
+    def _flow(self, fi: dict, fj: dict, level_ij: int = 0,
+              level_ji: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Flow i→j on the BA grid (P, 2) [grid px] and its forward–backward weight (P,), from the DIS flow i→j at
+        flow level ``level_ij`` and the backward one j→i at ``level_ji`` (default: the same)."""
         key = (id(fi), id(fj))
         if key in self._flow_cache:
             return self._flow_cache[key]
-        f_ij, f_ji = self._dis_flow(fi, fj), self._dis_flow(fj, fi)
-        s = self.w / self.fw
+        level_ji = level_ij if level_ji is None else level_ji
+        f_ij, f_ji = self._dis_flow(fi, fj, level_ij), self._dis_flow(fj, fi, level_ji)
+        fw, fh = self._fsize[level_ij]
+        s = self.w / fw
         # Resample to the grid: grid pixel (u, v) sits at flow-res ((u + 0.5)/s - 0.5, ...).
         mx = ((self._uv[:, 0] + 0.5) / s - 0.5).astype(np.float32).reshape(self.h, self.w)
         my = ((self._uv[:, 1] + 0.5) / s - 0.5).astype(np.float32).reshape(self.h, self.w)
         fij = cv2.remap(f_ij, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 2)
         tx, ty = mx.ravel() + fij[:, 0], my.ravel() + fij[:, 1]
-        fji = cv2.remap(f_ji, tx.reshape(self.h, self.w).astype(np.float32),
-                        ty.reshape(self.h, self.w).astype(np.float32), cv2.INTER_LINEAR,
+        bx, by, sb = tx, ty, s
+        if level_ji != level_ij:  # the landing point in the backward flow's pixels
+            sb = self.w / self._fsize[level_ji][0]
+            bx, by = (tx + 0.5) * (s / sb) - 0.5, (ty + 0.5) * (s / sb) - 0.5
+        fji = cv2.remap(f_ji, bx.reshape(self.h, self.w).astype(np.float32),
+                        by.reshape(self.h, self.w).astype(np.float32), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3)).reshape(-1, 2)
-        fb = np.linalg.norm(fij + fji, axis=1) * s  # in grid px
-        inside = (tx >= 0) & (tx <= self.fw - 1) & (ty >= 0) & (ty <= self.fh - 1)
+        # forward–backward inconsistency in grid px
+        fb = np.linalg.norm(fij + fji, axis=1) * s if sb == s else np.linalg.norm(fij * s + fji * sb, axis=1)
+        inside = (tx >= 0) & (tx <= fw - 1) & (ty >= 0) & (ty <= fh - 1)
         sig = self.config.flow_fb_px
         wgt = np.exp(-(fb / sig) ** 2) * (fb < 3 * sig) * inside
         out = (fij.astype(np.float64) * s, wgt)
@@ -437,7 +473,11 @@ class DenseBA:
         frames = list(self._frames)
         n, P = len(frames), self.h * self.w
         edges = self._edges()
-        flows = [self._flow(frames[a], frames[b]) for a, b in edges]
+
+        def level(x: int, y: int) -> int:  # flow level of the DIS call x -> y (window indices: older first)
+            return int(self._covis and y - x > c.frame_gap)  # a co-visibility pair, from the older to the newer
+
+        flows = [self._flow(frames[a], frames[b], level(a, b), level(b, a)) for a, b in edges]
         targets = np.stack([(self._uv + f).T for f, _ in flows])  # (E, 2, P)
         wflow = np.stack([wt for _, wt in flows])  # (E, P)
         T_cw = np.stack([f["T_cw"] for f in frames])

@@ -67,7 +67,8 @@ against a 0.25 s keyframe interval, 26.6 dB, AbsRel 0.060. With ``--transient`` 
 27.1 dB / 0.051 at 0.73 s; realtime 26.9 dB / 0.057 at 0.21 s (0.34 s in a slow phase of the machine; README;
 scored before the 2026-12-22 fix of the ground truth's sampling)."""
 SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_dis_patch_stride",
-                             "ba_dis_grad_iters", "ba_flow_guided", "ba_min_views", "ba_edge_rel")
+                             "ba_dis_grad_iters", "ba_covis_flow_downscale", "ba_flow_guided", "ba_min_views",
+                             "ba_edge_rel")
 """Dense-BA options with one default for both profiles, recorded in ``map.json``'s ``settings`` beside theirs."""
 
 
@@ -96,6 +97,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ba-flow-downscale", type=int, default=None,
                         help="dense-BA optical flow at image / this (finer flow: more accurate, slower BA; "
                              "quality 1, realtime 2)")
+    parser.add_argument("--ba-covis-flow-downscale", type=int, default=None,
+                        help="the flow of the dense BA's co-visibility pairs (keyframes more than --ba-frame-gap "
+                             "apart: the widest baselines) at image / this (default: --ba-flow-downscale)")
     parser.add_argument("--ba-dis-preset", choices=tuple(DIS_PRESETS), default="medium",
                         help="OpenCV DIS optical-flow preset of the dense BA (fast: ~4x cheaper a call)")
     parser.add_argument("--ba-dis-refine-iters", type=int, default=None,
@@ -192,7 +196,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                                     flow_downscale=args.ba_flow_downscale, dis_preset=DIS_PRESETS[args.ba_dis_preset],
                                     dis_refine_iters=args.ba_dis_refine_iters, frame_gap=args.ba_frame_gap,
                                     dis_patch_stride=args.ba_dis_patch_stride, dis_grad_iters=args.ba_dis_grad_iters,
-                                    flow_guided=args.ba_flow_guided,
+                                    flow_guided=args.ba_flow_guided, covis_flow_downscale=args.ba_covis_flow_downscale,
                                     min_overlap=DenseBAConfig.min_overlap if args.ba_covisibility else math.inf,
                                     consistency_min_views=args.ba_min_views, edge_rel=args.ba_edge_rel))
     mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
@@ -422,9 +426,11 @@ def run_map(args: argparse.Namespace) -> int:
     if args.ba_window < 2 or args.ba_iters < 0 or args.ba_downscale < 1 or args.ba_flow_downscale < 1:
         raise ConfigError(f"--ba-window must be >= 2, --ba-iters >= 0, --ba-downscale and --ba-flow-downscale >= 1 "
                           f"(got {args.ba_window}, {args.ba_iters}, {args.ba_downscale}, {args.ba_flow_downscale})")
-    if any(v is not None and v < 1 for v in (args.ba_dis_patch_stride, args.ba_dis_grad_iters)):
-        raise ConfigError(f"--ba-dis-patch-stride and --ba-dis-grad-iters must be >= 1 (got "
-                          f"{args.ba_dis_patch_stride}, {args.ba_dis_grad_iters})")
+    if any(v is not None and v < 1 for v in (args.ba_dis_patch_stride, args.ba_dis_grad_iters,
+                                             args.ba_covis_flow_downscale)):
+        raise ConfigError(f"--ba-dis-patch-stride, --ba-dis-grad-iters and --ba-covis-flow-downscale must be >= 1 "
+                          f"(got {args.ba_dis_patch_stride}, {args.ba_dis_grad_iters}, "
+                          f"{args.ba_covis_flow_downscale})")
     if not args.ba_edge_rel >= 0:  # also refuses NaN
         raise ConfigError(f"--ba-edge-rel must be >= 0 (0 = off), got {args.ba_edge_rel}")
     if args.iters < 0 or (args.ba_dis_refine_iters is not None and args.ba_dis_refine_iters < 0) or \

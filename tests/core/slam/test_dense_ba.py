@@ -66,7 +66,7 @@ def _gt_window(seq, ba, frames):
     T_cw = np.stack([np.linalg.inv(f.T_world_cam) for f in fr])
     by_t = {f.t_ns: i for i, f in enumerate(fr)}
 
-    def flow(fi, fj):
+    def flow(fi, fj, *levels):  # DenseBA._flow with perfect correspondences (any flow levels)
         i, j = by_t[fi["t_ns"]], by_t[fj["t_ns"]]
         g = depth[i]
         T_ji = T_cw[j] @ np.linalg.inv(T_cw[i])
@@ -91,7 +91,7 @@ def test_outlier_gate_ignores_consistent_but_wrong_flow(seq, gate_px, expect_goo
     block[ba.h // 4:ba.h // 2, ba.w // 4:ba.w // 2] = True
     block = block.ravel()
 
-    def corrupted(fi, fj):
+    def corrupted(fi, fj, *levels):
         f, w = flow(fi, fj)
         if fi["t_ns"] == fr[0].t_ns and fj["t_ns"] == fr[1].t_ns:
             f = f.copy()
@@ -148,7 +148,7 @@ def test_dis_flow_runs_once_per_ordered_pair(seq):
     assert ba._dis_cache and all(i in live and j in live for i, j in ba._dis_cache)
     fi, fj = ba._frames[0], ba._frames[1]
     np.testing.assert_array_equal(ba._dis_flow(fi, fj), cv2.DISOpticalFlow_create(ba.config.dis_preset).calc(
-        fi["gray"], fj["gray"], None))
+        fi["gray"][0], fj["gray"][0], None))
 
 
 def test_guided_flow_starts_from_the_predicted_flow(seq):
@@ -181,8 +181,8 @@ def test_guided_flow_starts_from_the_predicted_flow(seq):
     for a, flow in inits:
         by_source.setdefault(a, []).append(flow)
     f2 = ba._frames[-1]
-    assert all(flow is None for flow in by_source[f2["gray"].tobytes()])  # the newest: from zero
-    old = [flow for src in (f0, f1) for flow in by_source.get(src["gray"].tobytes(), [])]
+    assert all(flow is None for flow in by_source[f2["gray"][0].tobytes()])  # the newest: from zero
+    old = [flow for src in (f0, f1) for flow in by_source.get(src["gray"][0].tobytes(), [])]
     assert old and all(flow is not None and flow.shape == (ba.fh, ba.fw, 2) and np.isfinite(flow).all()
                        for flow in old)
     assert np.abs(old[0]).max() > 1.0  # the camera moved: a real prediction, not zeros
@@ -195,7 +195,7 @@ def test_guided_flow_holds_over_a_wide_baseline(seq):
     rng = np.random.default_rng(0)
     fr = [seq.render_frame(k) for k in (100, 110)]
     gd = [_gt_depth(seq, k, ba).ravel() for k in (100, 110)]
-    fs = [{"gray": ba._dis_input(f.image), "T_cw": np.linalg.inv(f.T_world_cam), "rho": 1 / np.where(g > 0, g, 3.0)}
+    fs = [{"gray": [ba._dis_input(f.image)], "T_cw": np.linalg.inv(f.T_world_cam), "rho": 1 / np.where(g > 0, g, 3.0)}
           for f, g in zip(fr, gd, strict=True)]
     true = ba._predicted_flow(fs[0], fs[1])
     noisy = dict(fs[0], rho=fs[0]["rho"] * rng.uniform(0.8, 1.2, fs[0]["rho"].shape))
@@ -204,8 +204,8 @@ def test_guided_flow_holds_over_a_wide_baseline(seq):
     def epe(flow):
         return float(np.median(np.linalg.norm(flow - true, axis=2)[valid]))
 
-    from_zero = epe(ba._dis.calc(fs[0]["gray"], fs[1]["gray"], None))
-    guided = epe(ba._dis.calc(fs[0]["gray"], fs[1]["gray"], ba._predicted_flow(noisy, fs[1])))
+    from_zero = epe(ba._dis.calc(fs[0]["gray"][0], fs[1]["gray"][0], None))
+    guided = epe(ba._dis.calc(fs[0]["gray"][0], fs[1]["gray"][0], ba._predicted_flow(noisy, fs[1])))
     print(f"median end-point error vs the true flow: DIS from zero {from_zero:.2f} px, guided {guided:.2f} px")
     assert guided < 0.5 * from_zero
 
@@ -319,6 +319,49 @@ def test_dis_patch_stride_and_gradient_iterations_reach_the_flow(seq):
     for bad in ({"dis_patch_stride": 0}, {"dis_grad_iters": 0}):
         with pytest.raises(DenseBAError, match="invalid DenseBAConfig"):
             DenseBA(seq.camera, DenseBAConfig(**bad))
+
+
+def test_covisibility_pairs_get_their_own_flow_resolution(seq):
+    """covis_flow_downscale: of a pair more than frame_gap apart, the DIS call from the older keyframe to the newer
+    runs at that resolution (its own DIS object), the newer one's own flow and the neighbours' at flow_downscale;
+    unset, every call runs at flow_downscale."""
+
+    def run(cfg):
+        ba = DenseBA(seq.camera, cfg)
+        sizes: dict[str, list] = {"near": [], "covis": []}
+
+        class Probe:  # the real DIS, recording the input size of each call
+            def __init__(self, dis, name):
+                self.dis, self.name = dis, name
+
+            def calc(self, a, b, flow):
+                assert a.shape == b.shape and (flow is None or flow.shape[:2] == a.shape)
+                sizes[self.name].append(a.shape)
+                return self.dis.calc(a, b, flow)
+
+        ba._dis = Probe(ba._dis, "near")
+        if ba._dis_covis is not None:
+            ba._dis_covis = Probe(ba._dis_covis, "covis")
+        for k in (100, 104, 108, 112):
+            f = seq.render_frame(k)
+            res = ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
+        return ba, res, sizes
+
+    base = dict(window=4, frame_gap=1, min_overlap=0.1, iterations=2, flow_downscale=1)
+    ba, res, sizes = run(DenseBAConfig(**base, covis_flow_downscale=2))
+    far = [(i, j) for i, j in res.edges if abs(i - j) > 1]
+    assert far  # the window has co-visibility edges
+    fine, coarse = (ba.fh, ba.fw), (round(seq.camera.height / 2), round(seq.camera.width / 2))
+    assert sizes["near"] and set(sizes["near"]) == {fine}
+    assert set(sizes["covis"]) == {coarse}
+    index = {id(f): k for k, f in enumerate(ba._frames)}
+    for (a, b), flow in ba._dis_cache.items():  # the window's raw flows, by direction
+        assert flow.shape[:2] == (coarse if index[b] - index[a] > 1 else fine), (index[a], index[b])
+    assert np.isfinite(res.T_world_cam).all() and (res.depth_m > 0).any()
+    _, _, sizes_one = run(DenseBAConfig(**base))
+    assert not sizes_one["covis"] and set(sizes_one["near"]) == {fine}
+    with pytest.raises(DenseBAError, match="invalid DenseBAConfig"):
+        DenseBA(seq.camera, DenseBAConfig(covis_flow_downscale=0))
 
 
 @pytest.mark.parametrize("radius", [1, 2])

@@ -56,6 +56,9 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
         assert res["psnr_neutral_exposure_db"] > 5
 
 
+DIS_MESSAGE = "--ba-dis-patch-stride, --ba-dis-grad-iters and --ba-covis-flow-downscale must be >= 1"
+
+
 @pytest.mark.parametrize(("flags", "message"), [(["--ba-window", "1"], "--ba-window must be >= 2"),
                                                (["--refine-final-lr", "0"], "--refine-final-lr in (0, 1]"),
                                                (["--fill-depth-px", "-2"], "--fill-depth-px must be >= 0"),
@@ -66,8 +69,9 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
                                                (["--iters", "-1"], "--iters and"),
                                                (["--ba-frame-gap", "0"], "--ba-frame-gap >= 1"),
                                                (["--ba-edge-rel", "-0.1"], "--ba-edge-rel must be >= 0"),
-                                               (["--ba-dis-patch-stride", "0"], "--ba-dis-grad-iters must be >= 1"),
-                                               (["--ba-dis-grad-iters", "-3"], "--ba-dis-patch-stride and")])
+                                               (["--ba-dis-patch-stride", "0"], DIS_MESSAGE),
+                                               (["--ba-dis-grad-iters", "-3"], DIS_MESSAGE),
+                                               (["--ba-covis-flow-downscale", "0"], DIS_MESSAGE)])
 def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
                            *flags], capture_output=True, text=True, timeout=120)
