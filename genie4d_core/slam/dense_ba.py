@@ -47,7 +47,7 @@ class DenseBAConfig:
     flow_downscale: int = 4
     """Optical flow is computed at image resolution / flow_downscale. Finer flow gives much better depth at a higher
     cost (synthetic EuRoC dev seed, median AbsRel 0.053 / 0.033 / 0.018 at 4 / 2 / 1; the DIS MEDIUM call ~2.6 /
-    10 / 44 ms): ``genie4d map`` uses 1 (``--profile realtime``: 2), the ``vigs_slam`` node's on-line budget keeps 4."""
+    10 / 44 ms): ``genie4d map`` uses 1 (in both profiles), the ``vigs_slam`` node's on-line budget keeps 4."""
     dis_preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM
     """OpenCV DIS preset (ULTRAFAST / FAST / MEDIUM)."""
     dis_refine_iters: int | None = None

@@ -54,21 +54,20 @@ flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 
 the 2026-12-22 fix of the ground truth's sampling, which lowers the BA's figures by about a quarter)."""
 PROFILES: dict[str, dict] = {
     "quality": {"ba_flow_downscale": DEFAULT_FLOW_DOWNSCALE, "ba_iters": 3, "iters": 1, "seed_visibility": "render",
-                "ba_dis_refine_iters": None},
-    "realtime": {"ba_flow_downscale": 2, "ba_iters": 2, "iters": 0, "seed_visibility": "points",
-                 "ba_dis_refine_iters": 1},
+                "ba_dis_refine_iters": None, "ba_dis_grad_iters": None, "ba_covis_flow_downscale": None},
+    "realtime": {"ba_flow_downscale": 1, "ba_iters": 1, "iters": 0, "seed_visibility": "points",
+                 "ba_dis_refine_iters": 0, "ba_dis_grad_iters": 12, "ba_covis_flow_downscale": 2},
 }
 """``--profile``: values of the options left unset. ``quality`` (default): the best map found; ``realtime``: the
 on-line part (dense BA + seeding) within the keyframe interval of the synthetic EuRoC benchmark on a 2-core CPU —
-flow at half resolution with one DIS refinement iteration, 2 Gauss–Newton iterations, no on-line optimisation step
-(the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC benchmark, seed 0, 30 s
-(2026-12-21, static map): quality 0.86–1.01 s per keyframe, 26.6 dB, depth AbsRel 0.054; realtime 0.21–0.22 s
-against a 0.25 s keyframe interval, 26.6 dB, AbsRel 0.060. With ``--transient`` (default, later the same day): quality
-27.1 dB / 0.051 at 0.73 s; realtime 26.9 dB / 0.057 at 0.21 s (0.34 s in a slow phase of the machine; README;
-scored before the 2026-12-22 fix of the ground truth's sampling)."""
+full-resolution flow from a cheaper DIS call (no variational refinement, 12 gradient-descent iterations per patch),
+the older → newer flow of the co-visibility pairs at half resolution, one Gauss–Newton iteration, no on-line
+optimisation step (the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC
+benchmark, seed 0, 30 s (2026-12-22, README): quality 26.5 dB, depth AbsRel 0.0496 at 0.75 s per keyframe; realtime
+25.95 dB, AbsRel 0.0491 at 0.21 s against a 0.258 s keyframe interval (the realtime profile before, flow at half
+resolution with one DIS refinement iteration and 2 Gauss–Newton iterations: 26.4 dB / 0.0562 at 0.19 s)."""
 SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_dis_patch_stride",
-                             "ba_dis_grad_iters", "ba_covis_flow_downscale", "ba_flow_guided", "ba_min_views",
-                             "ba_edge_rel")
+                             "ba_flow_guided", "ba_min_views", "ba_edge_rel")
 """Dense-BA options with one default for both profiles, recorded in ``map.json``'s ``settings`` beside theirs."""
 
 
@@ -81,9 +80,10 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
     parser.add_argument("--profile", choices=tuple(PROFILES), default="quality",
-                        help="defaults of --ba-flow-downscale, --ba-iters, --iters, --seed-visibility and "
-                             "--ba-dis-refine-iters (quality: the best map; realtime: the on-line part keeps up with "
-                             "the keyframe rate on a 2-core CPU); an option given explicitly wins")
+                        help="defaults of --ba-flow-downscale, --ba-iters, --iters, --seed-visibility, "
+                             "--ba-dis-refine-iters, --ba-dis-grad-iters and --ba-covis-flow-downscale (quality: the "
+                             "best map; realtime: the on-line part keeps up with the keyframe rate on a 2-core CPU); "
+                             "an option given explicitly wins")
     parser.add_argument("--iters", type=int, default=None,
                         help="mapper optimisation steps per keyframe (on-line; the final --refine does the fitting; "
                              "quality 1, realtime 0)")
@@ -92,23 +92,25 @@ def register(parser: argparse.ArgumentParser) -> None:
                              "interval for the same per-keyframe cost")
     parser.add_argument("--ba-window", type=int, default=6, help="dense-BA keyframe window (at least 2)")
     parser.add_argument("--ba-iters", type=int, default=None,
-                        help="dense-BA Gauss-Newton iterations per keyframe (quality 3, realtime 2)")
+                        help="dense-BA Gauss-Newton iterations per keyframe (quality 3, realtime 1)")
     parser.add_argument("--ba-downscale", type=int, default=8, help="dense-BA depth grid = image / this")
     parser.add_argument("--ba-flow-downscale", type=int, default=None,
                         help="dense-BA optical flow at image / this (finer flow: more accurate, slower BA; "
-                             "quality 1, realtime 2)")
+                             "quality 1, realtime 1)")
     parser.add_argument("--ba-covis-flow-downscale", type=int, default=None,
-                        help="the flow of the dense BA's co-visibility pairs (keyframes more than --ba-frame-gap "
-                             "apart: the widest baselines) at image / this (default: --ba-flow-downscale)")
+                        help="the dense BA's flow from the older to the newer keyframe of a co-visibility pair "
+                             "(more than --ba-frame-gap apart) at image / this (quality: --ba-flow-downscale, "
+                             "realtime 2)")
     parser.add_argument("--ba-dis-preset", choices=tuple(DIS_PRESETS), default="medium",
                         help="OpenCV DIS optical-flow preset of the dense BA (fast: ~4x cheaper a call)")
     parser.add_argument("--ba-dis-refine-iters", type=int, default=None,
                         help="DIS variational-refinement iterations per scale (most of a call's time; quality: the "
-                             "preset's, realtime 1)")
+                             "preset's, realtime 0)")
     parser.add_argument("--ba-dis-patch-stride", type=int, default=None,
                         help="DIS patch stride (the preset's: 3 for medium; 4 is ~30 %% cheaper a call)")
     parser.add_argument("--ba-dis-grad-iters", type=int, default=None,
-                        help="DIS gradient-descent iterations per patch (the preset's: 25 for medium)")
+                        help="DIS gradient-descent iterations per patch (quality: the preset's, 25 for medium; "
+                             "realtime 12)")
     parser.add_argument("--ba-flow-guided", action=argparse.BooleanOptionalAction, default=True,
                         help="start each dense-BA DIS flow from the flow the current depth and poses predict (on by "
                              "default; --no-ba-flow-guided: from zero)")

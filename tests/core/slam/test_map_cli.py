@@ -108,8 +108,8 @@ def test_profiles_fill_only_the_options_left_unset():
 
     assert quality.ba_frame_gap == DenseBAConfig.frame_gap  # the library's default
     rt = apply_profile(p.parse_args(["--source", "euroc", "--out", "x", "--profile", "realtime", "--ba-iters", "4"]))
-    assert (rt.ba_flow_downscale, rt.ba_iters, rt.iters, rt.seed_visibility, rt.ba_dis_refine_iters) == \
-        (2, 4, 0, "points", 1)  # --ba-iters given: kept
+    assert (rt.ba_flow_downscale, rt.ba_iters, rt.iters, rt.seed_visibility, rt.ba_dis_refine_iters,
+            rt.ba_dis_grad_iters, rt.ba_covis_flow_downscale) == (1, 4, 0, "points", 0, 12, 2)  # --ba-iters: kept
     assert set(PROFILES["quality"]) == set(PROFILES["realtime"])
 
 
@@ -134,10 +134,10 @@ def test_map_cli_realtime_profile_records_its_settings(tmp_path):
     # --transient (default): the PLY holds the static Gaussians only
     assert res["transient"] is True and 0 <= res["num_transient_gaussians"] < res["num_gaussians"]
     assert len(read_ply(tmp_path / "map.ply")) == res["num_gaussians"] - res["num_transient_gaussians"]
-    assert res["settings"] == {"ba_flow_downscale": 2, "ba_iters": 2, "iters": 0, "seed_visibility": "points",
-                               "ba_dis_refine_iters": 1, "ba_frame_gap": 2, "ba_covisibility": False,
-                               "ba_dis_preset": "fast", "ba_dis_patch_stride": None, "ba_dis_grad_iters": None,
-                               "ba_flow_guided": True,
-                               "ba_min_views": 2, "ba_edge_rel": 0.0}
-    assert res["dense_ba"]["flow_downscale"] == 2 and res["dense_ba"]["iterations"] == 2
+    assert res["settings"] == {"ba_flow_downscale": 1, "ba_iters": 1, "iters": 0, "seed_visibility": "points",
+                               "ba_dis_refine_iters": 0, "ba_dis_grad_iters": 12, "ba_covis_flow_downscale": 2,
+                               "ba_frame_gap": 2, "ba_covisibility": False, "ba_dis_preset": "fast",
+                               "ba_dis_patch_stride": None, "ba_flow_guided": True, "ba_min_views": 2,
+                               "ba_edge_rel": 0.0}
+    assert res["dense_ba"]["flow_downscale"] == 1 and res["dense_ba"]["iterations"] == 1
     assert res["psnr_db"] > res["before_refine"]["psnr_db"]  # no on-line step: the refinement fits the map
