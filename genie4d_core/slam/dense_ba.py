@@ -6,7 +6,8 @@ Structure (as the dense BA layer of DROID-SLAM, Teed & Deng 2021, with classical
   the current depth and poses, land inside frame j (plus all pairs within ``frame_gap`` in keyframe order);
 * **dense correspondence** per edge from OpenCV DIS optical flow at ``1/flow_downscale`` resolution, started from the
   flow the current depth and poses predict (``flow_guided``), resampled to the BA grid (``1/downscale``), with a
-  forward–backward consistency weight (the "confidence" of the flow);
+  forward–backward consistency weight (the "confidence" of the flow); the older → newer flow of a co-visibility pair
+  can run coarser (``covis_flow_downscale``); numpy's BLAS at one thread throughout (``genie4d_core.blas``);
 * **Gauss–Newton** over the keyframe poses (6 DoF each, left perturbation of ``T_cam_world``) and one inverse depth per
   BA pixel and keyframe, minimising the robust (Huber) reprojection error against the flow targets; the pose block is
   solved through the **Schur complement on the depths** (the depth block is diagonal), then depths are back-substituted;
