@@ -210,11 +210,10 @@ class DenseBA:
         self.fh = max(8, round(camera.height / c.flow_downscale))
         self.K = scaled_K(camera, self.w, self.h)
         self._dis = self._make_dis()
-        # Flow level 1: the co-visibility pairs (more than frame_gap apart) at their own resolution, if one is set.
-        self._covis = c.covis_flow_downscale is not None and c.covis_flow_downscale != c.flow_downscale
+        # Flow level 1 (only if set and different): the older -> newer flow of the co-visibility pairs.
         self._fsize = [(self.fw, self.fh)]
         self._dis_covis = None
-        if self._covis:
+        if c.covis_flow_downscale is not None and c.covis_flow_downscale != c.flow_downscale:
             self._fsize.append((max(8, round(camera.width / c.covis_flow_downscale)),
                                 max(8, round(camera.height / c.covis_flow_downscale))))
             self._dis_covis = self._make_dis()
@@ -258,8 +257,7 @@ class DenseBA:
         if img.shape[:2] != (self.camera.height, self.camera.width):
             raise DenseBAError(f"keyframe {t_ns}: image is {img.shape[1]}x{img.shape[0]}, the camera is "
                                f"{self.camera.width}x{self.camera.height}")
-        g = self._dis_input(img)
-        gray = [g, self._dis_input(img, 1)] if self._covis else [g]
+        gray = self._dis_inputs(img)
         if self._frames:
             prev = self._frames[-1]
             # Warm start: the previous keyframe's depth, rendered as a median (cheap and robust).
@@ -281,10 +279,11 @@ class DenseBA:
         return self._solve()
 
     # ------------------------------------------------------------------ graph and flow
-    def _dis_input(self, image: np.ndarray, level: int = 0) -> np.ndarray:
-        """An image at the camera's size -> the grey image DIS runs on at a flow level (0: ``flow_downscale``, 1:
-        ``covis_flow_downscale``), (fh, fw) uint8."""
-        return cv2.resize(_gray(image), self._fsize[level], interpolation=cv2.INTER_AREA)
+    def _dis_inputs(self, image: np.ndarray) -> list[np.ndarray]:
+        """An image at the camera's size -> the grey images DIS runs on, one per flow level (0: ``flow_downscale``,
+        1: ``covis_flow_downscale`` if set), (fh, fw) uint8."""
+        g = _gray(image)
+        return [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for size in self._fsize]
 
     def _dis_flow(self, fi: dict, fj: dict, level: int = 0) -> np.ndarray:
         """Raw DIS flow i→j at the flow level's resolution (fh, fw, 2), cached: edge (i, j) needs it forward and edge
@@ -307,14 +306,12 @@ class DenseBA:
         fw, fh = self._fsize[level]
         return np.ascontiguousarray(cv2.resize(d, (fw, fh), interpolation=cv2.INTER_LINEAR) * (fw / self.w))
 
-    def _flow(self, fi: dict, fj: dict, level_ij: int = 0,
-              level_ji: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _flow(self, fi: dict, fj: dict, level_ij: int = 0, level_ji: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Flow i→j on the BA grid (P, 2) [grid px] and its forward–backward weight (P,), from the DIS flow i→j at
-        flow level ``level_ij`` and the backward one j→i at ``level_ji`` (default: the same)."""
+        flow level ``level_ij`` and the backward one j→i at ``level_ji``."""
         key = (id(fi), id(fj))
         if key in self._flow_cache:
             return self._flow_cache[key]
-        level_ji = level_ij if level_ji is None else level_ji
         f_ij, f_ji = self._dis_flow(fi, fj, level_ij), self._dis_flow(fj, fi, level_ji)
         fw, fh = self._fsize[level_ij]
         s = self.w / fw
@@ -476,7 +473,7 @@ class DenseBA:
         edges = self._edges()
 
         def level(x: int, y: int) -> int:  # flow level of the DIS call x -> y (window indices: older first)
-            return int(self._covis and y - x > c.frame_gap)  # a co-visibility pair, from the older to the newer
+            return int(self._dis_covis is not None and y - x > c.frame_gap)  # co-visibility pair, older to newer
 
         flows = [self._flow(frames[a], frames[b], level(a, b), level(b, a)) for a, b in edges]
         targets = np.stack([(self._uv + f).T for f, _ in flows])  # (E, 2, P)

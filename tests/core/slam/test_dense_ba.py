@@ -14,6 +14,17 @@ def seq():
     return generate("euroc", 0, 8.0, distort=False, resolution_scale=0.5, motion_blur=False)
 
 
+class _DISProbe:
+    """The real OpenCV DIS object of a DenseBA, calling ``on_call(a, b, flow)`` before each ``calc``."""
+
+    def __init__(self, dis, on_call):
+        self.dis, self.on_call = dis, on_call
+
+    def calc(self, a, b, flow):
+        self.on_call(a, b, flow)
+        return self.dis.calc(a, b, flow)
+
+
 def _gt_depth(seq, k, ba):
     return resize_nearest(seq.render_frame(k, with_image=False).depth_m, (ba.w, ba.h))
 
@@ -130,16 +141,7 @@ def test_dis_flow_runs_once_per_ordered_pair(seq):
 
     ba = DenseBA(seq.camera, DenseBAConfig(window=3, iterations=1, flow_guided=False))
     calls = []
-
-    class Counting:
-        def __init__(self, dis):
-            self.dis = dis
-
-        def calc(self, a, b, flow):
-            calls.append((a.tobytes().__hash__(), b.tobytes().__hash__()))
-            return self.dis.calc(a, b, flow)
-
-    ba._dis = Counting(cv2.DISOpticalFlow_create(ba.config.dis_preset))
+    ba._dis = _DISProbe(ba._dis, lambda a, b, flow: calls.append((a.tobytes().__hash__(), b.tobytes().__hash__())))
     for k in (100, 104, 108, 112):
         f = seq.render_frame(k)
         ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
@@ -154,21 +156,10 @@ def test_dis_flow_runs_once_per_ordered_pair(seq):
 def test_guided_flow_starts_from_the_predicted_flow(seq):
     """flow_guided (default): DIS for an edge i→j starts from the flow that frame i's solved depth and the poses
     predict; the newest keyframe's own edges (depth not solved yet) start from zero."""
-    import cv2
-
     ba = DenseBA(seq.camera, DenseBAConfig(window=3, iterations=1))
     assert DenseBAConfig().flow_guided
     inits = []
-
-    class Recording:
-        def __init__(self, dis):
-            self.dis = dis
-
-        def calc(self, a, b, flow):
-            inits.append((a.tobytes(), None if flow is None else flow.copy()))
-            return self.dis.calc(a, b, flow)
-
-    ba._dis = Recording(cv2.DISOpticalFlow_create(ba.config.dis_preset))
+    ba._dis = _DISProbe(ba._dis, lambda a, b, flow: inits.append((a.tobytes(), None if flow is None else flow.copy())))
     for k in (100, 104):
         f = seq.render_frame(k)
         ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
@@ -195,7 +186,7 @@ def test_guided_flow_holds_over_a_wide_baseline(seq):
     rng = np.random.default_rng(0)
     fr = [seq.render_frame(k) for k in (100, 110)]
     gd = [_gt_depth(seq, k, ba).ravel() for k in (100, 110)]
-    fs = [{"gray": [ba._dis_input(f.image)], "T_cw": np.linalg.inv(f.T_world_cam), "rho": 1 / np.where(g > 0, g, 3.0)}
+    fs = [{"gray": ba._dis_inputs(f.image), "T_cw": np.linalg.inv(f.T_world_cam), "rho": 1 / np.where(g > 0, g, 3.0)}
           for f, g in zip(fr, gd, strict=True)]
     true = ba._predicted_flow(fs[0], fs[1])
     noisy = dict(fs[0], rho=fs[0]["rho"] * rng.uniform(0.8, 1.2, fs[0]["rho"].shape))
@@ -330,18 +321,15 @@ def test_covisibility_pairs_get_their_own_flow_resolution(seq):
         ba = DenseBA(seq.camera, cfg)
         sizes: dict[str, list] = {"near": [], "covis": []}
 
-        class Probe:  # the real DIS, recording the input size of each call
-            def __init__(self, dis, name):
-                self.dis, self.name = dis, name
-
-            def calc(self, a, b, flow):
+        def record(name):  # the input size of each call
+            def on_call(a, b, flow):
                 assert a.shape == b.shape and (flow is None or flow.shape[:2] == a.shape)
-                sizes[self.name].append(a.shape)
-                return self.dis.calc(a, b, flow)
+                sizes[name].append(a.shape)
+            return on_call
 
-        ba._dis = Probe(ba._dis, "near")
+        ba._dis = _DISProbe(ba._dis, record("near"))
         if ba._dis_covis is not None:
-            ba._dis_covis = Probe(ba._dis_covis, "covis")
+            ba._dis_covis = _DISProbe(ba._dis_covis, record("covis"))
         for k in (100, 104, 108, 112):
             f = seq.render_frame(k)
             res = ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
@@ -362,6 +350,24 @@ def test_covisibility_pairs_get_their_own_flow_resolution(seq):
     assert not sizes_one["covis"] and set(sizes_one["near"]) == {fine}
     with pytest.raises(DenseBAError, match="invalid DenseBAConfig"):
         DenseBA(seq.camera, DenseBAConfig(covis_flow_downscale=0))
+
+
+def test_dense_ba_runs_its_flow_and_solve_with_one_blas_thread():
+    from threadpoolctl import threadpool_limits
+
+    from genie4d_core.blas import blas_thread_counts
+
+    seq = generate("euroc", 0, 2.0, distort=False, resolution_scale=0.25, motion_blur=False)
+    ba = DenseBA(seq.camera, DenseBAConfig(window=3, iterations=1))
+    seen: list[list[int]] = []
+    ba._dis = _DISProbe(ba._dis, lambda a, b, flow: seen.append(blas_thread_counts()))  # BLAS threads at each call
+    with threadpool_limits(limits=2, user_api="blas"):
+        for k in (10, 14, 18):
+            f = seq.render_frame(k)
+            res = ba.add_keyframe(f.t_ns, f.image, f.T_world_cam)
+        assert res is not None and np.isfinite(res.T_world_cam).all()
+        assert seen and all(counts == [1] * len(counts) for counts in seen)
+        assert all(n == 2 for n in blas_thread_counts())  # restored for the caller
 
 
 @pytest.mark.parametrize("radius", [1, 2])
