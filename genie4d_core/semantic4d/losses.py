@@ -38,6 +38,12 @@ class LossConfig:
     """Weight of the pose-only reprojection loss (self-supervised adaptation with VIO poses; 0 = off)."""
     reproj_huber_px: float = 2.0
     """Huber threshold of the reprojection loss [px]."""
+    lambda_track_plain: float = 0.0
+    """Weight of a plain (confidence-free) regression of the tracking head, ``mean_p ||X_p - X_gt_p||`` over the
+    same pixels and with the same normalisation and ``dynamic_weight`` as the main term (0 = off). In the
+    confidence-weighted term the optimal confidence of a pixel is alpha / error, so its gradient shrinks as its error
+    grows: pixels the model gets badly wrong (moving objects) are given low confidence and stop being learned. The
+    plain term keeps a gradient of constant size on every pixel."""
     dynamic_weight: float = 1.0
     """Weight of the tracking-head regression on pixels of moving objects (``dynamic_i``) relative to static ones
     (1 = all pixels alike; movers are a few percent of the pixels, so the mean regression barely sees them)."""
@@ -47,6 +53,13 @@ def _mean_norm(X: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """X [B,3,H,W], valid [B,H,W] -> [B,1,1,1] mean ||X|| over valid pixels."""
     n = X.norm(dim=1) * valid
     return (n.sum(dim=(1, 2)) / valid.sum(dim=(1, 2)).clamp(min=1)).clamp(min=1e-6).view(-1, 1, 1, 1)
+
+
+def plain_regression(X: torch.Tensor, X_gt: torch.Tensor, valid: torch.Tensor,
+                     weight: torch.Tensor | None = None) -> torch.Tensor:
+    """X, X_gt: [B,3,H,W]; valid: [B,H,W] bool; weight: optional [B,H,W] -> scalar weighted mean ||X - X_gt||."""
+    v = valid.float() if weight is None else valid.float() * weight
+    return ((X - X_gt).norm(dim=1) * v).sum() / v.sum().clamp(min=1)
 
 
 def conf_regression(X: torch.Tensor, conf: torch.Tensor, X_gt: torch.Tensor, valid: torch.Tensor,
@@ -132,10 +145,11 @@ class LossTerms:
     recon: float
     sem: float
     reproj: float = 0.0
+    track_plain: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
         return {"loss": float(self.total.detach()), "track": self.track, "recon": self.recon, "sem": self.sem,
-                "reproj": self.reproj}
+                "reproj": self.reproj, "track_plain": self.track_plain}
 
 
 def pair_loss(out: PairOutput, batch: dict[str, torch.Tensor], cfg: LossConfig,
@@ -164,6 +178,10 @@ def pair_loss(out: PairOutput, batch: dict[str, torch.Tensor], cfg: LossConfig,
     lt = conf_regression(Xt_n, out.conf_track, Gt_n, vi, cfg.alpha, w_dyn)
     lr = conf_regression(Xr_n, out.conf_recon, Gr_n, vj, cfg.alpha)
     total = cfg.lambda_track * lt + cfg.lambda_recon * lr
+    lplain = torch.zeros(())
+    if cfg.lambda_track_plain > 0:
+        lplain = plain_regression(Xt_n, Gt_n, vi, w_dyn)
+        total = total + cfg.lambda_track_plain * lplain
     ls = torch.zeros(())
     if cfg.lambda_sem > 0:
         if F_i is None or F_j is None:
@@ -175,4 +193,5 @@ def pair_loss(out: PairOutput, batch: dict[str, torch.Tensor], cfg: LossConfig,
     if cfg.lambda_reproj > 0:
         lp = reprojection_loss(Xr_n * s_gt.detach(), batch["T_j_i"], batch["K"], vj, cfg.reproj_huber_px)
         total = total + cfg.lambda_reproj * lp
-    return LossTerms(total, float(lt.detach()), float(lr.detach()), float(ls.detach()), float(lp.detach()))
+    return LossTerms(total, float(lt.detach()), float(lr.detach()), float(ls.detach()), float(lp.detach()),
+                     float(lplain.detach()))

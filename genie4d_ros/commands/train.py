@@ -35,6 +35,12 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
             raise ConfigError(f"--lambda-sem {args.lambda_sem}: only for --variant adapter_semloss, and > 0 (the other "
                               "variants are defined by having no semantic loss)")
         cfg = replace(cfg, loss=replace(cfg.loss, lambda_sem=args.lambda_sem))
+    if args.data_seeds is not None:
+        cfg = replace(cfg, data=replace(cfg.data, seeds=parse_seeds(args.data_seeds)))
+    if args.lambda_track_plain is not None:
+        if not args.lambda_track_plain >= 0:  # also NaN
+            raise ConfigError(f"--lambda-track-plain {args.lambda_track_plain}: must be >= 0")
+        cfg = replace(cfg, loss=replace(cfg.loss, lambda_track_plain=args.lambda_track_plain))
     if args.dinov3_dir:
         cfg = replace(cfg, encoder=replace(cfg.encoder, name="dinov3", dinov3_dir=args.dinov3_dir))
         if cfg.model.use_adapter:
@@ -107,6 +113,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of all RNGs and of the pair sampler")
     p.add_argument("--lambda-sem", type=float,
                    help="weight of the semantic-consistency loss (adapter_semloss only; default 2.0)")
+    p.add_argument("--lambda-track-plain", type=float,
+                   help="weight of a confidence-free regression of the tracking head (default 0 = off; keeps a "
+                        "gradient on pixels the model gets badly wrong, such as moving objects)")
+    p.add_argument("--data-seeds", metavar="SEEDS",
+                   help="synthetic training sequences, e.g. 0-31 or 0,3,8 (default: the config's, 0-7 for default; "
+                        "< 1000)")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, metrics.csv, metrics.json)")
     p.add_argument("--resume", help="continue this run from its checkpoint")
     p.add_argument("--init-from", help="initialise weights from another checkpoint (e.g. a baseline)")

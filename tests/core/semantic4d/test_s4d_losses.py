@@ -90,3 +90,32 @@ def test_reprojection_loss_zero_for_consistent_geometry_and_grows_with_error():
     assert float(reprojection_loss(X_in_i, T_j_i, K)) < 1e-8
     errs = [float(reprojection_loss(X_in_i * s, T_j_i, K)) for s in (1.0, 1.05, 1.2)]
     assert errs[0] < errs[1] < errs[2]
+
+
+def test_plain_track_term_known_values_and_gradient_on_a_low_confidence_pixel():
+    from genie4d_core.semantic4d.losses import LossConfig, pair_loss, plain_regression
+    from genie4d_core.semantic4d.model import PairOutput
+
+    G = torch.zeros(1, 3, 2, 2)
+    G[0, 0, 0, 0] = 2.0  # pixel (0, 0) is off by 2 m, (0, 1) is exact
+    valid = torch.tensor([[[True, True], [False, False]]])
+    X = torch.zeros(1, 3, 2, 2)
+    assert abs(float(plain_regression(X, G, valid)) - 1.0) < 1e-6
+    w = torch.tensor([[[3.0, 1.0], [1.0, 1.0]]])
+    assert abs(float(plain_regression(X, G, valid, w)) - 1.5) < 1e-6
+
+    def grad_at_bad_pixel(lam: float) -> tuple[float, dict]:
+        Xt = X.clone().requires_grad_(True)
+        conf = torch.tensor([[[1.0, 15.0], [1.0, 1.0]]])  # the bad pixel at the confidence floor
+        out = PairOutput(X_track=Xt, conf_track=conf, X_recon=torch.zeros(1, 3, 2, 2), conf_recon=torch.ones(1, 2, 2))
+        batch = {"X_track": G, "X_recon": torch.zeros(1, 3, 2, 2), "valid_i": valid, "valid_j": valid}
+        terms = pair_loss(out, batch, LossConfig(normalize=False, lambda_track_plain=lam))
+        terms.total.backward()
+        return float(Xt.grad[0, 0, 0, 0]), terms.as_dict()
+
+    g0, d0 = grad_at_bad_pixel(0.0)
+    g4, d4 = grad_at_bad_pixel(4.0)
+    # d/dX of (c·err)/2 at c = 1 is -1/2; the plain term adds -lam/2
+    assert abs(g0 + 0.5) < 1e-6 and abs(g4 + 2.5) < 1e-6
+    assert d0["track_plain"] == 0.0 and abs(d4["track_plain"] - 1.0) < 1e-6
+    assert abs(d4["loss"] - d0["loss"] - 4.0) < 1e-5

@@ -76,6 +76,46 @@ def test_lambda_sem_option(tmp_path):
     assert cfg.loss.lambda_sem == 0.5 and cfg.model.use_adapter
 
 
+def test_data_seeds_option(tmp_path):
+    import pytest
+
+    from genie4d_core.errors import ConfigError
+
+    p = argparse.ArgumentParser()
+    register(p)
+    for bad in ("1000", "x-2"):
+        a = p.parse_args(["semantic4d", "--config", "tiny", "--out", str(tmp_path / "x"), "--data-seeds", bad])
+        with pytest.raises(ConfigError, match="--data-seeds"):
+            a.func(a)
+    assert not (tmp_path / "x").exists()
+    a = p.parse_args(["semantic4d", "--config", "tiny", "--steps", "1", "--quiet", "--data-seeds", "1,3",
+                      "--out", str(tmp_path / "ok")])
+    assert a.func(a) == 0
+    _, cfg, _ = load_checkpoint(tmp_path / "ok" / "checkpoint.pt")
+    assert cfg.data.seeds == (1, 3)
+
+
+def test_lambda_track_plain_option(tmp_path):
+    import pytest
+
+    from genie4d_core.errors import ConfigError
+
+    p = argparse.ArgumentParser()
+    register(p)
+    for bad in ("-1", "nan"):
+        a = p.parse_args(["semantic4d", "--config", "tiny", "--out", str(tmp_path / "x"), "--lambda-track-plain", bad])
+        with pytest.raises(ConfigError, match="--lambda-track-plain"):
+            a.func(a)
+    assert not (tmp_path / "x").exists()
+    a = p.parse_args(["semantic4d", "--config", "tiny", "--steps", "2", "--quiet", "--lambda-track-plain", "0.5",
+                      "--variant", "baseline", "--out", str(tmp_path / "ok")])
+    assert a.func(a) == 0
+    _, cfg, _ = load_checkpoint(tmp_path / "ok" / "checkpoint.pt")
+    assert cfg.loss.lambda_track_plain == 0.5
+    rows = json.loads((tmp_path / "ok" / "metrics.json").read_text())["rows"]
+    assert all(r["track_plain"] > 0 for r in rows)
+
+
 def test_cosine_schedule_is_applied_and_logged(tmp_path):
     cfg = preset_config("tiny", "baseline", steps=5, lr=1e-3, lr_schedule="cosine", lr_final_scale=0.2)
     res = train(cfg, tmp_path / "cos", progress=False)
