@@ -342,8 +342,9 @@ class Semantic4DRunner:
         return tok, sem, h, w
 
     @torch.no_grad()
-    def _pair(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int) -> PairOutput:
-        out = self.model.decode(ti, tj, h, w)
+    def _pair(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int, img_i: torch.Tensor,
+              img_j: torch.Tensor) -> PairOutput:
+        out = self.model.decode(ti, tj, h, w, img_i, img_j)
         if self.refiner is not None:
             out = self.refiner.refine_outputs(out, ti, tj)
         return out
@@ -365,7 +366,7 @@ class Semantic4DRunner:
         self.counts["references"] += 1
         ref = _Reference(kf.keyframe_id, kf.t_ns, self.epoch, prep, np.asarray(kf.T_odom_camera, float), sem, tok,
                          gh, gw, sample, label, label_conf)
-        ref.self_pair = out = self._pair(tok, tok, gh, gw)
+        ref.self_pair = out = self._pair(tok, tok, gh, gw, prep.image, prep.image)
         z = out.X_track[0, 2].numpy().ravel()
         zpos = z[z > 1e-3]
         ref.scale = self.cfg.prior_depth_m / float(np.median(zpos)) if zpos.size else 1.0
@@ -422,7 +423,7 @@ class Semantic4DRunner:
         if kf.keyframe_id == ref.keyframe_id and kf.t_ns == ref.t_ns and ref.self_pair is not None:
             out = ref.self_pair
         else:
-            out = self._pair(ref.tokens, self._tokens(prep)[0], ref.grid_h, ref.grid_w)
+            out = self._pair(ref.tokens, self._tokens(prep)[0], ref.grid_h, ref.grid_w, ref.prep.image, prep.image)
             if ref.scale_source != "depth":
                 self._vio_scale(ref, kf, prep, out)
         X = out.X_track[0].numpy().reshape(3, -1).T[ref.sample].astype(np.float64) * ref.scale

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.nn import functional as nnf
 
 from genie4d_core.errors import ConfigError
 
@@ -46,6 +47,12 @@ class ModelConfig:
     """Heads of the adapter's cross-attention (the seed uses 8)."""
     sem_channels: int = 40
     """Channels C of the frozen semantic features the adapter attends to (40 for EfficientNet-Lite0 stride 8)."""
+    pixel_head_channels: int = 0
+    """Width of the image-guided pixel refinement added to each head (0 = off: the linear per-token head alone).
+    When > 0, a small full-resolution conv net over the frame's own image and its upsampled decoder tokens adds a
+    residual to the head's points and confidence logit; its last layer is zero-initialised, so a model starts (or
+    is initialised from a checkpoint without it) exactly as the linear head. Motivation: an 8-px patch is as wide
+    as a walker at 160 x 120, and the linear unpatchify cannot draw the object's edge inside its patch."""
 
 
 def sincos_2d(h: int, w: int, dim: int, device: torch.device | None = None) -> torch.Tensor:
@@ -127,17 +134,45 @@ class SemanticInjectionAdapter(nn.Module):
         return x + self.mlp(self.n_mlp(x))
 
 
-class PointHead(nn.Module):
-    """Linear per token -> patch x patch x (3 + 1), unpatchified to points [B,3,H,W] and confidence [B,H,W] = 1+exp."""
+class PixelRefine(nn.Module):
+    """Image-guided residual of a head's raw output: image [B,3,H,W] (0..1) and decoder tokens [B, h*w, D] ->
+    [B, 4, H, W] (3 point channels + 1 confidence logit). Two 3x3 convs over the image, the tokens projected to
+    ``ch`` and upsampled bilinearly, then 3x3 conv + GELU and a zero-initialised 1x1 conv."""
 
-    def __init__(self, dim: int, patch: int) -> None:
+    def __init__(self, dim: int, ch: int) -> None:
+        super().__init__()
+        self.img = nn.Sequential(nn.Conv2d(3, ch, 3, padding=1), nn.GELU(), nn.Conv2d(ch, ch, 3, padding=1), nn.GELU())
+        self.tok = nn.Linear(dim, ch)
+        self.fuse = nn.Sequential(nn.Conv2d(2 * ch, ch, 3, padding=1), nn.GELU())
+        self.out = nn.Conv2d(ch, 4, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, image: torch.Tensor, x: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        B, _, H, W = image.shape
+        t = self.tok(x).transpose(1, 2).reshape(B, -1, h, w)
+        t = nnf.interpolate(t, size=(H, W), mode="bilinear", align_corners=False)
+        return self.out(self.fuse(torch.cat([self.img(image * 2.0 - 1.0), t], dim=1)))
+
+
+class PointHead(nn.Module):
+    """Linear per token -> patch x patch x (3 + 1), unpatchified to points [B,3,H,W] and confidence [B,H,W] = 1+exp;
+    with ``pixel_channels`` > 0 plus the image-guided residual of :class:`PixelRefine` (needs the frame's image)."""
+
+    def __init__(self, dim: int, patch: int, pixel_channels: int = 0) -> None:
         super().__init__()
         self.patch = patch
         self.proj = nn.Linear(dim, 4 * patch * patch)
+        self.pixel = PixelRefine(dim, pixel_channels) if pixel_channels > 0 else None
 
-    def forward(self, x: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, h: int, w: int, image: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         B, p = x.shape[0], self.patch
         y = self.proj(x).view(B, h, w, 4, p, p).permute(0, 3, 1, 4, 2, 5).reshape(B, 4, h * p, w * p)
+        if self.pixel is not None:
+            if image is None:
+                raise ConfigError("model: the pixel head needs the frame's image")
+            y = y + self.pixel(image, x, h, w)
         return y[:, :3], 1.0 + torch.exp(y[:, 3].clamp(max=20.0))
 
 
@@ -178,8 +213,10 @@ class PairwiseModel(nn.Module):
         self.dec_i = nn.ModuleList(DecoderBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.dec_depth))
         self.dec_j = nn.ModuleList(DecoderBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.dec_depth))
         self.norm_i, self.norm_j = nn.LayerNorm(d), nn.LayerNorm(d)
-        self.head_track = PointHead(d, p)
-        self.head_recon = PointHead(d, p)
+        if cfg.pixel_head_channels < 0:
+            raise ConfigError(f"model: pixel_head_channels must be >= 0, got {cfg.pixel_head_channels}")
+        self.head_track = PointHead(d, p, cfg.pixel_head_channels)
+        self.head_recon = PointHead(d, p, cfg.pixel_head_channels)
         nn.init.normal_(self.frame_embed, std=0.02)
 
     def encode_frame(self, image: torch.Tensor) -> tuple[torch.Tensor, int, int]:
@@ -207,12 +244,14 @@ class PairwiseModel(nn.Module):
                               f"{self.cfg.sem_channels} (ModelConfig.sem_channels)")
         return self.adapter(tokens, sem)
 
-    def decode(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int) -> PairOutput:
+    def decode(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int, img_i: torch.Tensor | None = None,
+               img_j: torch.Tensor | None = None) -> PairOutput:
+        """Decoders and heads; img_i / img_j [B,3,H,W] are needed only by a model with a pixel head."""
         xi, xj = ti + self.frame_embed[0], tj + self.frame_embed[1]
         for bi, bj in zip(self.dec_i, self.dec_j, strict=True):
             xi, xj = bi(xi, xj), bj(xj, xi)
-        X_t, c_t = self.head_track(self.norm_i(xi), h, w)
-        X_r, c_r = self.head_recon(self.norm_j(xj), h, w)
+        X_t, c_t = self.head_track(self.norm_i(xi), h, w, img_i)
+        X_r, c_r = self.head_recon(self.norm_j(xj), h, w, img_j)
         return PairOutput(X_t, c_t, X_r, c_r)
 
     def forward(self, img_i: torch.Tensor, img_j: torch.Tensor, sem_i: torch.Tensor | None = None,
@@ -221,7 +260,7 @@ class PairwiseModel(nn.Module):
         ti, h, w = self.encode_frame(img_i)
         tj, _, _ = self.encode_frame(img_j)
         fi, fj = self.inject(ti, sem_i), self.inject(tj, sem_j)
-        out = self.decode(fi, fj, h, w)
+        out = self.decode(fi, fj, h, w, img_i, img_j)
         out.F_fused_i, out.F_fused_j = fi, fj
         return out
 

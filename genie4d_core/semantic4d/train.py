@@ -37,6 +37,11 @@ seeds 2000-2001 among 0.1 / 0.5 / 2.0 (training seeds 0 and 1 of the shipped rec
 checkpoints shipped before that day used 0.1."""
 
 
+INIT_FROM_NEW_MODULES = ("adapter.", "head_track.pixel.", "head_recon.pixel.")
+"""Modules ``init_from`` may find missing in the source checkpoint: each starts as an identity (zero-initialised
+output), so the model starts exactly as the source."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything one training run depends on (stored in every checkpoint)."""
@@ -183,7 +188,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
 
     resume: a checkpoint of THIS run (model, optimizer, RNG states, step) to continue from.
     init_from: a checkpoint whose weights initialise the model (e.g. a baseline for the adapter variants: the
-    zero-initialised adapter then starts exactly at the baseline); step counting starts at 0.
+    zero-initialised adapter then starts exactly at the baseline; the same for a pixel head the source lacks); step
+    counting starts at 0.
     """
     if cfg.lr_schedule not in SCHEDULES or not 0.0 < cfg.lr_final_scale <= 1.0:
         raise ConfigError(f"lr_schedule must be one of {', '.join(SCHEDULES)} and lr_final_scale in (0, 1], got "
@@ -205,7 +211,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
     if init_from is not None:
         src = torch.load(init_from, map_location="cpu", weights_only=False)["model"]
         missing, unexpected = model.load_state_dict(src, strict=False)
-        if unexpected or any(not k.startswith("adapter.") for k in missing):
+        if unexpected or any(not k.startswith(INIT_FROM_NEW_MODULES) for k in missing):
             raise ConfigError(f"init_from {init_from}: weights do not fit this model (missing {missing[:4]}, "
                               f"unexpected {unexpected[:4]})")
     if resume is not None:

@@ -41,6 +41,10 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
         if not args.lambda_track_plain >= 0:  # also NaN
             raise ConfigError(f"--lambda-track-plain {args.lambda_track_plain}: must be >= 0")
         cfg = replace(cfg, loss=replace(cfg.loss, lambda_track_plain=args.lambda_track_plain))
+    if args.pixel_head_channels is not None:
+        if args.pixel_head_channels < 0:
+            raise ConfigError(f"--pixel-head-channels {args.pixel_head_channels}: must be >= 0 (0 = off)")
+        cfg = replace(cfg, model=replace(cfg.model, pixel_head_channels=args.pixel_head_channels))
     if args.dinov3_dir:
         cfg = replace(cfg, encoder=replace(cfg.encoder, name="dinov3", dinov3_dir=args.dinov3_dir))
         if cfg.model.use_adapter:
@@ -116,6 +120,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--lambda-track-plain", type=float,
                    help="weight of a confidence-free regression of the tracking head (default 0 = off; keeps a "
                         "gradient on pixels the model gets badly wrong, such as moving objects)")
+    p.add_argument("--pixel-head-channels", type=int, metavar="C",
+                   help="width of the image-guided full-resolution refinement of both heads (default 0 = off; "
+                        "zero-initialised, so --init-from a model without one starts exactly at that model)")
     p.add_argument("--data-seeds", metavar="SEEDS",
                    help="synthetic training sequences, e.g. 0-31 or 0,3,8 (default: the config's, 0-7 for default; "
                         "< 1000)")

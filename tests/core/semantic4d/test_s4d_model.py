@@ -62,3 +62,36 @@ def test_parameter_counts_per_module():
     assert b["adapter"] == 0 and c["adapter"] > 0 and c["encoder"] == b["encoder"]
     with pytest.raises(ConfigError):
         SemanticInjectionAdapter(36, 12, heads=8)
+
+
+def test_pixel_head_starts_exactly_as_the_linear_head_and_then_learns():
+    torch.manual_seed(0)
+    lin = PairwiseModel(ModelConfig(**{**CFG.__dict__, "use_adapter": False})).eval()
+    pix = PairwiseModel(ModelConfig(**{**CFG.__dict__, "use_adapter": False, "pixel_head_channels": 6})).eval()
+    missing, unexpected = pix.load_state_dict(lin.state_dict(), strict=False)
+    assert not unexpected and missing and all(".pixel." in k for k in missing)
+    xi, xj = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
+    with torch.no_grad():
+        a, b = lin(xi, xj), pix(xi, xj)
+    for f in ("X_track", "conf_track", "X_recon", "conf_recon"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    assert pix.parameter_counts()["heads"] > lin.parameter_counts()["heads"]
+    # its zero-init output layer gets a gradient, and once it moves the output depends on single pixels of the image
+    pix.train()
+    out = pix(xi, xj)
+    out.X_recon.square().mean().backward()
+    assert pix.head_recon.pixel.out.weight.grad.abs().sum() > 0
+    with torch.no_grad():  # once it moves, one image pixel changes the output around it only (3 convs: +-3 px)
+        r = pix.head_recon.pixel
+        r.out.weight.normal_()
+        tok = torch.rand(1, 24, 32)
+        xj2 = xj.clone()
+        xj2[0, :, 10, 20] = 1.0 - xj2[0, :, 10, 20]
+        d = (r(xj2, tok, 4, 6) - r(xj, tok, 4, 6)).abs().sum(dim=1)[0]
+    outside = torch.ones_like(d, dtype=torch.bool)
+    outside[7:14, 17:24] = False
+    assert d[10, 20] > 0 and d[outside].abs().max() == 0
+    with pytest.raises(ConfigError, match="image"):
+        pix.head_track(torch.rand(1, 24, 32), 4, 6)
+    with pytest.raises(ConfigError, match="pixel_head_channels"):
+        PairwiseModel(ModelConfig(**{**CFG.__dict__, "pixel_head_channels": -1}))
