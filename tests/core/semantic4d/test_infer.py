@@ -124,3 +124,31 @@ def test_runner_refuses_a_bad_pose_and_keeps_its_state(seq, runner_depth) -> Non
 def test_refiner_auto_reports_its_status() -> None:
     r = Semantic4DRunner(RunnerConfig(refiner="auto", labels_checkpoint="none"))
     assert "refiner" in r.refiner_status
+
+
+def test_runner_runs_a_model_with_a_pixel_head(seq, tmp_path) -> None:
+    import torch
+
+    from genie4d_core.semantic4d.evaluate import shipped_checkpoints
+    from genie4d_core.semantic4d.model import PairwiseModel
+
+    blob = torch.load(shipped_checkpoints()["adapter_semloss"], map_location="cpu", weights_only=False)
+    blob["config"]["model"]["pixel_head_channels"] = 4
+    from genie4d_core.semantic4d.train import config_from_dict
+
+    model = PairwiseModel(config_from_dict(blob["config"]).model)
+    model.load_state_dict({k: v.float() for k, v in blob["model"].items()}, strict=False)
+    torch.manual_seed(0)
+    with torch.no_grad():  # make the zero-initialised residual active, so the images matter
+        for head in (model.head_track, model.head_recon):
+            head.pixel.out.weight.normal_(std=0.05)
+    blob["model"] = model.state_dict()
+    path = tmp_path / "pixel.pt"
+    torch.save(blob, path)
+    outs = {}
+    for name, ckpt in (("plain", None), ("pixel", str(path))):
+        r = Semantic4DRunner(RunnerConfig(checkpoint=ckpt, refiner="none", labels_checkpoint="none", max_points=400))
+        outs[name] = [r.process(kf_input(seq, 4 * k, depth=True)) for k in range(2)]
+    for o in outs["pixel"]:
+        assert len(o) > 0 and np.isfinite(o.xyz_odom_m).all()
+    assert not np.allclose(outs["pixel"][1].xyz_odom_m, outs["plain"][1].xyz_odom_m)
