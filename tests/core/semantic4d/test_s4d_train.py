@@ -2,6 +2,7 @@
 import argparse
 import json
 
+import pytest
 import torch
 
 from genie4d_core.semantic4d.train import load_checkpoint, preset_config, train
@@ -76,44 +77,31 @@ def test_lambda_sem_option(tmp_path):
     assert cfg.loss.lambda_sem == 0.5 and cfg.model.use_adapter
 
 
-def test_data_seeds_option(tmp_path):
-    import pytest
+NEW_OPTIONS = [  # flag, refused values, an accepted value, its check on the checkpoint's config
+    ("--data-seeds", ("1000", "x-2"), "1,3", lambda c: c.data.seeds == (1, 3)),
+    ("--lambda-track-plain", ("-1", "nan"), "0.5", lambda c: c.loss.lambda_track_plain == 0.5),
+    ("--pixel-head-channels", ("-2",), "4", lambda c: c.model.pixel_head_channels == 4),
+]
 
+
+@pytest.mark.parametrize(("flag", "bad_values", "good", "check"), NEW_OPTIONS, ids=[o[0] for o in NEW_OPTIONS])
+def test_training_options_are_refused_or_applied(tmp_path, flag, bad_values, good, check):
     from genie4d_core.errors import ConfigError
 
     p = argparse.ArgumentParser()
     register(p)
-    for bad in ("1000", "x-2"):
-        a = p.parse_args(["semantic4d", "--config", "tiny", "--out", str(tmp_path / "x"), "--data-seeds", bad])
-        with pytest.raises(ConfigError, match="--data-seeds"):
+    for bad in bad_values:
+        a = p.parse_args(["semantic4d", "--config", "tiny", "--out", str(tmp_path / "x"), flag, bad])
+        with pytest.raises(ConfigError, match=flag):
             a.func(a)
     assert not (tmp_path / "x").exists()
-    a = p.parse_args(["semantic4d", "--config", "tiny", "--steps", "1", "--quiet", "--data-seeds", "1,3",
+    a = p.parse_args(["semantic4d", "--config", "tiny", "--steps", "2", "--quiet", "--variant", "baseline", flag, good,
                       "--out", str(tmp_path / "ok")])
     assert a.func(a) == 0
     _, cfg, _ = load_checkpoint(tmp_path / "ok" / "checkpoint.pt")
-    assert cfg.data.seeds == (1, 3)
-
-
-def test_lambda_track_plain_option(tmp_path):
-    import pytest
-
-    from genie4d_core.errors import ConfigError
-
-    p = argparse.ArgumentParser()
-    register(p)
-    for bad in ("-1", "nan"):
-        a = p.parse_args(["semantic4d", "--config", "tiny", "--out", str(tmp_path / "x"), "--lambda-track-plain", bad])
-        with pytest.raises(ConfigError, match="--lambda-track-plain"):
-            a.func(a)
-    assert not (tmp_path / "x").exists()
-    a = p.parse_args(["semantic4d", "--config", "tiny", "--steps", "2", "--quiet", "--lambda-track-plain", "0.5",
-                      "--variant", "baseline", "--out", str(tmp_path / "ok")])
-    assert a.func(a) == 0
-    _, cfg, _ = load_checkpoint(tmp_path / "ok" / "checkpoint.pt")
-    assert cfg.loss.lambda_track_plain == 0.5
+    assert check(cfg)
     rows = json.loads((tmp_path / "ok" / "metrics.json").read_text())["rows"]
-    assert all(r["track_plain"] > 0 for r in rows)
+    assert all((r["track_plain"] > 0) == (flag == "--lambda-track-plain") for r in rows)
 
 
 def test_cosine_schedule_is_applied_and_logged(tmp_path):
