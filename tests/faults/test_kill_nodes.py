@@ -64,7 +64,11 @@ def test_kill_vio_mid_replay(ros_env, tmp_path) -> None:
 def test_kill_recorder_leaves_a_readable_recording(ros_env, tmp_path) -> None:
     launcher = graph(tmp_path, ros_env)
     thread = start(launcher)
-    time.sleep(5.0)
+    rec = tmp_path / "recording.mcap"
+    deadline = time.monotonic() + 60  # data flows once every node is up: later on a slow machine than a fixed wait
+    while time.monotonic() < deadline and (rec.stat().st_size if rec.exists() else 0) < 256 * 1024:
+        time.sleep(0.1)
+    time.sleep(3.0)  # a few seconds of replay recorded (the old fixed 5 s wait found an empty file on a slow CPU)
     os.kill(launcher.running["recorder"].proc.pid, signal.SIGKILL)
     thread.join(timeout=120)
     assert any("recorder crashed (exit -9)" in e for e in launcher.events)
