@@ -282,11 +282,22 @@ class PairwiseModel(nn.Module):
         return counts
 
 
+ZERO_INIT_MODULES = ("adapter.", "head_track.pixel.", "head_recon.pixel.")
+"""State-dict prefixes of the modules that start as identities (zero-initialised outputs): a source state without
+them loads into a model that has them, and the model then starts exactly as the source."""
+
+
+def load_state_with_new_modules(model: PairwiseModel, state: dict, what: str = "source state") -> None:
+    """Load ``state`` into ``model``, leaving only ``ZERO_INIT_MODULES`` at their initial weights; ConfigError
+    (naming ``what``) for any other missing or unexpected key."""
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or any(not k.startswith(ZERO_INIT_MODULES) for k in missing):
+        raise ConfigError(f"{what}: weights do not fit this model (missing {missing[:4]}, unexpected {unexpected[:4]})")
+
+
 def load_baseline_into_adapter(adapter_model: PairwiseModel, baseline_state: dict) -> None:
     """Copy a baseline (no-adapter) state dict into an adapter model; the adapter keeps its (zero-init) weights."""
-    missing, unexpected = adapter_model.load_state_dict(baseline_state, strict=False)
-    if unexpected or any(not k.startswith("adapter.") for k in missing):
-        raise ConfigError(f"baseline state does not match the model: missing {missing}, unexpected {unexpected}")
+    load_state_with_new_modules(adapter_model, baseline_state, "baseline state")
 
 
 def count_to_text(n: int) -> str:

@@ -26,7 +26,7 @@ from genie4d_core.lr_schedule import SCHEDULES, scheduled_lr
 from genie4d_core.semantic4d.data import DataConfig, PairSampler, collate
 from genie4d_core.semantic4d.encoders import EncoderConfig, FeatureCache, build_encoder
 from genie4d_core.semantic4d.losses import LossConfig, pair_loss
-from genie4d_core.semantic4d.model import ModelConfig, PairwiseModel
+from genie4d_core.semantic4d.model import ModelConfig, PairwiseModel, load_state_with_new_modules
 
 VARIANTS = ("baseline", "adapter", "adapter_semloss")
 SEM_CHANNELS = {"efficientnet-lite0": {8: 40, 16: 112}}
@@ -35,11 +35,6 @@ LAMBDA_SEM = 2.0
 seeds 2000-2001 among 0.1 / 0.5 / 2.0 (training seeds 0 and 1 of the shipped recipe): mean APD@0.3 61.25 / 61.36 /
 61.45 % (the adapter alone 61.26 %) and APD@0.3 on moving points 3.2 / 3.5 / 4.7 % (adapter 3.1 %); the
 checkpoints shipped before that day used 0.1."""
-
-
-INIT_FROM_NEW_MODULES = ("adapter.", "head_track.pixel.", "head_recon.pixel.")
-"""Modules ``init_from`` may find missing in the source checkpoint: each starts as an identity (zero-initialised
-output), so the model starts exactly as the source."""
 
 
 @dataclass(frozen=True)
@@ -210,10 +205,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
     step0, rows, wall0 = 0, [], 0.0
     if init_from is not None:
         src = torch.load(init_from, map_location="cpu", weights_only=False)["model"]
-        missing, unexpected = model.load_state_dict(src, strict=False)
-        if unexpected or any(not k.startswith(INIT_FROM_NEW_MODULES) for k in missing):
-            raise ConfigError(f"init_from {init_from}: weights do not fit this model (missing {missing[:4]}, "
-                              f"unexpected {unexpected[:4]})")
+        load_state_with_new_modules(model, src, f"init_from {init_from}")
     if resume is not None:
         blob = torch.load(resume, map_location="cpu", weights_only=False)
         model.load_state_dict(blob["model"])
