@@ -281,6 +281,8 @@ def module_exists(name: str) -> bool:
 STAGES: tuple[Stage, ...] = (
     Stage("apd", "3D point tracking APD (classical baseline, model variants)", "#7",
           "genie4d_core.semantic4d.evaluate:evaluate_tracking"),
+    Stage("apd_depth", "Static-track APD@0.3 by reference depth (classical baseline, model variants)", "#7",
+          "genie4d_core.semantic4d.evaluate:evaluate_tracking_by_depth"),
     Stage("chamfer", "Dense reconstruction Chamfer distance", "#7",
           "genie4d_core.semantic4d.evaluate:evaluate_reconstruction"),
     Stage("ablation", "Ablation (semantic encoder, Semantic Injection Adapter, semantic loss, diffusion refiner)",

@@ -18,6 +18,7 @@ Metrics follow ``shared/reference/METRICS.md`` (St4RTrack protocol):
 """
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from dataclasses import dataclass
@@ -33,6 +34,16 @@ from genie4d_core.semantic4d.data import SequenceFrames, clip_frames, collate
 APD_THRESHOLDS_M = (0.1, 0.3, 0.5, 1.0)
 DYNAMIC_MOTION_M = 0.01
 CHAMFER_CLIP_M = 0.5
+DEPTH_BINS_M = (0.0, 4.0, 8.0, 12.0, float("inf"))
+"""Edges of the reference-depth bins of the APD breakdown [m] (:func:`apd_metrics` ``depth_m``)."""
+DEPTH_BREAKDOWN_FIELDS = ("share", "apd_0.1", "apd_0.3", "epe_m")
+
+
+def depth_bin_labels(edges_m: tuple[float, ...] = DEPTH_BINS_M) -> list[str]:
+    """``["0-4m", "4-8m", ..., "12m+"]`` for the bins between consecutive edges."""
+    if len(edges_m) < 2 or any(not b > a for a, b in itertools.pairwise(edges_m)):
+        raise ConfigError(f"depth bins: need at least two strictly increasing edges, got {edges_m}")
+    return [f"{a:g}m+" if np.isinf(b) else f"{a:g}-{b:g}m" for a, b in itertools.pairwise(edges_m)]
 
 
 def align_points(pred: np.ndarray, gt: np.ndarray, align: str = "sim3") -> tuple[np.ndarray, float]:
@@ -49,11 +60,16 @@ def align_points(pred: np.ndarray, gt: np.ndarray, align: str = "sim3") -> tuple
 
 
 def apd_metrics(pred: np.ndarray, gt: np.ndarray, *, align: str = "sim3", dynamic: np.ndarray | None = None,
-                thresholds: tuple[float, ...] = APD_THRESHOLDS_M) -> dict[str, float]:
+                thresholds: tuple[float, ...] = APD_THRESHOLDS_M, depth_m: np.ndarray | None = None,
+                depth_bins_m: tuple[float, ...] = DEPTH_BINS_M) -> dict[str, float]:
     """pred, gt: (T, N, 3) tracks [m]; dynamic: (N,) bool (default: summed gt motion > 0.01 m).
 
     Returns apd_<δ> (percent) for each δ, apd_mean, epe_m, scale, n_points and the same ``*_dynamic`` over the
-    dynamic tracks (alignment from all points; NaN where there are none)."""
+    dynamic tracks (alignment from all points; NaN where there are none).
+
+    depth_m: optional (N,) reference-frame depth of each track [m]. Then, for the STATIC tracks of each bin between
+    the ``depth_bins_m`` edges (label L from :func:`depth_bin_labels`), ``share_L`` (percent of all N tracks),
+    ``apd_0.1_L``, ``apd_0.3_L`` and ``epe_m_L`` (NaN for an empty bin), from the same alignment."""
     pred, gt = np.asarray(pred, float), np.asarray(gt, float)
     if pred.ndim != 3 or pred.shape[-1] != 3 or pred.shape != gt.shape:
         raise ConfigError(f"apd_metrics: pred and gt must both be (T, N, 3), got {pred.shape} and {gt.shape}")
@@ -75,6 +91,29 @@ def apd_metrics(pred: np.ndarray, gt: np.ndarray, *, align: str = "sim3", dynami
     fill(err, "")
     fill(err[:, dynamic], "_dynamic")
     out["n_dynamic_tracks"] = float(np.sum(dynamic))
+    if depth_m is not None:
+        depth_m = np.asarray(depth_m, float)
+        if depth_m.shape != (N,):
+            raise ConfigError(f"apd_metrics: depth_m must be ({N},), got {depth_m.shape}")
+        for (lo, hi), label in zip(itertools.pairwise(depth_bins_m), depth_bin_labels(depth_bins_m), strict=True):
+            e = err[:, (depth_m >= lo) & (depth_m < hi) & ~dynamic]
+            out[f"share_{label}"] = 100.0 * e.shape[1] / max(N, 1)
+            for d in (0.1, 0.3):
+                out[f"apd_{d:.1f}_{label}"] = 100.0 * float(np.mean(e <= d)) if e.size else float("nan")
+            out[f"epe_m_{label}"] = float(np.mean(e)) if e.size else float("nan")
+    return out
+
+
+def depth_breakdown(result: dict, edges_m: tuple[float, ...] = DEPTH_BINS_M) -> dict:
+    """The static-track APD of every variant per reference-depth bin, from an :func:`evaluate_semantic4d` result:
+    ``{"bins": [label], "edges_m": [...], "variants": {name: {field: [value per bin]}}}`` with the fields of
+    ``DEPTH_BREAKDOWN_FIELDS`` (share = percent of the query tracks that are static and in the bin); variants
+    evaluated without ``depth_m`` are left out."""
+    labels = depth_bin_labels(edges_m)
+    out: dict = {"bins": labels, "edges_m": [None if np.isinf(e) else e for e in edges_m], "variants": {}}
+    for name, m in result["variants"].items():
+        if all(f"share_{b}" in m for b in labels):
+            out["variants"][name] = {f: [m[f"{f}_{b}"] for b in labels] for f in DEPTH_BREAKDOWN_FIELDS}
     return out
 
 
@@ -307,8 +346,14 @@ class EvalConfig:
 
 
 def _merge(ms: list[dict[str, float]]) -> dict[str, float]:
-    keys = ms[0].keys()
-    return {k: float(np.nanmean([m[k] for m in ms])) for k in keys}
+    """Mean over clips of every key, ignoring NaN (a clip without dynamic tracks or without points in a depth bin);
+    NaN where every clip is NaN."""
+    out = {}
+    for k in ms[0]:
+        v = np.array([m[k] for m in ms], float)
+        v = v[~np.isnan(v)]
+        out[k] = float(v.mean()) if v.size else float("nan")
+    return out
 
 
 REFINER_STEPS = (1, 2, 5, 10)
@@ -354,7 +399,7 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
     base_lat: list[float] = []
 
     def metrics(pr: ClipPrediction, gt: dict, uv: np.ndarray, g: np.ndarray) -> dict[str, float]:
-        m = apd_metrics(sample_at(pr.track, uv), g)
+        m = apd_metrics(sample_at(pr.track, uv), g, depth_m=g[0, :, 2])
         ch = recon_chamfer(pr.recon, gt["recon"], gt["valid_j"])
         m["chamfer_cm"] = 100.0 * ch["chamfer_m"]
         m["chamfer_accuracy_cm"] = 100.0 * ch["accuracy_m"]
@@ -370,7 +415,8 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
             g = sample_at(gt["track"], uv)
             px = klt_pixel_tracks(frames, clip, uv) if with_classical else None
             if with_classical:
-                per["classical"].append(apd_metrics(klt_tracks(frames, clip, uv, pixel_tracks=px), g))
+                per["classical"].append(apd_metrics(klt_tracks(frames, clip, uv, pixel_tracks=px), g,
+                                                    depth_m=g[0, :, 2]))
             model_recon = None  # the full model's reconstruction head (refined when the refiner is used)
             for name, r in runners.items():
                 outs, busy = r.coarse(frames, clip)
@@ -394,7 +440,8 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
                         model_recon = pr.recon
             if with_classical and model_recon is not None:
                 per["classical_model_depth"].append(
-                    apd_metrics(klt_tracks(frames, clip, uv, recon=model_recon, pixel_tracks=px), g))
+                    apd_metrics(klt_tracks(frames, clip, uv, recon=model_recon, pixel_tracks=px), g,
+                                depth_m=g[0, :, 2]))
     variants = {n: _merge(ms) for n, ms in per.items() if ms}
     runtime = {n: {"ms_per_frame": 1000.0 * float(np.mean(v)), "parameters": params[n]} for n, v in lat.items() if v}
     refiner_info: dict = {"used": ref is not None, "note": note}
@@ -419,15 +466,17 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
                            "change_percent": 100.0 * (f["chamfer_cm"] / w["chamfer_cm"] - 1.0)},
             "apd_0.3": {"w/o Diffusion": w["apd_0.3"], "Full": f["apd_0.3"]},
             "apd_mean": {"w/o Diffusion": w["apd_mean"], "Full": f["apd_mean"]}})
-    return {"variants": variants, "runtime": runtime, "refiner": refiner_info,
-            "benchmark": {"preset": cfg.preset, "seeds": list(cfg.seeds), "clips": [list(c) for c in cfg.clips],
-                          "clip_len": cfg.clip_len, "query_step": cfg.query_step,
-                          "resolution_scale": cfg.resolution_scale, "alignment": "Sim(3) Umeyama over all T*N",
-                          "apd_unit": "percent", "classical": "KLT (OpenCV pyramidal LK, chained) lifted with "
-                                                              "ground-truth depth and poses",
-                          "classical_model_depth": f"the same KLT tracks lifted with the reconstruction head of "
-                                                   f"{'full' if ref is not None else full_base} (the model's depth "
-                                                   f"and camera motion)"}}
+    bench = {"preset": cfg.preset, "seeds": list(cfg.seeds), "clips": [list(c) for c in cfg.clips],
+             "clip_len": cfg.clip_len, "query_step": cfg.query_step, "resolution_scale": cfg.resolution_scale,
+             "alignment": "Sim(3) Umeyama over all T*N", "apd_unit": "percent",
+             "classical": "KLT (OpenCV pyramidal LK, chained) lifted with ground-truth depth and poses",
+             "classical_model_depth": f"the same KLT tracks lifted with the reconstruction head of "
+                                      f"{'full' if ref is not None else full_base} (the model's depth and camera "
+                                      f"motion)",
+             "depth_breakdown": "static query tracks binned by their ground-truth depth in the reference frame"}
+    result = {"variants": variants, "runtime": runtime, "refiner": refiner_info, "benchmark": bench}
+    result["depth_breakdown"] = depth_breakdown(result)
+    return result
 
 
 def refiner_curve_figure(result: dict, path: str | Path) -> Path | None:
@@ -463,6 +512,43 @@ def refiner_curve_figure(result: dict, path: str | Path) -> Path | None:
     a2.set_xticks(K, [str(k) for k in K])
     a2.legend(fontsize=8)
     fig.suptitle("Diffusion refiner: accuracy and latency vs K (held-out synthetic clips)")
+    fig.tight_layout()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def depth_breakdown_figure(result: dict, path: str | Path, field: str = "apd_0.3") -> Path | None:
+    """PNG: ``field`` (APD@δ [%] or EPE [m]) of the static query tracks per reference-depth bin, one bar per variant,
+    with each bin's share of the tracks in its label. None when the result has no breakdown."""
+    bd = result.get("depth_breakdown") or depth_breakdown(result)
+    if not bd["variants"]:
+        return None
+    if field not in DEPTH_BREAKDOWN_FIELDS or field == "share":
+        raise ConfigError(f"depth breakdown figure: field must be one of {DEPTH_BREAKDOWN_FIELDS[1:]}, got {field!r}")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n, _ in VARIANT_ROWS if n in bd["variants"]] + \
+        [n for n in bd["variants"] if n not in dict(VARIANT_ROWS)]
+    share = next(iter(bd["variants"].values()))["share"]
+    x = np.arange(len(bd["bins"]))
+    w = 0.8 / len(names)
+    fig, ax = plt.subplots(figsize=(10, 3.6))
+    for k, n in enumerate(names):
+        vals = np.array(bd["variants"][n][field], float)
+        ax.bar(x - 0.4 + (k + 0.5) * w, np.nan_to_num(vals), w, label=n,
+               hatch="//" if n.startswith("classical") else None)
+    ax.set_xticks(x, [f"{b}\n({s:.0f} % of tracks)" for b, s in zip(bd["bins"], share, strict=True)])
+    ax.set_xlabel("ground-truth depth of the query point in the reference frame")
+    ax.set_ylabel("EPE [m]" if field == "epe_m" else f"APD@{field[4:]} [%] (static tracks)")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    b = result["benchmark"]
+    ax.set_title(f"Static-track accuracy by depth (synthetic {b['preset']}, seeds {', '.join(map(str, b['seeds']))})")
     fig.tight_layout()
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -541,6 +627,24 @@ def evaluate_tracking(ctx):
                   ["apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic"],
                   {c: ".1f" for c in ("APD@0.1 %", "APD@0.3 %", "APD@0.5 %", "APD mean %", "APD@0.3 dyn %")}
                   | {"EPE m": ".3f"})
+
+
+def evaluate_tracking_by_depth(ctx):
+    """Suite stage ``apd_depth``: APD@0.3 of the static tracks per reference-depth bin and variant (+ PNG)."""
+    labels = depth_bin_labels()
+    t = _table(ctx, "apd_depth", "Static-track APD@0.3 by reference depth (classical baseline, model variants)",
+               ["variant", *[f"APD@0.3 {b} %" for b in labels]], [f"apd_0.3_{b}" for b in labels],
+               {f"APD@0.3 {b} %": ".1f" for b in labels})
+    bd = _suite_result(ctx)["depth_breakdown"]
+    if bd["variants"]:
+        share = next(iter(bd["variants"].values()))["share"]
+        t.meta["notes"] += (". Static query tracks binned by their ground-truth depth in the reference frame; share "
+                            "of all query tracks per bin: " + ", ".join(f"{b} {s:.0f} %" for b, s in
+                                                                       zip(labels, share, strict=True)))
+        png = "apd_by_depth.png"
+        depth_breakdown_figure(_suite_result(ctx), Path(ctx.out_dir) / png)
+        t.figures = [png]
+    return t
 
 
 def evaluate_reconstruction(ctx):

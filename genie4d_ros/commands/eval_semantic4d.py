@@ -4,6 +4,7 @@
     genie4d eval semantic4d --checkpoint adapter_semloss=runs/s4d/checkpoint.pt
     genie4d eval semantic4d --no-refiner                 # without the diffusion refiner (no "full" variant)
     genie4d eval semantic4d --refiner runs/refiner/checkpoint.pt --refiner-steps 1 2 5 10 --png out/refiner.png
+    genie4d eval semantic4d --depth-png out/apd_by_depth.png  # static-track APD@0.3 per reference-depth bin
 
 Without ``--checkpoint`` the variants shipped in ``genie4d_core/semantic4d/checkpoints/`` are evaluated. Only
 synthetic presets are supported as ``--source`` (dense ground truth is needed); a path is rejected.
@@ -55,6 +56,17 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
             print(f"wrote {refiner_curve_figure(res, args.png)}")
     else:
         print(f"diffusion refiner: {info['note']}")
+    bd = res["depth_breakdown"]
+    if bd["variants"]:
+        print("static tracks by reference depth: APD@0.3 % (share of tracks %)")
+        print(f"{'variant':<23}" + "".join(f"{b:>17}" for b in bd["bins"]))
+        for name, v in bd["variants"].items():
+            print(f"{name:<23}" + "".join(f"{a:>10.1f} ({s:>4.1f})" for a, s in zip(v["apd_0.3"], v["share"],
+                                                                                    strict=True)))
+        if args.depth_png:
+            from genie4d_core.semantic4d.evaluate import depth_breakdown_figure
+
+            print(f"wrote {depth_breakdown_figure(res, args.depth_png)}")
     if args.json:
         print(f"wrote {write_json(res, args.json)}")
     else:
@@ -75,4 +87,6 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--refiner-steps", type=int, nargs="+", default=[1, 2, 5, 10], metavar="K",
                         help="refiner step counts of the accuracy/latency curve (default 1 2 5 10)")
     parser.add_argument("--png", help="save the refiner accuracy/latency-vs-K curve here")
+    parser.add_argument("--depth-png", metavar="PNG",
+                        help="save the static-track APD@0.3 per reference-depth bin of every variant here")
     parser.set_defaults(func=cmd_eval_semantic4d)

@@ -8,6 +8,7 @@ from genie4d_core.semantic4d.data import SequenceFrames, clip_frames
 from genie4d_core.semantic4d.evaluate import (
     apd_metrics,
     chamfer,
+    depth_bin_labels,
     ground_truth_clip,
     klt_pixel_tracks,
     klt_tracks,
@@ -48,6 +49,33 @@ def test_apd_sim3_alignment_removes_a_similarity_and_dynamic_subset():
     assert apd_metrics(pred, gt, align="none")["apd_1.0"] < 50
     with pytest.raises(ConfigError):
         apd_metrics(pred[:, :, :2], gt)
+
+
+def test_apd_by_reference_depth_known_answer():
+    # 5 tracks at reference depths 1, 3, 5, 15 m (static) and 2 m (moving); no track between 8 and 12 m
+    z = np.array([1.0, 3.0, 5.0, 15.0, 2.0])
+    gt = np.zeros((2, 5, 3))
+    gt[:, :, 2] = z
+    gt[1, 4, 0] = 1.0  # the 2 m track moves
+    pred = gt.copy()
+    pred[0, 0, 0] += 0.05
+    pred[1, 0, 0] += 0.2
+    pred[:, 2, 0] += 0.5
+    pred[:, 3, 0] += 0.2
+    pred[:, 4, 0] += 3.0
+    m = apd_metrics(pred, gt, align="none", depth_m=z)
+    assert depth_bin_labels() == ["0-4m", "4-8m", "8-12m", "12m+"]
+    assert [m[f"share_{b}"] for b in depth_bin_labels()] == pytest.approx([40.0, 20.0, 0.0, 20.0])
+    assert m["apd_0.1_0-4m"] == pytest.approx(75.0) and m["apd_0.3_0-4m"] == pytest.approx(100.0)
+    assert m["epe_m_0-4m"] == pytest.approx(0.25 / 4)  # the moving 2 m track is not in the bin
+    assert m["apd_0.3_4-8m"] == 0.0 and m["epe_m_4-8m"] == pytest.approx(0.5)
+    assert np.isnan(m["apd_0.3_8-12m"]) and np.isnan(m["epe_m_8-12m"])
+    assert m["apd_0.1_12m+"] == 0.0 and m["apd_0.3_12m+"] == pytest.approx(100.0)
+    assert "share_0-4m" not in apd_metrics(pred, gt, align="none")
+    with pytest.raises(ConfigError):
+        apd_metrics(pred, gt, depth_m=z[:4])
+    with pytest.raises(ConfigError):
+        depth_bin_labels((0.0, 4.0, 4.0))
 
 
 def test_chamfer_known_answer_with_clip():
@@ -101,11 +129,22 @@ def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
             assert k in m
     assert "chamfer_cm" in res["variants"]["baseline"] and "chamfer_cm" not in res["variants"]["classical"]
     assert res["runtime"]["adapter_semloss"]["parameters"]["adapter"] > 0
+    bd = res["depth_breakdown"]
+    assert bd["bins"] == depth_bin_labels() and set(bd["variants"]) == set(res["variants"])
+    for v in bd["variants"].values():
+        assert len(v["apd_0.3"]) == len(bd["bins"]) and 0.0 < sum(v["share"]) <= 100.0 + 1e-9
+    assert bd["variants"]["classical"]["share"] == bd["variants"]["baseline"]["share"]  # the same query tracks
+    from genie4d_core.semantic4d.evaluate import depth_breakdown_figure
+
+    assert depth_breakdown_figure(res, tmp_path / "depth.png").stat().st_size > 10_000
+    with pytest.raises(ConfigError):
+        depth_breakdown_figure(res, tmp_path / "x.png", field="share")
     json.dumps(res)
     p = argparse.ArgumentParser()
     register(p)
-    a = p.parse_args(["--seed", "1000", "--checkpoint", f"baseline={ck['baseline']}", "--json", "x.json"])
-    assert a.seed == [1000] and a.func
+    a = p.parse_args(["--seed", "1000", "--checkpoint", f"baseline={ck['baseline']}", "--json", "x.json",
+                      "--depth-png", "d.png"])
+    assert a.seed == [1000] and a.func and a.depth_png == "d.png"
     s = measure_scaling(lengths=(2, 4), global_lengths=(2,), hw=(48, 64))
     assert set(s["pairwise_ms_per_frame"]) == {"2", "4"} and "2" in s["global_ms_per_frame"]
 
@@ -120,9 +159,14 @@ def test_shipped_checkpoints_and_suite_tables(tmp_path):
     cfg = ev.EvalConfig(seeds=(1000,), clip_len=4, clips=((0, 3),), query_step=16)
     ctx = SuiteContext(out_dir=tmp_path)
     ctx.cache["semantic4d_eval"] = ev.evaluate_semantic4d(ck, cfg)
-    for fn in (ev.evaluate_tracking, ev.evaluate_reconstruction, ev.evaluate_ablation):
+    for fn in (ev.evaluate_tracking, ev.evaluate_tracking_by_depth, ev.evaluate_reconstruction,
+               ev.evaluate_ablation):
         t = fn(ctx)
         assert isinstance(t, Table) and t.status == "ok" and t.rows
         assert all(len(r) == len(t.columns) for r in t.rows)
+    t = ev.evaluate_tracking_by_depth(ctx)
+    assert t.figures == ["apd_by_depth.png"] and (tmp_path / "apd_by_depth.png").stat().st_size > 10_000
+    assert "share of all query tracks per bin" in t.meta["notes"]
+    assert [r[0] for r in t.rows][:1] == ["classical: KLT + ground-truth depth and poses"]
     m = ctx.cache["semantic4d_eval"]["variants"]["adapter_semloss"]
     assert 0.0 <= m["apd_0.3"] <= 100.0 and m["chamfer_cm"] > 0

@@ -123,7 +123,7 @@ def test_report_json_and_eval_vio_agree_on_a_short_sequence(tmp_path) -> None:
         for field in ("machine", "data", "alignment", "command"):
             assert t["meta"].get(field), (key, field)
     # landed with issues #7 (apd, chamfer, ablation, latency), #8 (refiner) and #9 (world_model)
-    for key in ("apd", "chamfer", "ablation", "latency", "refiner", "world_model"):
+    for key in ("apd", "apd_depth", "chamfer", "ablation", "latency", "refiner", "world_model"):
         assert results["tables"][key]["status"] == "ok", (key, results["tables"][key].get("reason"))
     assert not cells.na, f"tables not available: {cells.na}"
     assert "genie4d eval all --seed-list 1000 --duration 3" in html
