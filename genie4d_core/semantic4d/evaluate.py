@@ -69,7 +69,10 @@ def apd_metrics(pred: np.ndarray, gt: np.ndarray, *, align: str = "sim3", dynami
 
     depth_m: optional (N,) reference-frame depth of each track [m]. Then, for the STATIC tracks of each bin between
     the ``depth_bins_m`` edges (label L from :func:`depth_bin_labels`), ``share_L`` (percent of all N tracks),
-    ``apd_0.1_L``, ``apd_0.3_L`` and ``epe_m_L`` (NaN for an empty bin), from the same alignment."""
+    ``apd_0.1_L``, ``apd_0.3_L`` and ``epe_m_L`` (NaN for an empty bin), from the same alignment.
+
+    Also the decomposition of the static tracks' error (:func:`static_error_decomposition`) and the reference-pair
+    control (:func:`static_hold_apd`), keys ``static_*``."""
     pred, gt = np.asarray(pred, float), np.asarray(gt, float)
     if pred.ndim != 3 or pred.shape[-1] != 3 or pred.shape != gt.shape:
         raise ConfigError(f"apd_metrics: pred and gt must both be (T, N, 3), got {pred.shape} and {gt.shape}")
@@ -101,7 +104,51 @@ def apd_metrics(pred: np.ndarray, gt: np.ndarray, *, align: str = "sim3", dynami
             for d in (0.1, 0.3):
                 out[f"apd_{d:.1f}_{label}"] = 100.0 * float(np.mean(e <= d)) if e.size else float("nan")
             out[f"epe_m_{label}"] = float(np.mean(e)) if e.size else float("nan")
+    out.update(static_error_decomposition(flat.reshape(T, N, 3), gt, ~dynamic))
+    out.update(static_hold_apd(pred, gt, ~dynamic, align))
     return out
+
+
+def static_error_decomposition(pred_aligned: np.ndarray, gt: np.ndarray, static: np.ndarray) -> dict[str, float]:
+    """Where the error of the static tracks is. pred_aligned, gt: (T, N, 3) in the reference camera frame [m]
+    (already aligned); static: (N,) bool. Returns, as means over the static tracks [m]:
+
+    - ``static_error_m``: mean error norm (the static EPE);
+    - ``static_bias_m``: norm of each track's mean error over the T frames (what every pair gets wrong the same way);
+    - ``static_spread_m``: RMS of each track's error about that mean (what changes from pair to pair);
+    - ``static_along_ray_m`` / ``static_across_ray_m``: the error's component along the viewing ray of the
+      ground-truth reference point (depth) and its norm across it.
+
+    NaN without static tracks."""
+    e = (np.asarray(pred_aligned, float) - np.asarray(gt, float))[:, static]  # (T, Ns, 3)
+    keys = ("static_error_m", "static_bias_m", "static_spread_m", "static_along_ray_m", "static_across_ray_m")
+    if e.size == 0:
+        return dict.fromkeys(keys, float("nan"))
+    bias = e.mean(axis=0)
+    spread = np.sqrt(np.sum((e - bias) ** 2, axis=2).mean(axis=0))
+    ray = gt[0, static] / np.maximum(np.linalg.norm(gt[0, static], axis=1, keepdims=True), 1e-12)
+    along = np.sum(e * ray, axis=2)
+    across = np.linalg.norm(e - along[..., None] * ray, axis=2)
+    vals = (np.linalg.norm(e, axis=2).mean(), np.linalg.norm(bias, axis=1).mean(), spread.mean(),
+            np.abs(along).mean(), across.mean())
+    return {k: float(v) for k, v in zip(keys, vals, strict=True)}
+
+
+def static_hold_apd(pred: np.ndarray, gt: np.ndarray, static: np.ndarray, align: str = "sim3") -> dict[str, float]:
+    """The reference-pair control of the static tracks, each aligned on the static tracks alone:
+    ``static_apd_0.3`` [%] of the prediction, and ``static_hold_apd_0.3`` of the prediction with every frame replaced
+    by the reference frame's (each track held where the pair (0, 0) puts it). Equal when the pairs (0, j > 0) add
+    nothing to the static geometry (no use of parallax). NaN without static tracks."""
+    if not np.any(static):
+        return {"static_apd_0.3": float("nan"), "static_hold_apd_0.3": float("nan")}
+    g = gt[:, static]
+
+    def apd(p: np.ndarray) -> float:
+        a, _ = align_points(p.reshape(-1, 3), g.reshape(-1, 3), align)
+        return 100.0 * float(np.mean(np.linalg.norm(a.reshape(g.shape) - g, axis=2) <= 0.3))
+
+    return {"static_apd_0.3": apd(pred[:, static]),
+            "static_hold_apd_0.3": apd(np.broadcast_to(pred[:1, static], g.shape))}
 
 
 def depth_breakdown(result: dict, edges_m: tuple[float, ...] = DEPTH_BINS_M) -> dict:

@@ -6,6 +6,9 @@
     genie4d eval semantic4d --refiner runs/refiner/checkpoint.pt --refiner-steps 1 2 5 10 --png out/refiner.png
     genie4d eval semantic4d --depth-png out/apd_by_depth.png  # static-track APD@0.3 per reference-depth bin
 
+It also prints where the static tracks' error is: bias over the clip vs pair-to-pair spread, along vs across the
+viewing ray, and the APD@0.3 with every frame held at the reference pair (0, 0) (equal = no use of parallax).
+
 Without ``--checkpoint`` the variants shipped in ``genie4d_core/semantic4d/checkpoints/`` are evaluated. Only
 synthetic presets are supported as ``--source`` (dense ground truth is needed); a path is rejected.
 """
@@ -67,6 +70,13 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
             from genie4d_core.semantic4d.evaluate import depth_breakdown_figure
 
             print(f"wrote {depth_breakdown_figure(res, args.depth_png)}")
+    print("static tracks: error = per-track bias over the clip + pair-to-pair spread [m], along / across the ray "
+          "[m]; APD@0.3 % of the prediction and of every frame held at the reference pair (0, 0)")
+    print(f"{'variant':<23}{'error':>8}{'bias':>8}{'spread':>8}{'along':>8}{'across':>8}{'APD@0.3':>9}{'held':>7}")
+    for name, m in res["variants"].items():
+        print(f"{name:<23}" + "".join(f"{m['static_' + k]:>8.3f}" for k in ("error_m", "bias_m", "spread_m",
+                                                                            "along_ray_m", "across_ray_m"))
+              + f"{m['static_apd_0.3']:>9.1f}{m['static_hold_apd_0.3']:>7.1f}")
     if args.json:
         print(f"wrote {write_json(res, args.json)}")
     else:

@@ -14,6 +14,8 @@ from genie4d_core.semantic4d.evaluate import (
     klt_tracks,
     query_pixels,
     sample_at,
+    static_error_decomposition,
+    static_hold_apd,
 )
 
 
@@ -50,6 +52,42 @@ def test_apd_sim3_alignment_removes_a_similarity_and_dynamic_subset():
     with pytest.raises(ConfigError):
         apd_metrics(pred[:, :, :2], gt)
 
+
+def test_static_error_decomposition_known_answer():
+    # 3 static tracks on the optical axis / off it, 4 frames, no alignment
+    gt = np.zeros((4, 3, 3))
+    gt[:, 0] = [0.0, 0.0, 5.0]
+    gt[:, 1] = [3.0, 0.0, 4.0]  # ray (0.6, 0, 0.8)
+    gt[:, 2] = [0.0, 2.0, 0.0]  # ray (0, 1, 0)
+    pred = gt.copy()
+    pred[:, 0, 2] += 0.4  # a constant error along the ray (depth bias)
+    pred[:, 1] += 0.5 * np.array([0.8, 0.0, -0.6])  # a constant error across the ray
+    pred[:, 2, 0] += np.array([0.1, -0.1, 0.1, -0.1])  # zero-mean, pair-to-pair error across the ray
+    d = static_error_decomposition(pred, gt, np.ones(3, bool))
+    assert d["static_error_m"] == pytest.approx((0.4 + 0.5 + 0.1) / 3)
+    assert d["static_bias_m"] == pytest.approx((0.4 + 0.5 + 0.0) / 3)
+    assert d["static_spread_m"] == pytest.approx(0.1 / 3)
+    assert d["static_along_ray_m"] == pytest.approx(0.4 / 3)
+    assert d["static_across_ray_m"] == pytest.approx((0.5 + 0.1) / 3)
+    only_first = static_error_decomposition(pred, gt, np.array([True, False, False]))
+    assert only_first["static_bias_m"] == pytest.approx(0.4) and only_first["static_spread_m"] == pytest.approx(0.0)
+    assert all(np.isnan(v) for v in static_error_decomposition(pred, gt, np.zeros(3, bool)).values())
+    m = apd_metrics(pred, gt, align="none")  # apd_metrics carries the same keys for its static tracks
+    assert m["static_bias_m"] == pytest.approx(d["static_bias_m"])
+
+
+def test_static_hold_apd_tells_a_parallax_free_prediction_apart():
+    rng = np.random.default_rng(1)
+    gt = np.repeat(rng.uniform(-3.0, 3.0, size=(1, 50, 3)) + [0.0, 0.0, 8.0], 6, axis=0)  # static scene
+    static = np.ones(50, bool)
+    pred = gt.copy()
+    pred[0] += rng.normal(scale=0.5, size=(50, 3))  # the reference pair is bad, the pairs (0, j > 0) are exact
+    c = static_hold_apd(pred, gt, static, align="none")
+    assert c["static_apd_0.3"] > 80.0 and c["static_hold_apd_0.3"] < 50.0
+    same = np.repeat(pred[:1], 6, axis=0)  # every pair says what the reference pair says
+    c = static_hold_apd(same, gt, static, align="none")
+    assert c["static_apd_0.3"] == pytest.approx(c["static_hold_apd_0.3"])
+    assert np.isnan(static_hold_apd(pred, gt, np.zeros(50, bool))["static_apd_0.3"])
 
 def test_apd_by_reference_depth_known_answer():
     # 5 tracks at reference depths 1, 3, 5, 15 m (static) and 2 m (moving); no track between 8 and 12 m
@@ -170,3 +208,27 @@ def test_shipped_checkpoints_and_suite_tables(tmp_path):
     assert [r[0] for r in t.rows][:1] == ["classical: KLT + ground-truth depth and poses"]
     m = ctx.cache["semantic4d_eval"]["variants"]["adapter_semloss"]
     assert 0.0 <= m["apd_0.3"] <= 100.0 and m["chamfer_cm"] > 0
+
+
+def test_eval_semantic4d_command_end_to_end(tmp_path, capsys):
+    """The CLI on one shipped checkpoint and one held-out sequence: tables printed, JSON and depth PNG written."""
+    import argparse
+    import json
+
+    from genie4d_core.semantic4d.evaluate import shipped_checkpoints
+    from genie4d_ros.commands.eval_semantic4d import register
+
+    p = argparse.ArgumentParser()
+    register(p)
+    a = p.parse_args(["--seed", "1000", "--only-given", "--no-classical", "--no-refiner",
+                      "--checkpoint", f"baseline={shipped_checkpoints()['baseline']}",
+                      "--json", str(tmp_path / "r.json"), "--depth-png", str(tmp_path / "d.png")])
+    assert a.func(a) == 0
+    out = capsys.readouterr().out
+    assert "static tracks by reference depth" in out and "bias" in out and "held" in out
+    res = json.loads((tmp_path / "r.json").read_text())
+    m = res["variants"]["baseline"]
+    assert set(res["variants"]) == {"baseline"}
+    assert 0.0 < m["static_bias_m"] <= m["static_error_m"] and m["static_spread_m"] > 0.0
+    assert 0.0 <= m["static_hold_apd_0.3"] <= 100.0
+    assert (tmp_path / "d.png").stat().st_size > 10_000
