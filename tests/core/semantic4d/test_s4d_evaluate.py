@@ -78,7 +78,7 @@ def test_static_error_decomposition_known_answer():
 
 def test_static_hold_apd_tells_a_parallax_free_prediction_apart():
     rng = np.random.default_rng(1)
-    gt = np.repeat(rng.uniform(-3.0, 3.0, size=(1, 50, 3)) + [0.0, 0.0, 8.0], 6, axis=0)  # static scene
+    gt = np.repeat(rng.uniform(-3.0, 3.0, size=(1, 50, 3)) + np.array([0.0, 0.0, 8.0]), 6, axis=0)  # static scene
     static = np.ones(50, bool)
     pred = gt.copy()
     pred[0] += rng.normal(scale=0.5, size=(50, 3))  # the reference pair is bad, the pairs (0, j > 0) are exact
