@@ -30,6 +30,7 @@ import torch
 from genie4d_core.errors import ConfigError
 from genie4d_core.eval.trajectory import umeyama
 from genie4d_core.semantic4d.data import SequenceFrames, clip_frames, collate
+from genie4d_core.viz.mpl import save_figure
 
 APD_THRESHOLDS_M = (0.1, 0.3, 0.5, 1.0)
 DYNAMIC_MOTION_M = 0.01
@@ -559,12 +560,7 @@ def refiner_curve_figure(result: dict, path: str | Path) -> Path | None:
     a2.set_xticks(K, [str(k) for k in K])
     a2.legend(fontsize=8)
     fig.suptitle("Diffusion refiner: accuracy and latency vs K (held-out synthetic clips)")
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return save_figure(fig, path)
 
 
 def depth_breakdown_figure(result: dict, path: str | Path, field: str = "apd_0.3") -> Path | None:
@@ -596,12 +592,7 @@ def depth_breakdown_figure(result: dict, path: str | Path, field: str = "apd_0.3
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     b = result["benchmark"]
     ax.set_title(f"Static-track accuracy by depth (synthetic {b['preset']}, seeds {', '.join(map(str, b['seeds']))})")
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return save_figure(fig, path)
 
 
 def write_json(result: dict, path: str | Path) -> Path:

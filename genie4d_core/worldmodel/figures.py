@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from genie4d_core.synth.scene import ACTION_NAMES, CLASS_TABLE
+from genie4d_core.viz.mpl import save_figure
 
 
 def plot_world_model(path: str | Path, conf: np.ndarray, control: dict, metrics: dict, kinds: list[str]) -> Path:
@@ -56,9 +57,4 @@ def plot_world_model(path: str | Path, conf: np.ndarray, control: dict, metrics:
         ax.set_ylabel("y [m]")
         ax.set_title(f"{name}: 5-step rollout under each code ({control['paths'].shape[2] * 0.2:g} s)", fontsize=10)
         ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return save_figure(fig, path)
