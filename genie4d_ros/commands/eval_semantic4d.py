@@ -38,6 +38,8 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
     res = evaluate_semantic4d(ckpts, EvalConfig(preset=args.source, seeds=seeds), with_classical=not args.no_classical,
                               no_refiner=args.no_refiner, refiner=args.refiner,
                               refiner_steps=tuple(args.refiner_steps))
+    if args.json:  # first: a figure that can not be written must not lose the evaluation
+        print(f"wrote {write_json(res, args.json)}")
     cols = ("apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic", "chamfer_cm")
     print(f"{'variant':<23}" + "".join(f"{c:>17}" for c in cols))
     for name, m in res["variants"].items():
@@ -56,7 +58,7 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
         if args.png:
             from genie4d_core.semantic4d.evaluate import refiner_curve_figure
 
-            print(f"wrote {refiner_curve_figure(res, args.png)}")
+            _write_figure(refiner_curve_figure, res, args.png, "--png")
     else:
         print(f"diffusion refiner: {info['note']}")
     bd = res["depth_breakdown"]
@@ -69,7 +71,7 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
         if args.depth_png:
             from genie4d_core.semantic4d.evaluate import depth_breakdown_figure
 
-            print(f"wrote {depth_breakdown_figure(res, args.depth_png)}")
+            _write_figure(depth_breakdown_figure, res, args.depth_png, "--depth-png")
     print("static tracks: error = per-track bias over the clip + pair-to-pair spread [m], along / across the ray "
           "[m]; APD@0.3 % of the prediction and of every frame held at the reference pair (0, 0)")
     print(f"{'variant':<23}{'error':>8}{'bias':>8}{'spread':>8}{'along':>8}{'across':>8}{'APD@0.3':>9}{'held':>7}")
@@ -77,11 +79,20 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
         print(f"{name:<23}" + "".join(f"{m['static_' + k]:>8.3f}" for k in ("error_m", "bias_m", "spread_m",
                                                                             "along_ray_m", "across_ray_m"))
               + f"{m['static_apd_0.3']:>9.1f}{m['static_hold_apd_0.3']:>7.1f}")
-    if args.json:
-        print(f"wrote {write_json(res, args.json)}")
-    else:
+    if not args.json:
         print(json.dumps(res["runtime"], indent=1))
     return 0
+
+
+def _write_figure(plot, res: dict, path: str, flag: str) -> None:
+    """``plot(res, path)``, with an unwritable path refused clearly (after the JSON, which is already written)."""
+    from genie4d_core.errors import ConfigError
+
+    try:
+        print(f"wrote {plot(res, path)}")
+    except OSError as exc:
+        raise ConfigError(f"{flag} {path}: can not write the figure ({exc}); the evaluation itself is done"
+                          " (--json keeps it)") from exc
 
 
 def register(parser: argparse.ArgumentParser) -> None:

@@ -232,3 +232,12 @@ def test_eval_semantic4d_command_end_to_end(tmp_path, capsys):
     assert 0.0 < m["static_bias_m"] <= m["static_error_m"] and m["static_spread_m"] > 0.0
     assert 0.0 <= m["static_hold_apd_0.3"] <= 100.0
     assert (tmp_path / "d.png").stat().st_size > 10_000
+    # an unwritable figure path is refused clearly, and the JSON of the evaluation is written before it
+    (tmp_path / "r.json").unlink()
+    a = p.parse_args(["--seed", "1000", "--only-given", "--no-classical", "--no-refiner",
+                      "--checkpoint", f"baseline={shipped_checkpoints()['baseline']}",
+                      "--json", str(tmp_path / "r.json"), "--depth-png", str(tmp_path / "r.json" / "d.png")])
+    with pytest.raises(ConfigError, match=r"--depth-png .* can not write the figure"):
+        a.func(a)
+    again = json.loads((tmp_path / "r.json").read_text())["variants"]["baseline"]
+    assert again["apd_0.3"] == m["apd_0.3"] and again["static_bias_m"] == m["static_bias_m"]
