@@ -24,6 +24,11 @@ from genie4d_core.geometry.so3 import T_inverse, quat_xyzw_to_matrix
 GRAVITY_WORLD_MPS2 = np.array([0.0, 0.0, -9.81])
 """Gravity in the z-up world frame [m/s²]."""
 
+RECORDED_SMOOTHING_S = 0.025
+"""Gaussian low-pass of a recorded motion before it drives the renderer and the IMU [s] (half power near 5 Hz)."""
+RECORDED_KNOT_RATE_HZ = 100.0
+"""Knot rate of the spline along a recorded motion [Hz]."""
+
 # Optical camera axes in a REP-103 "look" frame (x forward, y left, z up):
 # cam z = look x, cam x = -look y, cam y = -look z.
 R_LOOK_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -345,6 +350,45 @@ class SplineTrajectory(TrajectoryMixin):
             w_prev = h[1:] / (h[:-1] + h[1:])
             omega[1:-1] = w_prev[:, None] * rate[:-1] + (1.0 - w_prev)[:, None] * rate[1:]
         return cls(t, p.copy(), _natural_cubic_second_derivatives(t, p), R, omega, theta, int(t_ns[0]))
+
+    @classmethod
+    def from_recorded(cls, t_ns: np.ndarray | Sequence[int], p_world_m: np.ndarray, quat_xyzw: np.ndarray,
+                      smoothing_s: float = RECORDED_SMOOTHING_S, rate_hz: float = RECORDED_KNOT_RATE_HZ
+                      ) -> SplineTrajectory:
+        """Spline along a *recorded* motion (motion-capture ground truth): resampled onto a uniform ``rate_hz`` grid
+        (linear in position, geodesic in rotation; gaps are bridged the same way), low-passed with a Gaussian of
+        ``smoothing_s`` [s], then interpolated by :meth:`from_poses`.
+
+        Motion capture jitters by about a millimetre between samples and its stamps are irregular (TUM's fr2_desk
+        has rows 0.1 ms apart). An interpolating spline through every row differentiates that noise twice: along
+        fr2_desk the synthetic accelerometer then reads 50-150 m/s² of standard deviation on a slow hand-held motion,
+        which no real IMU on that camera measured. The low-pass keeps the motion (a hand or a MAV body moves below
+        a few Hz) and removes the jitter; ``smoothing_s`` = 0 keeps the rows as they are (exact interpolation)."""
+        t_ns = np.asarray(t_ns, dtype=np.int64)
+        p = np.asarray(p_world_m, dtype=float)
+        q = np.asarray(quat_xyzw, dtype=float)
+        if smoothing_s <= 0:
+            return cls.from_poses(t_ns, p, q)
+        if len(t_ns) < 2 or np.any(np.diff(t_ns) <= 0):
+            return cls.from_poses(t_ns, p, q)  # raises the same clear error
+        from scipy.ndimage import gaussian_filter1d
+
+        t = (t_ns - t_ns[0]).astype(float) * 1e-9
+        n_grid = max(int(np.floor(t[-1] * rate_hz)) + 1, 2)
+        tg = np.minimum(np.arange(n_grid) / rate_hz, t[-1])
+        i = np.clip(np.searchsorted(t, tg, side="right") - 1, 0, len(t) - 2)
+        w = ((tg - t[i]) / (t[i + 1] - t[i]))[:, None]
+        pg = (1.0 - w) * p[i] + w * p[i + 1]
+        R = quat_xyzw_to_matrix(q)
+        Rg = R[i] @ _so3.exp(w * _so3.log(np.swapaxes(R[i], -1, -2) @ R[i + 1]))
+        qg = _so3.matrix_to_quat_xyzw(Rg)
+        flip = np.r_[False, np.sum(qg[1:] * qg[:-1], axis=1) < 0]
+        qg[np.cumsum(flip) % 2 == 1] *= -1.0
+        sigma = smoothing_s * rate_hz
+        pg = gaussian_filter1d(pg, sigma, axis=0, mode="nearest")
+        qg = gaussian_filter1d(qg, sigma, axis=0, mode="nearest")  # chordal mean: rotations within ±3σ are small
+        qg /= np.linalg.norm(qg, axis=1, keepdims=True)
+        return cls.from_poses(t_ns[0] + np.round(tg * 1e9).astype(np.int64), pg, qg)
 
     @classmethod
     def from_pose_samples(cls, poses: Sequence, T_body_child: np.ndarray | None = None) -> SplineTrajectory:

@@ -5,7 +5,8 @@
 The sensor streams go into the recording (the preset's camera as ``cam0``, IMU, depth/labels/instances where the
 format holds them, ground-truth poses on the format's ground-truth topic or file); the full ground truth goes
 beside it: ``<out without suffix>/gt/`` for file formats, ``<out>/gt/`` for folders (see ``gt/README.md``).
-``--trajectory FILE`` replays a recorded motion (EuRoC state CSV or TUM groundtruth.txt) through a smooth spline.
+``--trajectory FILE`` replays a recorded motion (EuRoC state CSV or TUM groundtruth.txt) through a smooth spline
+(low-passed: motion-capture jitter is not motion; see ``SplineTrajectory.from_recorded``).
 """
 from __future__ import annotations
 
@@ -19,34 +20,10 @@ from tqdm import tqdm
 
 from genie4d_core.errors import ConfigError
 from genie4d_core.io import FORMATS, open_writer
-from genie4d_core.io.groundtruth import read_euroc_state_csv, read_tum_trajectory
+from genie4d_core.synth.recorded import recorded_trajectory
 from genie4d_core.types import ImageFrame, PoseSample
 
 OVERRIDABLE = ("distort", "motion_blur", "exposure_variation", "noise_sigma_dn", "resolution_scale")
-
-
-def trajectory_from_file(path: Path, place_in_preset: str | None = None):
-    """A SplineTrajectory through the poses of an EuRoC state CSV (body) or a TUM trajectory file; with
-    ``place_in_preset`` the motion is first moved into that preset's street (rigid yaw + translation)."""
-    from genie4d_core.synth import SplineTrajectory, get_preset
-    from genie4d_core.synth.placement import place_in_scene
-
-    if path.suffix == ".csv":
-        states = read_euroc_state_csv(path)
-        t = np.array([s.t_ns for s in states], np.int64)
-        p = np.array([s.p_world_m for s in states])
-        q = np.array([s.quat_world_body_wxyz[[1, 2, 3, 0]] for s in states])
-    else:
-        poses = read_tum_trajectory(path)
-        t = np.array([s.t_ns for s in poses], np.int64)
-        p = np.array([s.p_parent_m for s in poses])
-        q = np.array([s.quat_xyzw for s in poses])
-    if place_in_preset is not None:
-        p, q, _ = place_in_scene(p, q, get_preset(place_in_preset))
-    try:
-        return SplineTrajectory.from_poses(t, p, q)
-    except ValueError as exc:
-        raise ConfigError(f"--trajectory {path}: {exc}") from None
 
 
 def depth_m_to_mm(depth_m: np.ndarray) -> np.ndarray:
@@ -65,7 +42,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     overrides = {k: v for k, v in ((k, getattr(args, k)) for k in OVERRIDABLE) if v is not None}
-    trajectory = (trajectory_from_file(Path(args.trajectory), args.preset if args.place_in_scene else None)
+    trajectory = (recorded_trajectory(args.trajectory, args.preset if args.place_in_scene else None)
                   if args.trajectory else None)
     seq = generate(args.preset, args.seed, args.duration, trajectory, **overrides)
     gt_root = ground_truth_dir(out, args.format)

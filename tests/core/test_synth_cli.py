@@ -77,7 +77,9 @@ def test_synth_along_a_given_trajectory(tmp_path) -> None:
     by_t = {p.t_ns: p for p in poses}
     hits = [b for b in body if b.t_ns in by_t]
     assert hits, "ground truth shares stamps with the given trajectory"
-    assert max(np.linalg.norm(b.p_parent_m - by_t[b.t_ns].p_parent_m) for b in hits) < 1e-6
+    # The recorded motion is low-passed (motion-capture jitter is not motion); on this smooth motion that moves it
+    # by well under a millimetre.
+    assert max(np.linalg.norm(b.p_parent_m - by_t[b.t_ns].p_parent_m) for b in hits) < 1e-3
 
 
 def test_synth_refuses_bad_requests(tmp_path) -> None:

@@ -106,3 +106,38 @@ def test_spline_rejects_bad_input() -> None:
         SplineTrajectory.from_poses([0, 0], np.zeros((2, 3)), np.tile([0, 0, 0, 1.0], (2, 1)))
     with pytest.raises(ValueError, match="n >= 2"):
         SplineTrajectory.from_poses([0], np.zeros((1, 3)), np.array([[0, 0, 0, 1.0]]))
+
+
+def test_recorded_motion_is_low_passed_not_differentiated_noise() -> None:
+    """Motion-capture rows: 1 mm / 2 mrad of jitter, irregular stamps with rows 0.1 ms apart and a 0.3 s gap. An
+    interpolating spline turns that into tens of m/s² of accelerometer signal; the recorded-motion spline keeps the
+    motion (millimetres) and the accelerometer within a fraction of a m/s² of the true one."""
+    from genie4d_core.geometry.so3_batch import exp as so3_exp
+
+    src = _smooth()
+    rng = np.random.default_rng(1)
+    t_s = np.arange(0.0, 8.0, 0.01) + rng.uniform(-0.003, 0.003, 800)
+    t_s[100::97] = t_s[99::97][: len(t_s[100::97])] + 1e-4  # near-duplicate stamps
+    keep = ~((t_s > 4.0) & (t_s < 4.3))
+    t_s = np.sort(t_s[keep])
+    t_s = t_s[np.r_[True, np.diff(t_s) > 0]]
+    st = src.evaluate(t_s)
+    p = st.p_world_m + rng.normal(0.0, 0.001, st.p_world_m.shape)
+    R = st.R_world_body @ so3_exp(rng.normal(0.0, 0.002, (len(t_s), 3)))
+    from genie4d_core.geometry.so3_batch import matrix_to_quat_xyzw
+
+    t_ns = 10**18 + np.round(t_s * 1e9).astype(np.int64)
+    q = matrix_to_quat_xyzw(R)
+    exact = SplineTrajectory.from_recorded(t_ns, p, q, smoothing_s=0.0)
+    smooth = SplineTrajectory.from_recorded(t_ns, p, q)
+    assert smooth.t0_ns == exact.t0_ns == int(t_ns[0])
+    np.testing.assert_allclose(exact.evaluate(t_s - t_s[0]).p_world_m, p, atol=1e-9)  # 0 keeps the rows
+    tq = np.linspace(1.5, 7.5, 301)  # away from the ends (the filter holds the end values) and from the gap
+    tq = tq[(tq < 3.9) | (tq > 4.4)]
+    truth, got, raw = src.evaluate(tq), smooth.evaluate(tq - t_s[0]), exact.evaluate(tq - t_s[0])
+    assert np.abs(got.p_world_m - truth.p_world_m).max() < 0.004
+    assert np.abs(log(np.swapaxes(got.R_world_body, -1, -2) @ truth.R_world_body)).max() < 0.01
+    err_smooth = np.sqrt(np.mean((got.a_world_mps2 - truth.a_world_mps2) ** 2))
+    err_raw = np.sqrt(np.mean((raw.a_world_mps2 - truth.a_world_mps2) ** 2))
+    assert err_raw > 5.0 and err_smooth < 0.5, (err_raw, err_smooth)
+    assert np.sqrt(np.mean((got.omega_body_radps - truth.omega_body_radps) ** 2)) < 0.1
