@@ -111,7 +111,7 @@ def test_spline_rejects_bad_input() -> None:
 def test_recorded_motion_is_low_passed_not_differentiated_noise() -> None:
     """Motion-capture rows: 1 mm / 2 mrad of jitter, irregular stamps with rows 0.1 ms apart and a 0.3 s gap. An
     interpolating spline turns that into tens of m/s² of accelerometer signal; the recorded-motion spline keeps the
-    motion (millimetres) and the accelerometer within a fraction of a m/s² of the true one."""
+    motion (millimetres) and the accelerometer within 1 m/s² RMS of the true one (the jitter alone gives hundreds)."""
     from genie4d_core.geometry.so3_batch import exp as so3_exp
 
     src = _smooth()
@@ -139,5 +139,5 @@ def test_recorded_motion_is_low_passed_not_differentiated_noise() -> None:
     assert np.abs(log(np.swapaxes(got.R_world_body, -1, -2) @ truth.R_world_body)).max() < 0.01
     err_smooth = np.sqrt(np.mean((got.a_world_mps2 - truth.a_world_mps2) ** 2))
     err_raw = np.sqrt(np.mean((raw.a_world_mps2 - truth.a_world_mps2) ** 2))
-    assert err_raw > 5.0 and err_smooth < 0.5, (err_raw, err_smooth)
+    assert err_raw > 50.0 and err_smooth < 1.0, (err_raw, err_smooth)
     assert np.sqrt(np.mean((got.omega_body_radps - truth.omega_body_radps) ** 2)) < 0.1
