@@ -236,6 +236,9 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
     t_ns = np.array([f[0] for f in frames], dtype=np.int64)
     if (t_ns[-1] - t_ns[0]) * 1e-9 < cfg.min_window_s:
         return None, "window too short"
+    if not imu or imu[0].t_ns > t_ns[0] or imu[-1].t_ns < t_ns[-1]:
+        # A keyframe interval without its IMU would miss gravity for that long (a velocity error of g·Δt).
+        return None, "the IMU does not cover the window"
     acc = np.array([s.accel_mps2 for s in imu if t_ns[0] <= s.t_ns <= t_ns[-1]])
     if len(acc) < 10:
         return None, "no IMU in the window"

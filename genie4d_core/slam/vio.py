@@ -46,11 +46,18 @@ class VioConfig:
     """A longer pause between images ends the segment (tracks cannot bridge it) [s]."""
     use_gyro_prediction: bool = True
     """Seed KLT with the gyro-integrated rotation and compensate the keyframe parallax."""
-    imu_buffer_s: float = 4.0
-    """IMU history kept for initialisation [s]."""
+    imu_buffer_s: float = 8.0
+    """IMU history kept for initialisation [s]; it must cover the moving-start window (``n_keyframes`` keyframes,
+    up to ``keyframe_max_interval_s`` apart)."""
     zupt_max_parallax_px: float = 0.7
     """A keyframe counts as stationary (zero-velocity update) when its parallax to the previous keyframe is below
     this and the IMU was still in between [px]; 0 disables zero-velocity updates."""
+
+    def __post_init__(self) -> None:
+        window_s = self.moving_init.n_keyframes * self.frontend.keyframe_max_interval_s
+        if self.imu_buffer_s < window_s:
+            raise ValueError(f"imu_buffer_s {self.imu_buffer_s} s is shorter than the moving-start window "
+                             f"({self.moving_init.n_keyframes} keyframes x {self.frontend.keyframe_max_interval_s} s)")
 
 
 @dataclass(frozen=True)
@@ -181,7 +188,12 @@ class VioPipeline:
         R = np.eye(3)
         prev_t = t0
         held = None
-        for s in self._imu:  # ~10 samples between frames
+        recent = []  # the samples after t0 and the one in force at t0, from the newest end (~10 between frames)
+        for s in reversed(self._imu):
+            recent.append(s)
+            if s.t_ns <= t0:
+                break
+        for s in reversed(recent):
             if s.t_ns <= t0:
                 held = s
                 continue

@@ -73,6 +73,23 @@ def test_linear_alignment_is_exact_on_noise_free_data():
     assert np.linalg.norm(res.v_world_mps[-1]) == pytest.approx(np.linalg.norm(v_true), rel=0.02)
 
 
+def test_alignment_refuses_a_window_the_imu_does_not_cover():
+    """A keyframe interval without IMU would miss gravity for that long: refused, not a velocity off by g·Δt."""
+    world = LandmarkWorld(LandmarkWorldConfig(duration_s=2.5, still_s=0.0))
+    frames = world.tracks()[0:40:4]
+    imu = world.imu()
+    res, reason = align_visual_inertial(frames, imu, world.camera.T_body_cam, world.camera.fx)
+    assert res is not None, reason
+    late = [s for s in imu if s.t_ns > frames[1][0]]
+    res, reason = align_visual_inertial(frames, late, world.camera.T_body_cam, world.camera.fx)
+    assert res is None and "does not cover" in reason
+
+
+def test_vio_config_refuses_an_imu_buffer_shorter_than_the_init_window():
+    with pytest.raises(ValueError, match="imu_buffer_s"):
+        VioConfig(imu_buffer_s=2.0)
+
+
 def test_alignment_refuses_without_excitation():
     world = LandmarkWorld(LandmarkWorldConfig(duration_s=3.0, still_s=5.0))  # never moves
     frames = world.tracks()[0:40:4]
