@@ -18,6 +18,7 @@ past (a moving initialisation's window) from the same history.
 from __future__ import annotations
 
 import logging
+import re
 from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
@@ -86,8 +87,20 @@ class EstimatorConfig:
     """Zero-velocity update: velocity prior on a keyframe flagged stationary [m/s]."""
     zupt_pose_sigma: float = 0.002
     """Zero-velocity update: no-motion (identity between-pose) sigma to the previous keyframe [rad, m]."""
-    max_vision_gap_s: float = 1.5
-    """Keyframes without any landmark observation for longer than this, after landmarks existed, mean LOST."""
+    landmark_prior_rel: float = 1.0
+    """Weak prior on a new landmark at its triangulated position, sigma = this x its depth (at least 1 m) [1];
+    0 disables it."""
+    max_vision_gap_s: float = 3.0
+    """Keyframes without any landmark observation for longer than this, after landmarks existed, mean LOST; a
+    shorter visual gap is bridged by the IMU alone."""
+    restart_vel_sigma_mps: float = 0.1
+    """Smoother restart after a failed solve: prior on the last good keyframe's velocity [m/s]."""
+    restart_rot_sigma_rad: float = 0.01
+    """... on its attitude [rad]."""
+    restart_accel_bias_sigma_mps2: float = 0.05
+    """... on its accelerometer bias [m/s²]."""
+    restart_gyro_bias_sigma_radps: float = 0.002
+    """... on its gyro bias [rad/s]."""
     imu: ImuConfig = field(default_factory=ImuConfig)
     """Preintegration settings."""
 
@@ -138,6 +151,7 @@ class SlidingWindowEstimator:
         self._next_index = 0  # keyframe keys are unique across re-initialisations
         self._imu: deque[ImuSample] = deque()  # time-ordered history (IMU_HISTORY_S), kept across segments
         self.counts = {"keyframes": 0, "landmarks": 0, "gated": 0, "optimiser_failures": 0}
+        self._restarting = False
         self._clear()
 
     # --- lifecycle -----------------------------------------------------------------------------------------------
@@ -340,6 +354,13 @@ class SlidingWindowEstimator:
             del self._pending[tid]
             values.insert(L(tid), gtsam.Point3(p))
             stamps[L(tid)] = ts
+            if cfg.landmark_prior_rel > 0:
+                # A weak prior (sigma proportional to the depth) keeps the landmark determinate when its
+                # observations thin out (marginalised keyframes, a point behind a camera gives no information).
+                T_new = self._kf_pose[obs[-1][0]]
+                depth = float((T_new[:3, :3].T @ (p - T_new[:3, 3]))[2])
+                graph.add(gtsam.PriorFactorPoint3(L(tid), gtsam.Point3(p), gtsam.noiseModel.Isotropic.Sigma(
+                    3, cfg.landmark_prior_rel * max(depth, 1.0))))
             for ki, n in obs:
                 self._add_projection(graph, ki, tid, n)
             self._landmarks[tid] = p
@@ -350,11 +371,38 @@ class SlidingWindowEstimator:
             self._smoother.update(graph, values, stamps)
             est = self._smoother.calculateEstimate()
         except RuntimeError as exc:  # IndeterminantLinearSystem and friends
-            self.counts["optimiser_failures"] += 1
-            detail = (str(exc).strip().splitlines() or [""])[0][:120]
-            self._fail(f"optimiser failure: {type(exc).__name__}" + (f": {detail}" if detail else ""))
-            return None
+            return self._restart_after_failure(exc, t_ns, ids, norm, stationary)
         return self._read_back(est, k, t_ns, observed)
+
+    def _restart_after_failure(self, exc: Exception, t_ns: int, ids: np.ndarray, norm: np.ndarray,
+                               stationary: bool) -> KeyframeState | None:
+        """A solve that fails (GTSAM's indeterminate system: a variable the window no longer constrains) does not end
+        the segment: the smoother starts again at the last good keyframe with its state (attitude, velocity, biases,
+        so scale and gravity are kept) under moderate priors, and the keyframe is added again. The tracks go on;
+        their landmarks are triangulated anew. Only a second failure on the same keyframe loses the segment."""
+        text = str(exc)
+        found = re.search(r"Symbol: (\w+)", text)
+        culprit = found.group(1) if found else ""
+        detail = (text.strip().splitlines() or [""])[0][:120]
+        reason = f"optimiser failure: {type(exc).__name__}" + (f": {detail}" if detail else "") + \
+            (f" (near {culprit})" if culprit else "")
+        prev = self._last
+        if self._restarting or prev is None:
+            self.counts["optimiser_failures"] += 1
+            self._fail(reason)
+            return None
+        self.counts["smoother_restarts"] = self.counts.get("smoother_restarts", 0) + 1
+        log.warning("VIO smoother restarted at the last good keyframe after %s", reason)
+        cfg = self.config
+        self.initialise(prev.t_ns, prev.T_world_body, prev.v_world_mps, prev.accel_bias_mps2, prev.gyro_bias_radps,
+                        vel_sigma_mps=cfg.restart_vel_sigma_mps, rot_sigma_rad=cfg.restart_rot_sigma_rad,
+                        accel_bias_sigma_mps2=cfg.restart_accel_bias_sigma_mps2,
+                        gyro_bias_sigma_radps=cfg.restart_gyro_bias_sigma_radps)
+        self._restarting = True
+        try:
+            return self.add_keyframe(t_ns, ids, norm, stationary)
+        finally:
+            self._restarting = False
 
     # --- internals -----------------------------------------------------------------------------------------------
     def _add_projection(self, graph: gtsam.NonlinearFactorGraph, k: int, tid: int, n: np.ndarray) -> None:

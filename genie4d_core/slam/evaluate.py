@@ -17,6 +17,7 @@ from genie4d_core.eval.errors import EvalError
 from genie4d_core.eval.plot import plot_trajectories
 from genie4d_core.eval.trajectory import ate, rpe
 from genie4d_core.geometry import make_T, matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from genie4d_core.io.groundtruth import write_tum_trajectory
 from genie4d_core.slam.baselines import MonoVo, imu_dead_reckoning
 from genie4d_core.slam.vio import VioConfig, VioPipeline, outputs_to_pose_samples
 from genie4d_core.types import CameraModel, ImageFrame, ImuNoise, ImuSample, PoseSample
@@ -40,22 +41,34 @@ def score(est: list[PoseSample], gt: list[PoseSample], wall_s: float, duration_s
         se3, sim3 = ate(est, gt, "se3"), ate(est, gt, "sim3")
     except EvalError as exc:
         return {**base, "ate_rmse_se3_m": None, "ate_rmse_sim3_m": None, "sim3_scale": None,
-                "rpe_trans_m_per_m": None, "error": str(exc)}
+                "rpe_trans_m_per_m": None, "first_pose_error_m": None, "max_jump_m": None, "error": str(exc)}
     try:
         rpe_m = rpe(est, gt, delta=1.0, unit="m", alignment="none" if metric else "sim3").trans_m_per_m
     except EvalError:  # path shorter than 1 m
         rpe_m = None
+    aligned = se3 if metric else sim3
+    # The largest pose jump: the biggest disagreement between the estimate's and the truth's displacement from one
+    # pose to the next (a re-initialisation or a diverging update shows up here, not in the RMSE).
+    d_est = np.diff(aligned.p_est_aligned_m, axis=0)
+    d_ref = np.diff(aligned.p_ref_m, axis=0)
+    max_jump = float(np.linalg.norm(d_est - d_ref, axis=1).max()) if len(d_est) else 0.0
     return {**base, "ate_rmse_se3_m": se3.rmse_m, "ate_rmse_sim3_m": sim3.rmse_m, "sim3_scale": sim3.scale,
-            "rpe_trans_m_per_m": rpe_m, "_ate": se3 if metric else sim3}
+            "rpe_trans_m_per_m": rpe_m, "first_pose_error_m": float(aligned.errors_m[0]), "max_jump_m": max_jump,
+            "_ate": aligned}
 
 
 def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], camera: CameraModel,
                       imu_noise: ImuNoise, gt: list[PoseSample], duration_s: float, out_png: Path | None = None,
-                      title: str = "", config: VioConfig | None = None, baselines: bool = True) -> dict:
+                      title: str = "", config: VioConfig | None = None, baselines: bool = True,
+                      out_trajectories: Path | None = None) -> dict:
     """Run the VIO (and the baselines) over ``samples()`` (called once per method, so a bag streams each time).
 
     Returns a JSON-ready dict: ``vio``, ``imu_only``, ``mono_vo`` metrics (see :func:`score`) plus frames,
-    keyframes, lost_segments; writes a trajectory-vs-ground-truth PNG when ``out_png`` is given."""
+    keyframes, lost_segments, optimiser_failures and ``first_metric_pose_s`` (from the first image to the first
+    published metric pose); writes a trajectory-vs-ground-truth PNG when ``out_png`` is given, and with
+    ``out_trajectories`` (a folder) the scored estimate ``vio_estimate_tum.txt`` and the ground truth it was scored
+    against ``vio_groundtruth_tum.txt`` (TUM format, both in the frame named by ``estimate_frame``: the body, or the
+    camera when the ground truth is a camera's), so evo or any other tool can rescore it."""
     if len(gt) < 3:
         raise EvalError("the recording has no ground truth (at least 3 poses are needed to score the odometry)")
     camera_gt = gt[0].child_frame in CAMERA_GT_FRAMES
@@ -75,17 +88,26 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
             if out is not None:
                 outs.append(out)
     wall = time.perf_counter() - t0
-    est = outputs_to_pose_samples(outs)
+    est = express(outputs_to_pose_samples(outs))
     rep = vio.report()
-    m = score(express(est), gt, wall, duration_s, metric=True)
+    m = score(est, gt, wall, duration_s, metric=True)
     counts = rep["counts"]
+    first = next((o for o in outs if o.T_world_body is not None), None)
     result = {"vio": {**{k: v for k, v in m.items() if not k.startswith("_")},
                       "frames": counts.get("frames", 0), "tracked_frames": counts.get("tracked_frames", 0),
                       "keyframes": rep["estimator"].get("keyframes", 0),
-                      "lost_segments": counts.get("lost_segments", 0), "counts": counts},
-              "camera_frame_ground_truth": camera_gt}
+                      "lost_segments": counts.get("lost_segments", 0),
+                      "optimiser_failures": rep["estimator"].get("optimiser_failures", 0),
+                      "first_metric_pose_s": (first.t_ns - outs[0].t_ns) * 1e-9 if first is not None else None,
+                      "segments": rep["segments"], "counts": counts},
+              "camera_frame_ground_truth": camera_gt, "estimate_frame": "camera" if camera_gt else "body"}
+    if out_trajectories is not None:
+        out_trajectories = Path(out_trajectories)
+        write_tum_trajectory(out_trajectories / "vio_estimate_tum.txt", est)
+        write_tum_trajectory(out_trajectories / "vio_groundtruth_tum.txt", gt)
+        result["estimate_tum"] = str(out_trajectories / "vio_estimate_tum.txt")
+        result["groundtruth_tum"] = str(out_trajectories / "vio_groundtruth_tum.txt")
     if baselines:
-        first = next((o for o in outs if o.T_world_body is not None), None)
         if first is not None:
             t0 = time.perf_counter()
             dr = imu_dead_reckoning(imu, first.t_ns, first.T_world_body, first.v_world_mps, first.accel_bias_mps2,

@@ -17,15 +17,22 @@ from genie4d_core.geometry.so3 import so3_exp, so3_log
 from genie4d_core.slam.imu import GRAVITY_MPS2
 from genie4d_core.types import ImuSample
 
+SFM_FAILED = "visual SfM failed"
+"""Start of the reason when the window's frames give no SfM (too little parallax, or the first frame's tracks are
+gone): the caller slides the window instead of growing it."""
+
 
 @dataclass(frozen=True)
 class MovingInitConfig:
     """When and how the moving-start initialisation runs."""
 
     n_keyframes: int = 10
-    """Keyframes in the initialisation window."""
+    """Frames in the initialisation window when it is first tried; they are taken at least
+    ``min_window_s / (n_keyframes - 1)`` apart, so a fast camera (a keyframe every frame) still spans the window."""
     min_window_s: float = 1.0
     """Shortest window [s] (scale needs acceleration over time)."""
+    max_window_s: float = 3.0
+    """A failed attempt retries with more frames: the window grows up to this long, then slides [s]."""
     min_parallax_px: float = 20.0
     """Median parallax between the SfM pair [px]."""
     min_accel_excitation_mps2: float = 0.2
@@ -36,6 +43,9 @@ class MovingInitConfig:
     """Relative error of the unconstrained gravity norm that still counts as consistent."""
     max_reprojection_px: float = 3.0
     """Inlier threshold for SfM (essential matrix, PnP) [px]."""
+    max_scale_rel_std: float = 0.5
+    """The scale's standard deviation from the alignment's own residuals, relative to the scale, above which the
+    window is refused (a noise-dominated fit, typically far scenes with little translation)."""
 
 
 @dataclass(frozen=True)
@@ -175,8 +185,9 @@ def _tangent_basis(g: np.ndarray) -> np.ndarray:
 
 
 def _align(R_c0_b: list[np.ndarray], p_c0_c: list[np.ndarray], p_body_cam: np.ndarray, pre: list[_Preint],
-           gravity_mps2: float) -> tuple[float, np.ndarray, np.ndarray, float]:
-    """Linear alignment: unknowns x = [v_0..v_{K-1} (c0 frame), g_c0, s]. Returns (s, g, v (K,3), |g_free|)."""
+           gravity_mps2: float) -> tuple[float, np.ndarray, np.ndarray, float, float]:
+    """Linear alignment: unknowns x = [v_0..v_{K-1} (c0 frame), g_c0, s]. Returns (s, g, v (K,3), |g_free|,
+    standard deviation of s from the fit's residuals)."""
     K = len(R_c0_b)
 
     def build(g_fixed: np.ndarray | None, basis: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -219,9 +230,14 @@ def _align(R_c0_b: list[np.ndarray], p_c0_c: list[np.ndarray], p_body_cam: np.nd
         g = g + basis @ x[3 * K:3 * K + 2]
         g = g / np.linalg.norm(g) * gravity_mps2
     Am, bm = build(g, _tangent_basis(g))
-    x = np.linalg.lstsq(Am, bm, rcond=None)[0]
+    x, *_ = np.linalg.lstsq(Am, bm, rcond=None)
     v = x[:3 * K].reshape(K, 3)
-    return float(x[-1]), g, v, g_free_norm
+    # Standard deviation of the scale from the fit itself: residual variance times (AᵀA)⁻¹.
+    dof = max(Am.shape[0] - Am.shape[1], 1)
+    sigma2 = float(np.sum((Am @ x - bm) ** 2)) / dof
+    cov = np.linalg.pinv(Am.T @ Am)
+    s_std = float(np.sqrt(max(sigma2 * cov[-1, -1], 0.0)))
+    return float(x[-1]), g, v, g_free_norm, s_std
 
 
 def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], imu: Sequence[ImuSample],
@@ -236,7 +252,7 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
     t_ns = np.array([f[0] for f in frames], dtype=np.int64)
     if (t_ns[-1] - t_ns[0]) * 1e-9 < cfg.min_window_s:
         return None, "window too short"
-    if not imu or imu[0].t_ns > t_ns[0] or imu[-1].t_ns < t_ns[-1]:
+    if not imu or imu[0].t_ns > t_ns[0] or imu[-1].t_ns < t_ns[-1] - 100_000_000:
         # A keyframe interval without its IMU would miss gravity for that long (a velocity error of g·Δt).
         return None, "the IMU does not cover the window"
     acc = np.array([s.accel_mps2 for s in imu if t_ns[0] <= s.t_ns <= t_ns[-1]])
@@ -247,7 +263,7 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
         return None, f"insufficient acceleration (std |a| {excitation:.2f} m/s²): scale unobservable"
     sfm = _sfm(frames, focal_px, cfg)
     if sfm is None:
-        return None, "visual SfM failed (parallax or tracks)"
+        return None, SFM_FAILED + " (parallax or tracks)"
     T_c0_c, points = sfm
     R_bc, p_bc = T_body_cam[:3, :3], T_body_cam[:3, 3]
     R_c0_b = [T[:3, :3] @ R_bc.T for T in T_c0_c]
@@ -256,11 +272,13 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
     if not np.all(np.isfinite(bg)) or np.linalg.norm(bg) > 0.2:
         return None, f"implausible gyro bias {np.round(bg, 3)}"
     pre = [_preintegrate(imu, int(t_ns[i]), int(t_ns[i + 1]), bg) for i in range(len(t_ns) - 1)]
-    s, g_c0, v_c0, g_free = _align(R_c0_b, p_c0_c, p_bc, pre, gravity_mps2)
+    s, g_c0, v_c0, g_free, s_std = _align(R_c0_b, p_c0_c, p_bc, pre, gravity_mps2)
     if not np.isfinite(s) or s <= 0:
         return None, f"non-positive scale {s:.3g}"
     if abs(g_free / gravity_mps2 - 1.0) > cfg.max_gravity_norm_error:
         return None, f"inconsistent gravity norm {g_free:.2f} m/s²"
+    if not np.isfinite(s_std) or s_std > cfg.max_scale_rel_std * s:
+        return None, f"scale not observable yet ({s:.3g} ± {s_std:.2g} from the fit's residuals)"
     # World = c0 rotated so that gravity points along -z; origin at the first body.
     down = g_c0 / np.linalg.norm(g_c0)
     z_c0 = -down

@@ -19,7 +19,7 @@ from genie4d_core.geometry.so3 import make_T, matrix_to_quat_xyzw, quat_xyzw_to_
 from genie4d_core.slam.estimator import EstimatorConfig, SlidingWindowEstimator, Status
 from genie4d_core.slam.frontend import FeatureTracker, FrontendConfig, KeyframeSelector
 from genie4d_core.slam.imu import StaticInitConfig, is_still, static_initialise
-from genie4d_core.slam.initialization import MovingInit, MovingInitConfig, align_visual_inertial
+from genie4d_core.slam.initialization import SFM_FAILED, MovingInit, MovingInitConfig, align_visual_inertial
 from genie4d_core.types import CameraModel, GroundTruthState, ImageFrame, ImuNoise, ImuSample, PoseSample
 
 log = logging.getLogger("genie4d.slam")
@@ -47,17 +47,16 @@ class VioConfig:
     use_gyro_prediction: bool = True
     """Seed KLT with the gyro-integrated rotation and compensate the keyframe parallax."""
     imu_buffer_s: float = 8.0
-    """IMU history kept for initialisation [s]; it must cover the moving-start window (``n_keyframes`` keyframes,
-    up to ``keyframe_max_interval_s`` apart)."""
+    """IMU history kept for initialisation [s]; it must cover the longest moving-start window."""
     zupt_max_parallax_px: float = 0.7
     """A keyframe counts as stationary (zero-velocity update) when its parallax to the previous keyframe is below
     this and the IMU was still in between [px]; 0 disables zero-velocity updates."""
 
     def __post_init__(self) -> None:
-        window_s = self.moving_init.n_keyframes * self.frontend.keyframe_max_interval_s
+        window_s = self.moving_init.max_window_s + self.frontend.keyframe_max_interval_s
         if self.imu_buffer_s < window_s:
-            raise ValueError(f"imu_buffer_s {self.imu_buffer_s} s is shorter than the moving-start window "
-                             f"({self.moving_init.n_keyframes} keyframes x {self.frontend.keyframe_max_interval_s} s)")
+            raise ValueError(f"imu_buffer_s {self.imu_buffer_s} s is shorter than the longest moving-start window "
+                             f"(max_window_s {self.moving_init.max_window_s} s + one frame interval)")
 
 
 @dataclass(frozen=True)
@@ -274,23 +273,37 @@ class VioPipeline:
                 self._start_segment(t_ns, "static")
                 self._reset_keyframe_reference(t_ns, ids, norm)
                 return self._output(t_ns, True, len(ids))
-        if mode in ("moving", "auto"):
-            if is_kf:
-                self._init_frames.append((t_ns, ids, norm))
-                self._init_frames = self._init_frames[-cfg.moving_init.n_keyframes:]
-                if len(self._init_frames) >= cfg.moving_init.n_keyframes:
-                    res, reason = align_visual_inertial(self._init_frames, samples, self.camera.T_body_cam,
-                                                        self.focal_px, cfg.moving_init,
-                                                        cfg.estimator.imu.gravity_mps2)
-                    if res is not None and self._start_from_window(res):
-                        self._start_segment(t_ns, f"moving (scale {res.scale:.3f})")
-                        self._reset_keyframe_reference(t_ns, ids, norm)
-                        return self._output(t_ns, True, len(ids))
-                    self.counts["init_attempts_failed"] += 1
-                    est.reason = f"initialising: {reason}"
-                    self._init_frames = self._init_frames[1:]
+        if mode in ("moving", "auto") and self._take_init_frame(t_ns):
+            mi = cfg.moving_init
+            self._init_frames.append((t_ns, ids, norm))
+            span_s = (t_ns - self._init_frames[0][0]) * 1e-9
+            if len(self._init_frames) >= mi.n_keyframes and span_s >= mi.min_window_s:
+                res, reason = align_visual_inertial(self._init_frames, samples, self.camera.T_body_cam,
+                                                    self.focal_px, mi, cfg.estimator.imu.gravity_mps2)
+                if res is not None and self._start_from_window(res):
+                    self._start_segment(t_ns, f"moving (scale {res.scale:.3f}, {len(res.t_ns)} frames, "
+                                              f"{(res.t_ns[-1] - res.t_ns[0]) * 1e-9:.1f} s)")
+                    self._reset_keyframe_reference(t_ns, ids, norm)
+                    return self._output(t_ns, True, len(ids))
+                self.counts["init_attempts_failed"] += 1
+                est.reason = f"initialising: {reason}"
+                # Retry with more frames (the window grows to max_window_s, then slides); a visual failure (the
+                # first frames' tracks are gone) slides at once.
+                while self._init_frames and (reason.startswith(SFM_FAILED) or
+                                             (t_ns - self._init_frames[0][0]) * 1e-9 > mi.max_window_s):
+                    self._init_frames.pop(0)
+                    if reason.startswith(SFM_FAILED):
+                        break
         return VioOutput(t_ns, Status.INITIALISING if est.status != Status.LOST else Status.LOST,
                          est.reason, is_kf, self._segment, num_tracks=len(ids))
+
+    def _take_init_frame(self, t_ns: int) -> bool:
+        """Frames for the moving-start window are taken at least min_window_s / (n_keyframes - 1) apart."""
+        mi = self.config.moving_init
+        if not self._init_frames:
+            return True
+        spacing_s = mi.min_window_s / max(mi.n_keyframes - 1, 1)
+        return (t_ns - self._init_frames[-1][0]) * 1e-9 >= 0.999 * spacing_s
 
     def _start_from_window(self, res: MovingInit) -> bool:
         """Start the smoother at the window's first keyframe with the aligned state (loose velocity prior, so the

@@ -35,6 +35,10 @@ def print_odometry(result: dict) -> None:
           f"{_fmt(v['sim3_scale'])}  RPE {_fmt(v['rpe_trans_m_per_m'])} m/m  "
           f"realtime x{_fmt(v['realtime_factor'], '.1f')}  frames {v['frames']} keyframes {v['keyframes']} "
           f"lost {v['lost_segments']}")
+    if "first_metric_pose_s" in v:
+        print(f"         first metric pose after {_fmt(v['first_metric_pose_s'], '.2f')} s (error "
+              f"{_fmt(v['first_pose_error_m'])} m), largest pose jump {_fmt(v['max_jump_m'])} m, optimiser failures "
+              f"{v['optimiser_failures']}")
     for key, label in (("imu_only", "IMU-only"), ("mono_vo", "mono VO")):
         if key in result:
             b = result[key]
@@ -80,7 +84,7 @@ def eval_vio(args: argparse.Namespace) -> int:
         name = path.name
     result = evaluate_odometry(samples, camera, noise or ImuNoise(), gt,
                                duration, out_png=out / "vio_trajectory.png", title=f"VIO on {name}",
-                               baselines=not args.no_baselines)
+                               baselines=not args.no_baselines, out_trajectories=out)
     result.update({"source": args.source, "seed": args.seed if args.source in PRESETS else None,
                    "trajectory": getattr(args, "trajectory", None),
                    "duration_s": duration, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
@@ -88,7 +92,8 @@ def eval_vio(args: argparse.Namespace) -> int:
     print_odometry(result)
     json_path = Path(args.json) if args.json else out / "vio.json"
     json_path.write_text(json.dumps(result, indent=2, default=str))
-    print(f"wrote {json_path} and {out / 'vio_trajectory.png'}")
+    print(f"wrote {json_path}, {out / 'vio_trajectory.png'} and the trajectories {out / 'vio_estimate_tum.txt'}, "
+          f"{out / 'vio_groundtruth_tum.txt'} ({result['estimate_frame']} frame)")
     return 0
 
 
