@@ -90,6 +90,13 @@ class EstimatorConfig:
     landmark_prior_rel: float = 1.0
     """Weak prior on a new landmark at its triangulated position, sigma = this x its depth (at least 1 m) [1];
     0 disables it."""
+    low_parallax_below_observed: int = 20
+    """Low-parallax landmarks are placed only while the previous keyframe observed fewer landmarks than this (a
+    depth guess biases the scale where real triangulations exist)."""
+    low_parallax_min_observations: int = 3
+    """Keyframe observations a track needs before it is placed as a low-parallax landmark."""
+    low_parallax_depth_prior_rel: float = 0.5
+    """Depth prior of a low-parallax landmark, sigma = this x the median depth it is placed at; 0 disables them."""
     max_vision_gap_s: float = 3.0
     """Keyframes without any landmark observation for longer than this, after landmarks existed, mean LOST; a
     shorter visual gap is bridged by the IMU alone."""
@@ -168,6 +175,7 @@ class SlidingWindowEstimator:
         self._last: KeyframeState | None = None
         self._last_vision_t_ns: int | None = None
         self._had_landmarks = False
+        self._median_depth_m: float | None = None
 
     def reset(self) -> None:
         self._clear()
@@ -268,11 +276,14 @@ class SlidingWindowEstimator:
         return self.propagator.predict(t_ns)
 
     def add_keyframe(self, t_ns: int, ids: np.ndarray, norm: np.ndarray,
-                     stationary: bool = False) -> KeyframeState | None:
+                     stationary: bool = False, no_translation: bool = False) -> KeyframeState | None:
         """Add a keyframe with its tracks (ids (N,), undistorted normalised coordinates (N, 2)) and optimise.
 
         stationary: the caller saw no image motion and a still IMU since the previous keyframe; the keyframe then
         gets a zero-velocity prior and a no-motion constraint (keeps IMU drift at zero while parked).
+        no_translation: the caller saw no rotation-compensated image motion while the IMU turned (rotation in
+        place): a zero-velocity prior and a no-translation constraint, rotation left to the gyro. Either counts as a
+        visual constraint for the visual-gap limit (no landmark can be triangulated without parallax).
 
         Returns the optimised state, or None when not initialised or after a failure (status LOST, reason set)."""
         if not self.initialised or self._smoother is None or self._integrator is None:
@@ -312,6 +323,12 @@ class SlidingWindowEstimator:
             graph.add(gtsam.BetweenFactorPose3(X(k_prev), X(k), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(
                 6, cfg.zupt_pose_sigma)))
             self.counts["zupt"] = self.counts.get("zupt", 0) + 1
+        elif no_translation:
+            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
+                3, cfg.zupt_vel_sigma_mps)))
+            graph.add(gtsam.BetweenFactorPose3(X(k_prev), X(k), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([1e3] * 3 + [cfg.zupt_pose_sigma] * 3))))  # (rotation: free, translation: none)
+            self.counts["zero_translation"] = self.counts.get("zero_translation", 0) + 1
         values = gtsam.Values()
         values.insert(X(k), pred.pose())
         values.insert(V(k), pred.velocity())
@@ -347,20 +364,25 @@ class SlidingWindowEstimator:
             if len(obs) < cfg.min_observations:
                 continue
             p = self._try_triangulate(obs)
+            prior_rel = cfg.landmark_prior_rel
             if p is None:
-                if len(obs) > 3 * cfg.min_observations:  # never triangulable (far / no parallax): stop retrying
-                    obs.pop(0)
-                continue
+                p = self._place_low_parallax(obs)
+                prior_rel = cfg.low_parallax_depth_prior_rel
+                if p is None:
+                    if len(obs) > 3 * cfg.min_observations:  # never triangulable (far / no parallax): stop retrying
+                        obs.pop(0)
+                    continue
+                self.counts["landmarks_low_parallax"] = self.counts.get("landmarks_low_parallax", 0) + 1
             del self._pending[tid]
             values.insert(L(tid), gtsam.Point3(p))
             stamps[L(tid)] = ts
-            if cfg.landmark_prior_rel > 0:
+            if prior_rel > 0:
                 # A weak prior (sigma proportional to the depth) keeps the landmark determinate when its
                 # observations thin out (marginalised keyframes, a point behind a camera gives no information).
                 T_new = self._kf_pose[obs[-1][0]]
                 depth = float((T_new[:3, :3].T @ (p - T_new[:3, 3]))[2])
                 graph.add(gtsam.PriorFactorPoint3(L(tid), gtsam.Point3(p), gtsam.noiseModel.Isotropic.Sigma(
-                    3, cfg.landmark_prior_rel * max(depth, 1.0))))
+                    3, prior_rel * max(depth, 1.0))))
             for ki, n in obs:
                 self._add_projection(graph, ki, tid, n)
             self._landmarks[tid] = p
@@ -371,11 +393,11 @@ class SlidingWindowEstimator:
             self._smoother.update(graph, values, stamps)
             est = self._smoother.calculateEstimate()
         except RuntimeError as exc:  # IndeterminantLinearSystem and friends
-            return self._restart_after_failure(exc, t_ns, ids, norm, stationary)
-        return self._read_back(est, k, t_ns, observed)
+            return self._restart_after_failure(exc, t_ns, ids, norm, stationary, no_translation)
+        return self._read_back(est, k, t_ns, observed, stationary or no_translation)
 
     def _restart_after_failure(self, exc: Exception, t_ns: int, ids: np.ndarray, norm: np.ndarray,
-                               stationary: bool) -> KeyframeState | None:
+                               stationary: bool, no_translation: bool) -> KeyframeState | None:
         """A solve that fails (GTSAM's indeterminate system: a variable the window no longer constrains) does not end
         the segment: the smoother starts again at the last good keyframe with its state (attitude, velocity, biases,
         so scale and gravity are kept) under moderate priors, and the keyframe is added again. The tracks go on;
@@ -400,7 +422,7 @@ class SlidingWindowEstimator:
                         gyro_bias_sigma_radps=cfg.restart_gyro_bias_sigma_radps)
         self._restarting = True
         try:
-            return self.add_keyframe(t_ns, ids, norm, stationary)
+            return self.add_keyframe(t_ns, ids, norm, stationary, no_translation)
         finally:
             self._restarting = False
 
@@ -439,7 +461,30 @@ class SlidingWindowEstimator:
                 return None
         return p
 
-    def _read_back(self, est: gtsam.Values, k: int, t_ns: int, observed: int) -> KeyframeState | None:
+    def _place_low_parallax(self, obs: list[tuple[int, np.ndarray]]) -> np.ndarray | None:
+        """While vision starves (the previous keyframe observed fewer than ``low_parallax_below_observed``
+        landmarks), a track whose rays are too parallel to triangulate (rotation in place): the point on its newest
+        ray at the window's median landmark depth, which its own observations must agree with.
+        With the depth prior (``low_parallax_depth_prior_rel``) such landmarks still pin the rotation and any
+        translation across the rays, so a camera that only turns keeps a visual constraint."""
+        cfg = self.config
+        starving = self._last is not None and self._last.landmarks_observed < cfg.low_parallax_below_observed
+        if cfg.low_parallax_depth_prior_rel <= 0 or not starving or len(obs) < cfg.low_parallax_min_observations \
+                or self._median_depth_m is None:
+            return None
+        T = self._kf_pose[obs[-1][0]]
+        n = obs[-1][1]
+        p = T[:3, 3] + T[:3, :3] @ np.array([n[0], n[1], 1.0]) * self._median_depth_m
+        for ki, ni in obs:
+            Ti = self._kf_pose[ki]
+            pc = Ti[:3, :3].T @ (p - Ti[:3, 3])
+            if pc[2] < cfg.min_depth_m or np.linalg.norm(pc[:2] / pc[2] - ni) * self.focal_px > \
+                    cfg.max_triangulation_error_px:
+                return None
+        return p
+
+    def _read_back(self, est: gtsam.Values, k: int, t_ns: int, observed: int,
+                   no_motion_seen: bool = False) -> KeyframeState | None:
         cfg = self.config
         pose = est.atPose3(X(k))
         vel = est.atVector(V(k))
@@ -455,9 +500,15 @@ class SlidingWindowEstimator:
         self._kf = [(i, t) for i, t in self._kf if est.exists(X(i))]
         self._kf_pose = {i: est.atPose3(X(i)).matrix() @ self.T_body_cam for i, _ in self._kf}
         self._landmarks = {tid: est.atPoint3(L(tid)) for tid in self._landmarks if est.exists(L(tid))}
-        if observed > 0:
+        if len(self._landmarks) >= 10:  # the depth a low-parallax landmark is placed at (kept when none are left)
+            T_cw = np.linalg.inv(self._kf_pose[k])
+            z = np.array(list(self._landmarks.values())) @ T_cw[:3, :3].T + T_cw[:3, 3]
+            z = z[:, 2][z[:, 2] > cfg.min_depth_m]
+            if len(z) >= 10:
+                self._median_depth_m = float(np.median(z))
+        if observed > 0 or no_motion_seen:
             self._last_vision_t_ns = t_ns
-            self._had_landmarks = True
+            self._had_landmarks = self._had_landmarks or observed > 0
         elif self._had_landmarks and self._last_vision_t_ns is not None and \
                 (t_ns - self._last_vision_t_ns) * 1e-9 > cfg.max_vision_gap_s:
             self._fail(f"no landmark observed for {(t_ns - self._last_vision_t_ns) * 1e-9:.1f} s")

@@ -63,7 +63,8 @@ class FrameFeatures:
     norm: np.ndarray
     is_keyframe: bool = False
     parallax_px: float = 0.0
-    """Median rotation-compensated parallax to the previous keyframe [px] (0 for the first frame)."""
+    """Median rotation-compensated parallax to the previous keyframe [px] (0 for the first frame, inf when too few
+    tracks are common with it)."""
 
 
 def undistort_points(camera: CameraModel, px: np.ndarray) -> np.ndarray:
@@ -113,14 +114,16 @@ class KeyframeSelector:
         self._R_kf_cur_cam = self._R_kf_cur_cam @ R_prev_cur_cam
 
     def decide(self, t_ns: int, ids: np.ndarray, norm: np.ndarray) -> tuple[bool, float]:
-        """(is_keyframe, median parallax [px]) for a frame; a keyframe becomes the new reference."""
+        """(is_keyframe, median parallax [px]) for a frame; a keyframe becomes the new reference. The parallax is
+        inf when fewer than ``keyframe_min_tracks`` tracks are common with the reference (not measurable)."""
         cfg = self.config
         if self._kf_ids is None:
             self._set(t_ns, ids, norm)
             return True, 0.0
         _, ia, ib = np.intersect1d(self._kf_ids, ids, assume_unique=True, return_indices=True)
-        parallax = 0.0
-        if len(ia):
+        # Too few common tracks measure no parallax (inf, not 0: a covered lens is not a camera at rest).
+        parallax = float("inf")
+        if len(ia) >= cfg.keyframe_min_tracks:
             # Rotate the current bearings into the keyframe's camera orientation so pure rotation gives no parallax.
             b = np.concatenate([norm[ib], np.ones((len(ib), 1))], axis=1) @ self._R_kf_cur_cam.T
             b = b[:, :2] / np.maximum(b[:, 2:3], 1e-6)

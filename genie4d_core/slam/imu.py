@@ -174,6 +174,9 @@ class StaticInitConfig:
     """Largest per-axis standard deviation of the angular rate in a still window [rad/s]."""
     max_gravity_error_mps2: float = 0.5
     """Largest | |mean accel| - g | in a still window [m/s²]."""
+    max_gyro_mean_radps: float = 0.1
+    """Largest |mean angular rate| in a still window [rad/s] (a gyro bias stays far below; a steady turn, whose
+    rate varies little, would otherwise pass as still and be taken for the bias)."""
 
 
 @dataclass(frozen=True)
@@ -212,6 +215,7 @@ def is_still(samples: Sequence[ImuSample], config: StaticInitConfig | None = Non
     acc = np.array([s.accel_mps2 for s in samples])
     gyr = np.array([s.gyro_radps for s in samples])
     return bool(acc.std(axis=0).max() <= cfg.max_accel_std_mps2 and gyr.std(axis=0).max() <= cfg.max_gyro_std_radps
+                and np.linalg.norm(gyr.mean(axis=0)) <= cfg.max_gyro_mean_radps
                 and abs(np.linalg.norm(acc.mean(axis=0)) - gravity_mps2) <= cfg.max_gravity_error_mps2)
 
 

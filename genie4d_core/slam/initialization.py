@@ -36,7 +36,8 @@ class MovingInitConfig:
     min_parallax_px: float = 20.0
     """Median parallax between the SfM pair [px]."""
     min_accel_excitation_mps2: float = 0.2
-    """Standard deviation of |accel| over the window below which scale counts as unobservable [m/s²]."""
+    """RMS variation of the acceleration over the window (:func:`acceleration_excitation`) below which scale counts
+    as unobservable [m/s²]."""
     min_tracks: int = 20
     """Common tracks the SfM pair needs."""
     max_gravity_norm_error: float = 0.15
@@ -240,6 +241,19 @@ def _align(R_c0_b: list[np.ndarray], p_c0_c: list[np.ndarray], p_body_cam: np.nd
     return float(x[-1]), g, v, g_free_norm, s_std
 
 
+def acceleration_excitation(samples: Sequence[ImuSample]) -> float:
+    """RMS variation of the specific force over ``samples``, each rotated by the gyro into the first sample's frame
+    [m/s²]. Gravity is constant in that frame and cancels, so this is the variation of the kinematic acceleration,
+    whatever its direction (the spread of |a| misses horizontal acceleration: it changes |a - g| to second order)."""
+    R = np.eye(3)
+    rotated = np.empty((len(samples), 3))
+    for i, s in enumerate(samples):
+        rotated[i] = R @ s.accel_mps2
+        if i + 1 < len(samples):
+            R = R @ so3_exp(s.gyro_radps * (samples[i + 1].t_ns - s.t_ns) * 1e-9)
+    return float(np.sqrt(np.mean(np.sum((rotated - rotated.mean(axis=0)) ** 2, axis=1))))
+
+
 def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], imu: Sequence[ImuSample],
                           T_body_cam: np.ndarray, focal_px: float, config: MovingInitConfig | None = None,
                           gravity_mps2: float = GRAVITY_MPS2) -> tuple[MovingInit | None, str]:
@@ -255,12 +269,12 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
     if not imu or imu[0].t_ns > t_ns[0] or imu[-1].t_ns < t_ns[-1] - 100_000_000:
         # A keyframe interval without its IMU would miss gravity for that long (a velocity error of g·Δt).
         return None, "the IMU does not cover the window"
-    acc = np.array([s.accel_mps2 for s in imu if t_ns[0] <= s.t_ns <= t_ns[-1]])
-    if len(acc) < 10:
+    window = [s for s in imu if t_ns[0] <= s.t_ns <= t_ns[-1]]
+    if len(window) < 10:
         return None, "no IMU in the window"
-    excitation = float(np.linalg.norm(acc, axis=1).std())
+    excitation = acceleration_excitation(window)
     if excitation < cfg.min_accel_excitation_mps2:
-        return None, f"insufficient acceleration (std |a| {excitation:.2f} m/s²): scale unobservable"
+        return None, f"insufficient acceleration (RMS {excitation:.2f} m/s²): scale unobservable"
     sfm = _sfm(frames, focal_px, cfg)
     if sfm is None:
         return None, SFM_FAILED + " (parallax or tracks)"

@@ -49,8 +49,8 @@ class VioConfig:
     imu_buffer_s: float = 8.0
     """IMU history kept for initialisation [s]; it must cover the longest moving-start window."""
     zupt_max_parallax_px: float = 0.7
-    """A keyframe counts as stationary (zero-velocity update) when its parallax to the previous keyframe is below
-    this and the IMU was still in between [px]; 0 disables zero-velocity updates."""
+    """A keyframe whose rotation-compensated parallax to the previous keyframe is below this did not translate
+    (zero-velocity update; with a still IMU in between also no rotation) [px]; 0 disables zero-velocity updates."""
 
     def __post_init__(self) -> None:
         window_s = self.moving_init.max_window_s + self.frontend.keyframe_max_interval_s
@@ -204,20 +204,23 @@ class VioPipeline:
                 break
         return self.R_body_cam.T @ R @ self.R_body_cam
 
-    def _stationary(self, t_ns: int, parallax_px: float) -> bool:
+    def _no_motion(self, t_ns: int, parallax_px: float) -> tuple[bool, bool]:
+        """(stationary, no_translation) of a keyframe: no rotation-compensated parallax to the previous keyframe
+        (measured on enough tracks) means no translation; with a still IMU too, no motion at all."""
         cfg = self.config
         st = self.estimator.last_state
-        if cfg.zupt_max_parallax_px <= 0 or st is None or parallax_px >= cfg.zupt_max_parallax_px:
-            return False
+        if cfg.zupt_max_parallax_px <= 0 or st is None or not parallax_px < cfg.zupt_max_parallax_px:
+            return False, False
         window = [s for s in self._imu if st.t_ns <= s.t_ns <= t_ns]
-        return is_still(window, cfg.static_init, cfg.estimator.imu.gravity_mps2)
+        still = is_still(window, cfg.static_init, cfg.estimator.imu.gravity_mps2)
+        return still, not still
 
     def _process(self, t_ns: int, ids: np.ndarray, norm: np.ndarray, is_kf: bool, parallax_px: float) -> VioOutput:
         est = self.estimator
         if not est.initialised:
             out = self._try_initialise(t_ns, ids, norm, is_kf)
         elif is_kf:
-            st = est.add_keyframe(t_ns, ids, norm, self._stationary(t_ns, parallax_px))
+            st = est.add_keyframe(t_ns, ids, norm, *self._no_motion(t_ns, parallax_px))
             if st is None:
                 self._end_segment(est.reason)
                 out = self._output(t_ns, is_kf, len(ids))
