@@ -33,8 +33,9 @@ class MovingInitConfig:
     """Shortest window [s] (scale needs acceleration over time)."""
     max_window_s: float = 3.0
     """A failed attempt retries with more frames: the window grows up to this long, then slides [s]."""
-    min_parallax_px: float = 20.0
-    """Median parallax between the SfM pair [px]."""
+    min_parallax_px: float = 8.0
+    """Median rotation-compensated parallax between the SfM pair [px] (the rotation comes from the gyro, so the
+    translation direction is a linear, two-point problem and a few pixels of true parallax suffice)."""
     min_accel_excitation_mps2: float = 0.2
     """RMS variation of the acceleration over the window (:func:`acceleration_excitation`) below which scale counts
     as unobservable [m/s²]."""
@@ -43,7 +44,9 @@ class MovingInitConfig:
     max_gravity_norm_error: float = 0.15
     """Relative error of the unconstrained gravity norm that still counts as consistent."""
     max_reprojection_px: float = 3.0
-    """Inlier threshold for SfM (essential matrix, PnP) [px]."""
+    """Inlier threshold for SfM (pair translation, per-frame position) [px]."""
+    gyro_rotation_sigma_rad: float = 0.05
+    """Prior on the window's gyro-integrated rotations in the SfM bundle adjustment [rad]."""
     max_scale_rel_std: float = 0.5
     """The scale's standard deviation from the alignment's own residuals, relative to the scale, above which the
     window is refused (a noise-dominated fit, typically far scenes with little translation)."""
@@ -100,18 +103,53 @@ def _preintegrate(samples: Sequence[ImuSample], t0_ns: int, t1_ns: int, bg: np.n
     return _Preint((t1_ns - t0_ns) * 1e-9, dR, dv, dp)
 
 
-def _sfm(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], focal_px: float, cfg: MovingInitConfig
-         ) -> tuple[list[np.ndarray], dict[int, np.ndarray]] | None:
-    """Up-to-scale camera poses T_c0_ci (one per frame) and points in c0 from normalised tracks."""
+def _translation_known_rotation(a: np.ndarray, b: np.ndarray, R_ba: np.ndarray, thr: float,
+                                rng: np.random.Generator, iterations: int = 200
+                                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Unit translation t (b's frame) between two views with known rotation ``R_ba`` from normalised points a, b:
+    the epipolar constraint ``b·(t × R a) = 0`` is linear in t (``(R a × b)·t = 0``), so two points fix it. RANSAC
+    over pairs, least squares on the inliers. Returns (t, inlier mask) or None."""
+    ah = np.concatenate([a, np.ones((len(a), 1))], axis=1) @ R_ba.T
+    bh = np.concatenate([b, np.ones((len(b), 1))], axis=1)
+    rows = np.cross(ah, bh)  # (N, 3): rows · t = 0
+    norms = np.linalg.norm(rows, axis=1) + 1e-12
+    best = None
+    for _ in range(iterations):
+        i, j = rng.choice(len(a), 2, replace=False)
+        t = np.cross(rows[i], rows[j])
+        if np.linalg.norm(t) < 1e-9:
+            continue
+        t /= np.linalg.norm(t)
+        # Distance of b from the epipolar line of a (normalised units), as the threshold is.
+        inl = np.abs(rows @ t) / np.linalg.norm(np.cross(t, ah)[:, :2], axis=1).clip(1e-9) < thr
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    if best is None or best.sum() < 5:
+        return None
+    _, _, Vt = np.linalg.svd(rows[best] / norms[best, None])
+    return Vt[-1], best
+
+
+def _sfm(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], R_c0_ci: list[np.ndarray], focal_px: float,
+         cfg: MovingInitConfig) -> tuple[list[np.ndarray], dict[int, np.ndarray]] | None:
+    """Up-to-scale camera poses T_c0_ci (one per frame) and points in c0 from normalised tracks, the rotations
+    ``R_c0_ci`` given (integrated gyro, camera frame). With the rotation known, the translation of the SfM pair
+    follows linearly from two points and each frame's position linearly from its 2D-3D matches: far more robust on
+    the short, slow baselines of a start than a five-point essential matrix (whose translation direction flips or
+    tilts when the parallax is a few pixels or movers fill part of the view)."""
     thr = cfg.max_reprojection_px / focal_px
+    rng = np.random.default_rng(0)
     ids0, n0 = frames[0][1], frames[0][2]
-    # SfM pair: the first keyframe and the last one with enough parallax and common tracks.
+    # SfM pair: the first keyframe and the last one that shares enough tracks with it and has enough parallax
+    # (rotation-compensated with the gyro).
     pair = None
     for j in range(len(frames) - 1, 0, -1):
         common, ia, ib = np.intersect1d(ids0, frames[j][1], return_indices=True)
         if len(common) < cfg.min_tracks:
             continue
-        par = np.median(np.linalg.norm(n0[ia] - frames[j][2][ib], axis=1)) * focal_px
+        R_j0 = R_c0_ci[j].T
+        rot = np.concatenate([n0[ia], np.ones((len(ia), 1))], axis=1) @ R_j0.T
+        par = np.median(np.linalg.norm(rot[:, :2] / rot[:, 2:3] - frames[j][2][ib], axis=1)) * focal_px
         if par >= cfg.min_parallax_px:
             pair = (j, common, ia, ib)
             break
@@ -119,40 +157,92 @@ def _sfm(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], focal_px: float, 
         return None
     j, common, ia, ib = pair
     a, b = n0[ia].astype(np.float64), frames[j][2][ib].astype(np.float64)
-    E, mask = cv2.findEssentialMat(a, b, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=thr)
-    if E is None or E.shape != (3, 3):
+    R_j0 = R_c0_ci[j].T
+    sol = _translation_known_rotation(a, b, R_j0, thr, rng)
+    if sol is None:
         return None
-    _, R_j0, t_j0, mask2 = cv2.recoverPose(E, a, b, np.eye(3), mask=mask)
-    inl = mask2.ravel() > 0
+    t_j0, inl = sol
     if inl.sum() < cfg.min_tracks // 2:
         return None
     P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
-    P1 = np.hstack([R_j0, t_j0.reshape(3, 1)])
-    Xh = cv2.triangulatePoints(P0, P1, a[inl].T, b[inl].T)
-    Xc0 = (Xh[:3] / Xh[3]).T
-    depth1 = (Xc0 @ R_j0.T + t_j0.reshape(1, 3))[:, 2]
-    good = (Xc0[:, 2] > 0) & (depth1 > 0)
-    points = {int(t): p for t, p, g in zip(common[inl], Xc0, good, strict=True) if g}
+    best_points: dict[int, np.ndarray] = {}
+    for sign in (1.0, -1.0):  # the sign of t: the one that puts the points in front of both cameras
+        P1 = np.hstack([R_j0, sign * t_j0.reshape(3, 1)])
+        Xh = cv2.triangulatePoints(P0, P1, a[inl].T, b[inl].T)
+        Xc0 = (Xh[:3] / Xh[3]).T
+        depth1 = (Xc0 @ R_j0.T + sign * t_j0.reshape(1, 3))[:, 2]
+        good = (Xc0[:, 2] > 0) & (depth1 > 0)
+        if good.sum() > len(best_points):
+            best_points = {int(t): p for t, p, g in zip(common[inl], Xc0, good, strict=True) if g}
+    points = best_points
     if len(points) < cfg.min_tracks // 2:
         return None
-    # Every keyframe by PnP against the points (then triangulate its new tracks with the first frame's rays).
+    # Every frame's position, linear in t_i with the rotation known: x_i × (R_i0 X + t_i) = 0; one re-fit without
+    # the points farther than the threshold.
     poses: list[np.ndarray] = []
-    for _t, ids, nrm in frames:
+    for (_t, ids, nrm), R_c0_c in zip(frames, R_c0_ci, strict=True):
         sel = [(k, p) for k, p in enumerate(ids.tolist()) if p in points]
         if len(sel) < 6:
             return None
-        obj = np.array([points[p] for _, p in sel])
-        img = nrm[[k for k, _ in sel]].astype(np.float64)
-        ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, np.eye(3), None, reprojectionError=thr,
-                                                     iterationsCount=100, flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok or inliers is None or len(inliers) < 6:
-            return None
-        R_ci_c0 = cv2.Rodrigues(rvec)[0]
+        X = np.array([points[p] for _, p in sel]) @ R_c0_c  # R_i0 X  (R_i0 = R_c0_ciᵀ)
+        x = np.concatenate([nrm[[k for k, _ in sel]], np.ones((len(sel), 1))], axis=1)
+        keep = np.ones(len(sel), bool)
+        for _ in range(2):
+            # x × (R X + t) = 0  ->  [x]× t = -x × R X
+            Ax = np.stack([np.cross(x[keep], e) for e in np.eye(3)], axis=2).reshape(-1, 3)
+            rhs = -np.cross(x[keep], X[keep]).reshape(-1)
+            t_i = np.linalg.lstsq(Ax, rhs, rcond=None)[0]
+            pc = X + t_i
+            err = np.linalg.norm(pc[:, :2] / np.maximum(pc[:, 2:3], 1e-6) - x[:, :2], axis=1)
+            keep = (err < thr) & (pc[:, 2] > 0)
+            if keep.sum() < 6:
+                return None
         T = np.eye(4)
-        T[:3, :3] = R_ci_c0.T
-        T[:3, 3] = -R_ci_c0.T @ tvec.ravel()
+        T[:3, :3] = R_c0_c
+        T[:3, 3] = -R_c0_c @ t_i
         poses.append(T)  # T_c0_ci
-    return poses, points
+    return _refine(frames, poses, points, R_c0_ci, j, focal_px, cfg)
+
+
+def _refine(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], poses: list[np.ndarray],
+            points: dict[int, np.ndarray], R_c0_ci: list[np.ndarray], j_pair: int, focal_px: float,
+            cfg: MovingInitConfig) -> tuple[list[np.ndarray], dict[int, np.ndarray]]:
+    """Visual bundle adjustment of the window (GTSAM, Huber on pixels): the gyro rotations enter as priors of
+    ``gyro_rotation_sigma_rad`` (a start's unknown gyro bias turns them by a fraction of a degree), frame 0 stays
+    the origin and the SfM pair's distance stays the unit of length. Keeps the linear solution if the solve fails."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    cal = gtsam.Cal3_S2(focal_px, focal_px, 0.0, 0.0, 0.0)
+    pix = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.5),
+                                         gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
+    rs = cfg.gyro_rotation_sigma_rad
+    for i, (T, R) in enumerate(zip(poses, R_c0_ci, strict=True)):
+        values.insert(X(i), gtsam.Pose3(T))
+        sig = np.array([rs, rs, rs, 1e3, 1e3, 1e3]) if i else np.full(6, 1e-6)
+        graph.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(gtsam.Rot3(R), T[:3, 3]),
+                                         gtsam.noiseModel.Diagonal.Sigmas(sig)))
+    base = float(np.linalg.norm(poses[j_pair][:3, 3] - poses[0][:3, 3]))
+    graph.add(gtsam.RangeFactorPose3(X(0), X(j_pair), base, gtsam.noiseModel.Isotropic.Sigma(1, 1e-4 * base)))
+    for tid, pt in points.items():
+        values.insert(L(tid), gtsam.Point3(pt))
+        graph.add(gtsam.PriorFactorPoint3(L(tid), gtsam.Point3(pt), gtsam.noiseModel.Isotropic.Sigma(
+            3, 10.0 * max(float(np.linalg.norm(pt)), base))))  # keeps a point seen once determinate
+    for i, (_t, ids, nrm) in enumerate(frames):
+        for k, tid in enumerate(ids.tolist()):
+            if tid in points:
+                graph.add(gtsam.GenericProjectionFactorCal3_S2(np.asarray(nrm[k], float) * focal_px, pix, X(i),
+                                                               L(tid), cal, False, False))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(10)
+    try:
+        est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    except RuntimeError:
+        return poses, points
+    return ([est.atPose3(X(i)).matrix() for i in range(len(poses))],
+            {tid: np.asarray(est.atPoint3(L(tid))) for tid in points})
 
 
 def _estimate_gyro_bias(R_c0_b: list[np.ndarray], imu: Sequence[ImuSample], t_ns: np.ndarray) -> np.ndarray:
@@ -185,54 +275,54 @@ def _tangent_basis(g: np.ndarray) -> np.ndarray:
     return np.stack([b1, np.cross(a, b1)], axis=1)  # (3, 2)
 
 
-def _align(R_c0_b: list[np.ndarray], p_c0_c: list[np.ndarray], p_body_cam: np.ndarray, pre: list[_Preint],
+def _align(R_c0_b: list[np.ndarray], p_c0_c: list[np.ndarray], p_body_cam: np.ndarray, pre0: list[_Preint],
            gravity_mps2: float) -> tuple[float, np.ndarray, np.ndarray, float, float]:
-    """Linear alignment: unknowns x = [v_0..v_{K-1} (c0 frame), g_c0, s]. Returns (s, g, v (K,3), |g_free|,
-    standard deviation of s from the fit's residuals)."""
+    """Linear alignment anchored at the first frame: for every frame j > 0,
+    ``p_bj - p_b0 = v_0 Δt_0j + ½ g Δt_0j² + R_b0 α_0j`` with ``p_b = s p_c - R_b p_bc`` (``pre0[j-1]``: the
+    preintegration from frame 0 to frame j). Unknowns x = [v_0 (c0 frame), g_c0, s].
+
+    Anchoring at frame 0 instead of chaining consecutive frames is what keeps the scale unbiased: s multiplies the SfM
+    displacement, which is noisy; between frames a tenth of a second apart that noise is of the displacement's own
+    size and least squares shrinks s towards 0 (errors in variables: the chained form gave 0.56-0.84 of the true
+    scale on hand-held motion), while the displacements from frame 0 grow with time and the noise does not.
+
+    Returns (s, g, v (K, 3) from v_0 and the preintegrated velocity changes, |g_free|, standard deviation of s from
+    the fit's residuals)."""
     K = len(R_c0_b)
+    R0 = R_c0_b[0]
 
     def build(g_fixed: np.ndarray | None, basis: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         ng = 3 if g_fixed is None else 2
-        n = 3 * K + ng + 1
-        rows, rhs = [], []
-        for i in range(K - 1):
-            dt, Ri = pre[i].dt_s, R_c0_b[i]
-            # p_bj - p_bi = v_i dt + ½ g dt² + R_bi α   with p_b = s p_c - R_b p_bc
-            A = np.zeros((3, n))
-            A[:, 3 * i:3 * i + 3] = np.eye(3) * dt
-            A[:, -1] = -(p_c0_c[i + 1] - p_c0_c[i])
-            r = -Ri @ pre[i].dp - R_c0_b[i + 1] @ p_body_cam + Ri @ p_body_cam
-            # v_j = v_i + g dt + R_bi β
-            Bm = np.zeros((3, n))
-            Bm[:, 3 * i:3 * i + 3] = -np.eye(3)
-            Bm[:, 3 * (i + 1):3 * (i + 1) + 3] = np.eye(3)
-            rb = Ri @ pre[i].dv
+        A = np.zeros((3 * (K - 1), 3 + ng + 1))
+        r = np.zeros(3 * (K - 1))
+        for j in range(1, K):
+            dt = pre0[j - 1].dt_s
+            rows = slice(3 * (j - 1), 3 * j)
+            A[rows, 0:3] = np.eye(3) * dt
+            A[rows, -1] = -(p_c0_c[j] - p_c0_c[0])
+            r[rows] = -R0 @ pre0[j - 1].dp - R_c0_b[j] @ p_body_cam + R0 @ p_body_cam
             if g_fixed is None:
-                A[:, 3 * K:3 * K + 3] = 0.5 * dt * dt * np.eye(3)
-                Bm[:, 3 * K:3 * K + 3] = -dt * np.eye(3)
+                A[rows, 3:6] = 0.5 * dt * dt * np.eye(3)
             else:
-                A[:, 3 * K:3 * K + 2] = 0.5 * dt * dt * basis
-                Bm[:, 3 * K:3 * K + 2] = -dt * basis
-                r = r - 0.5 * dt * dt * g_fixed
-                rb = rb + dt * g_fixed
-            rows += [A, Bm]
-            rhs += [r, rb]
-        return np.vstack(rows), np.concatenate(rhs)
+                A[rows, 3:5] = 0.5 * dt * dt * basis
+                r[rows] -= 0.5 * dt * dt * g_fixed
+        return A, r
 
     Am, bm = build(None, None)
     x = np.linalg.lstsq(Am, bm, rcond=None)[0]
-    g = x[3 * K:3 * K + 3]
+    g = x[3:6]
     g_free_norm = float(np.linalg.norm(g))
     g = g / max(g_free_norm, 1e-9) * gravity_mps2
     for _ in range(4):  # refine on the sphere |g| = 9.81
         basis = _tangent_basis(g)
         Am, bm = build(g, basis)
         x = np.linalg.lstsq(Am, bm, rcond=None)[0]
-        g = g + basis @ x[3 * K:3 * K + 2]
+        g = g + basis @ x[3:5]
         g = g / np.linalg.norm(g) * gravity_mps2
     Am, bm = build(g, _tangent_basis(g))
     x, *_ = np.linalg.lstsq(Am, bm, rcond=None)
-    v = x[:3 * K].reshape(K, 3)
+    v0 = x[0:3]
+    v = np.array([v0] + [v0 + g * pre0[j - 1].dt_s + R0 @ pre0[j - 1].dv for j in range(1, K)])
     # Standard deviation of the scale from the fit itself: residual variance times (AᵀA)⁻¹.
     dof = max(Am.shape[0] - Am.shape[1], 1)
     sigma2 = float(np.sum((Am @ x - bm) ** 2)) / dof
@@ -275,18 +365,23 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
     excitation = acceleration_excitation(window)
     if excitation < cfg.min_accel_excitation_mps2:
         return None, f"insufficient acceleration (RMS {excitation:.2f} m/s²): scale unobservable"
-    sfm = _sfm(frames, focal_px, cfg)
-    if sfm is None:
-        return None, SFM_FAILED + " (parallax or tracks)"
-    T_c0_c, points = sfm
     R_bc, p_bc = T_body_cam[:3, :3], T_body_cam[:3, 3]
-    R_c0_b = [T[:3, :3] @ R_bc.T for T in T_c0_c]
+    bg = np.zeros(3)
+    for _ in range(2):
+        # SfM on the gyro's rotations (bias-corrected from the second pass on); the bundle adjustment's rotations
+        # follow the images where they disagree with that prior, and the gyro bias is what turns one into the other.
+        R_b0_bi = [np.eye(3)] + [_preintegrate(imu, int(t_ns[0]), int(t), bg).dR for t in t_ns[1:]]
+        sfm = _sfm(frames, [R_bc.T @ R @ R_bc for R in R_b0_bi], focal_px, cfg)
+        if sfm is None:
+            return None, SFM_FAILED + " (parallax or tracks)"
+        T_c0_c, points = sfm
+        R_c0_b = [T[:3, :3] @ R_bc.T for T in T_c0_c]
+        bg = _estimate_gyro_bias(R_c0_b, imu, t_ns)
+        if not np.all(np.isfinite(bg)) or np.linalg.norm(bg) > 0.2:
+            return None, f"implausible gyro bias {np.round(bg, 3)}"
     p_c0_c = [T[:3, 3] for T in T_c0_c]
-    bg = _estimate_gyro_bias(R_c0_b, imu, t_ns)
-    if not np.all(np.isfinite(bg)) or np.linalg.norm(bg) > 0.2:
-        return None, f"implausible gyro bias {np.round(bg, 3)}"
-    pre = [_preintegrate(imu, int(t_ns[i]), int(t_ns[i + 1]), bg) for i in range(len(t_ns) - 1)]
-    s, g_c0, v_c0, g_free, s_std = _align(R_c0_b, p_c0_c, p_bc, pre, gravity_mps2)
+    pre0 = [_preintegrate(imu, int(t_ns[0]), int(t_ns[j]), bg) for j in range(1, len(t_ns))]
+    s, g_c0, v_c0, g_free, s_std = _align(R_c0_b, p_c0_c, p_bc, pre0, gravity_mps2)
     if not np.isfinite(s) or s <= 0:
         return None, f"non-positive scale {s:.3g}"
     if abs(g_free / gravity_mps2 - 1.0) > cfg.max_gravity_norm_error:
