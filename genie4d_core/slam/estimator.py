@@ -533,6 +533,11 @@ class SlidingWindowEstimator:
     def last_state(self) -> KeyframeState | None:
         return self._last
 
+    @property
+    def median_depth_m(self) -> float | None:
+        """Median depth of the window's landmarks in the newest keyframe [m] (None before there were enough)."""
+        return self._median_depth_m
+
     def marginal_covariances(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """Marginal covariances of keyframe ``index`` from the smoother: pose (6, 6) in GTSAM's tangent (rotation then
         translation, body frame), velocity (3, 3) world, bias (6, 6) [accel, gyro]. None with the batch smoother (no

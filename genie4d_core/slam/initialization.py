@@ -131,18 +131,20 @@ def _translation_known_rotation(a: np.ndarray, b: np.ndarray, R_ba: np.ndarray, 
 
 
 def _sfm(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], R_c0_ci: list[np.ndarray], focal_px: float,
-         cfg: MovingInitConfig) -> tuple[list[np.ndarray], dict[int, np.ndarray]] | None:
+         cfg: MovingInitConfig) -> tuple[list[np.ndarray], dict[int, np.ndarray]] | str | None:
     """Up-to-scale camera poses T_c0_ci (one per frame) and points in c0 from normalised tracks, the rotations
     ``R_c0_ci`` given (integrated gyro, camera frame). With the rotation known, the translation of the SfM pair
     follows linearly from two points and each frame's position linearly from its 2D-3D matches: far more robust on
     the short, slow baselines of a start than a five-point essential matrix (whose translation direction flips or
-    tilts when the parallax is a few pixels or movers fill part of the view)."""
+    tilts when the parallax is a few pixels or movers fill part of the view). A string says why no pair was found;
+    None means the geometry did not hold."""
     thr = cfg.max_reprojection_px / focal_px
     rng = np.random.default_rng(0)
     ids0, n0 = frames[0][1], frames[0][2]
     # SfM pair: the first keyframe and the last one that shares enough tracks with it and has enough parallax
     # (rotation-compensated with the gyro).
     pair = None
+    best_par = 0.0
     for j in range(len(frames) - 1, 0, -1):
         common, ia, ib = np.intersect1d(ids0, frames[j][1], return_indices=True)
         if len(common) < cfg.min_tracks:
@@ -150,11 +152,13 @@ def _sfm(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], R_c0_ci: list[np.
         R_j0 = R_c0_ci[j].T
         rot = np.concatenate([n0[ia], np.ones((len(ia), 1))], axis=1) @ R_j0.T
         par = np.median(np.linalg.norm(rot[:, :2] / rot[:, 2:3] - frames[j][2][ib], axis=1)) * focal_px
+        best_par = max(best_par, float(par))
         if par >= cfg.min_parallax_px:
             pair = (j, common, ia, ib)
             break
     if pair is None:
-        return None
+        return (f"too little parallax ({best_par:.1f} px < {cfg.min_parallax_px:g} px)" if best_par > 0 else
+                f"fewer than {cfg.min_tracks} tracks common with the first frame")
     j, common, ia, ib = pair
     a, b = n0[ia].astype(np.float64), frames[j][2][ib].astype(np.float64)
     R_j0 = R_c0_ci[j].T
@@ -372,8 +376,8 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
         # follow the images where they disagree with that prior, and the gyro bias is what turns one into the other.
         R_b0_bi = [np.eye(3)] + [_preintegrate(imu, int(t_ns[0]), int(t), bg).dR for t in t_ns[1:]]
         sfm = _sfm(frames, [R_bc.T @ R @ R_bc for R in R_b0_bi], focal_px, cfg)
-        if sfm is None:
-            return None, SFM_FAILED + " (parallax or tracks)"
+        if sfm is None or isinstance(sfm, str):
+            return None, f"{SFM_FAILED} ({sfm or 'too few consistent tracks'})"
         T_c0_c, points = sfm
         R_c0_b = [T[:3, :3] @ R_bc.T for T in T_c0_c]
         bg = _estimate_gyro_bias(R_c0_b, imu, t_ns)

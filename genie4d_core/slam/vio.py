@@ -51,6 +51,12 @@ class VioConfig:
     zupt_max_parallax_px: float = 0.7
     """A keyframe whose rotation-compensated parallax to the previous keyframe is below this did not translate
     (zero-velocity update; with a still IMU in between also no rotation) [px]; 0 disables zero-velocity updates."""
+    zupt_max_speed_mps: float = 0.15
+    """... and only when the estimated speed is below this [m/s]: a zero-velocity update corrects drift at rest, it
+    must not stop a camera the IMU and the landmarks see moving."""
+    zupt_max_translation_m: float = 0.01
+    """... and only when that parallax at the window's median landmark depth bounds the translation below this [m]
+    (0.5 px on a façade 40 m away is 4 cm of motion, not rest)."""
 
     def __post_init__(self) -> None:
         window_s = self.moving_init.max_window_s + self.frontend.keyframe_max_interval_s
@@ -211,6 +217,11 @@ class VioPipeline:
         st = self.estimator.last_state
         if cfg.zupt_max_parallax_px <= 0 or st is None or not parallax_px < cfg.zupt_max_parallax_px:
             return False, False
+        if np.linalg.norm(st.v_world_mps) > cfg.zupt_max_speed_mps:
+            return False, False  # the estimate moves: little parallax is a far scene, not rest
+        depth = self.estimator.median_depth_m
+        if depth is not None and parallax_px / self.focal_px * depth > cfg.zupt_max_translation_m:
+            return False, False  # a far scene shows little parallax for a real translation
         window = [s for s in self._imu if st.t_ns <= s.t_ns <= t_ns]
         still = is_still(window, cfg.static_init, cfg.estimator.imu.gravity_mps2)
         return still, not still
