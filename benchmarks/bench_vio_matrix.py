@@ -64,6 +64,7 @@ class Run:
     placed: bool
     seed: int
     split: str
+    max_duration_s: float | None = None
 
     @property
     def key(self) -> str:
@@ -82,7 +83,7 @@ def one_run(run: Run) -> dict:
     motion = next(m for m in MOTIONS if m.name == run.motion)
     t0 = time.perf_counter()
     traj = recorded_trajectory(TESTDATA / motion.file, run.preset if run.placed else None)
-    duration = min(motion.duration_s, float(traj.duration_s))
+    duration = min(motion.duration_s, float(traj.duration_s), run.max_duration_s or np.inf)
     inp = synthetic_odometry_inputs(run.preset, run.seed, duration, traj)
     render_s = time.perf_counter() - t0
     try:
@@ -92,6 +93,7 @@ def one_run(run: Run) -> dict:
     except Exception as exc:  # a crash is a result of the matrix, not the end of it
         v = {"error": f"{type(exc).__name__}: {exc}"}
     keys = ("ate_rmse_se3_m", "ate_rmse_sim3_m", "sim3_scale", "lost_segments", "optimiser_failures",
+            "smoother_restarts",
             "first_metric_pose_s", "first_pose_error_m", "max_jump_m", "realtime_factor", "frames", "tracked_frames",
             "keyframes", "error")
     row = {"motion": run.motion, "preset": run.preset, "placed": run.placed, "seed": run.seed, "split": run.split,
@@ -203,7 +205,7 @@ def figure(rows: list[dict], path: Path) -> None:
 
 
 def plan(motions: Sequence[str], presets: Sequence[str] | None, placements: Sequence[bool], dev: Sequence[int],
-         heldout: Sequence[int]) -> list[Run]:
+         heldout: Sequence[int], max_duration_s: float | None = None) -> list[Run]:
     runs = []
     for m in MOTIONS:
         if m.name not in motions:
@@ -212,8 +214,8 @@ def plan(motions: Sequence[str], presets: Sequence[str] | None, placements: Sequ
             if presets and preset not in presets:
                 continue
             for placed in placements:
-                runs += [Run(m.name, preset, placed, s, "dev") for s in dev]
-                runs += [Run(m.name, preset, placed, s, "held-out") for s in heldout]
+                runs += [Run(m.name, preset, placed, s, "dev", max_duration_s) for s in dev]
+                runs += [Run(m.name, preset, placed, s, "held-out", max_duration_s) for s in heldout]
     return runs
 
 
@@ -233,6 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--dev-seeds", default="0-9", help="development seeds, e.g. 0-9 or 0,3,5 ('' for none)")
     ap.add_argument("--heldout-seeds", default="100-109", help="held-out seeds ('' for none)")
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--max-duration", type=float, help="cap every run at this many seconds (smoke tests)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/vio_matrix"))
     args = ap.parse_args(argv)
     if not (TESTDATA / MOTIONS[0].file).exists():
@@ -241,9 +244,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     placements = {"both": (False, True), "raw": (False,), "placed": (True,)}[args.placement]
     runs = plan(args.motions.split(","), [p for p in args.presets.split(",") if p], placements,
-                _seeds(args.dev_seeds), _seeds(args.heldout_seeds))
-    if not runs:
-        print("bench_vio_matrix: nothing to run", file=sys.stderr)
+                _seeds(args.dev_seeds), _seeds(args.heldout_seeds), args.max_duration)
+    unknown = set(args.motions.split(",")) - {m.name for m in MOTIONS}
+    if unknown or not runs:
+        print(f"bench_vio_matrix: nothing to run (unknown motions: {sorted(unknown)}; known: "
+              f"{[m.name for m in MOTIONS]})", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     os.environ.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")

@@ -72,7 +72,8 @@ class RosCaptureSink:
             self.vision_only_sessions.discard(info.session_id)
             for k in ("frames_dropped_backpressure", "frames_dropped_out_of_order", "frames_dropped_duplicate",
                       "imu_dropped_out_of_order", "imu_dropped_duplicate", "messages_rejected"):
-                self.counts[f"capture_{k}"] += counters.get(k, 0)
+                key = f"capture_{k}"
+                self.counts[key] = self.counts.get(key, 0) + counters.get(k, 0)
         self.node.get_logger().info(f"capture session {info.session_id} ended: {counters}")
 
 

@@ -98,6 +98,7 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
                       "keyframes": rep["estimator"].get("keyframes", 0),
                       "lost_segments": counts.get("lost_segments", 0),
                       "optimiser_failures": rep["estimator"].get("optimiser_failures", 0),
+                      "smoother_restarts": rep["estimator"].get("smoother_restarts", 0),
                       "first_metric_pose_s": (first.t_ns - outs[0].t_ns) * 1e-9 if first is not None else None,
                       "segments": rep["segments"], "counts": counts},
               "camera_frame_ground_truth": camera_gt, "estimate_frame": "camera" if camera_gt else "body"}

@@ -1,12 +1,16 @@
-"""Visual-inertial initialisation for a moving start: up-to-scale monocular SfM over the first keyframes, gyro bias
-from rotation consistency, then a linear alignment with preintegrated IMU for gravity, metric scale and velocities
-(the VINS-Mono / ORB-SLAM3 inertial-init idea, written here from the equations), refined on the gravity sphere.
+"""Visual-inertial initialisation for a moving start: up-to-scale monocular SfM over the window's frames on the
+gyro's rotations (two-point translation, linear positions, a small bundle adjustment), gyro bias from rotation
+consistency, then a linear alignment anchored at the first frame with preintegrated IMU for gravity, metric scale and
+velocities (the VINS-Mono / ORB-SLAM3 inertial-init idea, written here from the equations), refined on the gravity
+sphere, and refused when the IMU does not cover the window, the excitation is too low or the scale's own fit calls
+it noise.
 
 Frames: ``c0`` is the first keyframe's camera frame (the SfM reference); body = IMU; world z up. Static starts are in
 :mod:`genie4d_core.slam.imu` (``static_initialise``).
 """
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -363,6 +367,10 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
     if not imu or imu[0].t_ns > t_ns[0] or imu[-1].t_ns < t_ns[-1] - 100_000_000:
         # A keyframe interval without its IMU would miss gravity for that long (a velocity error of g·Δt).
         return None, "the IMU does not cover the window"
+    # From the reading in force at the first frame on: every preintegration below starts there (a scan of the whole
+    # IMU history per frame and per pass cost more than the rest of an attempt).
+    imu = list(imu)
+    imu = imu[max(bisect.bisect_right([s.t_ns for s in imu], int(t_ns[0])) - 1, 0):]
     window = [s for s in imu if t_ns[0] <= s.t_ns <= t_ns[-1]]
     if len(window) < 10:
         return None, "no IMU in the window"

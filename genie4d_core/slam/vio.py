@@ -2,8 +2,10 @@
 initialisation (static or moving start), the fixed-lag smoother and IMU-rate prediction.
 
 Robustness policy: non-finite or out-of-order IMU samples and out-of-order images are dropped and counted; an IMU gap
-is bridged by holding the last reading (preintegration covariance grows); a camera gap longer than
-``max_camera_gap_s`` or a back-end failure ends the segment: the pipeline re-initialises and starts a new segment
+is bridged by holding the last reading (preintegration covariance grows); a visual gap (no landmark observed) up to
+``EstimatorConfig.max_vision_gap_s`` is bridged by the IMU; a failed solve restarts the smoother at the last good
+state within the same segment. A camera gap longer than ``max_camera_gap_s``, a divergence, a second failed solve
+on the same keyframe or a longer visual gap ends the segment: the pipeline re-initialises and starts a new segment
 anchored at the last good pose (position and yaw), so the published trajectory continues.
 """
 from __future__ import annotations
@@ -301,13 +303,11 @@ class VioPipeline:
                     return self._output(t_ns, True, len(ids))
                 self.counts["init_attempts_failed"] += 1
                 est.reason = f"initialising: {reason}"
-                # Retry with more frames (the window grows to max_window_s, then slides); a visual failure (the
-                # first frames' tracks are gone) slides at once.
-                while self._init_frames and (reason.startswith(SFM_FAILED) or
-                                             (t_ns - self._init_frames[0][0]) * 1e-9 > mi.max_window_s):
+                if reason.startswith(SFM_FAILED):  # no SfM from the first frame: slide by one
                     self._init_frames.pop(0)
-                    if reason.startswith(SFM_FAILED):
-                        break
+                else:  # retry with more frames: the window grows to max_window_s, then slides
+                    while (t_ns - self._init_frames[0][0]) * 1e-9 > mi.max_window_s:
+                        self._init_frames.pop(0)
         return VioOutput(t_ns, Status.INITIALISING if est.status != Status.LOST else Status.LOST,
                          est.reason, is_kf, self._segment, num_tracks=len(ids))
 

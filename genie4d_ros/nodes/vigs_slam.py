@@ -578,7 +578,9 @@ class VigsSlamNode(Node):
                 st.value, DiagnosticStatus.ERROR)
             last = self.vio.outputs[-1] if self.vio.outputs else None
             status.message = f"{st.value}: {last.reason}" if last is not None else st.value
-            values = {**self.counts, **{f"vio_{k}": v for k, v in self.vio.counts.items()},
+            # dict() copies in one step under the GIL: the worker thread may add a key meanwhile.
+            values = {**self.counts, **{f"vio_{k}": v for k, v in dict(self.vio.counts).items()},
+                      **{f"vio_estimator_{k}": v for k, v in dict(self.vio.estimator.counts).items()},
                       "segments": len(self.vio.segment_log)}
             if self.covariance is not None:
                 values.update({f"covariance_{k}": v for k, v in self.covariance.counts.items()})

@@ -106,6 +106,9 @@ def test_capture_server_publishes_the_streamed_bag(ros_env, rclpy_context, tmp_p
             proc.terminate()
         out = proc.communicate(timeout=10)[0]
     assert proc.returncode == 0, out
+    # The session's end is accounted without an error (its counters reach the node's counts and its log).
+    assert "Traceback" not in out and "KeyError" not in out, out
+    assert "capture session" in out and "ended:" in out, out
     assert result.frames_sent == len(bag_frames) and result.imu_sent == len(bag_imu)
     assert result.summary["frames_published"] == len(bag_frames), result.summary
     assert len(got["image"]) == len(bag_frames), out

@@ -82,6 +82,9 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
     ids = [k.keyframe_id for k in got["kf"]]  # the first ones may precede our subscription's discovery
     assert ids == list(range(ids[0], ids[0] + len(ids))), "consecutive keyframe ids"
     assert any(d.message.startswith("TRACKING") for d in got["diag"])
+    last = {kv.key: kv.value for kv in got["diag"][-1].values}
+    for key in ("vio_frames", "vio_estimator_optimiser_failures", "vio_estimator_keyframes"):
+        assert key in last, sorted(last)  # the back-end's counts reach /diagnostics
     # covariance: positive definite from the marginals, or exactly the documented 'unknown' marker (a keyframe after
     # an IMU dropout has no motion constraint, so no marginal) — most poses of a normal replay have one
     known = 0

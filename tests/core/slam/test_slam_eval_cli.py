@@ -31,6 +31,17 @@ def test_eval_vio_on_a_preset(tmp_path) -> None:
     assert result["imu_only"]["ate_rmse_se3_m"] is not None and result["mono_vo"]["poses"] > 0
     assert (tmp_path / "vio_trajectory.png").stat().st_size > 10_000
     assert "VIO      ATE se3" in proc.stdout
+    assert v["optimiser_failures"] == 0 and 0 <= v["first_metric_pose_s"] < 5.0
+    assert v["first_pose_error_m"] < 0.2 and v["max_jump_m"] < 0.2 and v["segments"][0]["init"]
+    # The scored trajectories, rescorable by any tool: the same ATE from the two files alone.
+    from genie4d_core.eval.trajectory import ate
+    from genie4d_core.io.groundtruth import read_tum_trajectory
+
+    assert result["estimate_frame"] == "body"
+    est = read_tum_trajectory(tmp_path / "vio_estimate_tum.txt")
+    gt = read_tum_trajectory(tmp_path / "vio_groundtruth_tum.txt")
+    assert len(est) == v["poses"]
+    assert abs(ate(est, gt, "se3").rmse_m - v["ate_rmse_se3_m"]) < 1e-6
 
 
 def test_eval_vio_on_a_recording_and_without_ground_truth(tmp_path) -> None:
