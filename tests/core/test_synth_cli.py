@@ -78,8 +78,11 @@ def test_synth_along_a_given_trajectory(tmp_path) -> None:
     hits = [b for b in body if b.t_ns in by_t]
     assert hits, "ground truth shares stamps with the given trajectory"
     # The recorded motion is low-passed (motion-capture jitter is not motion); on this smooth motion that moves it
-    # by well under a millimetre.
-    assert max(np.linalg.norm(b.p_parent_m - by_t[b.t_ns].p_parent_m) for b in hits) < 1e-3
+    # by well under a millimetre, away from the first and last 0.1 s (where the filter holds the end values).
+    t0, t1 = poses[0].t_ns + 100_000_000, poses[-1].t_ns - 100_000_000
+    inner = [b for b in hits if t0 <= b.t_ns <= t1]
+    assert len(inner) > 0.8 * len(hits)
+    assert max(np.linalg.norm(b.p_parent_m - by_t[b.t_ns].p_parent_m) for b in inner) < 1e-3
 
 
 def test_synth_refuses_bad_requests(tmp_path) -> None:
