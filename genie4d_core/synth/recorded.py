@@ -21,6 +21,8 @@ def recorded_trajectory(path: str | Path, place_in_preset: str | None = None,
     """A SplineTrajectory along the poses of ``path`` (``.csv``: EuRoC state; else TUM); with ``place_in_preset``
     the motion is first moved into that preset's street (rigid yaw + translation). Bad files raise ConfigError."""
     path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"--trajectory {path}: no such file")
     if path.suffix == ".csv":
         states = read_euroc_state_csv(path)
         t = np.array([s.t_ns for s in states], np.int64)

@@ -367,10 +367,8 @@ class SplineTrajectory(TrajectoryMixin):
         t_ns = np.asarray(t_ns, dtype=np.int64)
         p = np.asarray(p_world_m, dtype=float)
         q = np.asarray(quat_xyzw, dtype=float)
-        if smoothing_s <= 0:
-            return cls.from_poses(t_ns, p, q)
-        if len(t_ns) < 2 or np.any(np.diff(t_ns) <= 0):
-            return cls.from_poses(t_ns, p, q)  # raises the same clear error
+        if smoothing_s <= 0 or len(t_ns) < 2 or np.any(np.diff(t_ns) <= 0):
+            return cls.from_poses(t_ns, p, q)  # exact interpolation, or the same clear error
         from scipy.ndimage import gaussian_filter1d
 
         t = (t_ns - t_ns[0]).astype(float) * 1e-9

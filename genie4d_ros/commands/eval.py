@@ -35,10 +35,9 @@ def print_odometry(result: dict) -> None:
           f"{_fmt(v['sim3_scale'])}  RPE {_fmt(v['rpe_trans_m_per_m'])} m/m  "
           f"realtime x{_fmt(v['realtime_factor'], '.1f')}  frames {v['frames']} keyframes {v['keyframes']} "
           f"lost {v['lost_segments']}")
-    if "first_metric_pose_s" in v:
-        print(f"         first metric pose after {_fmt(v['first_metric_pose_s'], '.2f')} s (error "
-              f"{_fmt(v['first_pose_error_m'])} m), largest pose jump {_fmt(v['max_jump_m'])} m, optimiser failures "
-              f"{v['optimiser_failures']}")
+    print(f"         first metric pose after {_fmt(v['first_metric_pose_s'], '.2f')} s (error "
+          f"{_fmt(v['first_pose_error_m'])} m), largest pose jump {_fmt(v['max_jump_m'])} m, optimiser failures "
+          f"{v['optimiser_failures']}, smoother restarts {v['smoother_restarts']}")
     for key, label in (("imu_only", "IMU-only"), ("mono_vo", "mono VO")):
         if key in result:
             b = result[key]

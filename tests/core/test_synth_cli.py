@@ -92,6 +92,9 @@ def test_synth_refuses_bad_requests(tmp_path) -> None:
     proc = synth("--preset", "euroc", "--format", "mcap", "--out", str(tmp_path / "y.mcap"), "--trajectory",
                  str(tmp_path / "bad.txt"), *SMALL)
     assert proc.returncode == 2 and "--trajectory" in proc.stderr
+    proc = synth("--preset", "euroc", "--format", "mcap", "--out", str(tmp_path / "z.mcap"), "--trajectory",
+                 str(tmp_path / "missing.txt"), *SMALL)
+    assert proc.returncode == 2 and "no such file" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_place_in_scene_keeps_the_motion() -> None:
