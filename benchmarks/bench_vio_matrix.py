@@ -13,12 +13,15 @@ Motions: EuRoC V1_02 (a MAV in a room, the full body state at 200 Hz), TUM fr1_x
 (slow hand-held circling of a desk; its ground truth has 1.9, 2.2 and 12 s gaps between 25 and 44 s, which the
 recorded-motion spline bridges smoothly). KITTI 00 and the georeferenced file are not replayed: a car covers ~500 m in
 60 s, beyond the synthetic street, and the georeferenced track has no orientation a camera could follow.
-With ``--jobs 2`` two runs share the two cores, one each (OpenCV and BLAS limited to one thread per run).
+With ``--jobs 2`` two runs share the two cores, one each (spawned workers, OpenCV and BLAS limited to one thread
+each); ``--jobs 1`` runs in this process with the libraries' own threading.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import multiprocessing
 import os
 import platform
 import sys
@@ -72,10 +75,7 @@ class Run:
 
 
 def one_run(run: Run) -> dict:
-    """Render one sequence along the motion and score the VIO on it (in a worker process)."""
-    import cv2
-
-    cv2.setNumThreads(1)
+    """Render one sequence along the motion and score the VIO on it."""
     from genie4d_core.eval.suite import synthetic_odometry_inputs
     from genie4d_core.slam.evaluate import evaluate_odometry
     from genie4d_core.synth.recorded import recorded_trajectory
@@ -102,6 +102,14 @@ def one_run(run: Run) -> dict:
     row["segments"] = [{k: s.get(k) for k in ("init", "end_reason")} for s in v.get("segments", [])]
     row["passes"] = passes(row)
     return row
+
+
+def _worker_init() -> None:
+    """One thread per worker: ``--jobs N`` runs share N cores, one each."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    os.environ.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 
 def passes(row: dict) -> bool:
@@ -251,11 +259,14 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{[m.name for m in MOTIONS]})", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    os.environ.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     rows: list[dict] = []
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
-        for i, row in enumerate(pool.map(one_run, runs), 1):
+    # One job runs in this process; more use spawned workers (a fork of a process that already runs OpenMP or BLAS
+    # threads can hang in the child).
+    pool = ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init) if args.jobs > 1 else None
+    with pool or contextlib.nullcontext():
+        for i, row in enumerate(pool.map(one_run, runs) if pool else map(one_run, runs), 1):
             rows.append(row)
             print(f"[{i}/{len(runs)} {time.perf_counter() - t0:6.0f} s] "
                   f"{Run(row['motion'], row['preset'], row['placed'], row['seed'], row['split']).key} "
