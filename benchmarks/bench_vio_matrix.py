@@ -69,9 +69,11 @@ class Run:
     split: str
     max_duration_s: float | None = None
 
-    @property
-    def key(self) -> str:
-        return f"{self.motion}/{self.preset}/{'placed' if self.placed else 'raw'}"
+
+
+def config_key(row: dict) -> str:
+    """The configuration a run (or its result row) belongs to: ``motion/preset/raw|placed``."""
+    return f"{row['motion']}/{row['preset']}/{'placed' if row['placed'] else 'raw'}"
 
 
 def one_run(run: Run) -> dict:
@@ -138,7 +140,7 @@ def summarise(rows: list[dict]) -> list[dict]:
     out = []
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
-        groups.setdefault((Run(r["motion"], r["preset"], r["placed"], 0, "").key, r["split"]), []).append(r)
+        groups.setdefault((config_key(r), r["split"]), []).append(r)
     for (key, split), rs in sorted(groups.items()):
         ate_v = [r.get("ate_rmse_se3_m") for r in rs]
         out.append({
@@ -177,7 +179,7 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
               "optimiser failures | first pose [s] | first pose error [m] | largest jump [m] | realtime x | passes |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        key = Run(r["motion"], r["preset"], r["placed"], r["seed"], r["split"]).key
+        key = config_key(r)
         lines.append(f"| {key} | {r['split']} | {r['seed']} | {_f(r.get('ate_rmse_se3_m'), '.4f')} | "
                      f"{_f(r.get('ate_rmse_sim3_m'), '.4f')} | {_f(r.get('sim3_scale'), '.4f')} | "
                      f"{r.get('lost_segments', '-')} | {r.get('optimiser_failures', '-')} | "
@@ -193,12 +195,12 @@ def figure(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = sorted({Run(r["motion"], r["preset"], r["placed"], 0, "").key for r in rows})
+    keys = sorted({config_key(r) for r in rows})
     fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(keys)), 4.5))
     for j, split in enumerate(("dev", "held-out")):
         for i, k in enumerate(keys):
             v = [r["ate_rmse_se3_m"] for r in rows if r["split"] == split and r.get("ate_rmse_se3_m") is not None
-                 and Run(r["motion"], r["preset"], r["placed"], 0, "").key == k]
+                 and config_key(r) == k]
             x = np.full(len(v), i + (j - 0.5) * 0.3)
             ax.scatter(x, v, s=14, color=("tab:blue", "tab:orange")[j], label=split if i == 0 else None)
     ax.axhline(TARGETS["ate_rmse_se3_m_max"], color="k", lw=0.8, ls="--", label="target 0.05 m")
@@ -269,7 +271,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for i, row in enumerate(pool.map(one_run, runs) if pool else map(one_run, runs), 1):
             rows.append(row)
             print(f"[{i}/{len(runs)} {time.perf_counter() - t0:6.0f} s] "
-                  f"{Run(row['motion'], row['preset'], row['placed'], row['seed'], row['split']).key} "
+                  f"{config_key(row)} "
                   f"seed {row['seed']:>3} ({row['split']}): ATE se3 {_f(row.get('ate_rmse_se3_m'), '.4f')} m, "
                   f"scale {_f(row.get('sim3_scale'), '.4f')}, lost {row.get('lost_segments', '-')}, "
                   f"first pose {_f(row.get('first_metric_pose_s'), '.2f')} s, "
