@@ -1,6 +1,7 @@
 """Process launcher for the pip path (no ``launch``/``launch_ros`` wheels): one process per node from
-``config/graph.yaml``, restart on crash (bounded, logged), ordered clean shutdown (reverse start order,
-SIGINT, then SIGTERM, then SIGKILL after timeouts)."""
+``config/graph.yaml``, restart on crash (bounded, logged; not after exit status 2, a refused configuration), ordered
+clean shutdown (reverse start order, SIGINT, then SIGTERM, then SIGKILL after timeouts; the stop time of each node is
+measured and a node slower than 2 s is logged as a failure)."""
 from __future__ import annotations
 
 import logging
@@ -21,6 +22,10 @@ from genie4d_core.errors import ConfigError
 log = logging.getLogger("genie4d.launch")
 
 REPO_CONFIG = Path(__file__).resolve().parents[1] / "config"
+STOP_TARGET_S = 2.0
+"""Every node must exit within this many seconds of SIGINT or SIGTERM, whatever it is doing."""
+NOT_RESTARTED = 2
+"""Exit status of a node that refuses its configuration or its inputs (run_node): a restart would refuse again."""
 
 
 def config_dir() -> Path:
@@ -110,6 +115,9 @@ class Launcher:
         # the stop from interleaving.
         self._stopping = threading.Event()
         self._lock = threading.Lock()
+        self.stop_s: dict[str, float] = {}  # node -> seconds from the stop signal to its exit
+        self.escalations: list[str] = []  # "node: SIGTERM|SIGKILL" for each node that ignored the signal before
+        self.exit_codes: dict[str, int] = {}  # node -> exit code of its last process that ended on its own
 
     def command(self, spec: NodeSpec) -> list[str]:
         cmd = [sys.executable, "-m", spec.module, "--ros-args", "-r", f"__node:={spec.name}"]
@@ -151,6 +159,13 @@ class Launcher:
             if r.finished or r.proc.poll() is None:
                 continue
             code = r.proc.returncode
+            self.exit_codes[r.spec.name] = code
+            if code == NOT_RESTARTED:
+                r.finished = True
+                self._event(f"{r.spec.name} refused to run (exit {code}: see its log); not restarting")
+                if r.spec.required:
+                    keep_going = False
+                continue
             if code == 0:
                 r.finished = True
                 self._event(f"{r.spec.name} exited cleanly")
@@ -184,16 +199,27 @@ class Launcher:
         finally:
             self.stop()
 
-    def stop(self, grace_s: float = 10.0) -> None:
+    def stop(self, grace_s: float = 5.0) -> None:
+        """Stop every running node, newest first: SIGINT, then SIGTERM after ``grace_s``, then SIGKILL after 5 s.
+        Each node's stop time goes to ``stop_s``; a node slower than :data:`STOP_TARGET_S` is logged as a failure,
+        and each escalation to SIGTERM/SIGKILL goes to ``escalations``."""
         with self._lock:
             self._stopping.set()
         for r in reversed(list(self.running.values())):
+            if r.proc.poll() is not None:
+                continue
+            t0 = time.monotonic()
             for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
                 if r.proc.poll() is not None:
                     break
+                if sig != signal.SIGINT:
+                    self.escalations.append(f"{r.spec.name}: {sig.name}")
                 r.proc.send_signal(sig)
                 try:
                     r.proc.wait(timeout=wait_s)
                 except subprocess.TimeoutExpired:
                     self._event(f"{r.spec.name} did not stop on {sig.name}")
+            took = self.stop_s[r.spec.name] = round(time.monotonic() - t0, 3)
+            if took > STOP_TARGET_S:
+                self._event(f"FAILURE: {r.spec.name} took {took:.1f} s to stop (target {STOP_TARGET_S:.0f} s)")
         self._event("graph stopped")

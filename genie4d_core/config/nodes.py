@@ -45,6 +45,16 @@ class IngestSettings:
     machine, and the recording would miss the first outputs)."""
     wait_timeout_s: float = setting(10.0, unit="s", min=0.0, max=3600.0)
     """Give up waiting for subscribers after this long."""
+    wait_for_ready_nodes: str = setting("")
+    """Before replaying, wait until each of these comma-separated nodes reports 'ready' on genie4d/node_state
+    (models loaded); a node still not ready after ready_timeout_s ends the replay before it starts, with an error
+    naming it. Empty = start at once (a live source always starts at once and late nodes join)."""
+    ready_timeout_s: float = setting(180.0, unit="s", min=0.0, max=3600.0)
+    """Longest wait for wait_for_ready_nodes."""
+    drain_timeout_s: float = setting(30.0, unit="s", min=0.0, max=3600.0)
+    """After the replay, wait up to this long for the wait_for_ready_nodes to finish what they received (no pending
+    input and no counter change for 1 s on genie4d/node_state) before the node exits: the last keyframes still give
+    outputs on a slow machine. 0 = exit at once."""
     exit_when_done: bool = setting(True)
     """Shut the node down when the replay ends."""
     base_frame: str = setting("base_link")
@@ -158,10 +168,13 @@ class VigsSlamSettings:
 class Semantic4DSettings:
     """``semantic4d`` node: keyframes -> 4D points (``semantic4d.infer.RunnerConfig`` plus node settings)."""
 
-    nice: int = setting(19, min=0, max=19)
-    """Niceness added to the process at start-up, before torch is imported (0 = same priority as the odometry)."""
-    queue_size: int = setting(4, min=1, max=100)
-    """Keyframes waiting for inference; beyond it the oldest is dropped (counted)."""
+    nice: int = setting(5, min=0, max=19)
+    """Niceness added to the process at start-up, before torch is imported (0 = same priority as the odometry).
+    5 gives the odometry 3x this node's CPU share when both compete; 19 (a 1.5 % share) starves the inference, and
+    even the model loading, as soon as another process loads the CPU."""
+    queue_size: int = setting(1, min=1, max=100)
+    """Keyframes waiting for inference; beyond it the oldest is dropped (counted), so a node that falls behind
+    works on the newest keyframe."""
     odom_frame: str = setting("odom")
     """Frame of the published points (the keyframe pose's parent)."""
     checkpoint: str = setting("")
@@ -194,8 +207,11 @@ class Semantic4DSettings:
 class WorldModelSettings:
     """``world_model`` node: latent actions and rollouts from 4D points and action tokens."""
 
-    nice: int = setting(19, min=0, max=19)
-    """Niceness added to the process at start-up (0 = same priority as the odometry)."""
+    nice: int = setting(5, min=0, max=19)
+    """Niceness added to the process at start-up (0 = same priority as the odometry; see Semantic4DSettings.nice)."""
+    pending_tokens: int = setting(8, min=0, max=1000)
+    """Action tokens that arrive before the first observed state wait (newest kept) and are answered once it
+    arrives; 0 = drop them."""
     checkpoint: str = setting("")
     """World-model checkpoint (empty = the shipped default)."""
     horizon: int = setting(1, min=1, max=1000)

@@ -1,4 +1,5 @@
-"""``genie4d launch``: run the node graph of config/graph.yaml as one process per node (pip path launcher)."""
+"""``genie4d launch``: run the node graph of config/graph.yaml as one process per node (pip path launcher). A
+recording replayed by ``ingest`` starts once every other launched node is ready."""
 from __future__ import annotations
 
 import argparse
@@ -22,6 +23,25 @@ def parse_overrides(items: list[str] | None) -> dict[str, list[str]]:
     return out
 
 
+def _replay_when_ready(specs: list, params_file: Path | None, overrides: dict[str, list[str]]) -> None:
+    """A recording replayed by ``ingest`` starts once every other launched node is ready (``wait_for_ready_nodes``,
+    unless given); a live source (camera, capture) starts at once and late nodes join."""
+    names = [s.name for s in specs]
+    if "ingest" not in names or any(o.startswith("wait_for_ready_nodes:=") for o in overrides.get("ingest", [])):
+        return
+    from genie4d_core.config import load_params_file
+
+    source = "bag"
+    if params_file is not None and "ingest" in (loaded := load_params_file(params_file)):
+        source = loaded["ingest"].source
+    for o in overrides.get("ingest", []):
+        if o.startswith("source:="):
+            source = o.partition(":=")[2]
+    others = [n for n in names if n != "ingest"]
+    if source == "bag" and others:
+        overrides.setdefault("ingest", []).append("wait_for_ready_nodes:=" + ",".join(others))
+
+
 def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
@@ -39,8 +59,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
     unknown = sorted(set(overrides) - {s.name for s in specs})
     if unknown:
         raise ConfigError(f"--param names node(s) {unknown} that are not launched")
-    launcher = Launcher(specs, resolve_params_file(args.config), overrides,
-                        log_dir=Path(args.log_dir) if args.log_dir else None)
+    params_file = resolve_params_file(args.config)
+    _replay_when_ready(specs, params_file, overrides)
+    launcher = Launcher(specs, params_file, overrides, log_dir=Path(args.log_dir) if args.log_dir else None)
     signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops the graph as cleanly as Ctrl-C
     try:
         launcher.run(timeout_s=args.timeout_s)

@@ -1,7 +1,9 @@
 """``genie4d run``: the main job. Launches the node graph as separate processes beside a recorder, replays a
 recording through it, records every topic to ``DIR/recording.mcap``, then writes ``summary.json`` (message counts
-and rates per topic, odometry ATE, semantic-4D points and world-model rollout counts) and ``report.html`` (+ PNGs:
-rates, trajectory, 4D points). Stages that exist publish into the graph; the report says which ran."""
+and rates per topic, odometry ATE, semantic-4D points and world-model rollout counts, a health row per node) and
+``report.html`` (+ PNGs: rates, trajectory, 4D points). The replay starts once every node is ready (models loaded);
+after it the graph finishes what it received before it is stopped. Exit status 3 when an output the graph's nodes
+must deliver stayed empty (odometry, points4d, latent actions) or the replay never started."""
 from __future__ import annotations
 
 import argparse
@@ -9,6 +11,7 @@ import html
 import json
 import logging
 import os
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -27,10 +30,12 @@ log = logging.getLogger("genie4d.run")
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_BAG = REPO / "bags" / "euroc_synth_10s.mcap"
 SENSOR_CONSUMERS = ("vigs_slam",)  # graph nodes subscribed to the camera and IMU topics (the replay waits for them)
-FIRST_OUTPUT = {"vigs_slam": "/genie4d/odometry", "semantic4d": "/genie4d/points4d",
-                "world_model": "/genie4d/latent_action"}
-"""A topic each graph node publishes: the replay starts once the recorder records them (it would miss the first
-seconds of odometry otherwise, on a machine busy starting the graph)."""
+NODE_OUTPUT = {"vigs_slam": "/genie4d/odometry", "semantic4d": "/genie4d/points4d",
+               "world_model": "/genie4d/latent_action"}
+"""The output each graph node must deliver: the replay starts once the recorder records them (it would miss the first
+seconds of odometry otherwise, on a machine busy starting the graph), and the run fails when one stays empty."""
+EXIT_EMPTY_OUTPUT = 3
+"""Exit status of a run whose graph left an expected output empty, or whose replay never started."""
 
 
 def recording_stats(path: Path) -> dict:
@@ -152,6 +157,45 @@ def points4d_summary(recording: Path, png: Path, last_messages: int = 8) -> dict
     return result
 
 
+def node_health(recording: Path, launcher: Launcher) -> list[dict]:
+    """One row per launched node: its last genie4d/node_state (ready time, messages in/out, drops) read back from the
+    recording, and the launcher's restarts, exit status and stop time."""
+    from rosbags.highlevel import AnyReader
+
+    from genie4d_core.io.typestore import ros2_typestore
+
+    states: dict[str, dict] = {}
+    with AnyReader([recording], default_typestore=ros2_typestore()) as reader:
+        conns = [c for c in reader.connections if c.topic == "/genie4d/node_state"]
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            states[msg.name] = {kv.key: kv.value for kv in msg.values}
+    rows = []
+    for name in launcher.running:
+        st = states.get(name, {})
+        restarts = sum(e.startswith(f"{name} crashed") and "restarting" in e for e in launcher.events)
+
+        rows.append({"node": name, "state": st.get("state", "never seen"),
+                     "ready_after_s": _number(st, "ready_after_s", float), "messages_in": _number(st, "messages_in"),
+                     "messages_out": _number(st, "messages_out"), "dropped": _number(st, "dropped"),
+                     "restarts": restarts, "exit_code": launcher.exit_codes.get(name),
+                     "stop_s": launcher.stop_s.get(name)})
+    return rows
+
+
+def _number(values: dict, key: str, cast=int):
+    try:
+        return cast(values[key])
+    except (KeyError, ValueError):
+        return None
+
+
+def empty_outputs(graph: list[NodeSpec], topics: dict, allowed: set[str]) -> list[str]:
+    """Expected outputs (``NODE_OUTPUT`` of the graph's nodes, less ``allowed``) with no message in the recording."""
+    return [NODE_OUTPUT[s.name] for s in graph if s.name in NODE_OUTPUT and NODE_OUTPUT[s.name] not in allowed
+            and not topics.get(NODE_OUTPUT[s.name], {}).get("messages")]
+
+
 def write_report(out: Path, summary: dict) -> None:
     rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v.get('type', ''))}</td><td>{v['messages']}</td>"
                    f"<td>{v['rate_hz'] if v['rate_hz'] is not None else '-'}</td></tr>"
@@ -175,6 +219,12 @@ def write_report(out: Path, summary: dict) -> None:
     except ImportError:
         pass
     events = "".join(f"<li>{html.escape(e)}</li>" for e in summary["launcher_events"])
+    cols = ("node", "state", "ready_after_s", "messages_in", "messages_out", "dropped", "restarts", "exit_code",
+            "stop_s")
+    health = "".join("<tr>" + "".join(f"<td>{html.escape('-' if row[c] is None else str(row[c]))}</td>" for c in cols)
+                     + "</tr>" for row in summary["nodes_health"])
+    health_html = ("<h2>nodes</h2><table><tr>" + "".join(f"<th>{c}</th>" for c in cols) + f"</tr>{health}</table>")
+    failed_html = "".join(f"<p><b>FAILED: {html.escape(f)}</b></p>" for f in summary["failures"])
     odo = summary.get("odometry") or {}
     if "ate_rmse_se3_m" in odo:
         odo_html = (f"<h2>odometry</h2><p>ATE RMSE {odo['ate_rmse_se3_m']:.4f} m (SE(3)), "
@@ -200,8 +250,10 @@ def write_report(out: Path, summary: dict) -> None:
 {summary['input_duration_s']} s) replayed at {summary['rate']}x in {summary['wall_s']} s
 on {html.escape(summary['machine'])}; nodes: {', '.join(summary['nodes'])}. Recording: <code>recording.mcap</code>.
 Command: <code>{html.escape(summary['command'])}</code></p>
+{failed_html}
 {odo_html}
 {p4_html}
+{health_html}
 <h2>topics</h2><table><tr><th>topic</th><th>type</th><th>messages</th><th>rate [Hz]</th></tr>{rows}</table>{png}
 <h2>launcher</h2><ul>{events}</ul></body></html>""", encoding="utf-8")
 
@@ -225,18 +277,28 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError(f"output folder {out} is not empty")
     out.mkdir(parents=True, exist_ok=True)
     graph = load_graph(args.graph)
+    allowed = {t.strip() for t in (args.allow_empty or "").split(",") if t.strip()}
+    if "all" in allowed:
+        allowed |= set(NODE_OUTPUT.values())
+    unknown = sorted(allowed - set(NODE_OUTPUT.values()) - {"all"})
+    if unknown:
+        raise ConfigError(f"--allow-empty: {unknown} are not graph outputs ({', '.join(NODE_OUTPUT.values())})")
     recorder = NodeSpec("recorder", "genie4d_ros.nodes.recorder", "recorder", max_restarts=0, window_s=60.0)
     n_wait = 1 + sum(s.name in SENSOR_CONSUMERS for s in graph)  # the recorder + the sensor consumers
+    ready = ",".join(["recorder", *(s.name for s in graph if s.name != "ingest")])
     overrides = {"recorder": [f"output:={out / 'recording.mcap'}"],
-                 # the recorder and every consumer node must be listening before the replay starts
-                 "ingest": [f"path:={bag}", f"rate:={args.rate}", f"wait_for_subscribers:={n_wait}"],
+                 # every node must be ready (models loaded) and listening before the replay starts
+                 "ingest": [f"path:={bag}", f"rate:={args.rate}", f"wait_for_subscribers:={n_wait}",
+                            f"wait_for_ready_nodes:={ready}", f"ready_timeout_s:={args.ready_timeout_s}"],
                  "vigs_slam": [f"trajectory_path:={out / 'trajectory_tum.txt'}"]}
-    outputs = [FIRST_OUTPUT[s.name] for s in graph if s.name in FIRST_OUTPUT]
+    outputs = [NODE_OUTPUT[s.name] for s in graph if s.name in NODE_OUTPUT]
     if outputs:
         overrides["ingest"].append("wait_for_recorded_topics:=" + ",".join(outputs))
     launcher = Launcher([recorder, *graph], resolve_params_file(args.config), overrides, log_dir=out / "logs")
     t0 = time.monotonic()
-    runner = threading.Thread(target=launcher.run, kwargs={"timeout_s": duration_s / args.rate + 60.0}, daemon=True)
+    # the readiness wait, the replay and the drain after it (ingest's drain_timeout_s, 30 s) bound the run
+    timeout_s = args.ready_timeout_s + duration_s / args.rate + 60.0
+    runner = threading.Thread(target=launcher.run, kwargs={"timeout_s": timeout_s}, daemon=True)
     runner.start()
     with tqdm(total=round(duration_s, 1), unit="s", desc="replay", disable=args.quiet) as bar:
         replayed = False
@@ -253,11 +315,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     topics = recording_stats(out / "recording.mcap")
     odometry = odometry_vs_ground_truth(out / "recording.mcap", bag, out / "trajectory.png")
     points4d = points4d_summary(out / "recording.mcap", out / "points4d.png")
+    health = node_health(out / "recording.mcap", launcher)
+    failures = [f"{t} is empty" for t in empty_outputs(graph, topics, allowed)]
+    if launcher.exit_codes.get("ingest", 0) != 0:
+        failures.insert(0, f"ingest exited {launcher.exit_codes['ingest']}: {_last_error(out / 'logs' / 'ingest.log')}")
+    failures += [e.removeprefix("FAILURE: ") for e in launcher.events if e.startswith("FAILURE: ")]
     summary = {
         "input": str(bag), "input_kind": kind, "input_duration_s": round(duration_s, 3), "rate": args.rate,
         "wall_s": round(wall_s, 2), "machine": f"{os.cpu_count()} cores", "nodes": [s.name for s in graph],
         "command": " ".join(["genie4d run", f"--bag {bag}", f"--rate {args.rate}", f"--out {out}"]),
-        "odometry": odometry, "points4d": points4d, "topics": topics, "launcher_events": launcher.events,
+        "failures": failures, "odometry": odometry, "points4d": points4d, "nodes_health": health, "topics": topics,
+        "launcher_events": launcher.events,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out, summary)
@@ -269,7 +337,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     if points4d.get("points4d_messages"):
         print(f"points4d: {points4d['points4d_messages']} messages, {points4d['points4d_points']} points; world model: "
               f"{points4d['latent_action_messages']} latent actions, {points4d['rollout_messages']} rollouts")
-    return 0
+    for f in failures:
+        print(f"genie4d run: FAILED: {f}", file=sys.stderr)
+    return EXIT_EMPTY_OUTPUT if failures else 0
+
+
+def _last_error(log_path: Path) -> str:
+    """The last error line of a node log (or a pointer to the log)."""
+    try:
+        lines = [ln for ln in log_path.read_text(errors="replace").splitlines() if "error" in ln.lower()]
+    except OSError:
+        lines = []
+    return lines[-1].strip() if lines else f"see {log_path}"
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -279,4 +358,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="euroc", help="parameter preset (euroc, tum, phone) or YAML file")
     parser.add_argument("--graph", help="graph description (default: config/graph.yaml)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--allow-empty", metavar="TOPICS",
+                        help="comma-separated graph outputs that may stay empty without failing the run (or 'all'); "
+                             f"by default an empty {', '.join(NODE_OUTPUT.values())} of a launched node exits "
+                             f"{EXIT_EMPTY_OUTPUT}")
+    parser.add_argument("--ready-timeout-s", type=float, default=180.0,
+                        help="longest wait for every node to be ready before the replay (then exit "
+                             f"{EXIT_EMPTY_OUTPUT} naming the node)")
     parser.set_defaults(func=cmd_run)

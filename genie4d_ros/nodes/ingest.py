@@ -8,6 +8,11 @@ and ``/diagnostics``. Pacing: ``rate`` x real time from the source stamps. Backp
 by the replay thread itself; images go through a bounded queue to a second thread, and when it falls behind the
 oldest queued image is dropped (counted) — the IMU is never held behind images.
 
+Readiness: with ``wait_for_ready_nodes`` (``genie4d run`` and ``genie4d launch`` set it to the graph's nodes) a
+recording is replayed only once each named node reports ``ready`` on ``genie4d/node_state``; a node that is not ready
+after ``ready_timeout_s`` stops the node with exit status 2 and an error naming it. After the replay it waits (up to
+``drain_timeout_s``) until those nodes have processed what they received, then exits.
+
 Source ``capture`` runs the live capture server instead (:mod:`genie4d_ros.capture_server`): phones (web client on
 ``/``) and desktop clients (``genie4d capture``) stream over WebSocket (``/ws``, ``docs/capture_protocol.md``); the
 same topics are published, CameraInfo from the locked intrinsics of each session's hello, stamps on the host clock
@@ -43,6 +48,7 @@ from genie4d_core.geometry import make_T, quat_xyzw_to_matrix
 from genie4d_core.io import open_source
 from genie4d_core.types import ImageFrame, ImuSample, PoseSample
 from genie4d_ros import conversions as conv
+from genie4d_ros.health import HealthCounts, NodeHealth, StateWatcher
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.params import declare_settings
 
@@ -79,6 +85,8 @@ class IngestNode(Node):
         self.wait_for_subscribers = int(g("wait_for_subscribers").value)
         self.wait_timeout_s = float(g("wait_timeout_s").value)
         self.wait_for_recorded = [t.strip() for t in self.settings.wait_for_recorded_topics.split(",") if t.strip()]
+        self.wait_for_ready = [n.strip() for n in self.settings.wait_for_ready_nodes.split(",") if n.strip()]
+        self.failure: str | None = None  # set when the replay could not start (the node exits 2 with it)
         if source_kind == "camera":
             from genie4d_core.io.camera import is_device_spec, open_camera
 
@@ -111,12 +119,21 @@ class IngestNode(Node):
         self.done = threading.Event()
         self._stop = threading.Event()
         self._images: queue.Queue = queue.Queue(maxsize=int(g("image_queue_depth").value))
+        self.states = StateWatcher(self) if self.wait_for_ready else None
+        self.health = NodeHealth(self, self._health)
         self._publish_static_tf()
         self.create_timer(1.0, self._publish_diagnostics)
         self._image_thread = threading.Thread(target=self._image_worker, name="ingest-images", daemon=True)
         self._replay_thread = threading.Thread(target=self._replay, name="ingest-replay", daemon=True)
         self._image_thread.start()
         self._replay_thread.start()
+        self.health.ready()
+
+    def _health(self) -> HealthCounts:
+        c = self.counts
+        out = c["images"] + c["depth"] + c["imu"] + c["ground_truth"]
+        dropped = c["images_dropped_backpressure"] + sum(self.source.skips.values())
+        return HealthCounts(out + self._images.qsize() + dropped, out, dropped, self._images.qsize())
 
     def _init_capture(self) -> None:
         from genie4d_core.capture.server import CaptureServer
@@ -213,8 +230,46 @@ class IngestNode(Node):
                                   f"{self.wait_for_subscribers} subscribers"
                                   + (f"; the recorder does not record {', '.join(missing)} yet" if missing else ""))
 
+    def _wait_until_ready(self) -> bool:
+        """Wait until every node of wait_for_ready_nodes is ready; False (and ``failure`` set) on timeout."""
+        t0 = time.monotonic()
+        deadline = t0 + self.settings.ready_timeout_s
+        while not self._stop.is_set():
+            waiting = self.states.not_ready(self.wait_for_ready)
+            if not waiting:
+                self.get_logger().info(f"graph ready after {time.monotonic() - t0:.1f} s: "
+                                       f"{', '.join(self.wait_for_ready)}")
+                return True
+            if time.monotonic() > deadline:
+                self.failure = (f"not replaying: node(s) not ready after {self.settings.ready_timeout_s:.0f} s: "
+                                + ", ".join(f"{n} ({st})" for n, st in waiting.items()))
+                self.get_logger().error(self.failure)
+                return False
+            self._stop.wait(0.05)
+        return False
+
+    def _drain_graph(self) -> None:
+        """After the replay: wait until the graph has processed what it received (bounded by drain_timeout_s)."""
+        if self.states is None or self.settings.drain_timeout_s <= 0 or self._stop.is_set():
+            return
+        t0 = time.monotonic()
+        names = [n for n in self.wait_for_ready if n != "recorder"]
+        busy = names
+        while not self._stop.is_set() and time.monotonic() - t0 < self.settings.drain_timeout_s:
+            busy = self.states.busy(names, quiet_s=1.0)
+            if not busy:
+                self.get_logger().info(f"graph idle {time.monotonic() - t0:.1f} s after the replay")
+                return
+            self._stop.wait(0.1)
+        if busy:
+            self.get_logger().warning(f"still busy {self.settings.drain_timeout_s:.0f} s after the replay: "
+                                      f"{', '.join(busy)}; exiting with their last inputs unprocessed")
+
     def _replay(self) -> None:
         shift_ns = 0
+        if self.wait_for_ready and not self._wait_until_ready():
+            self.done.set()
+            return
         if self.wait_for_subscribers or self.wait_for_recorded:
             self._wait_for_subscribers()
         try:
@@ -259,6 +314,7 @@ class IngestNode(Node):
             self._image_thread.join(timeout=5.0)
             self.get_logger().info(f"replay finished: {self.counts}, dropped input messages: "
                                    f"{dict(self.source.skips)}")
+            self._drain_graph()
             self.done.set()
 
     def _publish_diagnostics(self) -> None:
@@ -307,6 +363,8 @@ def _spin_until_done(node: IngestNode) -> None:
 
     while rclpy.ok() and not (node.exit_when_done and node.done.is_set()):
         rclpy.spin_once(node, timeout_sec=0.1)
+    if getattr(node, "failure", None):
+        raise Genie4DError(node.failure)
     if node.done.is_set():
         node._publish_diagnostics()
         time.sleep(0.5)  # let reliable subscribers take the last messages

@@ -24,6 +24,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from genie4d_core.errors import Genie4DError
 from genie4d_core.io.typestore import ros2_typestore
+from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.nodes._main import run_node
 
 DEFAULT_EXCLUDE = ("/rosout", "/parameter_events")
@@ -74,8 +75,10 @@ class RecorderNode(Node):
         self.create_timer(float(self.get_parameter("discovery_period_s").value), self._discover)
         self.create_timer(1.0, self._publish_diagnostics)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.health = NodeHealth(self, lambda: HealthCounts(messages_in=sum(self.counts.values())))
         self._discover()
         self.get_logger().info(f"recording to {self.output}")
+        self.health.ready()
 
     def _qos_for(self, topic: str, msgtype: str) -> QoSProfile:
         """The publishers' reliability and durability; a deep reader history for small high-rate messages (IMU,

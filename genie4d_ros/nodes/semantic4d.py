@@ -7,10 +7,12 @@ header stamp (the newest keyframe's stamp; <= 0), track_id uint32, label uint8 c
 probability, rgb float32 packed 0x00RRGGBB), ``genie4d/labels`` (std_msgs/String, JSON
 ``{"field": "label", "labels": [{"id": 0, "name": "sky"}, ...]}``, transient local = latched) and ``/diagnostics``.
 
-Inference runs on a worker thread behind a bounded queue (``queue_size``): when it is full the OLDEST waiting
-keyframe is dropped (counted, logged), so the executor never blocks and the output stays current. The whole process
-lowers its CPU priority first (``nice``, default 19, applied before torch is imported) so that on a small machine the
-odometry process wins the CPU over the 4D inference.
+Inference runs on a worker thread behind a bounded queue (``queue_size``, default 1): when it is full the OLDEST
+waiting keyframe is dropped (counted, logged), so the executor never blocks, a node that falls behind works on the
+newest keyframe, and a slow machine gets fewer points4d, never none. The whole process lowers its CPU priority first
+(``nice``, default 5, applied before torch is imported) so that the odometry process wins the CPU over the 4D
+inference. Readiness and counters go to ``genie4d/node_state`` (:mod:`genie4d_ros.health`): ``loading`` before
+torch is imported, ``ready`` once the models are loaded.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ from genie4d_core.config import Semantic4DSettings
 from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry import make_T, quat_xyzw_to_matrix
 from genie4d_ros import conversions as conv
+from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.params import declare_settings
 
@@ -103,6 +106,8 @@ class Semantic4DNode(Node):
         self._lock = threading.Lock()
         self._queue: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
         self._stop = threading.Event()
+        self._in_flight = 0
+        self.health = NodeHealth(self, self._health)  # 'loading' now, before torch
         self.create_subscription(Keyframe, "genie4d/keyframe", self.on_keyframe,
                                  QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
 
@@ -130,6 +135,14 @@ class Semantic4DNode(Node):
         self.create_timer(1.0, self.publish_diagnostics)
         self._worker = threading.Thread(target=self._work, name="semantic4d-infer", daemon=True)
         self._worker.start()
+        self.health.ready()
+
+    def _health(self) -> HealthCounts:
+        with self._lock:
+            c = self.counts
+            return HealthCounts(c["keyframes"], c["published"],
+                                c["bad_keyframes"] + c["dropped_queue_full"] + c["inference_errors"],
+                                self._queue.qsize() + self._in_flight)
 
     def _count(self, key: str, n: int = 1) -> None:
         with self._lock:
@@ -157,33 +170,42 @@ class Semantic4DNode(Node):
                                           f"{self.counts['dropped_queue_full']} so far)", throttle_duration_sec=5.0)
 
     def _work(self) -> None:
-        from genie4d_core.semantic4d.infer import KeyframeError
-
         while not self._stop.is_set():
             try:
                 kf = self._queue.get(timeout=0.2)
             except queue.Empty:
                 continue
-            try:
-                res = self.runner.process(kf)
-            except KeyframeError as exc:
-                self._count("bad_keyframes")
-                self.get_logger().warning(f"dropped keyframe {kf.keyframe_id}: {exc}", throttle_duration_sec=5.0)
-                continue
-            except Exception as exc:  # a failed inference must not kill the node
-                self._count("inference_errors")
-                self.get_logger().error(f"inference failed on keyframe {kf.keyframe_id}: {type(exc).__name__}: "
-                                        f"{exc}", throttle_duration_sec=5.0)
-                continue
-            if self._stop.is_set():
-                return
-            self.pub_points.publish(conv.structured_to_cloud(res.to_structured(), self.odom_frame, res.t_ns))
             with self._lock:
-                self.counts["published"] += 1
-                self.counts["points"] += len(res)
-                self.last = {"scale": round(res.scale, 4), "scale_source": res.scale_source,
-                             "infer_ms": round(res.infer_ms, 1), "reference_id": res.reference_id,
-                             "points_last": len(res)}
+                self._in_flight = 1
+            try:
+                self._infer(kf)
+            finally:
+                with self._lock:
+                    self._in_flight = 0
+
+    def _infer(self, kf) -> None:
+        from genie4d_core.semantic4d.infer import KeyframeError
+
+        try:
+            res = self.runner.process(kf)
+        except KeyframeError as exc:
+            self._count("bad_keyframes")
+            self.get_logger().warning(f"dropped keyframe {kf.keyframe_id}: {exc}", throttle_duration_sec=5.0)
+            return
+        except Exception as exc:  # a failed inference must not kill the node
+            self._count("inference_errors")
+            self.get_logger().error(f"inference failed on keyframe {kf.keyframe_id}: {type(exc).__name__}: "
+                                    f"{exc}", throttle_duration_sec=5.0)
+            return
+        if self._stop.is_set():
+            return
+        self.pub_points.publish(conv.structured_to_cloud(res.to_structured(), self.odom_frame, res.t_ns))
+        with self._lock:
+            self.counts["published"] += 1
+            self.counts["points"] += len(res)
+            self.last = {"scale": round(res.scale, 4), "scale_source": res.scale_source,
+                         "infer_ms": round(res.infer_ms, 1), "reference_id": res.reference_id,
+                         "points_last": len(res)}
 
     def publish_diagnostics(self) -> None:
         with self._lock:
@@ -204,7 +226,7 @@ class Semantic4DNode(Node):
 
     def close(self) -> None:
         self._stop.set()
-        self._worker.join(timeout=10.0)
+        self._worker.join(timeout=1.0)  # an inference in flight is abandoned (daemon thread): stop within 2 s
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -63,6 +63,7 @@ from genie4d_core.slam.covariance import OdometryCovariance
 from genie4d_core.slam.vio import TrajectoryLog, VioPipeline
 from genie4d_core.types import CameraModel, ImuNoise
 from genie4d_ros import conversions as conv
+from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.params import declare_settings, settings_summary
 
@@ -277,18 +278,6 @@ class MapWorker:
                 if not self._proc.is_alive():
                     return
 
-    def model(self):
-        """The latest map as a GaussianModel (None before the first mapped keyframe)."""
-        raw = self.raw_snapshot
-        if raw is None:
-            return None
-        import torch
-
-        from genie4d_core.slam.gaussians import GaussianModel
-
-        t = {k: torch.from_numpy(v) for k, v in raw.items()}
-        return GaussianModel(t["means"], t["quats_wxyz"], t["log_scales"], t["opacity_logits"], t["f_dc"])
-
     def close(self) -> None:
         with self._cv:
             self._stop = True
@@ -298,11 +287,11 @@ class MapWorker:
         except (OSError, ValueError):
             pass
         if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        self._proc.join(timeout=3.0)  # a keyframe being mapped may still finish
+            self._thread.join(timeout=0.5)
+        self._proc.join(timeout=0.7)  # a keyframe being mapped may still finish (the node must stop within 2 s)
         if self._proc.is_alive():
             self._proc.terminate()
-            self._proc.join(timeout=2.0)
+            self._proc.join(timeout=0.5)
         for q in (self._requests, self._results):
             q.cancel_join_thread()
             q.close()
@@ -338,7 +327,8 @@ class VigsSlamNode(Node):
         self.pending: deque = deque(maxlen=8)  # images waiting for IMU coverage
         self.early_imu: deque = deque(maxlen=4000)  # IMU before the VIO exists (no calibration yet)
         self.last_imu_ns = -1
-        self.counts = {"images": 0, "imu": 0, "bad_images": 0, "keyframes": 0, "images_dropped_waiting": 0,
+        self.counts = {"images": 0, "imu": 0, "bad_images": 0, "odometry": 0, "keyframes": 0,
+                       "images_dropped_waiting": 0,
                        "imu_dropped_backlog": 0, "images_dropped_backlog": 0, "images_dropped_waiting_mount": 0,
                        "worker_errors": 0}
         # Compact logs of the whole run for ~/save_map and trajectory_path (the VIO itself keeps only its newest
@@ -354,6 +344,8 @@ class VigsSlamNode(Node):
         self._inbox_images: deque = deque()
         self._inbox_cv = threading.Condition()
         self._stopping = False
+        self._working = False  # the worker holds images taken from the inbox
+        self.health = NodeHealth(self, self._health)
         self._worker = threading.Thread(target=self._work, name="vigs-slam-vio", daemon=True)
         self._worker.start()
 
@@ -380,6 +372,15 @@ class VigsSlamNode(Node):
         self.create_service(Trigger, "~/reset", self.on_reset)
         self.create_service(SaveMap, "~/save_map", self.on_save_map)
         self.create_timer(1.0, self.publish_diagnostics)
+        self.health.ready()
+
+    def _health(self) -> HealthCounts:
+        c = self.counts
+        with self._inbox_cv:
+            pending = len(self._inbox_images) + len(self._inbox_imu) + int(self._working)
+        dropped = (c["bad_images"] + c["images_dropped_waiting"] + c["imu_dropped_backlog"]
+                   + c["images_dropped_backlog"] + c["images_dropped_waiting_mount"])
+        return HealthCounts(c["images"] + c["imu"], c["odometry"] + c["keyframes"], dropped, pending)
 
     # --- inputs --------------------------------------------------------------------------------------------------
     def on_tf_static(self, msg: TFMessage) -> None:
@@ -454,6 +455,7 @@ class VigsSlamNode(Node):
                     return
                 imu, self._inbox_imu = self._inbox_imu, deque()
                 images, self._inbox_images = self._inbox_images, deque()
+                self._working = True
             try:
                 with self._lock:
                     for sample in imu:
@@ -467,6 +469,8 @@ class VigsSlamNode(Node):
             except Exception as exc:  # keep odometry alive; the error is logged and counted
                 self.counts["worker_errors"] += 1
                 self.get_logger().error(f"VIO worker: {type(exc).__name__}: {exc}", throttle_duration_sec=5.0)
+            finally:
+                self._working = False
 
     def _add_imu(self, sample) -> None:
         self.counts["imu"] += 1
@@ -536,6 +540,7 @@ class VigsSlamNode(Node):
         self.trajectory.append(out.t_ns, T)
         odom = self._odometry(out.t_ns, T, out)
         self.pub_odom.publish(odom)
+        self.counts["odometry"] += 1
         pose = PoseStamped()
         pose.header = odom.header
         pose.pose = odom.pose.pose
@@ -626,12 +631,12 @@ class VigsSlamNode(Node):
             keyframes = self.keyframe_poses.pose_samples()
         write_tum_trajectory(path, poses)
         write_tum_trajectory(path.with_name(path.stem + "_keyframes.txt"), keyframes)
-        model = None if self.mapping is None else self.mapping.model()
-        if model is None:
+        raw = None if self.mapping is None else self.mapping.raw_snapshot
+        if raw is None:
             return path, None
-        from genie4d_core.slam.gaussians import write_ply
+        from genie4d_core.slam.ply import write_ply_arrays  # no torch in the odometry process
 
-        return path, write_ply(model, path.with_suffix(".ply"))
+        return path, write_ply_arrays(raw, path.with_suffix(".ply"))
 
     def on_save_map(self, request, response):
         target = Path(request.path or self.trajectory_path or "genie4d_map.txt")
@@ -649,9 +654,9 @@ class VigsSlamNode(Node):
         with self._inbox_cv:  # finish what was received (bounded), then stop the worker
             self._stopping = True
             self._inbox_cv.notify()
-        self._worker.join(timeout=10.0)
+        self._worker.join(timeout=0.5)  # the node must stop within 2 s of SIGINT/SIGTERM
         if self._worker.is_alive():
-            self.get_logger().warning("VIO worker still busy after 10 s; saving what is done")
+            self.get_logger().warning("VIO worker still busy after 0.5 s; saving what is done")
         if self.mapping is not None:
             self.mapping.close()
             self.get_logger().info(f"map: {self.mapping.counts}")

@@ -9,9 +9,12 @@ name pixels, not objects, so the world model groups dynamic-class points into ob
 stamp, which is the last observation's stamp), and ``/diagnostics``.
 
 Horizon: the token's ``horizon`` when > 0, else the ``horizon`` parameter (default 1 step), capped at ``max_horizon``.
-A token whose action is outside the codebook, whose ``codebook_size`` differs from the model's, whose probabilities
-have the wrong length, or that arrives before any observed state, is dropped with a logged, counted warning.
-The process lowers its CPU priority at start-up (``nice``, default 19) so that the odometry keeps the CPU.
+A token whose action is outside the codebook, whose ``codebook_size`` differs from the model's, or whose probabilities
+have the wrong length is dropped with a logged, counted warning. A token that arrives before any observed state waits
+(``pending_tokens``, newest kept, older ones dropped and counted) and is answered once the first points arrive: late
+rather than never. The delay from a token's arrival to its rollout is measured (``token_delay_ms_*`` on
+/diagnostics). The process lowers its CPU priority at start-up (``nice``, default 5) so that the odometry keeps the
+CPU; readiness and counters go to ``genie4d/node_state`` (:mod:`genie4d_ros.health`).
 When ``genie4d_core.worldmodel.rollout`` is not installed the node still runs, reports it in /diagnostics (ERROR)
 and drops every token (counted).
 """
@@ -19,6 +22,8 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
+from collections import deque
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -31,6 +36,7 @@ from genie4d_core.config import WorldModelSettings
 from genie4d_core.errors import Genie4DError
 from genie4d_core.worldmodel.observation import observed_state
 from genie4d_ros import conversions as conv
+from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.nodes.semantic4d import lower_priority
 from genie4d_ros.params import declare_settings
@@ -58,6 +64,9 @@ class WorldModelNode(Node):
                        "tokens_dropped": 0, "bad_points4d": 0, "errors": 0}
         self.last_stamp = None
         self._lock = threading.Lock()
+        self._waiting: deque = deque()  # (token, monotonic arrival) before the first observed state
+        self.delays_ms: deque = deque(maxlen=1000)  # token arrival -> rollout published
+        self.health = NodeHealth(self, self._health)  # 'loading' now, before torch
         self.runner = None
         self.unavailable = ""
         try:
@@ -85,6 +94,12 @@ class WorldModelNode(Node):
             depth=5, reliability=ReliabilityPolicy.RELIABLE))
         self.create_subscription(ActionToken, "genie4d/action_cmd", self.on_action, reliable)
         self.create_timer(1.0, self.publish_diagnostics)
+        self.health.ready()
+
+    def _health(self) -> HealthCounts:
+        c = self.counts
+        return HealthCounts(c["points4d"] + c["tokens"], c["latent_actions"] + c["rollouts"],
+                            c["tokens_dropped"] + c["bad_points4d"], len(self._waiting))
 
     def _drop(self, what: str, reason: str) -> None:
         with self._lock:
@@ -112,6 +127,8 @@ class WorldModelNode(Node):
         except Genie4DError as exc:
             self._drop("points4d", str(exc))
             return
+        while self._waiting:
+            self._answer(*self._waiting.popleft())
         for a in actions:
             tok = ActionToken(action=int(a.action), codebook_size=int(self.runner.codebook_size),
                               probabilities=[float(x) for x in np.asarray(a.probabilities, float)],
@@ -122,6 +139,7 @@ class WorldModelNode(Node):
 
     def on_action(self, msg: ActionToken) -> None:
         self.counts["tokens"] += 1
+        arrived = time.monotonic()
         if self.runner is None:
             self._drop("token", self.unavailable)
             return
@@ -136,8 +154,18 @@ class WorldModelNode(Node):
             self._drop("token", f"{len(msg.probabilities)} probabilities for a codebook of {k}")
             return
         if self.last_stamp is None:
-            self._drop("token", "no observed state yet (no genie4d/points4d received)")
+            if self.settings.pending_tokens == 0:
+                self._drop("token", "no observed state yet (no genie4d/points4d received)")
+                return
+            if len(self._waiting) >= self.settings.pending_tokens:
+                self._waiting.popleft()
+                self._drop("token", "older token replaced while waiting for the first genie4d/points4d")
+            self._waiting.append((msg, arrived))
             return
+        self._answer(msg, arrived)
+
+    def _answer(self, msg: ActionToken, arrived: float) -> None:
+        """Roll the model forward under a checked token and publish the rollout."""
         horizon = int(msg.horizon) if msg.horizon > 0 else self.horizon
         if horizon > self.max_horizon:
             self.get_logger().warning(f"horizon {horizon} capped at max_horizon {self.max_horizon}",
@@ -153,6 +181,7 @@ class WorldModelNode(Node):
         cloud = rollout_cloud(steps)
         self.pub_rollout.publish(conv.structured_to_cloud(cloud, self.frame_id, conv.ns_from_time(stamp)))
         self.counts["rollouts"] += 1
+        self.delays_ms.append((time.monotonic() - arrived) * 1e3)
 
     def publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name="genie4d/world_model", hardware_id="world_model")
@@ -162,7 +191,12 @@ class WorldModelNode(Node):
             status.level, status.message = DiagnosticStatus.WARN, "waiting for genie4d/points4d"
         else:
             status.level, status.message = DiagnosticStatus.OK, "running"
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
+        values = {**self.counts, "tokens_waiting": len(self._waiting)}
+        if self.delays_ms:
+            d = np.asarray(self.delays_ms)
+            values.update(token_delay_ms_p50=round(float(np.median(d)), 1),
+                          token_delay_ms_max=round(float(d.max()), 1))
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)

@@ -47,7 +47,7 @@ def keyframes(n: int, bad_at: int):
 
 def test_semantic4d_node(ros_env, rclpy_context) -> None:
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from genie4d_msgs.msg import Keyframe
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -55,6 +55,7 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
     from std_msgs.msg import String
 
     from genie4d_ros import conversions as conv
+    from genie4d_ros.health import STATE_TOPIC, WATCH_QOS, state_values
 
     n, bad_at = 6, 2
     msgs = keyframes(n, bad_at)
@@ -65,6 +66,8 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
     node.create_subscription(String, "genie4d/labels", got["labels"].append, latched)
     node.create_subscription(DiagnosticArray, "/diagnostics",
                              lambda m: got["diag"].extend(s for s in m.status if s.name == "genie4d/semantic4d"), 10)
+    got["state"] = []
+    node.create_subscription(DiagnosticStatus, STATE_TOPIC, got["state"].append, WATCH_QOS)
     pub = node.create_publisher(Keyframe, "genie4d/keyframe",
                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
     executor = SingleThreadedExecutor(context=rclpy_context)
@@ -85,6 +88,7 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
             spin_until(lambda: False, 0.4)
         spin_until(lambda: len(got["points"]) >= n - 1 and any(_value(d, "published") == str(n - 1)
                                                             for d in got["diag"]), 30)
+        spin_until(lambda: got["state"] and state_values(got["state"][-1])["messages_out"] == str(n - 1), 5)
         alive = proc.poll() is None
     finally:
         proc.terminate()
@@ -118,7 +122,15 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
     assert not set(clouds[4]["track_id"][clouds[4]["t"] == 0]) & set(clouds[0]["track_id"])
     last = [d for d in got["diag"] if d.values][-1]
     assert _value(last, "bad_keyframes") == "1" and _value(last, "published") == str(n - 1)
-    assert _value(last, "niceness") == "19"  # the inference process yields the CPU to the odometry
+    assert _value(last, "niceness") == "5"  # the inference process yields the CPU to the odometry
+    # readiness and health on genie4d/node_state: ready before the first keyframe, then the counters
+    states = [state_values(m) for m in got["state"] if m.name == "semantic4d"]
+    ready = [k for k, st in enumerate(states) if st["state"] == "ready"]
+    assert ready and all(st["state"] == "loading" for st in states[:ready[0]]), states[:3]
+    assert float(states[ready[0]]["ready_after_s"]) > 0 and states[ready[0]]["messages_in"] == "0"
+    final = states[-1]
+    assert (final["messages_in"], final["messages_out"], final["dropped"], final["pending"]) == (
+        str(n), str(n - 1), "1", "0"), final
     assert _value(last, "scale_source") == "prior" or _value(last, "scale_source") == "vio_baseline"
 
 

@@ -74,6 +74,8 @@ def test_world_model_node(ros_env, rclpy_context) -> None:
 
     try:
         spin_until(lambda: pub_pts.get_subscription_count() > 0 and pub_tok.get_subscription_count() > 0, 40)
+        pub_tok.publish(token(5, 8, 1))  # before any observed state: waits, answered by the first points
+        spin_until(lambda: False, 0.3)
         for k in range(4):
             pub_pts.publish(points4d_cloud(k))
             spin_until(lambda: False, 0.3)
@@ -82,7 +84,7 @@ def test_world_model_node(ros_env, rclpy_context) -> None:
         pub_tok.publish(token(0, 4, 1))  # wrong codebook size
         pub_tok.publish(token(2, 8, 3))
         pub_tok.publish(token(1, 8, 0))  # horizon 0 -> the parameter (2 steps)
-        spin_until(lambda: len(got["rollout"]) >= 2 and any(_value(d, "tokens_dropped") == "2" for d in got["diag"]),
+        spin_until(lambda: len(got["rollout"]) >= 3 and any(_value(d, "tokens_dropped") == "2" for d in got["diag"]),
                    20)
         alive = proc.poll() is None
     finally:
@@ -95,15 +97,17 @@ def test_world_model_node(ros_env, rclpy_context) -> None:
     lat = got["latent"][-1]
     assert lat.source == "inferred" and lat.codebook_size == 8 and 0 <= lat.action < 8
     assert len(lat.probabilities) == 8 and abs(sum(lat.probabilities) - 1.0) < 1e-3
-    assert len(got["rollout"]) == 2, out
-    for msg, horizon in zip(got["rollout"], (3, 2), strict=True):
-        assert msg.header.frame_id == "odom" and msg.header.stamp == points4d_cloud(3).header.stamp
+    assert len(got["rollout"]) == 3, out
+    stamps = [points4d_cloud(0).header.stamp] + 2 * [points4d_cloud(3).header.stamp]
+    for msg, horizon, stamp in zip(got["rollout"], (1, 3, 2), stamps, strict=True):
+        assert msg.header.frame_id == "odom" and msg.header.stamp == stamp
         c = conv.cloud_to_structured(msg)
         assert [f.name for f in msg.fields] == ["x", "y", "z", "t", "label"] and len(c)
         assert all(np.isfinite(c[f]).all() for f in ("x", "y", "z", "t"))
         assert len(np.unique(c["t"])) == horizon and (c["t"] > 0).all()
     diag = [d for d in got["diag"] if _value(d, "tokens_dropped") == "2"]
-    assert diag and _value(diag[-1], "rollouts") == "2", out
+    assert diag and _value(diag[-1], "rollouts") == "3", out
+    assert float(_value(diag[-1], "token_delay_ms_max")) >= 250.0  # the early token waited for the first points
 
 
 def _value(status, key: str) -> str | None:

@@ -1,10 +1,7 @@
 """Map export: the standard 3DGS PLY (as written by the reference implementation and read by its viewers) and a
 structured numpy array for ``sensor_msgs/PointCloud2`` (``genie4d/map``).
 
-PLY layout (binary little-endian, one ``vertex`` element, float32 properties in this order):
-``x y z nx ny nz f_dc_0 f_dc_1 f_dc_2 opacity scale_0 scale_1 scale_2 rot_0 rot_1 rot_2 rot_3`` — raw parameters:
-opacity is the logit, scale_* the log standard deviation [log m], rot_* the quaternion w x y z (unnormalised), normals
-zero (unused by 3DGS, kept for viewer compatibility). SH degree 0: no ``f_rest_*``.
+PLY layout: :mod:`genie4d_core.slam.ply` (the torch-free writer).
 """
 from __future__ import annotations
 
@@ -15,9 +12,8 @@ import torch
 
 from genie4d_core.errors import Genie4DError
 from genie4d_core.slam.gaussians.model import GaussianModel
+from genie4d_core.slam.ply import PLY_PROPERTIES, write_ply_arrays
 
-PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
-                  "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3")
 
 POINTCLOUD_DTYPE = np.dtype([
     ("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<f4"), ("opacity", "<f4"),
@@ -32,33 +28,9 @@ class PlyError(Genie4DError):
     """A PLY file is not a 3DGS Gaussian file genie4d can read."""
 
 
-def _ply_array(model: GaussianModel) -> np.ndarray:
-    raw = {k: v.cpu().numpy().astype(np.float32) for k, v in model.detached().items()}
-    n = len(model)
-    arr = np.zeros(n, dtype=np.dtype([(p, "<f4") for p in PLY_PROPERTIES]))
-    for i, c in enumerate("xyz"):
-        arr[c] = raw["means"][:, i]
-    for i in range(3):
-        arr[f"f_dc_{i}"] = raw["f_dc"][:, i]
-        arr[f"scale_{i}"] = raw["log_scales"][:, i]
-    for i in range(4):
-        arr[f"rot_{i}"] = raw["quats_wxyz"][:, i]
-    arr["opacity"] = raw["opacity_logits"]
-    return arr
-
-
 def write_ply(model: GaussianModel, path: str | Path) -> Path:
-    """Write ``model`` as a binary 3DGS PLY; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    arr = _ply_array(model)
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(arr)}"]
-    header += [f"property float {p}" for p in PLY_PROPERTIES]
-    header.append("end_header")
-    with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(arr.tobytes())
-    return path
+    """Write ``model`` as a binary 3DGS PLY (:func:`genie4d_core.slam.ply.write_ply_arrays`); returns the path."""
+    return write_ply_arrays({k: v.cpu().numpy().astype(np.float32) for k, v in model.detached().items()}, path)
 
 
 def read_ply(path: str | Path) -> GaussianModel:

@@ -19,6 +19,7 @@ from genie4d_core.slam.gaussians import (
     to_pointcloud_array,
     write_ply,
 )
+from genie4d_core.slam.ply import write_ply_arrays
 from genie4d_core.synth import generate
 
 
@@ -69,6 +70,9 @@ def test_ply_and_pointcloud_round_trip(seq, tmp_path):
         torch.testing.assert_close(a.detach().float(), b.detach())
     header = path.read_bytes()[:1000].decode("ascii", "replace")
     assert "property float f_dc_0" in header and "property float rot_3" in header
+    # the torch-free writer (the odometry process saves with it) writes the same bytes from plain arrays
+    raw = {k: v.numpy().copy() for k, v in m.model.detached().items()}
+    assert write_ply_arrays(raw, tmp_path / "raw.ply").read_bytes() == path.read_bytes()
     arr = to_pointcloud_array(m.model)
     assert arr.dtype.names[:5] == ("x", "y", "z", "rgb", "opacity") and len(arr) == len(m.model)
     assert np.all((arr["opacity"] > 0) & (arr["opacity"] < 1))
