@@ -260,6 +260,12 @@ Command: <code>{html.escape(summary['command'])}</code></p>
 
 def cmd_run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    allowed = {t.strip() for t in (args.allow_empty or "").split(",") if t.strip()}
+    if "all" in allowed:
+        allowed |= set(NODE_OUTPUT.values())
+    unknown = sorted(allowed - set(NODE_OUTPUT.values()) - {"all"})
+    if unknown:
+        raise ConfigError(f"--allow-empty: {unknown} are not graph outputs ({', '.join(NODE_OUTPUT.values())})")
     bag = Path(args.bag) if args.bag else DEFAULT_BAG
     if not bag.exists():
         hint = " (make bags regenerates the bundled samples)" if bag == DEFAULT_BAG else ""
@@ -277,12 +283,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError(f"output folder {out} is not empty")
     out.mkdir(parents=True, exist_ok=True)
     graph = load_graph(args.graph)
-    allowed = {t.strip() for t in (args.allow_empty or "").split(",") if t.strip()}
-    if "all" in allowed:
-        allowed |= set(NODE_OUTPUT.values())
-    unknown = sorted(allowed - set(NODE_OUTPUT.values()) - {"all"})
-    if unknown:
-        raise ConfigError(f"--allow-empty: {unknown} are not graph outputs ({', '.join(NODE_OUTPUT.values())})")
     recorder = NodeSpec("recorder", "genie4d_ros.nodes.recorder", "recorder", max_restarts=0, window_s=60.0)
     n_wait = 1 + sum(s.name in SENSOR_CONSUMERS for s in graph)  # the recorder + the sensor consumers
     ready = ",".join(["recorder", *(s.name for s in graph if s.name != "ingest")])

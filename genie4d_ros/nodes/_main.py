@@ -1,42 +1,69 @@
 """The one ``main()`` of every node: init, spin, clean shutdown on Ctrl-C / SIGTERM with files closed."""
 from __future__ import annotations
 
+import os
 import signal
 import sys
 from collections.abc import Callable
 
 from genie4d_core.errors import Genie4DError
 
+_constructing = False  # True while the node's constructor runs (the only time a signal raises KeyboardInterrupt)
+
 
 def _interrupt(signum: int, frame: object) -> None:
-    """SIGINT / SIGTERM -> KeyboardInterrupt in the main thread, once: a second signal during the clean-up is left to
-    rclpy's own handler (the context is shut down already), so the files are still closed."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    raise KeyboardInterrupt
+    """SIGINT / SIGTERM (chained after rclpy's handler, which shuts the context down): while the node is being built
+    (torch imports, model loading) raise KeyboardInterrupt, once; while it spins, the context going away already ends
+    the spin, and an exception raised into the executor's internals would only add noise."""
+    global _constructing
+    if _constructing:
+        _constructing = False
+        raise KeyboardInterrupt
+
+
+def stopped_by_shutdown(node, exc: BaseException) -> bool:
+    """True when ``exc`` (raised by a publish from a worker thread) only says the node's context was shut down by a
+    signal meanwhile: the thread should end quietly then, anything else is a real error."""
+    from rclpy._rclpy_pybind11 import RCLError
+
+    return isinstance(exc, RCLError) and not node.context.ok()
 
 
 def run_node(name: str, factory: Callable[[], object], argv: list[str] | None = None,
              spin: Callable[[object], None] | None = None) -> int:
+    """Run the node (see :func:`serve`) and end the process with its exit code at once: once ``close()`` has closed
+    the files and rclpy is shut down, the interpreter's own teardown of torch and of daemon threads still takes
+    about a second on a loaded 2-core machine, which a node stopping within 2 s cannot spend."""
+    code = serve(name, factory, argv, spin)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def serve(name: str, factory: Callable[[], object], argv: list[str] | None = None,
+          spin: Callable[[object], None] | None = None) -> int:
     """Create the node with ``factory()`` and spin it (or run ``spin(node)``) until shutdown.
 
     Exit codes: 0 after a clean stop (also on SIGINT/SIGTERM), 2 when the node refuses its configuration (the
     Genie4DError message goes to stderr). The node's ``close()`` (if any) runs before the context goes away.
 
     SIGINT and SIGTERM stop the node in every state: Python handlers installed before ``rclpy.init`` (which chains to
-    them) raise KeyboardInterrupt in the main thread, so a node that is still importing torch or loading a checkpoint
-    in its constructor stops at once instead of after the loading (rclpy's own handler only shuts the context down,
-    which a constructor does not notice).
+    them) raise KeyboardInterrupt in the main thread while the constructor runs, so a node that is still importing
+    torch or loading a checkpoint stops at once instead of after the loading (rclpy's own handler only shuts the
+    context down, which a constructor does not notice).
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
+    global _constructing
     node = None
     try:
+        _constructing = True
         rclpy.init(args=argv if argv is not None else sys.argv)
         node = factory()
+        _constructing = False
         if spin is not None:
             spin(node)
         else:

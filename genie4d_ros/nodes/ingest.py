@@ -49,7 +49,7 @@ from genie4d_core.io import open_source
 from genie4d_core.types import ImageFrame, ImuSample, PoseSample
 from genie4d_ros import conversions as conv
 from genie4d_ros.health import HealthCounts, NodeHealth, StateWatcher
-from genie4d_ros.nodes._main import run_node
+from genie4d_ros.nodes._main import run_node, stopped_by_shutdown
 from genie4d_ros.params import declare_settings
 
 SOURCES = ("bag", "capture")
@@ -191,14 +191,22 @@ class IngestNode(Node):
                 continue
             if frame is None:
                 return
-            if frame.sensor == "depth":
-                self.pub_depth.publish(conv.image_to_msg(frame, self.camera_frame))
-                self.counts["depth"] += 1
-            else:
-                self.pub_image.publish(conv.image_to_msg(frame, self.camera_frame))
-                if self.camera is not None:
-                    self.pub_info.publish(conv.camera_to_info(self.camera, frame.t_ns, self.camera_frame))
-                self.counts["images"] += 1
+            try:
+                self._publish_image(frame)
+            except Exception as exc:
+                if stopped_by_shutdown(self, exc):
+                    return
+                raise
+
+    def _publish_image(self, frame: ImageFrame) -> None:
+        if frame.sensor == "depth":
+            self.pub_depth.publish(conv.image_to_msg(frame, self.camera_frame))
+            self.counts["depth"] += 1
+        else:
+            self.pub_image.publish(conv.image_to_msg(frame, self.camera_frame))
+            if self.camera is not None:
+                self.pub_info.publish(conv.camera_to_info(self.camera, frame.t_ns, self.camera_frame))
+            self.counts["images"] += 1
 
     def _enqueue_image(self, frame: ImageFrame) -> None:
         while True:
@@ -309,6 +317,9 @@ class IngestNode(Node):
                 self.get_logger().info(f"replay loop {self.counts['loops']} finished, restarting")
         except Genie4DError as exc:
             self.get_logger().error(f"replay stopped: {exc}")
+        except Exception as exc:
+            if not stopped_by_shutdown(self, exc):
+                raise
         finally:
             self._images.put(None)
             self._image_thread.join(timeout=5.0)

@@ -35,7 +35,7 @@ from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry import make_T, quat_xyzw_to_matrix
 from genie4d_ros import conversions as conv
 from genie4d_ros.health import HealthCounts, NodeHealth
-from genie4d_ros.nodes._main import run_node
+from genie4d_ros.nodes._main import run_node, stopped_by_shutdown
 from genie4d_ros.params import declare_settings
 
 
@@ -199,7 +199,12 @@ class Semantic4DNode(Node):
             return
         if self._stop.is_set():
             return
-        self.pub_points.publish(conv.structured_to_cloud(res.to_structured(), self.odom_frame, res.t_ns))
+        try:
+            self.pub_points.publish(conv.structured_to_cloud(res.to_structured(), self.odom_frame, res.t_ns))
+        except Exception as exc:
+            if stopped_by_shutdown(self, exc):
+                return
+            raise
         with self._lock:
             self.counts["published"] += 1
             self.counts["points"] += len(res)

@@ -7,7 +7,6 @@ import importlib.util
 import json
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from genie4d_core.io import open_source, open_writer
 from genie4d_core.io.calibration import euroc_cam0
 from genie4d_core.io.typestore import ros2_typestore
 from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
+from tests.outside_planner import run_beside
 
 T0 = 1_403_636_579_763_555_584
 
@@ -37,13 +37,18 @@ def small_bag(path: Path, seconds: float = 2.0) -> tuple[int, int]:
 
 
 def test_run_records_every_topic(ros_env, tmp_path) -> None:
+    """Noise images and random IMU: every input topic is recorded, and the run says loudly (exit 3, summary,
+    report) that the graph's outputs stayed empty instead of passing as a quiet run."""
     n_imu, n_img = small_bag(tmp_path / "in.mcap")
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(tmp_path / "in.mcap"),
                            "--out", str(out), "--rate", "2", "--quiet"], env=ros_env, capture_output=True, text=True,
-                          timeout=180)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+                          timeout=300)
     summary = json.loads((out / "summary.json").read_text())
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    for topic in ("/genie4d/odometry", "/genie4d/points4d", "/genie4d/latent_action"):
+        assert f"FAILED: {topic} is empty" in proc.stderr and f"{topic} is empty" in summary["failures"]
+    assert "FAILED: /genie4d/odometry is empty" in (out / "report.html").read_text()
     topics = summary["topics"]
     assert topics["/imu/data_raw"]["messages"] == n_imu, summary["launcher_events"]
     assert topics["/camera/image_raw"]["messages"] == n_img
@@ -56,6 +61,12 @@ def test_run_records_every_topic(ros_env, tmp_path) -> None:
     with open_source(out / "recording.mcap") as src:  # our own reader: same IMU stamps as the input
         imu_out = [s.t_ns for s in src if isinstance(s, ImuSample)]
     assert imu_out == [T0 + i * 5_000_000 for i in range(n_imu)]
+
+
+def test_run_refuses_an_unknown_allow_empty_topic(ros_env, tmp_path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "run", "--out", str(tmp_path / "r"),
+                           "--allow-empty", "/genie4d/nope"], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--allow-empty" in proc.stderr and "/genie4d/nope" in proc.stderr
 
 
 def test_run_refuses_a_missing_bag(ros_env, tmp_path) -> None:
@@ -72,36 +83,19 @@ def test_recorder_refuses_bad_output(ros_env, output, message) -> None:
 
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def _bench_graph_load():
+    spec = importlib.util.spec_from_file_location("bench_graph_load", REPO / "benchmarks" / "bench_graph_load.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 WORLD_MODEL_LANDED = (importlib.util.find_spec("genie4d_core.worldmodel.rollout") is not None
                       and (REPO / "genie4d_core" / "worldmodel" / "checkpoints" / "default.pt").is_file())
 
 
-def run_sending_action_tokens(cmd: list[str], env: dict, context, timeout_s: float, log: Path) -> tuple[int, str]:
-    """Run ``cmd`` (a `genie4d run`, output to ``log``) while a planner stand-in publishes an ActionToken on
-    genie4d/action_cmd every 0.5 s (real rclpy, the run's DDS domain). Returns (exit code, output)."""
-    import rclpy
-    from genie4d_msgs.msg import ActionToken
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-    node = rclpy.create_node("e2e_planner", context=context)
-    pub = node.create_publisher(ActionToken, "genie4d/action_cmd", QoSProfile(depth=10,
-                                                                             reliability=ReliabilityPolicy.RELIABLE))
-    with open(log, "w") as fh:
-        proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, text=True)
-        deadline = time.monotonic() + timeout_s
-        try:
-            while proc.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.5)
-                pub.publish(ActionToken(action=2, codebook_size=8, source=ActionToken.SOURCE_PLANNER, horizon=5))
-        finally:
-            if proc.poll() is None:
-                proc.terminate()
-            proc.wait(timeout=60)
-            node.destroy_node()
-    return proc.returncode, log.read_text()
-
-
-def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, rclpy_context, tmp_path) -> None:
+def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, tmp_path) -> None:
+    """`genie4d run` with an outside planner beside it (tests/outside_planner.py: default QoS, fields by name)."""
     from genie4d_ros.conversions import cloud_to_structured
 
     bag = REPO / "bags" / "euroc_synth_10s.mcap"
@@ -109,11 +103,29 @@ def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, rclpy_contex
     # Half real time: four nodes share the 2 cores with the recorder, and a slow moment of a loaded CI machine made
     # the VIO drop a sixth of the frames at 1x (ATE 0.37 m in one fresh-clone run of 2026-12-21, 0.02 m otherwise).
     # Whether the graph keeps up at 1x is a benchmark figure (README, `make run`), not what this test checks.
-    code, output = run_sending_action_tokens([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(bag),
-                                              "--out", str(out), "--rate", "0.5", "--quiet"], ros_env, rclpy_context,
-                                             300, tmp_path / "run.log")
+    code, output, planner = run_beside([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(bag), "--out",
+                                        str(out), "--rate", "0.5", "--quiet"], ros_env, tmp_path / "planner", 400)
     assert code == 0, output
     summary = json.loads((out / "summary.json").read_text())
+    assert not summary["failures"], summary["failures"]
+    # what the outside planner got (loose bounds; the load benchmark has the figures): odometry with its TF,
+    # 4D points in odom parsed by field name, latent actions, and an answer to its tokens
+    assert planner["odometry"] > 100 and "odom->base_link" in planner["tf_pairs"], planner
+    assert planner["points4d"] >= 0.5 * summary["topics"]["/genie4d/keyframe"]["messages"], planner
+    assert planner["points4d_frames"] == ["odom"] and planner["points4d_nonfinite"] == 0
+    assert {"x", "y", "z", "t", "label"} <= set(planner["points4d_fields"])
+    if WORLD_MODEL_LANDED:
+        assert planner["tokens_sent"] > 5 and planner["rollout"] >= planner["tokens_sent"] / 3, planner
+        assert planner["latent_action"] > 0, planner
+    # one health row per node: ready before the replay, inputs taken, nothing restarted
+    health = {row["node"]: row for row in summary["nodes_health"]}
+    assert set(health) == {"recorder", "vigs_slam", "semantic4d", "world_model", "ingest"}, health
+    for row in health.values():
+        assert row["state"] == "ready" and row["ready_after_s"] > 0 and row["messages_in"] > 0, row
+        assert row["restarts"] == 0, row
+    assert health["semantic4d"]["messages_out"] == summary["points4d"]["points4d_messages"]
+    latency = _bench_graph_load().image_to_odometry_latency_ms(out / "recording.mcap")
+    assert len(latency) > 100 and min(latency) >= 0, "each pose is received after its image"
     odo, topics = summary["odometry"], summary["topics"]
     assert topics["/imu/data_raw"]["messages"] == 2001 and topics["/camera/image_raw"]["messages"] == 201
     assert topics["/ground_truth/transform"]["messages"] > 900

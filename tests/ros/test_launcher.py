@@ -97,3 +97,29 @@ def test_ros_launch_file_reads_the_same_graph() -> None:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.generate_launch_description() is not None
+
+
+def test_node_that_refuses_its_configuration_is_not_restarted(ros_env, tmp_path) -> None:
+    spec = NodeSpec("ingest", "genie4d_ros.nodes.ingest", "ingest", max_restarts=3, window_s=60.0, required=True)
+    launcher = Launcher([spec], None, {"ingest": [f"path:={tmp_path / 'missing.mcap'}"]}, env=ros_env,
+                        log_dir=tmp_path / "logs")
+    launcher.run(timeout_s=60.0, poll_s=0.05)
+    assert launcher.exit_codes["ingest"] == 2, launcher.events
+    assert any("ingest refused to run (exit 2" in e for e in launcher.events), launcher.events
+    assert sum(e.startswith("started ingest") for e in launcher.events) == 1, launcher.events
+    assert "error" in (tmp_path / "logs" / "ingest.log").read_text()
+
+
+def test_launch_replays_a_recording_only_when_the_graph_is_ready() -> None:
+    from genie4d_ros.commands.launch import _replay_when_ready
+
+    specs = [NodeSpec(n, f"genie4d_ros.nodes.{n}", n) for n in ("vigs_slam", "semantic4d", "ingest")]
+    overrides: dict[str, list[str]] = {"ingest": ["path:=x.mcap"]}
+    _replay_when_ready(specs, resolve_params_file("euroc"), overrides)
+    assert overrides["ingest"] == ["path:=x.mcap", "wait_for_ready_nodes:=vigs_slam,semantic4d"]
+    live = {"ingest": ["source:=capture"]}  # a live source starts at once; late nodes join
+    _replay_when_ready(specs, None, live)
+    assert live == {"ingest": ["source:=capture"]}
+    chosen = {"ingest": ["wait_for_ready_nodes:=vigs_slam"]}  # the user's choice is kept
+    _replay_when_ready(specs, None, chosen)
+    assert chosen == {"ingest": ["wait_for_ready_nodes:=vigs_slam"]}

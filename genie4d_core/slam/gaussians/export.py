@@ -14,7 +14,6 @@ from genie4d_core.errors import Genie4DError
 from genie4d_core.slam.gaussians.model import GaussianModel
 from genie4d_core.slam.ply import PLY_PROPERTIES, write_ply_arrays
 
-
 POINTCLOUD_DTYPE = np.dtype([
     ("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<f4"), ("opacity", "<f4"),
     ("scale_x", "<f4"), ("scale_y", "<f4"), ("scale_z", "<f4"),
