@@ -1,7 +1,8 @@
 """An outside planner, written without genie4d's code: a plain rclpy node that subscribes by topic name with default
 QoS to ``genie4d/points4d``, ``genie4d/latent_action``, ``genie4d/rollout``, ``genie4d/odometry`` and ``/tf``, parses
 PointCloud2 by its field names with numpy, and sends an ``ActionToken`` every ``--token-period-s`` while odometry
-flows (a planner acts on a live state: tokens go out during the replay, none before the graph runs). On SIGINT or
+flows and the world model's subscription is matched (a planner acts on a live state: tokens go out during the
+replay, none before the graph runs, none into a subscription DDS has not matched yet). On SIGINT or
 SIGTERM it writes what it got to ``--out`` (JSON) and exits 0.
 
 Only the message definitions (sensor_msgs, nav_msgs, tf2_msgs, genie4d_msgs) are shared with the graph: this is what a
@@ -96,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     def on_rollout(msg) -> None:
         got["rollout"] += 1
         got["rollout_points"] += msg.width * msg.height
-        if sent_at:  # the oldest unanswered token is the one this rollout answers (the graph answers in order)
-            got["token_to_rollout_s"].append(round(time.monotonic() - sent_at.pop(0), 3))
+        if sent_at:  # taken as the answer to the newest unanswered token (a lost token must not shift the rest)
+            got["token_to_rollout_s"].append(round(time.monotonic() - sent_at.pop(), 3))
 
     def on_odom(msg) -> None:
         got["odometry"] += 1
@@ -130,12 +131,18 @@ def main(argv: list[str] | None = None) -> int:
         pub.publish(tok)
         sent_at.append(time.monotonic())
 
+    def matched() -> bool:
+        """Every subscriber the graph shows on the token topic is matched to our publisher (a token published
+        before the match is lost: volatile QoS), and one of them is the world model."""
+        subs = node.get_subscriptions_info_by_topic("genie4d/action_cmd")
+        return any(i.node_name == "world_model" for i in subs) and pub.get_subscription_count() >= len(subs)
+
     next_token = time.monotonic()
     try:
         while not stop["now"]:
             rclpy.spin_once(node, timeout_sec=0.05)
             odometry_flows = last_odom["t"] is not None and time.monotonic() - last_odom["t"] < 2.0
-            if odometry_flows and time.monotonic() >= next_token:
+            if odometry_flows and time.monotonic() >= next_token and matched():
                 send()
                 next_token = time.monotonic() + args.token_period_s
     finally:

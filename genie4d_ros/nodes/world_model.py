@@ -12,7 +12,8 @@ Horizon: the token's ``horizon`` when > 0, else the ``horizon`` parameter (defau
 A token whose action is outside the codebook, whose ``codebook_size`` differs from the model's, or whose probabilities
 have the wrong length is dropped with a logged, counted warning. A token that arrives before any observed state waits
 (``pending_tokens``, newest kept, older ones dropped and counted) and is answered once the first points arrive: late
-rather than never. The delay from a token's arrival to its rollout is measured (``token_delay_ms_*`` on
+rather than never. When the last observation holds no dynamic object the answer is an empty rollout (counted in
+``rollouts_empty``). The delay from a token's arrival to its rollout is measured (``token_delay_ms_*`` on
 /diagnostics). The process lowers its CPU priority at start-up (``nice``, default 5) so that the odometry keeps the
 CPU; readiness and counters go to ``genie4d/node_state`` (:mod:`genie4d_ros.health`).
 When ``genie4d_core.worldmodel.rollout`` is not installed the node still runs, reports it in /diagnostics (ERROR)
@@ -61,6 +62,7 @@ class WorldModelNode(Node):
         self.niceness = lower_priority(cfg.nice, self.get_logger())
         self.horizon, self.max_horizon, self.frame_id = cfg.horizon, cfg.max_horizon, cfg.frame_id
         self.counts = {"points4d": 0, "observed": 0, "latent_actions": 0, "tokens": 0, "rollouts": 0,
+                       "rollouts_empty": 0,
                        "tokens_dropped": 0, "bad_points4d": 0, "errors": 0}
         self.last_stamp = None
         self._lock = threading.Lock()
@@ -173,8 +175,11 @@ class WorldModelNode(Node):
             horizon = self.max_horizon
         try:
             with self._lock:
-                steps = self.runner.rollout(int(msg.action), horizon)
+                # no dynamic object in the last observation: the answer is an empty rollout (nothing to move)
+                steps = self.runner.rollout(int(msg.action), horizon) if self.runner.objects else []
                 stamp = self.last_stamp
+                if not steps:
+                    self.counts["rollouts_empty"] += 1
         except Genie4DError as exc:
             self._drop("token", str(exc))
             return

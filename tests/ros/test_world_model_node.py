@@ -21,18 +21,19 @@ pytestmark = [pytest.mark.ros,
 T0_NS = 1_403_636_579_763_555_584
 
 
-def points4d_cloud(k: int):
-    """A static facade (label building) and a pedestrian walking +x at 1 m/s, in the points4d layout."""
+def points4d_cloud(k: int, person: bool = True):
+    """A static facade (label building) and a pedestrian walking +x at 1 m/s (unless ``person`` is False), in the
+    points4d layout."""
     from genie4d_core.semantic4d.infer import POINTS4D_DTYPE
     from genie4d_ros import conversions as conv
 
     rng = np.random.default_rng(k)
     wall = np.stack([rng.uniform(-5, 5, 300), np.full(300, 6.0), rng.uniform(0, 4, 300)], 1)
-    person = np.stack([rng.normal(-1 + 0.2 * k, 0.15, 80), rng.normal(2.0, 0.15, 80), rng.uniform(0, 1.7, 80)], 1)
-    xyz = np.concatenate([wall, person])
+    walker = np.stack([rng.normal(-1 + 0.2 * k, 0.15, 80), rng.normal(2.0, 0.15, 80), rng.uniform(0, 1.7, 80)], 1)
+    xyz = np.concatenate([wall, walker]) if person else wall
     a = np.zeros(len(xyz), POINTS4D_DTYPE)
     a["x"], a["y"], a["z"] = xyz.T
-    a["label"] = np.r_[np.full(300, 4), np.full(80, 8)]
+    a["label"] = np.r_[np.full(300, 4), np.full(80, 8)][:len(xyz)]
     a["track_id"] = np.arange(len(xyz))
     a["confidence"] = 0.9
     return conv.structured_to_cloud(a, "odom", T0_NS + k * 200_000_000)
@@ -86,6 +87,10 @@ def test_world_model_node(ros_env, rclpy_context) -> None:
         pub_tok.publish(token(1, 8, 0))  # horizon 0 -> the parameter (2 steps)
         spin_until(lambda: len(got["rollout"]) >= 3 and any(_value(d, "tokens_dropped") == "2" for d in got["diag"]),
                    20)
+        pub_pts.publish(points4d_cloud(4, person=False))  # nothing dynamic in view any more
+        spin_until(lambda: False, 0.3)
+        pub_tok.publish(token(2, 8, 2))  # answered with an empty rollout, not dropped
+        spin_until(lambda: len(got["rollout"]) >= 4, 20)
         alive = proc.poll() is None
     finally:
         proc.terminate()
@@ -97,16 +102,19 @@ def test_world_model_node(ros_env, rclpy_context) -> None:
     lat = got["latent"][-1]
     assert lat.source == "inferred" and lat.codebook_size == 8 and 0 <= lat.action < 8
     assert len(lat.probabilities) == 8 and abs(sum(lat.probabilities) - 1.0) < 1e-3
-    assert len(got["rollout"]) == 3, out
+    assert len(got["rollout"]) == 4, out
+    empty = got["rollout"][3]
+    assert empty.width * empty.height == 0 and empty.header.stamp == points4d_cloud(4).header.stamp
+    assert [f.name for f in empty.fields] == ["x", "y", "z", "t", "label"]
     stamps = [points4d_cloud(0).header.stamp] + 2 * [points4d_cloud(3).header.stamp]
-    for msg, horizon, stamp in zip(got["rollout"], (1, 3, 2), stamps, strict=True):
+    for msg, horizon, stamp in zip(got["rollout"][:3], (1, 3, 2), stamps, strict=True):
         assert msg.header.frame_id == "odom" and msg.header.stamp == stamp
         c = conv.cloud_to_structured(msg)
         assert [f.name for f in msg.fields] == ["x", "y", "z", "t", "label"] and len(c)
         assert all(np.isfinite(c[f]).all() for f in ("x", "y", "z", "t"))
         assert len(np.unique(c["t"])) == horizon and (c["t"] > 0).all()
     diag = [d for d in got["diag"] if _value(d, "tokens_dropped") == "2"]
-    assert diag and _value(diag[-1], "rollouts") == "3", out
+    assert diag and _value(diag[-1], "rollouts") in ("3", "4"), out
     assert float(_value(diag[-1], "token_delay_ms_max")) >= 250.0  # the early token waited for the first points
 
 
