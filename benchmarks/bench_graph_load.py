@@ -50,6 +50,10 @@ def image_to_odometry_latency_ms(recording: Path) -> list[float]:
     return [(t - images[s]) * 1e-6 for s, t in odom.items() if s in images]
 
 
+def _round(x, digits: int):
+    return None if x is None else round(float(x), digits)
+
+
 def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain: int) -> dict:
     from tests.outside_planner import run_beside
 
@@ -86,7 +90,7 @@ def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain
         "token_to_rollout_s_p50": round(float(np.median(delays)), 3) if delays else None,
         "token_to_rollout_s_max": round(float(np.max(delays)), 3) if delays else None,
         "latent_actions": count("/genie4d/latent_action"), "odometry": count("/genie4d/odometry"),
-        "ate_rmse_se3_m": (summary.get("odometry") or {}).get("ate_rmse_se3_m"),
+        "ate_rmse_se3_m": _round((summary.get("odometry") or {}).get("ate_rmse_se3_m"), 4),
         "image_to_odometry_ms_p50": round(float(np.percentile(lat, 50)), 1) if lat else None,
         "image_to_odometry_ms_p99": round(float(np.percentile(lat, 99)), 1) if lat else None,
         "ready_s_max": max((h["ready_after_s"] or 0 for h in health), default=None),

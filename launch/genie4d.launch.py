@@ -16,11 +16,13 @@ def _nodes(context, *args, **kwargs):
     config = LaunchConfiguration("config").perform(context) or None
     path = LaunchConfiguration("path").perform(context)
     params_file = resolve_params_file(config)
+    graph = load_graph()
+    others = ",".join(s.name for s in graph if s.name != "ingest")
     nodes = []
-    for spec in load_graph():
+    for spec in graph:
         parameters = [str(params_file)] if params_file else []
-        if spec.name == "ingest" and path:
-            parameters.append({"path": path})
+        if spec.name == "ingest" and path:  # a recording: replayed once every other node is ready
+            parameters.append({"path": path, "wait_for_ready_nodes": others})
         nodes.append(Node(package="genie4d", executable=spec.executable, name=spec.name, parameters=parameters,
                           output="screen", respawn=spec.max_restarts > 0))
     return nodes
