@@ -131,3 +131,45 @@ def test_capture_server_publishes_the_streamed_bag(ros_env, rclpy_context, tmp_p
     tf = {t.child_frame_id: conv.transform_to_matrix(t) for m in got["tf"] for t in m.transforms}
     np.testing.assert_allclose(tf["camera_optical_frame"], cam.T_body_cam, atol=1e-6)
     assert "rejected" in out or "bad_token" in out
+
+
+def test_capture_server_command_ends_a_recorded_session(ros_env, tmp_path) -> None:
+    """The standalone commands, as a user runs them: `genie4d capture-server --record-dir D` and `genie4d capture
+    --bag`. The session ends cleanly (its counters in the log, nothing dropped), the server exits 0 after it, and
+    the session's MCAP opens with every frame."""
+    import ast
+
+    port = free_port()
+    record_dir = tmp_path / "sessions"
+    server = subprocess.Popen([sys.executable, "-m", "genie4d_ros.cli", "capture-server", "--port", str(port),
+                               "--token", TOKEN, "--record-dir", str(record_dir), "--exit-after-sessions", "1",
+                               "--stamps", "device"], env=ros_env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        client = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "capture", "--bag", str(BAG), "--server",
+                                 f"ws://127.0.0.1:{port}", "--token", TOKEN, "--rate", "4"], env=ros_env,
+                                capture_output=True, text=True, timeout=120)
+        out = server.communicate(timeout=60)[0]
+    finally:
+        if server.poll() is None:
+            server.kill()
+            server.communicate()
+    assert client.returncode == 0, client.stdout + client.stderr
+    assert server.returncode == 0, out
+    assert "Traceback" not in out and "KeyError" not in out, out
+    ended = [ln for ln in out.splitlines() if "capture session" in ln and "ended:" in ln]
+    assert len(ended) == 1, out
+    counters = ast.literal_eval(ended[0].split("ended: ", 1)[1])
+    n_frames = sum(isinstance(s, ImageFrame) and s.sensor == "cam0" for s in open_source(BAG))
+    assert counters["frames_published"] == n_frames, counters
+    assert all(v == 0 for k, v in counters.items() if "dropped" in k or k == "messages_rejected"), counters
+    recordings = sorted(record_dir.rglob("*.mcap"))
+    assert len(recordings) == 1, list(record_dir.rglob("*"))
+    with open_source(recordings[0], require_calibration=False) as src:
+        assert sum(isinstance(s, ImageFrame) for s in src) == n_frames

@@ -112,3 +112,44 @@ def test_ingest_waits_for_the_recorder_then_replays_anyway_with_a_warning(ros_en
     log = proc.stdout + proc.stderr
     assert "the recorder does not record /genie4d/odometry yet" in log, log
     assert "replay finished" in log, log
+
+
+def test_replay_waits_for_ready_nodes_and_names_the_one_that_never_is(ros_env, rclpy_context, tmp_path) -> None:
+    """wait_for_ready_nodes: a node that is ready lets the replay start; one that never reports ready (here: no such
+    node) ends the replay before it starts, exit status 2 and an error naming it, nothing published."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image, Imu
+
+    from genie4d_ros.health import HealthCounts, NodeHealth
+
+    _, imu, _ = write_bag(tmp_path / "in.mcap")
+    node = rclpy.create_node("ready_peer", context=rclpy_context)
+    got: list = []
+    node.create_subscription(Imu, "imu/data_raw", got.append, QoSProfile(depth=500,
+                                                                         reliability=ReliabilityPolicy.RELIABLE))
+    NodeHealth(node, HealthCounts).ready()
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    code, out = run_node_collecting(executor, node, ["genie4d_ros.nodes.ingest", "--ros-args",
+                                                     "-p", f"path:={tmp_path / 'in.mcap'}",
+                                                     "-p", "ready_timeout_s:=2.0",
+                                                     "-p", "wait_for_ready_nodes:=ready_peer,ghost"], ros_env)
+    assert code == 2, out
+    assert "not ready after 2 s: ghost (never seen)" in out and "ready_peer" not in out.split("not ready")[1], out
+    assert not got, "nothing replayed"
+
+    node = rclpy.create_node("ready_peer", context=rclpy_context)
+    node.create_subscription(Imu, "imu/data_raw", got.append, QoSProfile(depth=500,
+                                                                         reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(Image, "camera/image_raw", lambda m: None, 10)  # wait_for_subscribers counts both
+    NodeHealth(node, HealthCounts).ready()
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    code, out = run_node_collecting(executor, node, ["genie4d_ros.nodes.ingest", "--ros-args",
+                                                     "-p", f"path:={tmp_path / 'in.mcap'}",
+                                                     "-p", "wait_for_ready_nodes:=ready_peer",
+                                                     "-p", "wait_for_subscribers:=1"], ros_env)
+    assert code == 0, out
+    assert "graph ready after" in out and len(got) == len(imu), out
