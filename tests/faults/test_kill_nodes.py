@@ -49,6 +49,7 @@ def test_kill_vio_mid_replay(ros_env, tmp_path) -> None:
     os.kill(victim.pid, signal.SIGKILL)
     killed_ns = time.time_ns()
     thread.join(timeout=120)
+    assert not launcher.escalations, launcher.events  # every node stopped on SIGINT, within the target
     assert any("vigs_slam crashed (exit -9); restarting (1/2)" in e for e in launcher.events), launcher.events
     log = log_path.read_text()
     assert log.count("VIO started") == 2, log[-2000:]  # the restarted node initialises again
@@ -71,6 +72,7 @@ def test_kill_recorder_leaves_a_readable_recording(ros_env, tmp_path) -> None:
     time.sleep(3.0)  # a few seconds of replay recorded (the old fixed 5 s wait found an empty file on a slow CPU)
     os.kill(launcher.running["recorder"].proc.pid, signal.SIGKILL)
     thread.join(timeout=120)
+    assert not launcher.escalations, launcher.events
     assert any("recorder crashed (exit -9)" in e for e in launcher.events)
     assert any("ingest exited cleanly" in e for e in launcher.events), "the graph kept running without it"
     with open_source(tmp_path / "recording.mcap", require_calibration=False) as src:

@@ -172,6 +172,7 @@ def graph_run(out: Path, env: dict, lab: NetnsLab | None = None, rate: float = R
     launcher.run(timeout_s=60.0 + 12.0 / rate, poll_s=0.1)
     assert any("ingest exited cleanly" in e for e in launcher.events), launcher.events
     assert not any("crashed" in e for e in launcher.events), launcher.events
+    assert not launcher.escalations, launcher.events
     return {"wall_s": time.monotonic() - t0, **read_outputs(out / "recording.mcap")}
 
 

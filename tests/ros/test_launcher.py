@@ -74,6 +74,7 @@ def test_killed_node_is_restarted_and_graph_stops_cleanly(ros_env, tmp_path) -> 
     launcher.stop()
     thread.join(timeout=30)
     assert second.poll() is not None and "graph stopped" in launcher.events[-1]
+    assert not launcher.escalations and launcher.stop_s["ingest"] <= 2.0, launcher.events
     # the node that stop() interrupted was not taken for a crash and restarted while run() was still polling
     after_stop = launcher.events[launcher.events.index("graph stopped"):]
     assert not any(e.startswith("started") for e in after_stop), launcher.events
