@@ -4,7 +4,7 @@ It reads the same graph description as ``genie4d launch`` (config/graph.yaml), s
 """
 from __future__ import annotations
 
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
@@ -23,8 +23,10 @@ def _nodes(context, *args, **kwargs):
         parameters = [str(params_file)] if params_file else []
         if spec.name == "ingest" and path:  # a recording: replayed once every other node is ready
             parameters.append({"path": path, "wait_for_ready_nodes": others})
+        # required: the graph ends with that node (the replay finished), as `genie4d launch` does
         nodes.append(Node(package="genie4d", executable=spec.executable, name=spec.name, parameters=parameters,
-                          output="screen", respawn=spec.max_restarts > 0))
+                          output="screen", respawn=spec.max_restarts > 0 and not spec.required,
+                          on_exit=Shutdown(reason=f"{spec.name} exited") if spec.required else None))
     return nodes
 
 

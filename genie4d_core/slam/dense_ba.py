@@ -67,7 +67,7 @@ class DenseBAConfig:
     of the keyframe mapped next and stays at ``flow_downscale``; the older one's (guided) is the backward half of its
     forward–backward check, a test at ~``flow_fb_px`` grid pixels, and otherwise constrains the depth of a keyframe
     mapped some keyframes ago. A DIS call at half resolution costs about a quarter. On the synthetic EuRoC benchmark
-    (seed 0, BA alone, the middle setting of the README) 2: BA depth median AbsRel 0.0119 -> 0.0125 at coverage 42 ->
+    (seed 0, BA alone, middle setting of the trials) 2: BA depth median AbsRel 0.0119 -> 0.0125 at coverage 42 ->
     42 %, BA time -17 %; both calls of those pairs at 1/2 instead: 0.0147 / 41 %, -24 %."""
     flow_guided: bool = True
     """Start the DIS flow of an edge i→j from the flow that frame i's current depth and the window's poses predict

@@ -50,7 +50,7 @@ DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
 """``--ba-dis-preset`` names -> ``cv2.DISOPTICAL_FLOW_PRESET_*`` values."""
 DEFAULT_FLOW_DOWNSCALE = 1
 """Dense-BA flow at full resolution, sampled on the BA's 1/8 grid (dev seed 7, 20 s, BA depth median AbsRel at
-flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; README; scored before
+flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; trials; scored before
 the 2026-12-22 fix of the ground truth's sampling, which lowers the BA's figures by about a quarter)."""
 PROFILES: dict[str, dict] = {
     "quality": {"ba_flow_downscale": DEFAULT_FLOW_DOWNSCALE, "ba_iters": 3, "iters": 1, "seed_visibility": "render",
@@ -63,7 +63,7 @@ on-line part (dense BA + seeding) within the keyframe interval of the synthetic 
 full-resolution flow from a cheaper DIS call (no variational refinement, 12 gradient-descent iterations per patch),
 the older → newer flow of the co-visibility pairs at half resolution, one Gauss–Newton iteration, no on-line
 optimisation step (the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC
-benchmark, seed 0, 30 s (2026-12-22, README): quality 26.5 dB, depth AbsRel 0.0496 at 0.75 s per keyframe; realtime
+benchmark, seed 0, 30 s (mapping trials): quality 26.5 dB, depth AbsRel 0.0496 at 0.75 s per keyframe; realtime
 25.95 dB, AbsRel 0.0491 at 0.21 s against a 0.258 s keyframe interval (the realtime profile before, flow at half
 resolution with one DIS refinement iteration and 2 Gauss–Newton iterations: 26.4 dB / 0.0562 at 0.19 s)."""
 SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_dis_patch_stride",

@@ -27,7 +27,7 @@ def test_fuzz_target_gives_clear_errors_only(name: str) -> None:
 
 def test_mutated_bags_give_clear_errors() -> None:
     t = ft.target("mutated_bags")
-    t.strategy = ft.bag_input(names=("a.mcap", "b.bag"))  # the ASL folder: see the xfail below
+    t.strategy = ft.bag_input(names=("a.mcap", "b.bag"))  # the ASL folder: test_mangled_asl_folder_... below
     r = ft.run_target(t, 100, hang_s=10.0)
     assert r.cases >= 90 and r.crashes == 0 and r.hangs == 0, r.examples
     assert r.ok > 0 and r.clear_errors > 0
@@ -51,25 +51,35 @@ def _mangle_t_bs(folder: Path) -> None:
     f.write_text(text[:start] + "  data: [1.0]\n" + text[end:])  # one number where 16 belong
 
 
-@pytest.mark.parametrize("mangle", [pytest.param(_mangle_imu_csv, id="imu-csv-invalid-utf8"),
-                                    pytest.param(_mangle_yaml_bytes, id="sensor-yaml-invalid-utf8"),
-                                    pytest.param(_mangle_t_bs, id="sensor-yaml-T_BS-one-number")])
-def test_mangled_asl_folder_gives_a_clear_error(mangle, tmp_path) -> None:
+@pytest.mark.parametrize("mangle,expect", [
+    pytest.param(_mangle_imu_csv, "dropped", id="imu-csv-invalid-utf8"),  # one bad row: dropped, counted
+    pytest.param(_mangle_yaml_bytes, "sensor.yaml", id="sensor-yaml-invalid-utf8"),  # calibration: refused
+    pytest.param(_mangle_t_bs, "T_BS must hold 16 numbers", id="sensor-yaml-T_BS-one-number")])
+def test_mangled_asl_folder_gives_a_clear_error(mangle, expect, tmp_path) -> None:
+    """A damaged data row is dropped and counted (the rest is read); a damaged calibration is refused with an
+    error naming the file and what is wrong."""
     import shutil
 
     from genie4d_core.errors import Genie4DError
     from genie4d_core.io import open_source
+    from genie4d_core.types import ImuSample
 
     ctx = ft._bags_setup()
     try:
         folder = tmp_path / "c_asl"
         shutil.copytree(ctx["root"] / "c_asl", folder)
+        with open_source(folder, require_calibration=False) as src:
+            n_intact = sum(isinstance(s, ImuSample) for s in src)
     finally:
         ft._bags_teardown(ctx)
     mangle(folder)
-    try:
+    if expect == "dropped":
+        with open_source(folder, require_calibration=False) as src:
+            n = sum(isinstance(s, ImuSample) for s in src)
+            assert dict(src.skips) == {"bad_row": 1} and n == n_intact - 1, (dict(src.skips), n, n_intact)
+        return
+    with pytest.raises(Genie4DError, match=expect) as err:
         with open_source(folder, require_calibration=False) as src:
             for _ in src:
                 pass
-    except Genie4DError:
-        pass
+    assert "sensor.yaml" in str(err.value)

@@ -88,16 +88,68 @@ def test_launch_cli_refuses_unknown_nodes(ros_env) -> None:
     assert proc.returncode == 2 and "unknown node(s) ['nope']" in proc.stderr
 
 
-def test_ros_launch_file_reads_the_same_graph() -> None:
-    pytest.importorskip("launch_ros", reason="launch_ros is not packaged on the pip path (full ROS installs only)")
+def _launch_stand_in(monkeypatch) -> list:
+    """Minimal ``launch`` / ``launch_ros`` modules (not packaged on the pip path) that record what the launch file
+    builds; returns the list the stand-in Node appends its keyword arguments to."""
+    import types
+
+    built: list = []
+
+    class Recorded:
+        def __init__(self, *args, **kwargs):
+            self.args, self.kwargs = args, kwargs
+
+    class Node(Recorded):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            built.append(kwargs)
+
+    class LaunchConfiguration:
+        def __init__(self, name):
+            self.name = name
+
+        def perform(self, context):
+            return context[self.name]
+
+    launch = types.ModuleType("launch")
+    launch.LaunchDescription = Recorded
+    actions = types.ModuleType("launch.actions")
+    actions.DeclareLaunchArgument = actions.OpaqueFunction = actions.Shutdown = Recorded
+    substitutions = types.ModuleType("launch.substitutions")
+    substitutions.LaunchConfiguration = LaunchConfiguration
+    launch_ros = types.ModuleType("launch_ros")
+    ros_actions = types.ModuleType("launch_ros.actions")
+    ros_actions.Node = Node
+    for name, mod in (("launch", launch), ("launch.actions", actions), ("launch.substitutions", substitutions),
+                      ("launch_ros", launch_ros), ("launch_ros.actions", ros_actions)):
+        monkeypatch.setitem(sys.modules, name, mod)
+    return built
+
+
+def test_ros_launch_file_reads_the_same_graph(monkeypatch) -> None:
+    """The launch file's OpaqueFunction, run against a stand-in of the launch API: one Node per graph.yaml entry in
+    order, the preset and the recording passed on, the replay waiting for the others, required nodes end the graph."""
     import importlib.util
     from pathlib import Path
 
+    built = _launch_stand_in(monkeypatch)
     path = Path(__file__).resolve().parents[2] / "launch" / "genie4d.launch.py"
     spec = importlib.util.spec_from_file_location("genie4d_launch", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert module.generate_launch_description() is not None
+    description = module.generate_launch_description()
+    opaque = description.args[0][-1]
+    nodes = opaque.kwargs["function"]({"config": "euroc", "path": "bags/x.mcap"})
+    graph = load_graph()
+    assert [n.kwargs["name"] for n in nodes] == [s.name for s in graph] == [b["name"] for b in built]
+    preset = str(resolve_params_file("euroc"))
+    for n, s in zip(nodes, graph, strict=True):
+        kw = n.kwargs
+        assert kw["executable"] == s.executable and kw["parameters"][0] == preset
+        assert (kw["on_exit"] is not None) == s.required and kw["respawn"] == (s.max_restarts > 0 and not s.required)
+    ingest = next(n.kwargs for n in nodes if n.kwargs["name"] == "ingest")
+    others = ",".join(s.name for s in graph if s.name != "ingest")
+    assert ingest["parameters"][1] == {"path": "bags/x.mcap", "wait_for_ready_nodes": others}
 
 
 def test_node_that_refuses_its_configuration_is_not_restarted(ros_env, tmp_path) -> None:

@@ -30,10 +30,13 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     res = json.loads((tmp_path / "map.json").read_text())
     assert (tmp_path / "map.ply").stat().st_size > 0 and list((tmp_path / "renders").glob("*.png"))
     assert res["num_gaussians"] > 0 and res["keyframes_mapped"] > 0 and res["depth_source"] == depth
-    assert res["psnr_db"] > 5 and res["psnr_exposure_aligned_db"] >= res["psnr_db"] - 1e-6
+    # regression bounds a few dB under what this short run measures (ground-truth depth with a 30-step refinement:
+    # 22.7 dB; dense-BA depth on 5 keyframes, on-line only: 12.0 dB, a map that barely starts)
+    assert res["psnr_db"] > (19.0 if depth == "sensor" else 10.0), res["psnr_db"]
+    assert res["psnr_exposure_aligned_db"] >= res["psnr_db"] - 1e-6
     assert 0 < res["depth_abs_rel"] < 1 and 0 < res["depth_abs_rel_median"] < 1  # expected / median depth
     # the synthetic preset has instance labels: also scored on the pixels on no moving object
-    assert res["psnr_static_db"] > 5 and 0 < res["depth_abs_rel_static"] < 1 and \
+    assert res["psnr_static_db"] > (19.0 if depth == "sensor" else 10.0) and 0 < res["depth_abs_rel_static"] < 1 and \
         0 < res["depth_abs_rel_median_static"] < 1
     assert res["seconds_per_keyframe"] > 0 and res["keyframe_interval_s"] > 0
     assert 0 < res["vio_landmark_depth_abs_rel"] < 1 and res["vio_landmarks_per_keyframe"] > 0
