@@ -78,6 +78,31 @@ class CameraModel:
         """(3, 3) intrinsic matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    def scaled_K(self, width: int, height: int) -> np.ndarray:
+        """(3, 3) intrinsics resampled to ``width`` x ``height`` pixels (pixel centres at integers)."""
+        sx, sy = width / self.width, height / self.height
+        return np.array([[self.fx * sx, 0, (self.cx + 0.5) * sx - 0.5],
+                         [0, self.fy * sy, (self.cy + 0.5) * sy - 0.5], [0, 0, 1.0]])
+
+    def undistorter(self):
+        """(pinhole camera with the same K and no distortion, ``undistort(image, nearest=False)``): the function
+        remaps an image of this camera onto the pinhole (bilinear; ``nearest`` for depth and label images). The
+        identity for a camera without distortion."""
+        if self.distortion_model != "radtan":
+            return self, (lambda img, nearest=False: img)
+        from dataclasses import replace
+
+        import cv2
+
+        K = self.K
+        mx, my = cv2.initUndistortRectifyMap(K, np.array(self.distortion, float), None, K, (self.width, self.height),
+                                             cv2.CV_32FC1)
+
+        def undistort(img: np.ndarray, nearest: bool = False) -> np.ndarray:
+            return cv2.remap(img, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
+
+        return replace(self, distortion_model="none", distortion=()), undistort
+
 
 @dataclass(frozen=True)
 class ImuNoise:

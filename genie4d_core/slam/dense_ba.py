@@ -161,10 +161,8 @@ class DenseBAResult:
 
 
 def scaled_K(camera: CameraModel, width: int, height: int) -> np.ndarray:
-    """(3, 3) intrinsics of ``camera`` resampled to width × height (pixel centres at integers)."""
-    sx, sy = width / camera.width, height / camera.height
-    return np.array([[camera.fx * sx, 0, (camera.cx + 0.5) * sx - 0.5],
-                     [0, camera.fy * sy, (camera.cy + 0.5) * sy - 0.5], [0, 0, 1.0]])
+    """(3, 3) intrinsics of ``camera`` resampled to width × height (:meth:`CameraModel.scaled_K`)."""
+    return camera.scaled_K(width, height)
 
 
 def _gray(image: np.ndarray) -> np.ndarray:

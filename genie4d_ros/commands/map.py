@@ -31,7 +31,6 @@ Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -153,22 +152,6 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=run_map)
 
 
-def _undistorter(camera):
-    import cv2
-
-    if camera.distortion_model != "radtan":
-        return camera, (lambda img, nearest=False: img)
-    K = camera.K
-    mx, my = cv2.initUndistortRectifyMap(K, np.array(camera.distortion, float), None, K,
-                                         (camera.width, camera.height), cv2.CV_32FC1)
-    pin = dataclasses.replace(camera, distortion_model="none", distortion=())
-
-    def undistort(img, nearest=False):
-        return cv2.remap(img, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
-
-    return pin, undistort
-
-
 def apply_profile(args: argparse.Namespace) -> argparse.Namespace:
     """Fill the options left unset (None) from ``PROFILES[args.profile]``; explicit values are kept."""
     for key, value in PROFILES[getattr(args, "profile", "quality")].items():
@@ -186,34 +169,31 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     from genie4d_core.blas import single_threaded_blas
     from genie4d_core.errors import Genie4DError
     from genie4d_core.geometry.resample import resize_nearest
-    from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig, scaled_K
-    from genie4d_core.slam.gaussians import GaussianMapper, MapperConfig, psnr
+    from genie4d_core.slam.dense_ba import DenseBAConfig
+    from genie4d_core.slam.gaussians import MapperConfig, psnr
     from genie4d_core.slam.gaussians.mapper import to_rgb_float
+    from genie4d_core.slam.mapping import KeyframeMapping, MappingConfig
     from genie4d_core.slam.vio import VioPipeline
     from genie4d_core.types import ImageFrame, ImuSample
 
-    pin, undistort = _undistorter(camera)
     vio = VioPipeline(camera, imu_noise)
-    ba = DenseBA(pin, DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale,
-                                    flow_downscale=args.ba_flow_downscale, dis_preset=DIS_PRESETS[args.ba_dis_preset],
-                                    dis_refine_iters=args.ba_dis_refine_iters, frame_gap=args.ba_frame_gap,
-                                    dis_patch_stride=args.ba_dis_patch_stride, dis_grad_iters=args.ba_dis_grad_iters,
-                                    flow_guided=args.ba_flow_guided, covis_flow_downscale=args.ba_covis_flow_downscale,
-                                    min_overlap=DenseBAConfig.min_overlap if args.ba_covisibility else math.inf,
-                                    consistency_min_views=args.ba_min_views, edge_rel=args.ba_edge_rel))
-    mapper = GaussianMapper(pin, MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters,
-                                               exposure=args.exposure, refine_final_lr_scale=args.refine_final_lr,
-                                               fill_depth_px=args.fill_depth_px,
-                                               seed_visibility=args.seed_visibility,
-                                               transient_front=args.transient))
+    ba_cfg = DenseBAConfig(window=args.ba_window, iterations=args.ba_iters, downscale=args.ba_downscale,
+                           flow_downscale=args.ba_flow_downscale, dis_preset=DIS_PRESETS[args.ba_dis_preset],
+                           dis_refine_iters=args.ba_dis_refine_iters, frame_gap=args.ba_frame_gap,
+                           dis_patch_stride=args.ba_dis_patch_stride, dis_grad_iters=args.ba_dis_grad_iters,
+                           flow_guided=args.ba_flow_guided, covis_flow_downscale=args.ba_covis_flow_downscale,
+                           min_overlap=DenseBAConfig.min_overlap if args.ba_covisibility else math.inf,
+                           consistency_min_views=args.ba_min_views, edge_rel=args.ba_edge_rel)
+    mapper_cfg = MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters, exposure=args.exposure,
+                              refine_final_lr_scale=args.refine_final_lr, fill_depth_px=args.fill_depth_px,
+                              seed_visibility=args.seed_visibility, transient_front=args.transient)
+    mapping = KeyframeMapping(camera, MappingConfig(depth=args.depth, dense_ba=ba_cfg, mapper=mapper_cfg))
+    pin, undistort, mapper = mapping.camera, mapping.undistort, mapping.mapper
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
-    pending: list[tuple[int, np.ndarray, np.ndarray]] = []
     waiting_depth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     holdout: list[tuple[int, np.ndarray, np.ndarray]] = []
-    t_ba = t_map = 0.0
     n_kf = n_frames = n_map_kf = 0
-    rejected = 0
     first_t = last_t = None
     count = 0
 
@@ -239,17 +219,12 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         if ok.any():
             ba_rel.append(float(np.median(np.abs(depth[ok] - gd[ok]) / gd[ok])))
 
-    def feed(t_ns, img, T_wc, depth, conf):
-        nonlocal t_map, rejected
-        if args.depth == "dense_ba":
-            score_ba_depth(t_ns, depth)
-        t0 = time.perf_counter()
-        try:
-            mapper.add_keyframe(t_ns, img, T_wc, depth, conf)
-        except Genie4DError as exc:
-            rejected += 1
-            print(f"keyframe {t_ns} skipped: {exc}", file=sys.stderr)
-        t_map += time.perf_counter() - t0
+    def mapped(done) -> None:
+        for kf in done:
+            if kf.source == "dense_ba":
+                score_ba_depth(kf.t_ns, kf.depth_m)
+            if kf.error:
+                print(f"keyframe {kf.t_ns} skipped: {kf.error}", file=sys.stderr)
 
     # The on-line part with one BLAS thread: OpenBLAS threads left spinning after a product take the cores from
     # OpenCV's DIS and slow the mapper (genie4d_core.blas; on-line time 0.302 -> 0.275 s per keyframe).
@@ -268,7 +243,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                 depth_by_t[s.t_ns] = s.image
                 if s.t_ns in waiting_depth:  # a keyframe whose depth image comes after it in the stream
                     img_k, T_k = waiting_depth.pop(s.t_ns)
-                    feed(s.t_ns, img_k, T_k, undistort(s.image, nearest=True), None)
+                    mapped(mapping.add_keyframe(s.t_ns, img_k, T_k, undistort(s.image, nearest=True)))
                 continue
             if s.sensor != image_sensor:
                 continue
@@ -299,26 +274,12 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                 if d is None:
                     waiting_depth[s.t_ns] = (img, T_wc)  # fed when the depth image with this stamp arrives
                 else:
-                    feed(s.t_ns, img, T_wc, undistort(d, nearest=True), None)
+                    mapped(mapping.add_keyframe(s.t_ns, img, T_wc, undistort(d, nearest=True)))
             else:
-                t0 = time.perf_counter()
-                res = ba.add_keyframe(s.t_ns, img, T_wc)
-                t_ba += time.perf_counter() - t0
-                pending.append((s.t_ns, img, T_wc))
-                if res is not None and len(pending) >= 2:
-                    # Map the keyframe one behind the newest: it is observed from both sides, so its depth is better.
-                    t_k, im_k, _ = pending.pop(0)
-                    idx = int(np.searchsorted(res.t_ns, t_k))
-                    if idx < len(res.t_ns) and res.t_ns[idx] == t_k:
-                        feed(t_k, im_k, res.T_world_cam[idx], res.depth_m[idx], res.confidence[idx])
+                mapped(mapping.add_keyframe(s.t_ns, img, T_wc))
             if args.max_keyframes and n_kf >= args.max_keyframes:
                 break
-        if args.depth == "dense_ba" and pending and ba._frames:
-            res = ba.solve()
-            for t_k, im_k, _ in pending:
-                idx = int(np.searchsorted(res.t_ns, t_k))
-                if idx < len(res.t_ns) and res.t_ns[idx] == t_k:
-                    feed(t_k, im_k, res.T_world_cam[idx], res.depth_m[idx], res.confidence[idx])
+        mapped(mapping.finish())
     if args.depth == "sensor" and waiting_depth and not mapper.keyframes:
         raise Genie4DError("--depth sensor: the recording has no 'depth' stream at the keyframe stamps")
     if len(mapper.model) == 0:
@@ -328,7 +289,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     ev_K = None
     if args.eval_downscale:
         ev_w, ev_h = max(8, round(pin.width / args.eval_downscale)), max(8, round(pin.height / args.eval_downscale))
-        ev_K = scaled_K(pin, ev_w, ev_h)
+        ev_K = pin.scaled_K(ev_w, ev_h)
 
     def evaluate_holdout() -> dict:
         psnrs, psnrs_exp, psnrs_static, rels, rels_static, renders = [], [], [], [], [], []
@@ -398,11 +359,11 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             "num_gaussians": len(mapper.model),
             "num_transient_gaussians": mapper.num_transient,
             "keyframes": n_kf, "map_keyframes": n_map_kf, "keyframe_stride": args.keyframe_stride,
-            "keyframes_mapped": len(mapper.keyframes), "keyframes_rejected": rejected,
+            "keyframes_mapped": len(mapper.keyframes), "keyframes_rejected": mapping.rejected,
             "frames": n_frames, "holdout_frames": len(holdout),
-            "seconds_per_keyframe": (t_ba + t_map) / max(1, n_map_kf),
-            "seconds_per_keyframe_dense_ba": t_ba / max(1, n_map_kf),
-            "seconds_per_keyframe_mapper": t_map / max(1, len(mapper.keyframes)),
+            "seconds_per_keyframe": (mapping.seconds_dense_ba + mapping.seconds_mapper) / max(1, n_map_kf),
+            "seconds_per_keyframe_dense_ba": mapping.seconds_dense_ba / max(1, n_map_kf),
+            "seconds_per_keyframe_mapper": mapping.seconds_mapper / max(1, len(mapper.keyframes)),
             "keyframe_interval_s": duration / max(1, n_map_kf), "refine_steps": args.refine, "refine_seconds": t_refine,
             "map_resolution": [mapper.width, mapper.height], "eval_resolution": [ev_w, ev_h],
             "depth_source": args.depth}

@@ -76,7 +76,8 @@ def _pose_fields(msg_pose, T: np.ndarray) -> None:
 
 
 def _mapping_process(settings: MapSettings, requests, results) -> None:
-    """Child process of :class:`MapWorker`: dense BA -> Gaussian mapper on each keyframe it is sent.
+    """Child process of :class:`MapWorker`: the core mapping pipeline (:mod:`genie4d_core.slam.mapping`) on each
+    keyframe it is sent.
 
     Imports torch and the mapper first (seconds, while the node waits for its calibration), then takes the
     CameraModel as the first request. Sends back ``("ready", None)`` once set up, then per keyframe
@@ -104,40 +105,19 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
     try:
         import torch
 
-        from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig
-        from genie4d_core.slam.gaussians import GaussianMapper, MapperConfig, to_pointcloud_array
-        from genie4d_ros.commands.map import _undistorter
+        from genie4d_core.slam.gaussians import to_pointcloud_array
+        from genie4d_core.slam.mapping import KeyframeMapping, online_mapping_config
 
         torch.set_num_threads(settings.threads)
         camera = next_request()
         if camera is None:
             return
-        pinhole, undistort = _undistorter(camera)
-        ba = DenseBA(pinhole, DenseBAConfig()) if settings.depth == "dense_ba" else None
-        mapper = GaussianMapper(pinhole, MapperConfig(downscale=settings.downscale,
-                                                      iters_per_keyframe=settings.iters_per_keyframe,
-                                                      max_gaussians=settings.max_gaussians))
+        mapping = KeyframeMapping(camera, online_mapping_config(settings.depth, settings.downscale,
+                                                                settings.iters_per_keyframe, settings.max_gaussians))
     except Exception as exc:
         results.put(("error", f"cannot start the mapper: {type(exc).__name__}: {exc}"))
         return
     results.put(("ready", None))
-    def sparse_depth(p_cam_m: np.ndarray) -> np.ndarray:
-        """(N, 3) VIO landmarks in the camera frame -> (h, w) depth at the mapping resolution (0 = unknown)."""
-        K = mapper.K.numpy().astype(float)
-        d = np.zeros((mapper.height, mapper.width), np.float32)
-        p = p_cam_m[p_cam_m[:, 2] > 0.1] if len(p_cam_m) else p_cam_m
-        if len(p):
-            u = np.round(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(int)
-            v = np.round(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(int)
-            order = np.argsort(-p[:, 2])  # nearest written last (per block offset): it wins the pixel
-            for du in (0, 1):  # a 2x2 block per landmark, so every landmark meets the mapper's seeding grid
-                for dv in (0, 1):
-                    uu, vv = u[order] + du, v[order] + dv
-                    ok = (uu >= 0) & (uu < mapper.width) & (vv >= 0) & (vv < mapper.height)
-                    d[vv[ok], uu[ok]] = p[order, 2][ok]
-        return d
-
-    pending: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
     while True:
         item = next_request()
         if item is None:
@@ -145,42 +125,15 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
         t_ns, image, T_wc, p_cam_m = item
         t0 = time.perf_counter()
         try:
-            img = undistort(image)
-            if ba is None:  # map.depth = landmarks
-                mapper.add_keyframe(t_ns, img, T_wc, sparse_depth(p_cam_m), None)
-                static = mapper.static_model()  # what is published leaves transient Gaussians out
-                raw = {k: v.numpy().copy() for k, v in static.detached().items()}
-                results.put(("mapped", (t_ns, to_pointcloud_array(static), raw, time.perf_counter() - t0)))
+            done = mapping.add_keyframe(t_ns, mapping.undistort(image), T_wc, landmarks_cam_m=p_cam_m)
+            errors = [kf.error for kf in done if kf.error]
+            ok = [kf for kf in done if not kf.error]
+            if not ok:
+                results.put(("rejected", f"keyframe {t_ns}: {errors[0]}") if errors else ("pending", None))
                 continue
-            res = ba.add_keyframe(t_ns, img, T_wc)
-            pending.append((t_ns, img, T_wc, p_cam_m))
-            todo = []
-            if res is None and len(mapper.model) == 0:
-                # the window's first keyframe has no dense depth yet: seed the map from the VIO landmarks, so the map
-                # exists after one keyframe (the dense BA costs seconds per keyframe on a small machine)
-                todo.append((*pending.pop(), None, None))
-            elif res is not None:
-                # map the keyframe one behind the newest (seen from both sides: better depth), as `genie4d map`
-                # does; where the dense BA has no confident depth yet, the VIO landmarks seed it
-                while len(pending) > 1:
-                    t_k, im_k, T_k, p_k = pending.pop(0)
-                    idx = int(np.searchsorted(res.t_ns, t_k))
-                    if idx < len(res.t_ns) and res.t_ns[idx] == t_k and np.any(res.depth_m[idx] > 0):
-                        todo.append((t_k, im_k, res.T_world_cam[idx], None, res.depth_m[idx], res.confidence[idx]))
-                    else:
-                        todo.append((t_k, im_k, T_k, p_k, None, None))
-            mapped_t = None
-            for t_k, im_k, T_k, p_k, depth, conf in todo:
-                if depth is None:
-                    depth = sparse_depth(p_k)
-                mapper.add_keyframe(t_k, im_k, T_k, depth, conf)
-                mapped_t = t_k
-            if mapped_t is None:
-                results.put(("pending", None))
-                continue
-            static = mapper.static_model()
+            static = mapping.mapper.static_model()  # what is published leaves transient Gaussians out
             raw = {k: v.numpy().copy() for k, v in static.detached().items()}
-            results.put(("mapped", (mapped_t, to_pointcloud_array(static), raw, time.perf_counter() - t0)))
+            results.put(("mapped", (ok[-1].t_ns, to_pointcloud_array(static), raw, time.perf_counter() - t0)))
         except Genie4DError as exc:
             results.put(("rejected", f"keyframe {t_ns}: {exc}"))
         except Exception as exc:  # keep mapping later keyframes; reported, counted
