@@ -58,7 +58,7 @@ def raster_table(sizes=(1000, 5000, 20000), resolutions=((94, 60), (188, 120), (
 
 def run_map(duration: float, seed: int, depth: str, iters: int | None, downscale: int, out: Path, refine: int = 0,
             profile: str = "quality") -> dict:
-    from genie4d_ros.commands.map import register
+    from genie4d_core.cli.map import register
 
     p = argparse.ArgumentParser()
     register(p)

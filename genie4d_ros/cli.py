@@ -21,24 +21,24 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "synth": (
         "generate a synthetic sequence (euroc, tum-dynamic, phone) with full ground truth in any format",
-        "genie4d_ros.commands.synth:register",
+        "genie4d_core.cli.synth:register",
     ),
     "eval": (
         "evaluation commands that print and save figures: vio, semantic4d, all (report.html of every evaluation)",
-        "genie4d_ros.commands.eval:register",
+        "genie4d_core.cli.eval:register",
     ),
     "train": (
         "train learned modules: semantic4d (pairwise 4D model + Semantic Injection Adapter), refiner (diffusion "
         "refiner, backbone frozen), world-model (latent actions + JEPA dynamics, perception frozen)",
-        "genie4d_ros.commands.train:register",
+        "genie4d_core.cli.train:register",
     ),
     "map": (
         "build a Gaussian-splatting map from a sequence (VIO poses + dense BA depth)",
-        "genie4d_ros.commands.map:register",
+        "genie4d_core.cli.map:register",
     ),
     "viz": (
         "qualitative figures of a recording: key-frames, dense flow, motion magnitude, corner trajectories, video",
-        "genie4d_ros.commands.viz:register",
+        "genie4d_core.cli.viz:register",
     ),
     "view": (
         "serve the running graph's topics to Foxglove over a local WebSocket (foxglove-sdk)",
@@ -50,11 +50,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "capture": (
         "desktop capture client: stream --camera N, --video FILE or --bag FILE to a capture server",
-        "genie4d_ros.commands.capture:register",
+        "genie4d_core.cli.capture:register",
     ),
     "info": (
         "describe a recording as genie4d reads it: streams, calibration, rates, duration, dropped messages",
-        "genie4d_ros.commands.info:register",
+        "genie4d_core.cli.info:register",
     ),
     "run": (
         "main job: replay a recording through the node graph, record every topic, write a report",
@@ -66,7 +66,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "convert": (
         "convert a recording (EuRoC/TUM bag or folder, rosbag2, MCAP) to mcap, ros1, asl or tum",
-        "genie4d_ros.commands.convert:register",
+        "genie4d_core.cli.convert:register",
     ),
 }
 

@@ -75,7 +75,7 @@ def test_resume_matches_a_straight_run(tiny_refiner, tiny_backbone, tmp_path):
 
 
 def test_train_refiner_command(tiny_refiner, tiny_backbone, tmp_path, capsys):
-    from genie4d_ros.commands.train import register
+    from genie4d_core.cli.train import register
 
     _, d = tiny_refiner
     (tmp_path / "cli").mkdir()
@@ -98,8 +98,8 @@ def test_train_refiner_data_seeds_option(tiny_backbone, tmp_path):
     import pytest
     import torch
 
+    from genie4d_core.cli.train import parse_seeds, register
     from genie4d_core.errors import ConfigError
-    from genie4d_ros.commands.train import parse_seeds, register
 
     assert parse_seeds("8-11") == (8, 9, 10, 11) and parse_seeds("3,1-2,3") == (1, 2, 3)
     for bad, msg in (("x", "expected seeds"), ("5-2", "expected seeds"), ("", "expected seeds"), ("8-", "expected"),
@@ -165,7 +165,7 @@ def test_a_refiner_of_another_backbone_is_refused(tiny_refiner, tmp_path):
 
 
 def test_pooled_refiner_trains_from_the_command(tiny_refiner, tiny_backbone, tmp_path):
-    from genie4d_ros.commands.train import register
+    from genie4d_core.cli.train import register
 
     _, d = tiny_refiner
     (tmp_path / "p").mkdir()

@@ -151,9 +151,9 @@ def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
     import argparse
     import json
 
+    from genie4d_core.cli.eval_semantic4d import register
     from genie4d_core.semantic4d.evaluate import EvalConfig, evaluate_semantic4d, measure_scaling
     from genie4d_core.semantic4d.train import preset_config, train
-    from genie4d_ros.commands.eval_semantic4d import register
 
     ck = {v: train(preset_config("tiny", v, steps=1), tmp_path / v, progress=False).checkpoint
           for v in ("baseline", "adapter_semloss")}
@@ -215,8 +215,8 @@ def test_eval_semantic4d_command_end_to_end(tmp_path, capsys):
     import argparse
     import json
 
+    from genie4d_core.cli.eval_semantic4d import register
     from genie4d_core.semantic4d.evaluate import shipped_checkpoints
-    from genie4d_ros.commands.eval_semantic4d import register
 
     p = argparse.ArgumentParser()
     register(p)

@@ -5,8 +5,8 @@ import json
 import pytest
 import torch
 
+from genie4d_core.cli.train import register
 from genie4d_core.semantic4d.train import load_checkpoint, preset_config, train
-from genie4d_ros.commands.train import register
 
 
 def test_tiny_training_reduces_loss_and_checkpoints(tmp_path):

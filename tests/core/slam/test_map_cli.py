@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from genie4d_core.cli.map import DEFAULT_FLOW_DOWNSCALE, PROFILES, SEED_VISIBILITY, apply_profile, register
 from genie4d_core.slam.gaussians import read_ply
-from genie4d_ros.commands.map import DEFAULT_FLOW_DOWNSCALE, PROFILES, SEED_VISIBILITY, apply_profile, register
 
 BAG = Path(__file__).resolve().parents[3] / "bags" / "euroc_synth_10s.mcap"
 SHORT_NO_ITERS = ["--source", "euroc", "--duration", "5", "--max-keyframes", "10", "--downscale", "8",
@@ -119,8 +119,8 @@ def test_profiles_fill_only_the_options_left_unset():
 def test_seed_visibility_and_dis_preset_choices_are_the_librarys():
     import cv2
 
+    from genie4d_core.cli.map import DIS_PRESETS
     from genie4d_core.slam.gaussians import mapper
-    from genie4d_ros.commands.map import DIS_PRESETS
 
     assert SEED_VISIBILITY == mapper.SEED_VISIBILITY
     assert DIS_PRESETS == {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,

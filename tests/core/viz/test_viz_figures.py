@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
+from genie4d_core.cli import viz as viz_cmd
 from genie4d_core.errors import ConfigError
 from genie4d_core.viz import dense_flow, flow_to_rgb, make_figures, parse_inset
 from genie4d_core.viz.draw import CAPTION_PX, GAP_PX
 from genie4d_core.viz.figures import VizConfig
-from genie4d_ros.commands import viz as viz_cmd
 
 BAGS = Path(__file__).resolve().parents[3] / "bags"
 PNGS = ("keyframes", "flow", "motion_magnitude", "tracks_early", "tracks_late", "overview")

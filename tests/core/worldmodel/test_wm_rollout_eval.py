@@ -152,7 +152,7 @@ def test_evaluate_model_has_exactly_the_issue_keys(tmp_path):
 
 
 def test_cli_eval_world_model_writes_json(tmp_path, capsys):
-    from genie4d_ros.commands.world_model import register_eval, register_train
+    from genie4d_core.cli.world_model import register_eval, register_train
 
     cfg = preset_config("tiny")
     ckpt = save_checkpoint(tmp_path / "c.pt", WorldModel(cfg.model), cfg, {})

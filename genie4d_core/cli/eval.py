@@ -146,13 +146,13 @@ def eval_all(args: argparse.Namespace) -> int:
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from genie4d_ros.commands import eval_semantic4d
+    from genie4d_core.cli import eval_semantic4d
 
     sub = parser.add_subparsers(dest="stage", metavar="STAGE")
     sub.required = True
     eval_semantic4d.register(sub.add_parser("semantic4d", help="APD/EPE/Chamfer of the semantic-4D variants + KLT "
                                                               "baseline"))
-    from genie4d_ros.commands import world_model
+    from genie4d_core.cli import world_model
 
     world_model.register_eval(sub)
     vio = sub.add_parser("vio", help="odometry accuracy and speed (VIO vs IMU-only vs mono VO)",

@@ -133,7 +133,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_semantic4d)
-    from genie4d_ros.commands import world_model
+    from genie4d_core.cli import world_model
 
     world_model.register_train(sub)
 
