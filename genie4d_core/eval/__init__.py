@@ -1,4 +1,4 @@
-"""Evaluation metrics (METRICS.md). Trajectories: association, Umeyama alignment, ATE, RPE; loaders and plots.
+"""Evaluation metrics (docs/metrics.md). Trajectories: association, Umeyama alignment, ATE, RPE; loaders and plots.
 
 Core math (numpy only) lives in :mod:`~genie4d_core.eval.trajectory`; file loading in
 :mod:`~genie4d_core.eval.trajectory_io`; plotting (matplotlib, imported on use) in :mod:`~genie4d_core.eval.plot`.

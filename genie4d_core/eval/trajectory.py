@@ -1,6 +1,6 @@
 """Trajectory metrics, evo-style: timestamp association, Umeyama alignment, ATE and RPE (pure numpy, no file I/O).
 
-Conventions (``METRICS.md``):
+Conventions (``docs/metrics.md``):
 
 - A trajectory is ``t_ns`` (N,) int64 stamps [ns], ``p_m`` (N, 3) positions [m] of the body in the parent frame and
   ``q_xyzw`` (N, 4) unit quaternions (Hamilton, x y z w) of the body orientation in the parent frame.
@@ -354,7 +354,7 @@ class AteResult:
 
     @property
     def scale_error(self) -> float:
-        """|s − 1| (METRICS.md: report with Sim(3))."""
+        """|s − 1| (docs/metrics.md: reported with Sim(3))."""
         return abs(self.scale - 1.0)
 
     def summary(self) -> str:
@@ -369,7 +369,7 @@ class AteResult:
 
 def ate(est: TrajectoryLike, ref: TrajectoryLike, alignment: Alignment = "se3",
         max_diff_ns: int = DEFAULT_MAX_DIFF_NS, t_offset_ns: int = 0) -> AteResult:
-    """Absolute trajectory error (METRICS.md): associate by time, align, per-pose position error.
+    """Absolute trajectory error (docs/metrics.md): associate by time, align, per-pose position error.
 
     est, ref: :class:`Trajectory`, list of :class:`PoseSample`, or ``(t_ns (N,), p_m (N, 3)[, q_xyzw (N, 4)])``.
     alignment: ``se3`` (metric systems, e.g. VIO), ``sim3`` (monocular; also reports the scale), ``origin`` (first

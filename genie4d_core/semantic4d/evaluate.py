@@ -1,6 +1,6 @@
 """APD / EPE (3D point tracking) and Chamfer distance (reconstruction) of the semantic-4D model and baselines.
 
-Metrics follow ``shared/reference/METRICS.md`` (St4RTrack protocol):
+Metrics follow ``docs/metrics.md`` (St4RTrack protocol):
 
 * :func:`apd_metrics`: query points = pixels valid in the clip's first (reference) frame; ground truth = their 3D
   positions at every frame of the clip in the reference camera frame; prediction = the tracking head's
