@@ -78,8 +78,8 @@ def config_key(row: dict) -> str:
 
 def one_run(run: Run) -> dict:
     """Render one sequence along the motion and score the VIO on it."""
-    from genie4d_core.eval.suite import synthetic_odometry_inputs
     from genie4d_core.slam.evaluate import evaluate_odometry
+    from genie4d_core.synth.inputs import synthetic_odometry_inputs
     from genie4d_core.synth.recorded import recorded_trajectory
 
     motion = next(m for m in MOTIONS if m.name == run.motion)

@@ -53,7 +53,7 @@ def eval_vio(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.source in PRESETS:
-        from genie4d_core.eval.suite import synthetic_odometry_inputs
+        from genie4d_core.synth.inputs import synthetic_odometry_inputs
 
         trajectory = None
         if args.trajectory:
@@ -97,8 +97,8 @@ def eval_vio(args: argparse.Namespace) -> int:
 
 
 def eval_all(args: argparse.Namespace) -> int:
-    from genie4d_core.eval.report import write_report
-    from genie4d_core.eval.suite import HELDOUT_SEED_BASE, STAGES, SuiteContext, machine_description, run_suite
+    from genie4d_core.benchmark.report import write_report
+    from genie4d_core.benchmark.suite import HELDOUT_SEED_BASE, STAGES, SuiteContext, machine_description, run_suite
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     presets = tuple(p.strip() for p in args.presets.split(",") if p.strip())

@@ -56,7 +56,7 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
         print(f"Chamfer w/o Diffusion {c['w/o Diffusion']:.2f} cm -> Full {c['Full']:.2f} cm "
               f"({c['change_percent']:+.1f} %)")
         if args.png:
-            from genie4d_core.semantic4d.evaluate import refiner_curve_figure
+            from genie4d_core.semantic4d.figures import refiner_curve_figure
 
             _write_figure(refiner_curve_figure, res, args.png, "--png")
     else:
@@ -69,7 +69,7 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
             print(f"{name:<23}" + "".join(f"{a:>10.1f} ({s:>4.1f})" for a, s in zip(v["apd_0.3"], v["share"],
                                                                                     strict=True)))
         if args.depth_png:
-            from genie4d_core.semantic4d.evaluate import depth_breakdown_figure
+            from genie4d_core.semantic4d.figures import depth_breakdown_figure
 
             _write_figure(depth_breakdown_figure, res, args.depth_png, "--depth-png")
     print("static tracks: error = per-track bias over the clip + pair-to-pair spread [m], along / across the ray "

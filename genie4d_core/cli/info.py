@@ -9,7 +9,7 @@ from collections import Counter, defaultdict
 from tqdm import tqdm
 
 from genie4d_core.io import SourceOptions, open_source
-from genie4d_core.io.source import SensorSource
+from genie4d_core.io.base import SensorSource
 from genie4d_core.types import ImageFrame, ImuSample, PoseSample
 
 

@@ -49,8 +49,8 @@ DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
 """``--ba-dis-preset`` names -> ``cv2.DISOPTICAL_FLOW_PRESET_*`` values."""
 DEFAULT_FLOW_DOWNSCALE = 1
 """Dense-BA flow at full resolution, sampled on the BA's 1/8 grid (dev seed 7, 20 s, BA depth median AbsRel at
-flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; trials; scored before
-the 2026-12-22 fix of the ground truth's sampling, which lowers the BA's figures by about a quarter)."""
+flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; scored before the fix
+of the ground truth's sampling, which lowers the BA's figures by a quarter; docs/experiments/mapping_trials.md)."""
 PROFILES: dict[str, dict] = {
     "quality": {"ba_flow_downscale": DEFAULT_FLOW_DOWNSCALE, "ba_iters": 3, "iters": 1, "seed_visibility": "render",
                 "ba_dis_refine_iters": None, "ba_dis_grad_iters": None, "ba_covis_flow_downscale": None},

@@ -40,7 +40,7 @@ def cmd_train_world_model(args: argparse.Namespace) -> int:
 
 
 def print_table(res: dict) -> None:
-    from genie4d_core.eval.suite import format_value
+    from genie4d_core.benchmark.table import format_value
     from genie4d_core.worldmodel.evaluate import table_rows
 
     rows = table_rows(res)

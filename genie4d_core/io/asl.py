@@ -16,11 +16,10 @@ import cv2
 import numpy as np
 
 from genie4d_core.errors import ConfigError
+from genie4d_core.io.base import SensorSource, SensorWriter, SourceOptions, StreamInfo, state_to_pose
 from genie4d_core.io.calibration import read_euroc_sensor_yaml, write_euroc_sensor_yaml
 from genie4d_core.io.errors import CalibrationError, SourceError
 from genie4d_core.io.groundtruth import read_euroc_state_csv, write_euroc_state_csv
-from genie4d_core.io.source import SensorSource, SourceOptions, StreamInfo
-from genie4d_core.io.writers import SensorWriter, state_to_pose
 from genie4d_core.types import CameraModel, GroundTruthState, ImageFrame, ImuSample, PoseSample, Sample
 
 IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
+import genie4d_core.io.calibration as calib
 from genie4d_core.errors import Genie4DError
-from genie4d_core.io import calibration as calib
+from genie4d_core.io.base import SensorSource, SourceOptions, StreamInfo
 from genie4d_core.io.errors import CalibrationError, SourceError, UnsupportedEncodingError
 from genie4d_core.io.images import decode_image
-from genie4d_core.io.source import SensorSource, SourceOptions, StreamInfo
 from genie4d_core.io.typestore import ros1_typestore, ros2_typestore
 from genie4d_core.types import ImageFrame, ImuSample, PoseSample, Sample
 

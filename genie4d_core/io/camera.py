@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from genie4d_core.io.base import SensorSource, SourceOptions, StreamInfo
 from genie4d_core.io.errors import SourceError
-from genie4d_core.io.source import SensorSource, SourceOptions, StreamInfo
 from genie4d_core.types import CameraModel, ImageFrame, Sample
 
 log = logging.getLogger("genie4d.io")

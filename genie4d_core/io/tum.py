@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from genie4d_core.errors import ConfigError
+from genie4d_core.io.base import SensorSource, SensorWriter, SourceOptions, StreamInfo
 from genie4d_core.io.calibration import (
     TUM_DEPTH_SCALE,
     read_euroc_sensor_yaml,
@@ -26,8 +27,6 @@ from genie4d_core.io.calibration import (
 )
 from genie4d_core.io.errors import CalibrationError, SourceError
 from genie4d_core.io.groundtruth import ns_to_seconds_str, read_tum_trajectory, seconds_str_to_ns
-from genie4d_core.io.source import SensorSource, SourceOptions, StreamInfo
-from genie4d_core.io.writers import SensorWriter
 from genie4d_core.types import ImageFrame, ImuSample, PoseSample, Sample
 
 LIST_HEADER = "# {what} images\n# file: genie4d\n# timestamp filename\n"

@@ -1,5 +1,5 @@
-"""Writers for every format genie4d reads: bare MCAP (ROS 2 Kilted, CDR), ROS 1 bags in the EuRoC and TUM
-layouts, EuRoC ASL folders and TUM folders (the last two in :mod:`asl` and :mod:`tum`).
+"""Bag writers: bare MCAP (ROS 2 Kilted, CDR) and ROS 1 bags in the EuRoC and TUM layouts (EuRoC ASL folders and
+TUM folders are written by :mod:`asl` and :mod:`tum`; :func:`genie4d_core.io.open_writer` picks the writer).
 
 A writer takes samples one at a time (streaming), in time order. Streams a format cannot hold (depth in an
 EuRoC bag, labels in a TUM bag) are dropped and counted in the :class:`WriteReport`. A writer used as a
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
@@ -20,86 +19,12 @@ from mcap.writer import Writer as McapRawWriter
 
 from genie4d_core.errors import ConfigError
 from genie4d_core.geometry import matrix_to_quat_xyzw
+from genie4d_core.io.base import SensorWriter
 from genie4d_core.io.rosmsg import MessageFactory
 from genie4d_core.io.typestore import ros1_typestore, ros2_typestore
-from genie4d_core.types import CameraModel, GroundTruthState, ImageFrame, ImuNoise, ImuSample, PoseSample, Sample
+from genie4d_core.types import ImageFrame, ImuSample, PoseSample
 
 log = logging.getLogger("genie4d.io")
-
-FORMATS = ("mcap", "ros1", "asl", "tum")
-
-
-@dataclass
-class WriteReport:
-    path: Path
-    written: Counter = field(default_factory=Counter)  # per topic / file
-    dropped: Counter = field(default_factory=Counter)  # per stream the format cannot hold
-
-    def summary(self) -> str:
-        parts = [f"wrote {sum(self.written.values())} messages to {self.path}"]
-        if self.dropped:
-            parts.append("not representable in this format: " + ", ".join(f"{k} ({v})" for k, v in
-                                                                          sorted(self.dropped.items())))
-        return "; ".join(parts)
-
-
-class SensorWriter:
-    """Base class: ``write(sample)`` for each sample, ``write_states`` for EuRoC-style states, then ``close()``."""
-
-    def __init__(self, path: str | Path, cameras: dict[str, CameraModel], imu_noise: ImuNoise | None = None,
-                 camera_rate_hz: float | None = None):
-        self.path = Path(path)
-        self.cameras = dict(cameras)
-        self.imu_noise = imu_noise
-        self.camera_rate_hz = camera_rate_hz
-        self.report = WriteReport(self.path)
-        self._closed = False
-
-    def write(self, sample: Sample) -> None:
-        if isinstance(sample, ImageFrame):
-            self.write_image(sample)
-        elif isinstance(sample, ImuSample):
-            self.write_imu(sample)
-        elif isinstance(sample, PoseSample):
-            self.write_pose(sample)
-        else:
-            raise TypeError(f"cannot write {type(sample).__name__}")
-
-    def write_image(self, frame: ImageFrame) -> None:
-        raise NotImplementedError
-
-    def write_imu(self, sample: ImuSample) -> None:
-        raise NotImplementedError
-
-    def write_pose(self, pose: PoseSample) -> None:
-        raise NotImplementedError
-
-    def write_states(self, states: list[GroundTruthState]) -> None:
-        """Full ground-truth states; formats without a state file write them as poses."""
-        for s in states:
-            self.write_pose(state_to_pose(s))
-
-    def close(self) -> WriteReport:
-        if not self._closed:
-            self._closed = True
-            self._finish()
-            log.debug("%s", self.report.summary())
-        return self.report
-
-    def _finish(self) -> None:
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def state_to_pose(s: GroundTruthState, parent: str = "world", child: str = "body") -> PoseSample:
-    q = np.asarray(s.quat_world_body_wxyz, float)
-    return PoseSample(s.t_ns, np.asarray(s.p_world_m, float), np.array([q[1], q[2], q[3], q[0]]), parent, child)
-
 
 class _BagWriter(SensorWriter):
     """Shared logic of the MCAP and ROS 1 writers: role -> topic tables, one connection per topic."""
@@ -278,22 +203,3 @@ class Ros1Writer(_BagWriter):
 
     def _finish(self) -> None:
         self._bag.close()
-
-
-def open_writer(fmt: str, path: str | Path, cameras: dict[str, CameraModel], imu_noise: ImuNoise | None = None,
-                *, layout: str | None = None, camera_rate_hz: float | None = None) -> SensorWriter:
-    """Writer for ``fmt`` in FORMATS. ``layout`` (ros1 only): ``euroc`` or ``tum``."""
-    from genie4d_core.io.asl import AslWriter
-    from genie4d_core.io.tum import TumFolderWriter
-
-    if fmt == "mcap":
-        return McapWriter(path, cameras, imu_noise, camera_rate_hz=camera_rate_hz)
-    if fmt == "ros1":
-        return Ros1Writer(path, cameras, imu_noise, camera_rate_hz=camera_rate_hz, layout=layout or "euroc")
-    if fmt == "asl":
-        return AslWriter(path, cameras, imu_noise, camera_rate_hz=camera_rate_hz)
-    if fmt == "tum":
-        return TumFolderWriter(path, cameras, imu_noise, camera_rate_hz=camera_rate_hz)
-    raise ConfigError(f"unknown output format {fmt!r} (known: {', '.join(FORMATS)})")
-
-

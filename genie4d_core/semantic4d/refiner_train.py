@@ -87,7 +87,7 @@ class RefinerTrainConfig:
 def preset_refiner_config(name: str = "default", **overrides: object) -> RefinerTrainConfig:
     """``tiny`` (tests: 64 x 48 frames of one short sequence, a few pairs, small net) or ``default`` (what ships:
     the residual diffused at 1/4 resolution, 16 / 32 channels, 28 800 steps, initial-noise temperature 0.5, the
-    refined output used on the reconstruction head only — chosen 2026-12-21 on validation for the 13,000-step
+    refined output used on the reconstruction head only — chosen on validation for the 13,000-step
     backbone, where refining the tracking head too cost APD)."""
     if name == "tiny":
         data = DataConfig(seeds=(0,), duration_s=1.0, resolution_scale=0.1, clip_len=4, strides=(1, 2), multiple=8)

@@ -31,7 +31,7 @@ from genie4d_core.semantic4d.model import ModelConfig, PairwiseModel, load_state
 VARIANTS = ("baseline", "adapter", "adapter_semloss")
 SEM_CHANNELS = {"efficientnet-lite0": {8: 40, 16: 112}}
 LAMBDA_SEM = 2.0
-"""Weight of the semantic-consistency loss in the ``adapter_semloss`` variant. Chosen 2026-12-21 on validation
+"""Weight of the semantic-consistency loss in the ``adapter_semloss`` variant. Chosen on validation
 seeds 2000-2001 among 0.1 / 0.5 / 2.0 (training seeds 0 and 1 of the shipped recipe): mean APD@0.3 61.25 / 61.36 /
 61.45 % (the adapter alone 61.26 %) and APD@0.3 on moving points 3.2 / 3.5 / 4.7 % (adapter 3.1 %); the
 checkpoints shipped before that day used 0.1."""

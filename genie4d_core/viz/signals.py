@@ -63,7 +63,7 @@ def load_frames(path: str | Path, sensor: str = "cam0", max_frames: int = 400, s
     Keeps every ``stride``-th frame from ``start_s`` seconds after the first, at most ``max_frames`` (memory grows
     with them: 400 VGA RGB frames are ~370 MB)."""
     from genie4d_core.io import open_source
-    from genie4d_core.io.source import SourceOptions
+    from genie4d_core.io.base import SourceOptions
 
     if stride < 1 or max_frames < 2:
         raise ConfigError("viz: stride must be >= 1 and max_frames >= 2")

@@ -98,7 +98,7 @@ def preset_config(name: str = "default", **overrides: object) -> TrainConfig:
                                             lam_latents="current", action_motion_head=True, motion_saturate=True,
                                             motion_head_sees_state=False),
                           data=DataConfig(seeds=tuple(range(32))), motion_from_full=True,
-                          seed=1)  # the dev-best of training seeds 0-3 (checkpoints/README.md)
+                          seed=1)  # the dev-best of training seeds 0-3 (docs/experiments/world_model_checkpoint)
     else:
         raise ConfigError(f"unknown world-model config {name!r}; expected tiny or default")
     from dataclasses import replace

@@ -23,16 +23,11 @@ rot_x rot_y rot_z in ``odom_frame``, twist in ``base_frame``). Unknown -> -1 on 
 (:data:`genie4d_ros.conversions.UNKNOWN_ODOMETRY_COVARIANCE`).
 
 Gaussian map (``map.*``): every ``map.keyframe_stride``-th keyframe with ``map.min_landmarks`` VIO landmarks in view
-(image, camera pose in ``odom_frame``, the landmarks in the camera frame) goes into a bounded queue (oldest dropped
-and counted when full: odometry never waits). One background thread feeds it, a keyframe at a time, to a niced child
-process (spawned at start-up; its own interpreter, so the mapping never holds the VIO's GIL) that undistorts the
-image and runs the incremental :class:`~genie4d_core.slam.gaussians.GaussianMapper`, then sends back the ready
-PointCloud2 array and the raw parameters. Depth (``map.depth``): by default the landmarks projected into the keyframe
-(sparse and cheap, ~0.2 s per keyframe at 1/8 resolution on the shared 2-core machine: the map exists after one
-keyframe); ``dense_ba`` runs the DROID-style dense BA first (denser, ~2.5 s per keyframe; a keyframe without
-confident dense depth falls back to the landmarks). ``genie4d/map`` (PointCloud2 ``x y z rgb opacity scale_x scale_y
-scale_z rot_w rot_x rot_y rot_z``, frame ``odom_frame``, transient local, depth 1) is republished every
-``map.publish_period_s`` when it changed. Counts (queued, dropped, mapped, rejected) are in ``/diagnostics``.
+goes into a bounded queue (oldest dropped and counted: odometry never waits); a thread feeds it to a niced child
+process (its own interpreter: the mapping never holds the VIO's GIL) that runs the core mapping pipeline
+(:mod:`genie4d_core.slam.mapping`, depth from the landmarks or the dense BA, ``map.depth``). ``genie4d/map``
+(PointCloud2, frame ``odom_frame``, transient local) is republished every ``map.publish_period_s`` when it changed.
+Readiness and counters go to ``genie4d/node_state`` (:mod:`genie4d_ros.health`).
 """
 from __future__ import annotations
 

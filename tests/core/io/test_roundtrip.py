@@ -7,8 +7,8 @@ from io_samples import make_samples
 from rosbags.highlevel import AnyReader
 
 from genie4d_core.io import open_source, open_writer
+from genie4d_core.io.base import state_to_pose
 from genie4d_core.io.calibration import euroc_cam0
-from genie4d_core.io.writers import state_to_pose
 from genie4d_core.types import GroundTruthState, ImageFrame, ImuNoise, ImuSample, PoseSample
 
 CASES = [  # format, output name, layout, streams the format cannot hold

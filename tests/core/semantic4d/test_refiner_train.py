@@ -116,8 +116,10 @@ def test_train_refiner_data_seeds_option(tiny_backbone, tmp_path):
 
 
 def test_evaluation_full_row_curve_and_no_refiner(tiny_refiner, tiny_backbone, tmp_path):
-    from genie4d_core.eval.suite import SuiteContext
+    from genie4d_core.benchmark import semantic4d as stages
+    from genie4d_core.benchmark.suite import SuiteContext
     from genie4d_core.semantic4d import evaluate as ev
+    from genie4d_core.semantic4d import figures
 
     res, _ = tiny_refiner
     cfg = ev.EvalConfig(seeds=(1000,), duration_s=1.0, resolution_scale=0.1, clip_len=4, clips=((0, 2),),
@@ -133,14 +135,14 @@ def test_evaluation_full_row_curve_and_no_refiner(tiny_refiner, tiny_backbone, t
     assert info["chamfer_cm"]["w/o Diffusion"] == out["variants"]["adapter_semloss"]["chamfer_cm"]
     assert out["runtime"]["full"]["ms_per_frame"] > out["runtime"]["full"]["refiner_ms_per_frame"] > 0
     json.dumps(out)
-    assert ev.refiner_curve_figure(out, tmp_path / "k.png").stat().st_size > 1000
+    assert figures.refiner_curve_figure(out, tmp_path / "k.png").stat().st_size > 1000
     ctx = SuiteContext(out_dir=tmp_path / "suite")
     ctx.cache["semantic4d_eval"] = out
-    t = ev.evaluate_refiner(ctx)
+    t = stages.evaluate_refiner(ctx)
     assert t.status == "ok" and len(t.rows) == 5 and (tmp_path / "suite" / t.figures[0]).is_file()
-    labels = [r[0] for r in ev.evaluate_ablation(ctx).rows]
+    labels = [r[0] for r in stages.evaluate_ablation(ctx).rows]
     assert labels[-1] == "+ Diffusion refine (Full)"
-    assert [r[0] for r in ev.evaluate_reconstruction(ctx).rows] == [
+    assert [r[0] for r in stages.evaluate_reconstruction(ctx).rows] == [
         "w/o Diffusion (+ semantic-consistency loss)", "Full (+ Diffusion refine)"]
 
     off = ev.evaluate_semantic4d(ck, cfg, with_classical=False, no_refiner=True)

@@ -4,14 +4,13 @@ import pytest
 
 from genie4d_core.errors import ConfigError
 from genie4d_core.geometry import so3_exp
+from genie4d_core.semantic4d.baselines import klt_pixel_tracks, klt_tracks
 from genie4d_core.semantic4d.data import SequenceFrames, clip_frames
-from genie4d_core.semantic4d.evaluate import (
+from genie4d_core.semantic4d.evaluate import ground_truth_clip
+from genie4d_core.semantic4d.metrics import (
     apd_metrics,
     chamfer,
     depth_bin_labels,
-    ground_truth_clip,
-    klt_pixel_tracks,
-    klt_tracks,
     query_pixels,
     sample_at,
     static_error_decomposition,
@@ -172,7 +171,7 @@ def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
     for v in bd["variants"].values():
         assert len(v["apd_0.3"]) == len(bd["bins"]) and 0.0 < sum(v["share"]) <= 100.0 + 1e-9
     assert bd["variants"]["classical"]["share"] == bd["variants"]["baseline"]["share"]  # the same query tracks
-    from genie4d_core.semantic4d.evaluate import depth_breakdown_figure
+    from genie4d_core.semantic4d.figures import depth_breakdown_figure
 
     assert depth_breakdown_figure(res, tmp_path / "depth.png").stat().st_size > 10_000
     with pytest.raises(ConfigError):
@@ -188,7 +187,9 @@ def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
 
 
 def test_shipped_checkpoints_and_suite_tables(tmp_path):
-    from genie4d_core.eval.suite import SuiteContext, Table
+    from genie4d_core.benchmark import semantic4d as stages
+    from genie4d_core.benchmark.suite import SuiteContext
+    from genie4d_core.benchmark.table import Table
     from genie4d_core.semantic4d import evaluate as ev
 
     ck = ev.shipped_checkpoints()
@@ -197,12 +198,12 @@ def test_shipped_checkpoints_and_suite_tables(tmp_path):
     cfg = ev.EvalConfig(seeds=(1000,), clip_len=4, clips=((0, 3),), query_step=16)
     ctx = SuiteContext(out_dir=tmp_path)
     ctx.cache["semantic4d_eval"] = ev.evaluate_semantic4d(ck, cfg)
-    for fn in (ev.evaluate_tracking, ev.evaluate_tracking_by_depth, ev.evaluate_reconstruction,
-               ev.evaluate_ablation):
+    for fn in (stages.evaluate_tracking, stages.evaluate_tracking_by_depth, stages.evaluate_reconstruction,
+               stages.evaluate_ablation):
         t = fn(ctx)
         assert isinstance(t, Table) and t.status == "ok" and t.rows
         assert all(len(r) == len(t.columns) for r in t.rows)
-    t = ev.evaluate_tracking_by_depth(ctx)
+    t = stages.evaluate_tracking_by_depth(ctx)
     assert t.figures == ["apd_by_depth.png"] and (tmp_path / "apd_by_depth.png").stat().st_size > 10_000
     assert "share of all query tracks per bin" in t.meta["notes"]
     assert [r[0] for r in t.rows][:1] == ["classical: KLT + ground-truth depth and poses"]

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from genie4d_core.eval.suite import synthetic_odometry_inputs
 from genie4d_core.slam.evaluate import evaluate_odometry
 from genie4d_core.synth import SmoothTrajectory, SplineTrajectory, get_preset
+from genie4d_core.synth.inputs import synthetic_odometry_inputs
 from genie4d_core.synth.trajectory import look_mount
 from genie4d_core.types import ImageFrame
 

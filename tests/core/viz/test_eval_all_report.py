@@ -9,7 +9,8 @@ import sys
 import textwrap
 from html.parser import HTMLParser
 
-from genie4d_core.eval.suite import STAGES, Stage, SuiteContext, Table, format_value, resolve, run_suite
+from genie4d_core.benchmark.suite import STAGES, Stage, SuiteContext, resolve, run_suite
+from genie4d_core.benchmark.table import Table, format_value
 
 NUM = re.compile(r"(-?\d+\.\d+|-)")
 
@@ -118,11 +119,11 @@ def test_report_json_and_eval_vio_agree_on_a_short_sequence(tmp_path) -> None:
     assert any("front-end" in m for m in modules) and any("VIO total" in m for m in modules)
     assert all(r[2] > 0 for r in results["tables"]["runtime"]["rows"])
 
-    # 4. every table says machine, data, alignment and command; the missing stages say which issue
+    # 4. every table says machine, data, alignment and command
     for key, t in results["tables"].items():
         for field in ("machine", "data", "alignment", "command"):
             assert t["meta"].get(field), (key, field)
-    # landed with issues #7 (apd, chamfer, ablation, latency), #8 (refiner) and #9 (world_model)
+    # every stage is installed: semantic 4D (apd, chamfer, ablation, latency), the refiner, the world model
     for key in ("apd", "apd_depth", "chamfer", "ablation", "latency", "refiner", "world_model"):
         assert results["tables"][key]["status"] == "ok", (key, results["tables"][key].get("reason"))
     assert not cells.na, f"tables not available: {cells.na}"
@@ -135,18 +136,18 @@ def test_a_stage_is_picked_up_when_its_module_lands(tmp_path, monkeypatch) -> No
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     (pkg / "evaluate.py").write_text(textwrap.dedent("""
-        from genie4d_core.eval.suite import Table
+        from genie4d_core.benchmark.table import Table
         def evaluate_tracking(ctx):
             return Table("apd", "APD", ["method", "APD@0.3"], [["klt", 0.5 + len(ctx.seeds)]],
                          meta=ctx.meta("median scaling"))
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
-    landed = Stage("apd", "APD", "#7", "fake_stage_pkg.evaluate:evaluate_tracking")
-    no_entry = Stage("chamfer", "CD", "#7", "fake_stage_pkg.evaluate:evaluate_reconstruction")
-    missing = Stage("world_model", "WM", "#9", "no_such_genie4d_pkg.evaluate:evaluate")
-    assert resolve(missing)[0] is None and "issue #9 not landed" in resolve(missing)[1]
+    landed = Stage("apd", "APD", "fake_stage_pkg.evaluate:evaluate_tracking")
+    no_entry = Stage("chamfer", "CD", "fake_stage_pkg.evaluate:evaluate_reconstruction")
+    missing = Stage("world_model", "WM", "no_such_genie4d_pkg.evaluate:evaluate")
+    assert resolve(missing)[0] is None and "no_such_genie4d_pkg.evaluate is not installed" in resolve(missing)[1]
     assert resolve(no_entry)[0] is None and "has no evaluate_reconstruction" in resolve(no_entry)[1]
-    monkeypatch.setattr("genie4d_core.eval.suite.STAGES", (landed, no_entry, missing))
+    monkeypatch.setattr("genie4d_core.benchmark.suite.STAGES", (landed, no_entry, missing))
     tables = run_suite(SuiteContext(out_dir=tmp_path / "o", seeds=(1000, 1001, 1002)))
     assert [t.status for t in tables] == ["ok", "not_available", "not_available"]
     assert tables[0].rows == [["klt", 3.5]] and tables[0].meta["alignment"] == "median scaling"

@@ -192,7 +192,7 @@ def test_shipped_checkpoint_is_small_and_loads():
 
 @pytest.mark.slow
 def test_suite_stage_world_model_table(tmp_path):
-    from genie4d_core.eval.suite import STAGES, SuiteContext, resolve
+    from genie4d_core.benchmark.suite import STAGES, SuiteContext, resolve
 
     stage = next(s for s in STAGES if s.key == "world_model")
     fn, why = resolve(stage)

@@ -1,4 +1,4 @@
-"""``report.html`` + ``results.json`` from the tables of :mod:`genie4d_core.eval.suite`.
+"""``report.html`` + ``results.json`` from the tables of :mod:`genie4d_core.benchmark.suite`.
 
 The HTML prints each cell with :meth:`Table.cell`, results.json holds the raw values of the same rows, so the report
 and the JSON agree by construction (and a test checks it)."""
@@ -9,7 +9,7 @@ import json
 from datetime import datetime, timezone
 from pathlib import Path
 
-from genie4d_core.eval.suite import Table
+from genie4d_core.benchmark.table import Table
 
 _STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }

@@ -1,4 +1,7 @@
-"""The one reader interface: :class:`SensorSource`, and :func:`open_source` that detects the layout.
+"""The base classes of sensor data in and out: the one reader interface :class:`SensorSource` (and its options and
+stream descriptions), the writer interface :class:`SensorWriter` with its :class:`WriteReport`. The formats live in
+``bag``, ``asl``, ``tum`` and ``writers``; :func:`genie4d_core.io.open_source` / :func:`~genie4d_core.io.open_writer`
+pick one.
 
 A source yields time-ordered :class:`ImuSample`, :class:`ImageFrame` and ground-truth :class:`PoseSample`
 objects, streaming (memory does not grow with the recording's length). Problems in single messages (a NaN
@@ -14,6 +17,8 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from genie4d_core.io.errors import SourceError
 from genie4d_core.types import CameraModel, GroundTruthState, ImageFrame, ImuNoise, ImuSample, PoseSample, Sample
@@ -157,33 +162,73 @@ class SensorSource:
         return True
 
 
-def open_source(path: str | Path, options: SourceOptions | None = None, **overrides: object) -> SensorSource:
-    """Open any supported recording: EuRoC/TUM ROS 1 bag, EuRoC ASL folder, TUM folder, rosbag2 folder
-    (sqlite3 or MCAP), or a bare ``.mcap`` file. Keyword overrides set :class:`SourceOptions` fields."""
-    from genie4d_core.io.asl import AslSource, is_asl_folder
-    from genie4d_core.io.bag import BagSource
-    from genie4d_core.io.tum import TumFolderSource, is_tum_folder
+@dataclass
+class WriteReport:
+    path: Path
+    written: Counter = field(default_factory=Counter)  # per topic / file
+    dropped: Counter = field(default_factory=Counter)  # per stream the format cannot hold
 
-    path = Path(path)
-    opts = options or SourceOptions()
-    for key, value in overrides.items():
-        if not hasattr(opts, key):
-            raise TypeError(f"open_source() got an unknown option {key!r}")
-        setattr(opts, key, value)
-    if not path.exists():
-        raise SourceError("no such file or folder", path=path)
-    if path.is_file():
-        if path.suffix in (".bag", ".mcap", ".db3"):
-            return BagSource(path, opts)
-        raise SourceError(f"unknown file type {path.suffix!r} (expected .bag, .mcap, or a folder)", path=path)
-    if (path / "metadata.yaml").is_file():
-        return BagSource(path, opts)
-    if is_asl_folder(path):
-        return AslSource(path, opts)
-    if is_tum_folder(path):
-        return TumFolderSource(path, opts)
-    bags = sorted(path.glob("*.bag")) + sorted(path.glob("*.mcap"))
-    if len(bags) == 1:
-        return BagSource(bags[0], opts)
-    raise SourceError("not a recognised recording: expected a .bag/.mcap file, a rosbag2 folder (metadata.yaml), "
-                      "an EuRoC ASL folder (mav0/) or a TUM folder (rgb.txt)", path=path)
+    def summary(self) -> str:
+        parts = [f"wrote {sum(self.written.values())} messages to {self.path}"]
+        if self.dropped:
+            parts.append("not representable in this format: " + ", ".join(f"{k} ({v})" for k, v in
+                                                                          sorted(self.dropped.items())))
+        return "; ".join(parts)
+
+
+class SensorWriter:
+    """Base class: ``write(sample)`` for each sample, ``write_states`` for EuRoC-style states, then ``close()``."""
+
+    def __init__(self, path: str | Path, cameras: dict[str, CameraModel], imu_noise: ImuNoise | None = None,
+                 camera_rate_hz: float | None = None):
+        self.path = Path(path)
+        self.cameras = dict(cameras)
+        self.imu_noise = imu_noise
+        self.camera_rate_hz = camera_rate_hz
+        self.report = WriteReport(self.path)
+        self._closed = False
+
+    def write(self, sample: Sample) -> None:
+        if isinstance(sample, ImageFrame):
+            self.write_image(sample)
+        elif isinstance(sample, ImuSample):
+            self.write_imu(sample)
+        elif isinstance(sample, PoseSample):
+            self.write_pose(sample)
+        else:
+            raise TypeError(f"cannot write {type(sample).__name__}")
+
+    def write_image(self, frame: ImageFrame) -> None:
+        raise NotImplementedError
+
+    def write_imu(self, sample: ImuSample) -> None:
+        raise NotImplementedError
+
+    def write_pose(self, pose: PoseSample) -> None:
+        raise NotImplementedError
+
+    def write_states(self, states: list[GroundTruthState]) -> None:
+        """Full ground-truth states; formats without a state file write them as poses."""
+        for s in states:
+            self.write_pose(state_to_pose(s))
+
+    def close(self) -> WriteReport:
+        if not self._closed:
+            self._closed = True
+            self._finish()
+            log.debug("%s", self.report.summary())
+        return self.report
+
+    def _finish(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def state_to_pose(s: GroundTruthState, parent: str = "world", child: str = "body") -> PoseSample:
+    q = np.asarray(s.quat_world_body_wxyz, float)
+    return PoseSample(s.t_ns, np.asarray(s.p_world_m, float), np.array([q[1], q[2], q[3], q[0]]), parent, child)

@@ -1,13 +1,11 @@
 """Every evaluation of genie4d on the held-out synthetic benchmark, as tables for ``genie4d eval all``.
 
 A stage is a table of the seed paper (tracking APD, reconstruction Chamfer, ablation, runtime, latency vs T, ATE,
-world model). Stages whose code exists run; the others are reported as *not available* with the issue that builds
-them — decided at run time by looking for the stage's module and entry point, so a table fills in as its issue lands
-(no file of constants: every number comes from this run).
+world model). A stage whose module or entry point is not installed is reported as *not available* (decided at run
+time), the others run: every number comes from this run, none from a file of constants.
 
-Entry-point contract for a stage that lands later: ``module:function(ctx: SuiteContext) -> Table`` (see
-:data:`PLANNED`). The held-out benchmark uses generator seeds from :data:`HELDOUT_SEED_BASE` up; training code must
-use seeds below it.
+Entry-point contract of a stage: ``module:function(ctx: SuiteContext) -> Table`` (see :data:`PLANNED`). The held-out
+benchmark uses generator seeds from :data:`HELDOUT_SEED_BASE` up; training code must use seeds below it.
 """
 from __future__ import annotations
 
@@ -17,48 +15,17 @@ import os
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from genie4d_core.types import ImageFrame, ImuNoise, ImuSample, PoseSample
+from genie4d_core.benchmark.table import Table
+from genie4d_core.synth.inputs import OdometryInputs, synthetic_odometry_inputs
+from genie4d_core.types import ImuSample
 
 HELDOUT_SEED_BASE = 1000
 """Generator seeds >= this are the held-out benchmark; training and tuning use smaller seeds."""
-
-
-@dataclass
-class Table:
-    """One table of the report. ``rows`` hold raw values (floats, ints, strings, None for "-"); ``formats`` maps a
-    column to a format spec for the HTML (default ``.4f`` for floats). ``status`` is ``ok`` or ``not_available``."""
-
-    key: str
-    title: str
-    columns: list[str] = field(default_factory=list)
-    rows: list[list] = field(default_factory=list)
-    formats: dict[str, str] = field(default_factory=dict)
-    status: str = "ok"
-    reason: str = ""
-    meta: dict = field(default_factory=dict)  # machine, data, alignment, command, notes
-    figures: list[str] = field(default_factory=list)  # PNG file names beside the report
-
-    def cell(self, column: str, value) -> str:
-        """The text of one cell as the report prints it."""
-        return format_value(value, self.formats.get(column, ".4f"))
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-
-def format_value(value, spec: str = ".4f") -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool) or isinstance(value, int | np.integer):
-        return str(int(value)) if not isinstance(value, bool) else str(value)
-    if isinstance(value, float | np.floating):
-        return format(float(value), spec) if np.isfinite(value) else str(float(value))
-    return str(value)
 
 
 @dataclass
@@ -96,33 +63,6 @@ def machine_description() -> str:
         pass
     return (f"{cpu}; {os.cpu_count()} logical cores; {platform.system()} {platform.release()}; "
             f"Python {platform.python_version()}; no GPU used")
-
-
-# --- synthetic inputs (shared with `genie4d eval vio` so both score the very same samples) ------------------------
-@dataclass
-class OdometryInputs:
-    name: str
-    samples: list
-    camera: object
-    imu_noise: ImuNoise
-    gt: list[PoseSample]
-    duration_s: float
-    frames: int
-
-
-def synthetic_odometry_inputs(preset: str, seed: int, duration_s: float, trajectory=None) -> OdometryInputs:
-    """Render a preset once (along ``trajectory`` when given) and keep IMU + camera samples in memory (the camera
-    renamed ``cam0``), with the ground-truth body poses."""
-    from genie4d_core.geometry import quat_wxyz_to_xyzw
-    from genie4d_core.synth import generate
-
-    seq = generate(preset, seed, duration_s, trajectory)
-    sensor = seq.preset.image_sensor
-    cached = [s if not (isinstance(s, ImageFrame) and s.sensor == sensor) else
-              ImageFrame(s.t_ns, s.image, s.encoding, "cam0", s.frame_id) for s in seq.iter_samples(["imu", sensor])]
-    gt = [PoseSample(g.t_ns, g.p_world_m, quat_wxyz_to_xyzw(g.quat_world_body_wxyz)) for g in seq.states()]
-    frames = sum(1 for s in cached if isinstance(s, ImageFrame) and s.sensor == "cam0")
-    return OdometryInputs(f"{preset} seed {seed}", cached, seq.camera, seq.imu_noise, gt, seq.duration_s, frames)
 
 
 def _inputs(ctx: SuiteContext, preset: str, seed: int) -> OdometryInputs:
@@ -253,7 +193,7 @@ def run_runtime(ctx: SuiteContext, progress: Callable[[str], None] | None = None
     learned = [m for m in ("genie4d_core.semantic4d", "genie4d_core.worldmodel", "genie4d_core.slam.dense_ba",
                            "genie4d_core.slam.gaussians") if module_exists(m)]
     notes = ("Learned modules (semantic-4D backbone, refiner, world model) and the dense BA / Gaussian map are not "
-             "timed: " + ("none of them is installed yet (issues #6, #7, #8, #9)." if not learned else
+             "timed: " + ("none of them is installed." if not learned else
                           f"present but without a runtime entry point yet: {', '.join(learned)}."))
     return Table("runtime", "Runtime per module (this machine, this run)", RUNTIME_COLUMNS, rows,
                  formats={"ms per frame": ".2f", "frames": "d", "realtime x": ".1f"},
@@ -266,7 +206,6 @@ def run_runtime(ctx: SuiteContext, progress: Callable[[str], None] | None = None
 class Stage:
     key: str
     title: str
-    issue: str
     entry: str  # "module:function" taking a SuiteContext and returning a Table
     run: Callable[..., Table] | None = None  # built-in stages
 
@@ -279,24 +218,24 @@ def module_exists(name: str) -> bool:
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("apd", "3D point tracking APD (classical baseline, model variants)", "#7",
-          "genie4d_core.semantic4d.evaluate:evaluate_tracking"),
-    Stage("apd_depth", "Static-track APD@0.3 by reference depth (classical baseline, model variants)", "#7",
-          "genie4d_core.semantic4d.evaluate:evaluate_tracking_by_depth"),
-    Stage("chamfer", "Dense reconstruction Chamfer distance", "#7",
-          "genie4d_core.semantic4d.evaluate:evaluate_reconstruction"),
+    Stage("apd", "3D point tracking APD (classical baseline, model variants)",
+          "genie4d_core.benchmark.semantic4d:evaluate_tracking"),
+    Stage("apd_depth", "Static-track APD@0.3 by reference depth (classical baseline, model variants)",
+          "genie4d_core.benchmark.semantic4d:evaluate_tracking_by_depth"),
+    Stage("chamfer", "Dense reconstruction Chamfer distance",
+          "genie4d_core.benchmark.semantic4d:evaluate_reconstruction"),
     Stage("ablation", "Ablation (semantic encoder, Semantic Injection Adapter, semantic loss, diffusion refiner)",
-          "#7 and #8", "genie4d_core.semantic4d.evaluate:evaluate_ablation"),
-    Stage("refiner", "Diffusion refiner: accuracy and latency vs K", "#8",
-          "genie4d_core.semantic4d.evaluate:evaluate_refiner"),
-    Stage("runtime", "Runtime per module (this machine, this run)", "#4", "genie4d_core.slam.vio:VioPipeline",
+          "genie4d_core.benchmark.semantic4d:evaluate_ablation"),
+    Stage("refiner", "Diffusion refiner: accuracy and latency vs K",
+          "genie4d_core.benchmark.semantic4d:evaluate_refiner"),
+    Stage("runtime", "Runtime per module (this machine, this run)", "genie4d_core.slam.vio:VioPipeline",
           run_runtime),
-    Stage("latency", "Latency vs sequence length T (pairwise vs global attention)", "#7",
-          "genie4d_core.semantic4d.evaluate:evaluate_latency"),
-    Stage("ate", "Odometry ATE: VIO vs vision-only vs IMU-only", "#4", "genie4d_core.slam.evaluate:evaluate_odometry",
+    Stage("latency", "Latency vs sequence length T (pairwise vs global attention)",
+          "genie4d_core.benchmark.semantic4d:evaluate_latency"),
+    Stage("ate", "Odometry ATE: VIO vs vision-only vs IMU-only", "genie4d_core.slam.evaluate:evaluate_odometry",
           run_ate),
-    Stage("world_model", "World model (latent actions, rollout error)", "#9",
-          "genie4d_core.worldmodel.evaluate:evaluate_world_model"),
+    Stage("world_model", "World model (latent actions, rollout error)",
+          "genie4d_core.benchmark.world_model:evaluate_world_model"),
 )
 PLANNED = {s.key: s.entry for s in STAGES if s.run is None}
 
@@ -305,13 +244,12 @@ def resolve(stage: Stage) -> tuple[Callable[..., Table] | None, str]:
     """(callable, "") when the stage can run, else (None, why not)."""
     module, func = stage.entry.split(":")
     if not module_exists(module):
-        return None, f"not available: issue {stage.issue} not landed (module {module} does not exist)"
+        return None, f"not available: module {module} is not installed"
     if stage.run is not None:
         return stage.run, ""
     fn = getattr(importlib.import_module(module), func, None)
     if fn is None:
-        return None, (f"not available: {module} exists but has no {func}(ctx) -> Table yet "
-                      f"(issue {stage.issue})")
+        return None, f"not available: {module} has no {func}(ctx) -> Table"
     return fn, ""
 
 

@@ -1,0 +1,76 @@
+"""Classical baselines of the semantic-4D evaluation.
+
+:func:`klt_tracks`: pyramidal Lucas-Kanade (OpenCV) chained frame to frame from the reference pixels, lifted to 3D
+with the GROUND-TRUTH depth and GROUND-TRUTH poses (an upper-bound-ish classical baseline; lost tracks hold their
+last 3D position) — row ``classical`` — or, row ``classical_model_depth``, the same 2D tracks lifted with the full
+model's reconstruction head (the same depth and camera motion the model's own tracks have: what the tracking head
+adds over 2D tracking).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from genie4d_core.semantic4d.data import SequenceFrames
+
+
+def klt_pixel_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pyramidal Lucas-Kanade (OpenCV) chained frame to frame from the query pixels uv0 (N, 2): (uv (T, N, 2)
+    pixel positions in every clip frame, alive (T, N) bool: tracked so far and inside the image). A lost track
+    keeps its last position."""
+    import cv2
+
+    def gray(k: int) -> np.ndarray:
+        img = (frames.frame(k)["image"].transpose(1, 2, 0) * 255).astype(np.uint8)
+        return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+    pts = uv0.astype(np.float32).reshape(-1, 1, 2)
+    alive = np.ones(len(uv0), bool)
+    uvs = np.zeros((len(clip), len(uv0), 2))
+    oks = np.zeros((len(clip), len(uv0)), bool)
+    prev = gray(clip[0])
+    for t, k in enumerate(clip):
+        if t > 0:
+            cur = gray(k)
+            nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, pts, None, winSize=(15, 15), maxLevel=3)
+            alive &= st.reshape(-1).astype(bool)
+            pts = np.where(alive[:, None, None], nxt, pts)
+            prev = cur
+        uv = pts.reshape(-1, 2)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= frames.W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= frames.H - 1)
+        alive &= inside
+        uvs[t], oks[t] = uv, alive
+    return uvs, oks
+
+
+def klt_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray, recon: np.ndarray | None = None,
+               pixel_tracks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(T, N, 3) classical KLT tracks of the query pixels uv0 (N, 2) in the reference camera frame, lifted with
+    ground-truth depth + poses [m], or, with ``recon`` (T, 3, H, W), with a model's reconstruction head ^0X^j_j
+    (frame j's geometry in the reference camera: the model's depth and camera motion, its scale); a lost track holds
+    its last 3D position. ``pixel_tracks``: ``klt_pixel_tracks`` of the same clip (computed when None)."""
+    from genie4d_core.geometry import T_inverse
+
+    uvs, oks = pixel_tracks if pixel_tracks is not None else klt_pixel_tracks(frames, clip, uv0)
+    T_ref_w = T_inverse(frames.frame(clip[0])["T_world_cam"])
+    K = frames.K
+    out = np.zeros((len(clip), len(uv0), 3))
+    last = None
+    for t, k in enumerate(clip):
+        uv = uvs[t]
+        ui = np.clip(np.round(uv[:, 0]).astype(int), 0, frames.W - 1)
+        vi = np.clip(np.round(uv[:, 1]).astype(int), 0, frames.H - 1)
+        if recon is None:
+            z = frames.frame(k)["depth"][vi, ui]
+            ok = oks[t] & (z > 0)
+            Xc = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+            T = T_ref_w @ frames.frame(k)["T_world_cam"]
+            X = Xc @ T[:3, :3].T + T[:3, 3]
+        else:
+            ok = oks[t]
+            X = recon[t][:, vi, ui].T.astype(np.float64)
+        if last is None:
+            last = X.copy()
+        X = np.where(ok[:, None], X, last)
+        out[t] = X
+        last = X
+    return out
