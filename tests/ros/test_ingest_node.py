@@ -125,31 +125,26 @@ def test_replay_waits_for_ready_nodes_and_names_the_one_that_never_is(ros_env, r
     from genie4d_ros.health import HealthCounts, NodeHealth
 
     _, imu, _ = write_bag(tmp_path / "in.mcap")
-    node = rclpy.create_node("ready_peer", context=rclpy_context)
     got: list = []
-    node.create_subscription(Imu, "imu/data_raw", got.append, QoSProfile(depth=500,
-                                                                         reliability=ReliabilityPolicy.RELIABLE))
-    NodeHealth(node, HealthCounts).ready()
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
-    code, out = run_node_collecting(executor, node, ["genie4d_ros.nodes.ingest", "--ros-args",
-                                                     "-p", f"path:={tmp_path / 'in.mcap'}",
-                                                     "-p", "ready_timeout_s:=2.0",
-                                                     "-p", "wait_for_ready_nodes:=ready_peer,ghost"], ros_env)
+
+    def replay_beside_a_ready_peer(*params: str) -> tuple[int, str]:
+        node = rclpy.create_node("ready_peer", context=rclpy_context)
+        node.create_subscription(Imu, "imu/data_raw", got.append, QoSProfile(depth=500,
+                                                                             reliability=ReliabilityPolicy.RELIABLE))
+        node.create_subscription(Image, "camera/image_raw", lambda m: None, 10)  # wait_for_subscribers counts both
+        NodeHealth(node, HealthCounts).ready()
+        executor = SingleThreadedExecutor(context=rclpy_context)
+        executor.add_node(node)
+        args = ["genie4d_ros.nodes.ingest", "--ros-args", "-p", f"path:={tmp_path / 'in.mcap'}"]
+        for p in params:
+            args += ["-p", p]
+        return run_node_collecting(executor, node, args, ros_env)
+
+    code, out = replay_beside_a_ready_peer("ready_timeout_s:=2.0", "wait_for_ready_nodes:=ready_peer,ghost")
     assert code == 2, out
     assert "not ready after 2 s: ghost (never seen)" in out and "ready_peer" not in out.split("not ready")[1], out
     assert not got, "nothing replayed"
 
-    node = rclpy.create_node("ready_peer", context=rclpy_context)
-    node.create_subscription(Imu, "imu/data_raw", got.append, QoSProfile(depth=500,
-                                                                         reliability=ReliabilityPolicy.RELIABLE))
-    node.create_subscription(Image, "camera/image_raw", lambda m: None, 10)  # wait_for_subscribers counts both
-    NodeHealth(node, HealthCounts).ready()
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
-    code, out = run_node_collecting(executor, node, ["genie4d_ros.nodes.ingest", "--ros-args",
-                                                     "-p", f"path:={tmp_path / 'in.mcap'}",
-                                                     "-p", "wait_for_ready_nodes:=ready_peer",
-                                                     "-p", "wait_for_subscribers:=1"], ros_env)
+    code, out = replay_beside_a_ready_peer("wait_for_ready_nodes:=ready_peer", "wait_for_subscribers:=1")
     assert code == 0, out
     assert "graph ready after" in out and len(got) == len(imu), out
