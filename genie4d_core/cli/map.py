@@ -31,6 +31,7 @@ Distorted (radtan) cameras are undistorted to a pinhole with the same K first.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -75,8 +76,13 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--seed", type=int, default=0, help="seed of a synthetic preset")
     parser.add_argument("--duration", type=float, default=30.0, help="seconds of a synthetic preset")
-    parser.add_argument("--depth", choices=("dense_ba", "sensor"), default="dense_ba",
-                        help="depth used to seed / supervise the map (sensor: the recording's depth stream)")
+    parser.add_argument("--depth", choices=("dense_ba", "sensor", "landmarks"), default="dense_ba",
+                        help="depth used to seed / supervise the map (sensor: the recording's depth stream; "
+                             "landmarks: the VIO's landmarks projected into each keyframe)")
+    parser.add_argument("--node-settings", action="store_true",
+                        help="map as the vigs_slam node does on-line with its default map.* settings (depth, "
+                             "resolution, steps, keyframe stride, landmark minimum, landmark fallback; no final "
+                             "refinement): the figures of the node's own map; other mapping options are ignored")
     parser.add_argument("--downscale", type=int, default=4, help="mapping resolution = image / downscale")
     parser.add_argument("--profile", choices=tuple(PROFILES), default="quality",
                         help="defaults of --ba-flow-downscale, --ba-iters, --iters, --seed-visibility, "
@@ -187,13 +193,23 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
     mapper_cfg = MapperConfig(downscale=args.downscale, iters_per_keyframe=args.iters, exposure=args.exposure,
                               refine_final_lr_scale=args.refine_final_lr, fill_depth_px=args.fill_depth_px,
                               seed_visibility=args.seed_visibility, transient_front=args.transient)
-    mapping = KeyframeMapping(camera, MappingConfig(depth=args.depth, dense_ba=ba_cfg, mapper=mapper_cfg))
+    mapping_cfg = MappingConfig(depth=args.depth, dense_ba=ba_cfg, mapper=mapper_cfg)
+    min_landmarks = 0
+    if getattr(args, "node_settings", False):  # the node's own map: one definition, genie4d_core.config.MapSettings
+        from genie4d_core.config import MapSettings
+        from genie4d_core.slam.mapping import online_mapping_config
+
+        ms = MapSettings()
+        mapping_cfg = online_mapping_config(ms.depth, ms.downscale, ms.iters_per_keyframe, ms.max_gaussians)
+        args.depth, args.keyframe_stride, args.refine = ms.depth, ms.keyframe_stride, 0
+        args.exposure, min_landmarks = mapping_cfg.mapper.exposure, ms.min_landmarks
+    mapping = KeyframeMapping(camera, mapping_cfg)
     pin, undistort, mapper = mapping.camera, mapping.undistort, mapping.mapper
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
     waiting_depth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     holdout: list[tuple[int, np.ndarray, np.ndarray]] = []
-    n_kf = n_frames = n_map_kf = 0
+    n_kf = n_frames = n_map_kf = skipped_few_landmarks = 0
     first_t = last_t = None
     count = 0
 
@@ -262,12 +278,15 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                 continue
             n_kf += 1
             lm_w = vio.estimator.landmarks_world
-            if len(lm_w):  # the VIO's own sparse depth at this keyframe, scored against ground truth at the end
-                T_cw = np.linalg.inv(T_wc)
-                p_c = lm_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+            T_cw = np.linalg.inv(T_wc)
+            p_c = lm_w @ T_cw[:3, :3].T + T_cw[:3, 3] if len(lm_w) else np.zeros((0, 3))
+            if len(p_c):  # the VIO's own sparse depth at this keyframe, scored against ground truth at the end
                 lm_by_t[s.t_ns] = p_c[p_c[:, 2] > 0.05]
             if (n_kf - 1) % args.keyframe_stride:
                 continue  # not a mapping keyframe (--keyframe-stride)
+            if int(np.sum(p_c[:, 2] > 0.1)) < min_landmarks:
+                skipped_few_landmarks += 1  # as the node does (map.min_landmarks)
+                continue
             n_map_kf += 1
             if args.depth == "sensor":
                 d = depth_by_t.get(s.t_ns)
@@ -276,7 +295,7 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                 else:
                     mapped(mapping.add_keyframe(s.t_ns, img, T_wc, undistort(d, nearest=True)))
             else:
-                mapped(mapping.add_keyframe(s.t_ns, img, T_wc))
+                mapped(mapping.add_keyframe(s.t_ns, img, T_wc, landmarks_cam_m=p_c))
             if args.max_keyframes and n_kf >= args.max_keyframes:
                 break
         mapped(mapping.finish())
@@ -366,7 +385,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             "seconds_per_keyframe_mapper": mapping.seconds_mapper / max(1, len(mapper.keyframes)),
             "keyframe_interval_s": duration / max(1, n_map_kf), "refine_steps": args.refine, "refine_seconds": t_refine,
             "map_resolution": [mapper.width, mapper.height], "eval_resolution": [ev_w, ev_h],
-            "depth_source": args.depth}
+            "depth_source": args.depth, "node_settings": bool(getattr(args, "node_settings", False)),
+            "keyframes_skipped_few_landmarks": skipped_few_landmarks}
 
 
 def run_map(args: argparse.Namespace) -> int:
@@ -431,6 +451,11 @@ def run_map(args: argparse.Namespace) -> int:
                 "profile": args.profile, "transient": args.transient,
                 "settings": {k: getattr(args, k) for k in (*PROFILES[args.profile], *SETTINGS_OUTSIDE_PROFILES)},
                 "command": "genie4d map " + " ".join(sys.argv[2:])})
+    if args.node_settings:  # the options above were not used: record what was
+        from genie4d_core.config import MapSettings
+
+        res["settings"] = dataclasses.asdict(MapSettings())
+        res.pop("dense_ba")
     (out / "map.json").write_text(json.dumps(res, indent=2))
     fmt = lambda x, s: "-" if x is None else format(x, s)  # noqa: E731
     print(f"map: {res['num_gaussians']} Gaussians from {res['keyframes_mapped']}/{res['keyframes']} keyframes; "

@@ -144,3 +144,20 @@ def test_map_cli_realtime_profile_records_its_settings(tmp_path):
                                "ba_edge_rel": 0.0}
     assert res["dense_ba"]["flow_downscale"] == 1 and res["dense_ba"]["iterations"] == 1
     assert res["psnr_db"] > res["before_refine"]["psnr_db"]  # no on-line step: the refinement fits the map
+
+
+def test_map_cli_measures_the_nodes_own_map(tmp_path):
+    """--node-settings: the vigs_slam node's on-line map (its map.* defaults, one definition), scored the same way."""
+    from genie4d_core.config import MapSettings
+
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--duration", "5",
+                           "--max-keyframes", "12", "--holdout-every", "4", "--node-settings", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads((tmp_path / "map.json").read_text())
+    ms = MapSettings()
+    assert res["node_settings"] and res["depth_source"] == ms.depth and res["refine_steps"] == 0
+    assert res["keyframe_stride"] == ms.keyframe_stride and res["settings"]["downscale"] == ms.downscale
+    assert res["keyframes_mapped"] > 0 and res["psnr_db"] is not None and "dense_ba" not in res
+    w, h = res["map_resolution"]
+    assert (w, h) == (round(752 / ms.downscale), round(480 / ms.downscale)), res["map_resolution"]
