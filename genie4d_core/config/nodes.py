@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from genie4d_core.config.runners import RunnerConfig
 from genie4d_core.config.schema import setting
 from genie4d_core.types import ImuNoise
 
@@ -165,8 +166,9 @@ class VigsSlamSettings:
 
 
 @dataclass(frozen=True)
-class Semantic4DSettings:
-    """``semantic4d`` node: keyframes -> 4D points (``semantic4d.infer.RunnerConfig`` plus node settings)."""
+class Semantic4DSettings(RunnerConfig):
+    """``semantic4d`` node: the runner's settings (:class:`~genie4d_core.config.runners.RunnerConfig`, one
+    definition) plus the node's own."""
 
     nice: int = setting(5, min=0, max=19)
     """Niceness added to the process at start-up, before torch is imported (0 = same priority as the odometry).
@@ -177,30 +179,6 @@ class Semantic4DSettings:
     works on the newest keyframe."""
     odom_frame: str = setting("odom")
     """Frame of the published points (the keyframe pose's parent)."""
-    checkpoint: str = setting("")
-    """Pairwise-model checkpoint (empty = the shipped adapter_semloss.pt)."""
-    labels_checkpoint: str = setting("")
-    """Label-probe checkpoint (empty = the shipped labels.pt, 'none' = no labels)."""
-    refiner: str = setting("auto")
-    """'auto' (the diffusion refiner when its checkpoint is installed), 'none', or a checkpoint path."""
-    reanchor_every: int = setting(10, min=1, max=1000)
-    """Keyframes per reference keyframe."""
-    clip_window: int = setting(4, min=1, max=64)
-    """Keyframe results per message (the newest and older ones)."""
-    max_points: int = setting(4000, min=1, max=1_000_000)
-    """Points per message at most."""
-    target_height: int = setting(120, unit="px", min=16, max=1024)
-    """Model input rows."""
-    max_width: int = setting(224, unit="px", min=16, max=4096)
-    """Model input columns at most."""
-    min_track_confidence: float = setting(0.0, min=0.0, max=0.99)
-    """Drop points below this track confidence."""
-    min_baseline_m: float = setting(0.05, unit="m", min=0.001, max=100.0)
-    """VIO baseline needed for a scale estimate (when keyframes carry no depth)."""
-    prior_depth_m: float = setting(3.0, unit="m", min=0.1, max=1000.0)
-    """Median depth assumed before any scale estimate."""
-    threads: int = setting(1, min=1, max=64)
-    """torch intra-op threads."""
 
 
 @dataclass(frozen=True)

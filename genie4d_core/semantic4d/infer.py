@@ -53,6 +53,7 @@ import cv2
 import numpy as np
 import torch
 
+from genie4d_core.config.runners import RunnerConfig
 from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.geometry import T_inverse
 from genie4d_core.geometry.resample import resize_nearest
@@ -74,50 +75,6 @@ holding the packed 0x00RRGGBB bytes (the PCL / RViz convention)."""
 
 class KeyframeError(Genie4DError):
     """A keyframe the runner cannot use (wrong image shape, bad intrinsics, non-finite pose)."""
-
-
-@dataclass(frozen=True)
-class RunnerConfig:
-    """Settings of :class:`Semantic4DRunner`."""
-
-    checkpoint: str | None = None
-    """Pairwise-model checkpoint (None = the shipped ``checkpoints/adapter_semloss.pt``)."""
-    labels_checkpoint: str | None = None
-    """Label-probe checkpoint (None = the shipped ``checkpoints/labels.pt``; "none" = no labels, all 0)."""
-    refiner: str = "auto"
-    """``auto`` (use the diffusion refiner when its module is installed), ``none``, or a refiner checkpoint path."""
-    reanchor_every: int = 10
-    """Keyframes per reference (the newest keyframe becomes the reference after this many)."""
-    clip_window: int = 4
-    """Keyframe results in one output (the newest and up to clip_window - 1 before it)."""
-    max_points: int = 4000
-    """At most this many points per output (reference pixels are subsampled on a regular grid)."""
-    target_height: int = 120
-    """Rows of the model input [px] (the model was trained at 160 x 120)."""
-    max_width: int = 224
-    """At most this many columns after resizing (centre crop) [px]."""
-    min_track_confidence: float = 0.0
-    """Drop points whose track confidence (0..1) is below this."""
-    min_baseline_m: float = 0.05
-    """VIO baseline needed for a scale estimate from it [m]."""
-    prior_depth_m: float = 3.0
-    """Median scene depth assumed before any depth / VIO-baseline scale exists [m]."""
-    threads: int = 1
-    """torch intra-op threads."""
-
-    def validate(self) -> RunnerConfig:
-        checks = [(self.reanchor_every >= 1, "reanchor_every must be >= 1"),
-                  (self.clip_window >= 1, "clip_window must be >= 1"),
-                  (self.max_points >= 1, "max_points must be >= 1"),
-                  (16 <= self.target_height <= 1024, "target_height must be in 16..1024"),
-                  (self.max_width >= 16, "max_width must be >= 16"),
-                  (0.0 <= self.min_track_confidence < 1.0, "min_track_confidence must be in [0, 1)"),
-                  (self.min_baseline_m > 0, "min_baseline_m must be > 0"),
-                  (self.prior_depth_m > 0, "prior_depth_m must be > 0"), (self.threads >= 1, "threads >= 1")]
-        for ok, msg in checks:
-            if not ok:
-                raise ConfigError(f"semantic4d runner: {msg}")
-        return self
 
 
 @dataclass(frozen=True)

@@ -111,17 +111,10 @@ class Semantic4DNode(Node):
         self.create_subscription(Keyframe, "genie4d/keyframe", self.on_keyframe,
                                  QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
 
-        from genie4d_core.semantic4d.infer import RunnerConfig, Semantic4DRunner
+        from genie4d_core.semantic4d.infer import Semantic4DRunner
 
         self.odom_frame = cfg.odom_frame
-        runner_cfg = RunnerConfig(checkpoint=cfg.checkpoint or None, labels_checkpoint=cfg.labels_checkpoint or None,
-                                  refiner=cfg.refiner, reanchor_every=cfg.reanchor_every,
-                                  clip_window=cfg.clip_window, max_points=cfg.max_points,
-                                  target_height=cfg.target_height, max_width=cfg.max_width,
-                                  min_track_confidence=cfg.min_track_confidence,
-                                  min_baseline_m=cfg.min_baseline_m, prior_depth_m=cfg.prior_depth_m,
-                                  threads=cfg.threads)
-        self.runner = Semantic4DRunner(runner_cfg)  # ConfigError -> run_node exits 2 with the message
+        self.runner = Semantic4DRunner(cfg)  # the settings are a RunnerConfig; ConfigError -> exit 2
         self.get_logger().info(f"semantic4d ready: {self.runner.refiner_status}; labels "
                                f"{', '.join(self.runner.label_names)}")
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,

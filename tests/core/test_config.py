@@ -92,13 +92,17 @@ def test_missing_file_is_a_clear_error(tmp_path: Path) -> None:
         load_preset("mars")
 
 
-def test_semantic4d_settings_defaults_match_the_runner_config() -> None:
-    from genie4d_core.config import Semantic4DSettings
-    from genie4d_core.semantic4d.infer import RunnerConfig
+def test_semantic4d_settings_are_the_runner_config_plus_the_node() -> None:
+    """One definition: every runner setting is a node parameter with the runner's default and docs."""
+    import dataclasses
 
-    node, runner = Semantic4DSettings(), RunnerConfig()
-    for name in ("refiner", "reanchor_every", "clip_window", "max_points", "target_height", "max_width",
-                 "min_track_confidence", "min_baseline_m", "prior_depth_m", "threads"):
-        assert getattr(node, name) == getattr(runner, name), name
-    assert (node.checkpoint or None) == runner.checkpoint
-    assert (node.labels_checkpoint or None) == runner.labels_checkpoint
+    from genie4d_core.config import Semantic4DSettings
+    from genie4d_core.config.runners import RunnerConfig
+    from genie4d_core.config.schema import field_docs, flatten
+
+    assert issubclass(Semantic4DSettings, RunnerConfig)
+    params = {p.name: p for p in flatten(Semantic4DSettings)}
+    for f in dataclasses.fields(RunnerConfig):
+        assert params[f.name].default == getattr(RunnerConfig(), f.name) and params[f.name].doc, f.name
+    assert set(params) - {f.name for f in dataclasses.fields(RunnerConfig)} == {"nice", "queue_size", "odom_frame"}
+    assert field_docs(Semantic4DSettings)["checkpoint"].startswith("Pairwise-model checkpoint")
