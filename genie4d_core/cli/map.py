@@ -42,30 +42,25 @@ from pathlib import Path
 
 import numpy as np
 
+from genie4d_core.slam.mapping_profiles import MAPPING_PROFILES
+
 PRESETS = ("euroc", "tum-dynamic", "phone")
 SEED_VISIBILITY = ("render", "points")
 """``--seed-visibility`` choices (``genie4d_core.slam.gaussians.mapper.SEED_VISIBILITY``; not imported here so that
 ``--help`` does not load torch)."""
 DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
 """``--ba-dis-preset`` names -> ``cv2.DISOPTICAL_FLOW_PRESET_*`` values."""
-DEFAULT_FLOW_DOWNSCALE = 1
-"""Dense-BA flow at full resolution, sampled on the BA's 1/8 grid (dev seed 7, 20 s, BA depth median AbsRel at
-flow 1/4, 1/2, 1/1: 0.053, 0.033, 0.018; the map after ``--refine 600``: 0.079, 0.064, 0.055; scored before the fix
-of the ground truth's sampling, which lowers the BA's figures by a quarter; docs/experiments/mapping_trials.md)."""
-PROFILES: dict[str, dict] = {
-    "quality": {"ba_flow_downscale": DEFAULT_FLOW_DOWNSCALE, "ba_iters": 3, "iters": 1, "seed_visibility": "render",
-                "ba_dis_refine_iters": None, "ba_dis_grad_iters": None, "ba_covis_flow_downscale": None},
-    "realtime": {"ba_flow_downscale": 1, "ba_iters": 1, "iters": 0, "seed_visibility": "points",
-                 "ba_dis_refine_iters": 0, "ba_dis_grad_iters": 12, "ba_covis_flow_downscale": 2},
-}
-"""``--profile``: values of the options left unset. ``quality`` (default): the best map found; ``realtime``: the
-on-line part (dense BA + seeding) within the keyframe interval of the synthetic EuRoC benchmark on a 2-core CPU —
-full-resolution flow from a cheaper DIS call (no variational refinement, 12 gradient-descent iterations per patch),
-the older → newer flow of the co-visibility pairs at half resolution, one Gauss–Newton iteration, no on-line
-optimisation step (the final ``--refine`` fits the map) and the centre z-buffer for seeding. Synthetic EuRoC
-benchmark, seed 0, 30 s (mapping trials): quality 26.5 dB, depth AbsRel 0.0496 at 0.75 s per keyframe; realtime
-25.95 dB, AbsRel 0.0491 at 0.21 s against a 0.258 s keyframe interval (the realtime profile before, flow at half
-resolution with one DIS refinement iteration and 2 Gauss–Newton iterations: 26.4 dB / 0.0562 at 0.19 s)."""
+PROFILE_OPTIONS = {"ba_flow_downscale": ("dense_ba", "flow_downscale"), "ba_iters": ("dense_ba", "iterations"),
+                   "iters": ("mapper", "iters_per_keyframe"), "seed_visibility": ("mapper", "seed_visibility"),
+                   "ba_dis_refine_iters": ("dense_ba", "dis_refine_iters"),
+                   "ba_dis_grad_iters": ("dense_ba", "dis_grad_iters"),
+                   "ba_covis_flow_downscale": ("dense_ba", "covis_flow_downscale")}
+"""Option of ``genie4d map`` -> the (group, field) of :data:`genie4d_core.slam.mapping.MAPPING_PROFILES` it takes
+when left unset."""
+PROFILES: dict[str, dict] = {name: {opt: values[group][key] for opt, (group, key) in PROFILE_OPTIONS.items()}
+                             for name, values in MAPPING_PROFILES.items()}
+"""``--profile``: values of the options left unset, from the core presets (:data:`MAPPING_PROFILES`)."""
+DEFAULT_FLOW_DOWNSCALE = PROFILES["quality"]["ba_flow_downscale"]
 SETTINGS_OUTSIDE_PROFILES = ("ba_frame_gap", "ba_covisibility", "ba_dis_preset", "ba_dis_patch_stride",
                              "ba_flow_guided", "ba_min_views", "ba_edge_rel")
 """Dense-BA options with one default for both profiles, recorded in ``map.json``'s ``settings`` beside theirs."""

@@ -153,6 +153,21 @@ class KeyframeMapping:
         return MappedKeyframe(int(t_ns), np.asarray(T_world_cam, float), depth_m, source, error)
 
 
+def profile_config(name: str, depth: str = "dense_ba", *, dense_ba: dict | None = None,
+                   mapper: dict | None = None) -> MappingConfig:
+    """The mapping config of a named preset (:data:`~genie4d_core.slam.mapping_profiles.MAPPING_PROFILES`), with
+    further ``dense_ba`` / ``mapper`` field overrides on top."""
+    from dataclasses import replace
+
+    from genie4d_core.slam.mapping_profiles import MAPPING_PROFILES
+
+    if name not in MAPPING_PROFILES:
+        raise ConfigError(f"unknown mapping profile {name!r} (profiles: {', '.join(MAPPING_PROFILES)})")
+    p = MAPPING_PROFILES[name]
+    return MappingConfig(depth=depth, dense_ba=replace(DenseBAConfig(), **{**p["dense_ba"], **(dense_ba or {})}),
+                         mapper=replace(MapperConfig(), **{**p["mapper"], **(mapper or {})}))
+
+
 def online_mapping_config(depth: str, downscale: int, iters_per_keyframe: int, max_gaussians: int) -> MappingConfig:
     """The ``vigs_slam`` node's on-line mapping (``VigsSlamSettings.map``): ``landmarks`` or ``dense_ba`` depth with
     the landmark fallback, default dense-BA settings, a static map."""

@@ -92,3 +92,17 @@ def test_camera_undistorter_and_scaled_intrinsics() -> None:
     assert out.shape == img.shape and not np.array_equal(out, img)
     labels = (img % 7).astype(np.uint8)
     assert set(np.unique(undistort(labels, nearest=True))) <= set(np.unique(labels))  # nearest: no new values
+
+
+def test_profile_config_is_the_preset_with_overrides() -> None:
+    from genie4d_core.cli.map import PROFILES
+    from genie4d_core.slam.mapping import profile_config
+
+    rt = profile_config("realtime", mapper={"downscale": 8})
+    assert (rt.dense_ba.iterations, rt.dense_ba.dis_grad_iters, rt.dense_ba.covis_flow_downscale) == (1, 12, 2)
+    assert (rt.mapper.iters_per_keyframe, rt.mapper.seed_visibility, rt.mapper.downscale) == (0, "points", 8)
+    q = profile_config("quality", dense_ba={"window": 4})
+    assert q.dense_ba.iterations == PROFILES["quality"]["ba_iters"] and q.dense_ba.window == 4
+    assert q.mapper.seed_visibility == PROFILES["quality"]["seed_visibility"]
+    with pytest.raises(ConfigError, match="unknown mapping profile 'fastest'"):
+        profile_config("fastest")
