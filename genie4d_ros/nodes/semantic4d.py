@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import sys
 import threading
 
@@ -35,6 +34,7 @@ from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry import make_T, quat_xyzw_to_matrix
 from genie4d_ros import conversions as conv
 from genie4d_ros.health import HealthCounts, NodeHealth
+from genie4d_ros.inbox import DropOldestInbox
 from genie4d_ros.nodes._main import run_node, stopped_by_shutdown
 from genie4d_ros.params import declare_settings
 
@@ -104,9 +104,8 @@ class Semantic4DNode(Node):
                        "inference_errors": 0}
         self.last: dict = {}
         self._lock = threading.Lock()
-        self._queue: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
+        self._inbox: DropOldestInbox = DropOldestInbox(cfg.queue_size)
         self._stop = threading.Event()
-        self._in_flight = 0
         self.health = NodeHealth(self, self._health)  # 'loading' now, before torch
         self.create_subscription(Keyframe, "genie4d/keyframe", self.on_keyframe,
                                  QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
@@ -135,7 +134,7 @@ class Semantic4DNode(Node):
             c = self.counts
             return HealthCounts(c["keyframes"], c["published"],
                                 c["bad_keyframes"] + c["dropped_queue_full"] + c["inference_errors"],
-                                self._queue.qsize() + self._in_flight)
+                                self._inbox.pending)
 
     def _count(self, key: str, n: int = 1) -> None:
         with self._lock:
@@ -149,32 +148,21 @@ class Semantic4DNode(Node):
             self._count("bad_keyframes")
             self.get_logger().warning(f"dropped keyframe {msg.keyframe_id}: {exc}", throttle_duration_sec=5.0)
             return
-        while True:
-            try:
-                self._queue.put_nowait(kf)
-                return
-            except queue.Full:
-                try:
-                    old = self._queue.get_nowait()
-                except queue.Empty:
-                    continue
-                self._count("dropped_queue_full")
-                self.get_logger().warning(f"inference busy: dropped keyframe {old.keyframe_id} (queue full, "
-                                          f"{self.counts['dropped_queue_full']} so far)", throttle_duration_sec=5.0)
+        old = self._inbox.put(kf)
+        if old is not None:
+            self._count("dropped_queue_full")
+            self.get_logger().warning(f"inference busy: dropped keyframe {old.keyframe_id} (queue full, "
+                                      f"{self.counts['dropped_queue_full']} so far)", throttle_duration_sec=5.0)
 
     def _work(self) -> None:
         while not self._stop.is_set():
-            try:
-                kf = self._queue.get(timeout=0.2)
-            except queue.Empty:
+            kf = self._inbox.get(timeout_s=0.2)
+            if kf is None:
                 continue
-            with self._lock:
-                self._in_flight = 1
             try:
                 self._infer(kf)
             finally:
-                with self._lock:
-                    self._in_flight = 0
+                self._inbox.done()
 
     def _infer(self, kf) -> None:
         from genie4d_core.semantic4d.infer import KeyframeError
@@ -207,7 +195,7 @@ class Semantic4DNode(Node):
 
     def publish_diagnostics(self) -> None:
         with self._lock:
-            values = {**self.counts, **self.last, "queued": self._queue.qsize(), "niceness": self.niceness,
+            values = {**self.counts, **self.last, "queued": len(self._inbox), "niceness": self.niceness,
                       **{f"runner_{k}": v for k, v in self.runner.counts.items()},
                       "refiner": self.runner.refiner_status}
         status = DiagnosticStatus(name="genie4d/semantic4d", hardware_id="semantic4d")
@@ -224,6 +212,7 @@ class Semantic4DNode(Node):
 
     def close(self) -> None:
         self._stop.set()
+        self._inbox.close()
         self._worker.join(timeout=1.0)  # an inference in flight is abandoned (daemon thread): stop within 2 s
 
 

@@ -59,6 +59,7 @@ from genie4d_core.slam.vio import TrajectoryLog, VioPipeline
 from genie4d_core.types import CameraModel, ImuNoise
 from genie4d_ros import conversions as conv
 from genie4d_ros.health import HealthCounts, NodeHealth
+from genie4d_ros.inbox import DropOldestInbox
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.params import declare_settings, settings_summary
 
@@ -153,8 +154,7 @@ class MapWorker:
         self.version = 0
         self.snapshot: tuple[int, np.ndarray, int] | None = None  # (version, POINTCLOUD_DTYPE array, t_ns)
         self.raw_snapshot: dict[str, np.ndarray] | None = None  # GaussianModel parameters for save_map
-        self._queue: deque = deque(maxlen=settings.queue_depth)
-        self._cv = threading.Condition()
+        self._inbox: DropOldestInbox = DropOldestInbox(settings.queue_depth)
         self._stop = False
         ctx = multiprocessing.get_context("spawn")  # never fork a process with DDS threads
         self._requests, self._results = ctx.Queue(), ctx.Queue()
@@ -172,13 +172,10 @@ class MapWorker:
     def put(self, t_ns: int, image: np.ndarray, T_world_cam: np.ndarray, p_cam_m: np.ndarray) -> None:
         """Queue a keyframe (image, camera pose, (N, 3) VIO landmarks in the camera frame [m]); never blocks (a full
         queue drops its oldest keyframe, counted)."""
-        with self._cv:
-            if len(self._queue) == self._queue.maxlen:
-                self.counts["dropped_queue_full"] += 1
-            self._queue.append((int(t_ns), np.ascontiguousarray(image), np.array(T_world_cam, float),
-                                np.asarray(p_cam_m, float).reshape(-1, 3)))
-            self.counts["queued"] += 1
-            self._cv.notify()
+        if self._inbox.put((int(t_ns), np.ascontiguousarray(image), np.array(T_world_cam, float),
+                            np.asarray(p_cam_m, float).reshape(-1, 3))) is not None:
+            self.counts["dropped_queue_full"] += 1
+        self.counts["queued"] += 1
 
     def _result(self) -> tuple[str, object] | None:
         import queue
@@ -198,15 +195,13 @@ class MapWorker:
                 self.counts["errors"] += 1
                 self.logger.error(f"map: {first[1]}; mapping disabled")
             return
-        while True:
-            with self._cv:
-                while not self._queue and not self._stop:
-                    self._cv.wait(0.5)
-                if self._stop:
-                    return
-                item = self._queue.popleft()
+        while not self._stop:
+            item = self._inbox.get(timeout_s=0.5)
+            if item is None:
+                continue
             self._requests.put(item)
             reply = self._result()
+            self._inbox.done()
             if reply is None:
                 return
             kind, payload = reply
@@ -227,9 +222,8 @@ class MapWorker:
                     return
 
     def close(self) -> None:
-        with self._cv:
-            self._stop = True
-            self._cv.notify()
+        self._stop = True
+        self._inbox.close()
         try:
             self._requests.put(None)
         except (OSError, ValueError):
