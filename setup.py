@@ -17,12 +17,13 @@ setup(
     python_requires=">=3.10",
     packages=find_packages(include=["genie4d_core", "genie4d_core.*", "genie4d_ros", "genie4d_ros.*"]),
     package_data={
-        "genie4d_core": ["py.typed", "semantic4d/checkpoints/*.pt", "semantic4d/checkpoints/*.json",
+        "genie4d_core": ["py.typed", "capture/web/*.html", "capture/web/*.js", "capture/web/*.css",
+                         "semantic4d/checkpoints/*.pt", "semantic4d/checkpoints/*.json",
                          "semantic4d/checkpoints/*.png", "semantic4d/checkpoints/README.md",
                          "semantic4d/checkpoints/logs/*.csv", "worldmodel/checkpoints/*.pt",
                          "worldmodel/checkpoints/*.json", "worldmodel/checkpoints/*.png",
                          "worldmodel/checkpoints/*.csv", "worldmodel/checkpoints/README.md"],
-        "genie4d_ros": ["py.typed", "web/*.html", "web/*.js", "web/*.css"],
+        "genie4d_ros": ["py.typed"],
     },
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -20,8 +20,10 @@ from genie4d_ros import conversions as conv
 
 
 def web_client_dir() -> Path:
-    """The phone web client shipped in the package (``genie4d_ros/web``)."""
-    return Path(__file__).resolve().parent / "web"
+    """The phone web client shipped with the capture server (``genie4d_core/capture/web``)."""
+    from genie4d_core.capture import WEB_CLIENT_DIR
+
+    return WEB_CLIENT_DIR
 
 
 class RosCaptureSink:

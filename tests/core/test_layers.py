@@ -95,6 +95,15 @@ def test_every_import_names_a_module_that_exists() -> None:
     assert not missing, missing
 
 
+def test_no_core_test_uses_the_ros_layer() -> None:
+    """tests/core runs without ROS: it imports no genie4d_ros module and runs the ROS-free commands through
+    ``python -m genie4d_core.cli``."""
+    tests = Path(__file__).resolve().parent
+    users = sorted(str(p.relative_to(tests)) for p in tests.rglob("*.py")
+                   if p.name not in ("test_layers.py", "test_no_ros_imports.py") and "genie4d_ros" in p.read_text())
+    assert not users, users
+
+
 def test_the_graph_is_read() -> None:  # the two checks above see the real imports
     graph = _imports()
     assert "genie4d_core.slam.dense_ba" in graph["genie4d_core.slam.mapping"]

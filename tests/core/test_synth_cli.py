@@ -17,7 +17,7 @@ SMALL = ["--seed", "3", "--duration", "1.0", "--resolution-scale", "0.25", "--qu
 
 
 def synth(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "synth", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "genie4d_core.cli", "synth", *args], capture_output=True, text=True,
                           timeout=300)
 
 

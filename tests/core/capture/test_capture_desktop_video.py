@@ -17,7 +17,7 @@ TOKEN = "video-token-123456789"
 
 
 def capture(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "capture", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "genie4d_core.cli", "capture", *args], capture_output=True, text=True,
                           timeout=120)
 
 

@@ -3,16 +3,15 @@ DevTools protocol: it opens, locks the intrinsics, streams JPEG frames and IMU b
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import pytest
 from helpers import CHROMIUM, close_browser, open_capture_page, start_phone_stream
 
+from genie4d_core.capture import WEB_CLIENT_DIR as WEB
 from genie4d_core.capture.config import CaptureConfig
 from genie4d_core.capture.server import CaptureServer
 from genie4d_core.capture.session import CollectingSink
 
-WEB = Path(__file__).resolve().parents[3] / "genie4d_ros" / "web"
 TOKEN = "browser-token-123456"
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no chromium (apt-get install chromium)")
 

@@ -13,7 +13,7 @@ from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
 
 
 def convert(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "convert", *args, "--quiet"],
+    return subprocess.run([sys.executable, "-m", "genie4d_core.cli", "convert", *args, "--quiet"],
                           capture_output=True, text=True, timeout=300)
 
 
@@ -58,7 +58,7 @@ def test_info_reports_streams_rates_and_drops(tmp_path) -> None:
         for s in samples:
             w.write(s)
         w.write(ImuSample(samples[-1].t_ns + 10, np.array([np.nan, 0, 0]), np.zeros(3), "imu0"))
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "info", str(tmp_path / "a.mcap"), "--json"],
+    proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "info", str(tmp_path / "a.mcap"), "--json"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     info = json.loads(proc.stdout)

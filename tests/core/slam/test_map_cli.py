@@ -24,7 +24,7 @@ def test_map_cli_writes_map_and_figures(tmp_path, depth):
     # the dense-BA run maps every second VIO keyframe (--keyframe-stride 2)
     extra = ["--eval-downscale", "4", "--refine", "30"] if depth == "sensor" else \
         ["--no-exposure", "--refine", "0", "--keyframe-stride", "2", "--no-transient"]
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT, *extra, "--depth", depth, "--out",
+    proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "map", *SHORT, *extra, "--depth", depth, "--out",
                            str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "map.json").read_text())
@@ -76,7 +76,7 @@ DIS_MESSAGE = "--ba-dis-patch-stride, --ba-dis-grad-iters and --ba-covis-flow-do
                                                (["--ba-dis-grad-iters", "-3"], DIS_MESSAGE),
                                                (["--ba-covis-flow-downscale", "0"], DIS_MESSAGE)])
 def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--out", str(tmp_path),
+    proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "map", "--source", "euroc", "--out", str(tmp_path),
                            *flags], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and message in proc.stderr, proc.stderr[-2000:]
 
@@ -84,7 +84,7 @@ def test_map_cli_refuses_bad_settings(tmp_path, flags, message):
 def test_map_cli_on_a_recorded_bag(tmp_path):
     """A real recording (the bundled MCAP: mono8 images, CameraInfo with radtan distortion, IMU, no depth stream):
     the map is built from the dense BA alone and the depth scores are null, not invented."""
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", str(BAG),
+    proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "map", "--source", str(BAG),
                            "--max-keyframes", "16", "--downscale", "8", "--refine", "30", "--holdout-every", "4",
                            "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
@@ -128,7 +128,7 @@ def test_seed_visibility_and_dis_preset_choices_are_the_librarys():
 
 
 def test_map_cli_realtime_profile_records_its_settings(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", *SHORT_NO_ITERS, "--profile", "realtime",
+    proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "map", *SHORT_NO_ITERS, "--profile", "realtime",
                            "--ba-dis-preset", "fast", "--no-ba-covisibility", "--refine", "20", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -150,7 +150,7 @@ def test_map_cli_measures_the_nodes_own_map(tmp_path):
     """--node-settings: the vigs_slam node's on-line map (its map.* defaults, one definition), scored the same way."""
     from genie4d_core.config import MapSettings
 
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "map", "--source", "euroc", "--duration", "5",
+    proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "map", "--source", "euroc", "--duration", "5",
                            "--max-keyframes", "12", "--holdout-every", "4", "--node-settings", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]

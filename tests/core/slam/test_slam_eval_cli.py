@@ -13,7 +13,7 @@ from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
 
 
 def eval_vio(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "eval", "vio", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "genie4d_core.cli", "eval", "vio", *args], capture_output=True,
                           text=True, timeout=600)
 
 
@@ -46,7 +46,7 @@ def test_eval_vio_on_a_preset(tmp_path) -> None:
 
 def test_eval_vio_on_a_recording_and_without_ground_truth(tmp_path) -> None:
     bag = tmp_path / "s.mcap"
-    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.cli", "synth", "--preset", "euroc", "--duration", "4",
+    proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "synth", "--preset", "euroc", "--duration", "4",
                            "--format", "mcap", "--out", str(bag), "--sensors", "imu,cam0", "--no-gt-frames",
                            "--resolution-scale", "0.5", "--quiet"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr

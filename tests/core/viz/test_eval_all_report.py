@@ -58,7 +58,7 @@ class Cells(HTMLParser):
 
 
 def genie4d(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "genie4d_ros.cli", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "genie4d_core.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
 
