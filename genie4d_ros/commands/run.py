@@ -300,16 +300,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     timeout_s = args.ready_timeout_s + duration_s / args.rate + 60.0
     runner = threading.Thread(target=launcher.run, kwargs={"timeout_s": timeout_s}, daemon=True)
     runner.start()
+    ingest_log = out / "logs" / "ingest.log"
     with tqdm(total=round(duration_s, 1), unit="s", desc="replay", disable=args.quiet) as bar:
-        replayed = False
+        replay_t0, replayed = None, False
+        bar.set_postfix_str("waiting for every node to be ready")
         while runner.is_alive():
             runner.join(timeout=0.5)
             if replayed:  # the bag is done; the graph is finishing (no more rate figures to show)
                 continue
-            bar.n = round(min(duration_s, (time.monotonic() - t0) * args.rate), 1)
+            if replay_t0 is None:  # the replay starts once ingest logs that the graph is ready
+                if _log_has(ingest_log, "graph ready after"):
+                    replay_t0 = time.monotonic()
+                    bar.set_postfix_str("")
+                continue
+            bar.n = round(min(duration_s, (time.monotonic() - replay_t0) * args.rate), 1)
             if bar.n >= bar.total:
                 replayed = True
-                bar.set_postfix_str("replayed; stopping the graph")
+                bar.set_postfix_str("replayed; the graph finishes what it received")
             bar.refresh()
     wall_s = time.monotonic() - t0
     topics = recording_stats(out / "recording.mcap")
@@ -340,6 +347,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     for f in failures:
         print(f"genie4d run: FAILED: {f}", file=sys.stderr)
     return EXIT_EMPTY_OUTPUT if failures else 0
+
+
+def _log_has(log_path: Path, text: str) -> bool:
+    try:
+        return text in log_path.read_text(errors="replace")
+    except OSError:
+        return False
 
 
 def _last_error(log_path: Path) -> str:
