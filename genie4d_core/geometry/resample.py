@@ -1,6 +1,6 @@
 """Resampling of per-pixel maps that must not be blended (depth, masks, instance ids) to another resolution.
 
-The pixel convention is the one of :func:`genie4d_core.slam.dense_ba.scaled_K`: pixel centres at integers, a
+The pixel convention is the one of :meth:`genie4d_core.types.CameraModel.scaled_K`: pixel centres at integers, a
 resampled image covering the same field of view, so destination pixel ``u`` of a ``1/s`` image has its centre at
 source ``s·u + (s − 1)/2``. OpenCV's ``INTER_NEAREST`` takes source pixel ``floor(s·u)`` instead — the top-left of the
 block, (s − 1)/2 px off that centre (1.5 px at 1/4, 3.5 px at 1/8): a depth map sampled that way is compared with a

@@ -160,11 +160,6 @@ class DenseBAResult:
     """(3, 3) intrinsics of the BA grid."""
 
 
-def scaled_K(camera: CameraModel, width: int, height: int) -> np.ndarray:
-    """(3, 3) intrinsics of ``camera`` resampled to width × height (:meth:`CameraModel.scaled_K`)."""
-    return camera.scaled_K(width, height)
-
-
 def _gray(image: np.ndarray) -> np.ndarray:
     img = np.asarray(image)
     if img.ndim == 3:
@@ -206,7 +201,7 @@ class DenseBA:
         self.h = max(4, round(camera.height / c.downscale))
         self.fw = max(8, round(camera.width / c.flow_downscale))
         self.fh = max(8, round(camera.height / c.flow_downscale))
-        self.K = scaled_K(camera, self.w, self.h)
+        self.K = camera.scaled_K(self.w, self.h)
         self._dis = self._make_dis()
         # Flow level 1 (only if set and different): the older -> newer flow of the co-visibility pairs.
         self._fsize = [(self.fw, self.fh)]

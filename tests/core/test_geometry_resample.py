@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from genie4d_core.geometry.resample import resize_nearest
-from genie4d_core.slam.dense_ba import scaled_K
 from genie4d_core.types import CameraModel
 
 
@@ -33,7 +32,7 @@ def test_depth_of_a_slanted_floor_matches_scaled_K_rays() -> None:
     ray_y = (v - cam.cy) / cam.fy
     depth = np.where(ray_y > 0.05, 1.5 / np.maximum(ray_y, 1e-9), 0.0).astype(np.float32)  # y down = floor
     w, h = cam.width // 4, cam.height // 4
-    K = scaled_K(cam, w, h)
+    K = cam.scaled_K(w, h)
     vv = np.arange(h, dtype=np.float64)[:, None].repeat(w, 1)
     ry = (vv - K[1, 2]) / K[1, 1]
     ok = ry > 0.1

@@ -21,7 +21,6 @@ import torch
 
 from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry.resample import resize_nearest
-from genie4d_core.slam.dense_ba import scaled_K
 from genie4d_core.slam.gaussians.losses import LossConfig, depth_to_normals, mapping_loss
 from genie4d_core.slam.gaussians.model import PARAM_NAMES, GaussianModel
 from genie4d_core.slam.gaussians.rasterizer import RasterConfig, RenderOutput, render
@@ -272,7 +271,7 @@ class GaussianMapper:
         self.camera = camera
         self.width = max(8, round(camera.width / c.downscale))
         self.height = max(8, round(camera.height / c.downscale))
-        self.K = torch.as_tensor(scaled_K(camera, self.width, self.height), dtype=torch.float32)
+        self.K = torch.as_tensor(camera.scaled_K(self.width, self.height), dtype=torch.float32)
         self.model = GaussianModel.empty()
         self.keyframes: list[MapKeyframe] = []
         self._rng = np.random.default_rng(c.seed)
