@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train learned modules: semantic4d (pairwise 4D model + Semantic Injection Adapter), refiner "
               "(diffusion refiner, backbone frozen), world-model (latent actions + JEPA dynamics, perception frozen)",
               "genie4d_core.cli.train:register"),
+    "export": ("export a learned model (semantic4d, refiner, world-model) to ONNX, checked against torch in ONNX "
+               "Runtime", "genie4d_core.cli.export:register"),
     "map": ("build a Gaussian-splatting map from a sequence (VIO poses + dense BA depth)",
             "genie4d_core.cli.map:register"),
     "viz": ("qualitative figures of a recording: key-frames, dense flow, motion magnitude, corner trajectories, "
@@ -58,6 +60,7 @@ def run(commands: dict[str, tuple[str, str]], argv: Sequence[str] | None = None,
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(commands, command if command in commands else None, prog).parse_args(argv)
+    args.argv = argv  # the command line itself (a command that re-launches itself, e.g. under torchrun)
     try:
         return int(args.func(args) or 0)
     except Genie4DError as exc:

@@ -14,11 +14,45 @@ import argparse
 from dataclasses import replace
 
 
+def spawn_torchrun(args: argparse.Namespace, argv: list[str]) -> int | None:
+    """With ``--nproc N`` > 1 outside torchrun: run this same command as N torchrun processes and return their exit
+    code; None when the command should run here (one process, or already a torchrun rank)."""
+    import os
+    import subprocess
+
+    from genie4d_core.compute.distributed import torchrun_command
+
+    if args.nproc is None or args.nproc == 1 or "WORLD_SIZE" in os.environ:
+        return None
+    cmd = torchrun_command(args.nproc, "genie4d_core.cli", argv)
+    print("running: " + " ".join(cmd), flush=True)
+    return subprocess.call(cmd)
+
+
+def strip_nproc(argv: list[str]) -> list[str]:
+    """argv without ``--nproc N`` / ``--nproc=N`` (the spawned ranks must not spawn again)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--nproc":
+            skip = True
+        elif not a.startswith("--nproc="):
+            out.append(a)
+    return out
+
+
 def cmd_train_semantic4d(args: argparse.Namespace) -> int:
     from genie4d_core.errors import ConfigError
+
+    code = spawn_torchrun(args, strip_nproc(args.argv))
+    if code is not None:
+        return code
     from genie4d_core.semantic4d.train import preset_config, train
 
     over: dict = {"seed": args.seed}
+    if args.batch is not None:
+        over["batch"] = args.batch
     if args.steps is not None:
         over["steps"] = args.steps
     if args.lr is not None:
@@ -51,10 +85,14 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
             from genie4d_core.semantic4d.encoders import build_encoder
 
             cfg = replace(cfg, model=replace(cfg.model, sem_channels=build_encoder(cfg.encoder).out_channels))
-    res = train(cfg, args.out, resume=args.resume, init_from=args.init_from, progress=not args.quiet)
+    res = train(cfg, args.out, resume=args.resume, init_from=args.init_from, progress=not args.quiet,
+                device=args.device)
     last = res.rows[-1] if res.rows else {}
-    print(f"checkpoint: {res.checkpoint}  steps: {cfg.steps}  wall: {res.wall_s:.1f} s  "
-          f"parameters: {res.parameters}  last: {last}")
+    import os
+
+    if os.environ.get("RANK", "0") == "0":
+        print(f"checkpoint: {res.checkpoint}  steps: {cfg.steps}  wall: {res.wall_s:.1f} s  "
+              f"parameters: {res.parameters}  last: {last}")
     return 0
 
 
@@ -99,6 +137,18 @@ def cmd_train_refiner(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_device_options(p: argparse.ArgumentParser, distributed: bool) -> None:
+    """--device (and, for a loop that supports it, --nproc) of a training command."""
+    from genie4d_core.compute import DEVICES  # torch-free: --help imports no torch
+
+    p.add_argument("--device", default="cpu", metavar="{" + ",".join(DEVICES) + "}",
+                   help="where to train: cpu (default), cuda (cuda:N), auto (CUDA when available)")
+    if distributed:
+        p.add_argument("--nproc", type=int, metavar="N",
+                       help="data-parallel processes on this machine (runs the command under torchrun; gloo on "
+                            "CPU, NCCL on CUDA); or start it with torchrun yourself")
+
+
 def register(parser: argparse.ArgumentParser) -> None:
     from genie4d_core.lr_schedule import SCHEDULES
 
@@ -130,7 +180,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", help="continue this run from its checkpoint")
     p.add_argument("--init-from", help="initialise weights from another checkpoint (e.g. a baseline)")
     p.add_argument("--dinov3-dir", help="use a local DINOv3 ViT directory as the semantic encoder")
-    p.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast (on the chosen device)")
+    p.add_argument("--batch", type=int, metavar="B",
+                   help="pairs per step over all processes (default 1; a multiple of --nproc)")
+    add_device_options(p, distributed=True)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_semantic4d)
     from genie4d_core.cli import world_model

@@ -126,7 +126,8 @@ def reprojection_loss(X_recon: torch.Tensor, T_j_i: torch.Tensor, K: torch.Tenso
     in front of camera j. K: [B,3,3]."""
     H, W = X_recon.shape[-2:]
     uv, z = project(transform(T_j_i, X_recon), K)
-    v, u = torch.meshgrid(torch.arange(H, dtype=X_recon.dtype), torch.arange(W, dtype=X_recon.dtype), indexing="ij")
+    v, u = torch.meshgrid(torch.arange(H, dtype=X_recon.dtype, device=X_recon.device),
+                          torch.arange(W, dtype=X_recon.dtype, device=X_recon.device), indexing="ij")
     r = (uv - torch.stack([u, v])[None]).norm(dim=1)
     hub = torch.where(r <= huber_px, 0.5 * r * r, huber_px * (r - 0.5 * huber_px))
     m = z > 1e-3
@@ -166,7 +167,7 @@ def pair_loss(out: PairOutput, batch: dict[str, torch.Tensor], cfg: LossConfig,
         s_gt = _mean_norm(torch.cat([Gt, Gr], dim=3), both_v)
         Xt_n, Xr_n, Gt_n, Gr_n = Xt / s_pred, Xr / s_pred, Gt / s_gt, Gr / s_gt
     else:
-        s_pred = s_gt = torch.ones(Xt.shape[0], 1, 1, 1)
+        s_pred = s_gt = torch.ones(Xt.shape[0], 1, 1, 1, device=Xt.device)
         Xt_n, Xr_n, Gt_n, Gr_n = Xt, Xr, Gt, Gr
     w_dyn = None
     if cfg.dynamic_weight != 1.0:

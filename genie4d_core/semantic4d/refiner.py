@@ -131,7 +131,7 @@ def linear_schedule(T: int = 1000, beta_start: float = 1e-4, beta_end: float = 0
 
 def q_sample(sched: Schedule, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
     """Forward noising z_t = sqrt(ᾱ_t)·x0 + sqrt(1 − ᾱ_t)·ε. x0, noise [B, ...]; t [B] int64 in 0..T-1."""
-    ab = sched.alphas_bar.to(x0.dtype)[t].view(-1, *[1] * (x0.ndim - 1))
+    ab = sched.alphas_bar.to(x0.device, x0.dtype)[t].view(-1, *[1] * (x0.ndim - 1))
     return ab.sqrt() * x0 + (1.0 - ab).sqrt() * noise
 
 
@@ -211,7 +211,7 @@ def sample(eps_fn: Callable[[torch.Tensor, int], torch.Tensor], sched: Schedule,
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     """t [B] (any numeric) -> [B, dim] sinusoidal embedding (sin | cos, geometric frequencies 1 .. 1/10000)."""
     half = dim // 2
-    freq = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / max(half - 1, 1))
+    freq = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=t.device) / max(half - 1, 1))
     a = t.float().view(-1, 1) * freq.view(1, -1)
     return torch.cat([a.sin(), a.cos()], dim=1)
 

@@ -9,8 +9,10 @@ Variants (the seed's ablation): ``baseline`` (no adapter, no L_sem), ``adapter``
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import os
 import random
 import subprocess
 import time
@@ -50,7 +52,10 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     """Training sequences and clip sampling."""
     steps: int = 2000
-    """Optimiser steps (batch 1 pair each)."""
+    """Optimiser steps (``batch`` pairs each)."""
+    batch: int = 1
+    """Pairs per optimiser step over all processes (the global batch; a multiple of the torchrun process count).
+    The loss is the mean over the batch's pairs."""
     lr: float = 5e-5
     """AdamW learning rate (the peak of ``lr_schedule``)."""
     lr_schedule: str = "constant"
@@ -165,8 +170,10 @@ def load_checkpoint(path: str | Path) -> tuple[PairwiseModel, TrainConfig, dict]
 class SemanticFeatures:
     """Frozen encoder + per-(sequence, frame) feature cache for a batch of pairs."""
 
-    def __init__(self, cfg: EncoderConfig) -> None:
+    def __init__(self, cfg: EncoderConfig, device: torch.device | None = None) -> None:
         self.encoder = build_encoder(cfg)
+        if device is not None:
+            self.encoder.to(device)
         self.cache = FeatureCache(self.encoder, max_items=512)
 
     def pair(self, seq_key: int, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -176,76 +183,111 @@ class SemanticFeatures:
         return torch.stack(fi), torch.stack(fj)
 
 
+def _unwrap(model: torch.nn.Module) -> PairwiseModel:
+    """The PairwiseModel inside a DistributedDataParallel wrapper (or the model itself)."""
+    return model.module if isinstance(model, torch.nn.parallel.DistributedDataParallel) else model
+
+
 def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = None,
           init_from: str | Path | None = None, progress: bool = True,
-          on_step: Callable[[int, dict], None] | None = None) -> TrainResult:
+          on_step: Callable[[int, dict], None] | None = None, device: str = "cpu") -> TrainResult:
     """Train ``cfg.steps`` steps; writes out_dir/{checkpoint.pt, metrics.csv, metrics.json}.
 
     resume: a checkpoint of THIS run (model, optimizer, RNG states, step) to continue from.
     init_from: a checkpoint whose weights initialise the model (e.g. a baseline for the adapter variants: the
     zero-initialised adapter then starts exactly at the baseline; the same for a pixel head the source lacks); step
     counting starts at 0.
+    device: ``cpu`` / ``cuda`` / ``auto`` (``compute.device.resolve_device``).
+
+    Under torchrun (WORLD_SIZE > 1) the run is data-parallel (``compute.distributed``): every rank draws the same
+    global batch of ``cfg.batch`` pairs and trains on its shard; DDP averages the gradients, so the steps equal a
+    single process's at the same ``cfg.batch``. Only rank 0 writes the checkpoint, the metrics and the progress bar.
     """
+    from genie4d_core.compute.device import autocast, resolve_device, to_device
+    from genie4d_core.compute.distributed import barrier, env_world_size, init_distributed, mean_over_ranks, shard
+
     if cfg.lr_schedule not in SCHEDULES or not 0.0 < cfg.lr_final_scale <= 1.0:
         raise ConfigError(f"lr_schedule must be one of {', '.join(SCHEDULES)} and lr_final_scale in (0, 1], got "
                           f"{cfg.lr_schedule!r} and {cfg.lr_final_scale}")
+    if cfg.batch < 1:
+        raise ConfigError(f"batch must be >= 1 pair per step, got {cfg.batch}")
+    dev = resolve_device(device, local_rank=int(os.environ.get("LOCAL_RANK", "0")) if env_world_size() > 1 else None)
+    ctx = init_distributed(dev)
+    if cfg.batch % ctx.world_size:
+        raise ConfigError(f"batch {cfg.batch} does not split over {ctx.world_size} processes: use a multiple of the "
+                          "process count (the global batch is the same for any number of processes)")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, cfg.threads))
     seed_everything(cfg.seed)
-    model = PairwiseModel(cfg.model)
+    net = PairwiseModel(cfg.model)
     sampler = PairSampler(cfg.data, seed=cfg.seed)
     needs_sem = cfg.model.use_adapter or cfg.loss.lambda_sem > 0
-    feats = SemanticFeatures(cfg.encoder) if needs_sem else None
+    feats = SemanticFeatures(cfg.encoder, dev) if needs_sem else None
     if feats is not None and cfg.model.use_adapter and feats.encoder.out_channels != cfg.model.sem_channels:
         raise ConfigError(f"encoder {cfg.encoder.name} gives {feats.encoder.out_channels} channels but "
                           f"ModelConfig.sem_channels is {cfg.model.sem_channels}")
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
-                            weight_decay=cfg.weight_decay)
     step0, rows, wall0 = 0, [], 0.0
     if init_from is not None:
         src = torch.load(init_from, map_location="cpu", weights_only=False)["model"]
-        load_state_with_new_modules(model, src, f"init_from {init_from}")
+        load_state_with_new_modules(net, src, f"init_from {init_from}")
+    blob = None
     if resume is not None:
         blob = torch.load(resume, map_location="cpu", weights_only=False)
-        model.load_state_dict(blob["model"])
+        net.load_state_dict(blob["model"])
+    net.to(dev)
+    opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
+    if blob is not None:
         if "optimizer" in blob:
             opt.load_state_dict(blob["optimizer"])
         torch.set_rng_state(blob["torch_rng"])
         sampler.rng.bit_generator.state = blob["sampler_rng"]
         step0, wall0 = int(blob["step"]), float(blob.get("wall_s", 0.0))
         rows = resumed_rows(out, step0)
+    model: torch.nn.Module = net
+    if ctx.distributed:
+        model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
     ckpt = out / "checkpoint.pt"
     model.train()
     t0 = time.perf_counter()
     bar = None
-    if progress:
+    if progress and ctx.is_main:
         from tqdm import tqdm
         bar = tqdm(total=cfg.steps, initial=step0, desc=f"train semantic4d ({variant_of(cfg)})", unit="step")
+    adapter = cfg.model.use_adapter
     for step in range(step0 + 1, cfg.steps + 1):
-        q, pair = sampler.sample()
-        batch = collate([pair])
-        F_i = F_j = None
-        if feats is not None:
-            F_i, F_j = feats.pair(q, batch)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            o = model(batch["img_i"], batch["img_j"], F_i if cfg.model.use_adapter else None,
-                      F_j if cfg.model.use_adapter else None)
-        o.X_track, o.X_recon = o.X_track.float(), o.X_recon.float()
-        o.conf_track, o.conf_recon = o.conf_track.float(), o.conf_recon.float()
-        terms = pair_loss(o, batch, cfg.loss, F_i, F_j)
+        pairs = [sampler.sample() for _ in range(cfg.batch)]  # the same global batch on every rank
+        local = shard(pairs, ctx)
         opt.zero_grad(set_to_none=True)
-        terms.total.backward()
-        gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+        sums: dict[str, float] = {}
+        for k, (q, pair) in enumerate(local):
+            batch = to_device(collate([pair]), dev)
+            F_i = F_j = None
+            if feats is not None:
+                F_i, F_j = feats.pair(q, batch)
+            last = k == len(local) - 1
+            with contextlib.nullcontext() if last or not ctx.distributed else model.no_sync():
+                with autocast(dev, cfg.bf16):
+                    o = model(batch["img_i"], batch["img_j"], F_i if adapter else None, F_j if adapter else None)
+                o.X_track, o.X_recon = o.X_track.float(), o.X_recon.float()
+                o.conf_track, o.conf_recon = o.conf_track.float(), o.conf_recon.float()
+                terms = pair_loss(o, batch, cfg.loss, F_i, F_j)
+                (terms.total / len(local)).backward()
+            for name, v in terms.as_dict().items():
+                sums[name] = sums.get(name, 0.0) + v / len(local)
+        d = mean_over_ranks(sums, ctx)
+        gnorm = float(torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip))
         lr = scheduled_lr(cfg.lr_schedule, step, cfg.steps, cfg.lr, cfg.lr_final_scale)
         for g in opt.param_groups:
             g["lr"] = lr
         opt.step()
-        d = terms.as_dict()
         if step % cfg.log_every == 0 or step == cfg.steps:
+            wall = wall0 + time.perf_counter() - t0
             rows.append({"step": step, **{k: round(v, 6) for k, v in d.items()}, "lr": round(lr, 9),
-                         "grad_norm": round(gnorm, 4),
-                         "wall_s": round(wall0 + time.perf_counter() - t0, 2)})
+                         "grad_norm": round(gnorm, 4), "wall_s": round(wall, 2),
+                         "pairs_per_s": round((step - step0) * cfg.batch / max(wall - wall0, 1e-9), 3)})
         if on_step is not None:
             on_step(step, d)
         if bar is not None:
@@ -253,13 +295,17 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
             bar.set_postfix(loss=f"{d['loss']:.3f}", track=f"{d['track']:.3f}", recon=f"{d['recon']:.3f}",
                             sem=f"{d['sem']:.3f}")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            save_checkpoint(ckpt, model, opt, cfg, step, sampler.rng.bit_generator.state,
-                            wall0 + time.perf_counter() - t0)
-            write_metrics(out, rows, cfg)
+            if ctx.is_main:
+                save_checkpoint(ckpt, net, opt, cfg, step, sampler.rng.bit_generator.state,
+                                wall0 + time.perf_counter() - t0)
+                write_metrics(out, rows, cfg)
+            barrier(ctx)
     if bar is not None:
         bar.close()
-    write_metrics(out, rows, cfg)
-    return TrainResult(ckpt, rows, wall0 + time.perf_counter() - t0, model.parameter_counts())
+    if ctx.is_main:
+        write_metrics(out, rows, cfg)
+    barrier(ctx)
+    return TrainResult(ckpt, rows, wall0 + time.perf_counter() - t0, net.parameter_counts())
 
 
 def write_metrics(out: Path, rows: list[dict], cfg: TrainConfig) -> None:

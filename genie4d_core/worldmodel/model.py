@@ -144,9 +144,13 @@ class StateEncoder(nn.Module):
         c = p.mean(dim=1)  # (B', 3)
         f = self.point(p - c[:, None])  # (B', n, 2h)
         g = torch.cat([f.max(dim=1).values, f.mean(dim=1)], dim=1)  # (B', 4h)
-        shape = self.shape(g).reshape(len(p), self.cfg.n_shape_tokens, self.cfg.token_dim)
+        shape = self.shape(g).reshape(-1, self.cfg.n_shape_tokens, self.cfg.token_dim)
         pose = self.pose(torch.cat([c / self.cfg.pose_scale_m, g], dim=1))[:, None]
-        z = self.norm(torch.cat([pose, shape], dim=1).flatten(1))
+        x = torch.cat([pose, shape], dim=1).flatten(1)
+        if self.norm.training:
+            z = self.norm(x)
+        else:  # the running statistics, written out: what BatchNorm1d does in eval mode, and exportable to ONNX
+            z = (x - self.norm.running_mean) * torch.rsqrt(self.norm.running_var + self.norm.eps)
         return z.reshape(*lead, self.cfg.n_tokens, self.cfg.token_dim)
 
 
@@ -263,7 +267,7 @@ class SpaceTimeBlock(nn.Module):
         x = x + g * self.space(hs, hs, hs, need_weights=False)[0].reshape(B, C, T, w)
         h, g = self.n2(x, cond)
         ht = h.transpose(1, 2).reshape(B * T, C, w)
-        mask = torch.triu(torch.ones(C, C, dtype=torch.bool), diagonal=1)
+        mask = torch.triu(torch.ones(C, C, dtype=torch.bool, device=x.device), diagonal=1)
         at = self.time(ht, ht, ht, attn_mask=mask, need_weights=False)[0]
         x = x + g * at.reshape(B, T, C, w).transpose(1, 2)
         h, g = self.n3(x, cond)
@@ -307,7 +311,7 @@ class PointDecoder(nn.Module):
         """-> (points (B, P, 3), centroid (B, 3)) [m, relative to the anchor]."""
         o = self.net(z.flatten(1))
         c = o[:, :3] * self.cfg.pose_scale_m
-        local = o[:, 3:].reshape(len(z), self.cfg.decoder_points, 3)
+        local = o[:, 3:].reshape(-1, self.cfg.decoder_points, 3)
         local = local - local.mean(dim=1, keepdim=True)
         return c[:, None] + local, c
 

@@ -26,7 +26,7 @@ def sigreg(z: torch.Tensor, n_projections: int = 1024, knots: int = 17, t_max: f
     if z.shape[0] < 2:
         raise ConfigError("sigreg: need at least 2 samples in the batch")
     d = z.shape[1]
-    u = torch.randn(d, n_projections, generator=generator, dtype=z.dtype, device=z.device)
+    u = torch.randn(d, n_projections, generator=generator, dtype=z.dtype).to(z.device)  # drawn on the CPU generator
     u = u / u.norm(dim=0, keepdim=True)
     x = z @ u  # (B, P)
     t = torch.linspace(0.0, t_max, knots, dtype=z.dtype, device=z.device)  # (K,)

@@ -130,7 +130,7 @@ def window_losses(model: WorldModel, points: torch.Tensor, cfg: TrainConfig,
     vq = model.lam(zt, zn, motion if model.cfg.lam_motion else None)
     ctx = torch.stack([z[:, j - 1:j + 1] for j in range(1, L - 1)], dim=1).flatten(0, 1)  # (B(L-2), 2, T, d)
     if model.training and cfg.context_dropout > 0:
-        drop = torch.rand(len(ctx), generator=generator) < cfg.context_dropout
+        drop = (torch.rand(len(ctx), generator=generator) < cfg.context_dropout).to(ctx.device)
         ctx = torch.cat([torch.where(drop[:, None, None], ctx[:, 1], ctx[:, 0])[:, None], ctx[:, 1:]], dim=1)
     pred = model.predictor(ctx[:, -model.cfg.context:], vq.quantized)
     l_pred = (pred - zn.detach()).pow(2).mean()

@@ -79,8 +79,8 @@ class VectorQuantizer(nn.Module):
         dead = torch.nonzero(self.usage < self.dead_fraction / self.n_codes).flatten().tolist()
         if not dead:
             return []
-        pick = torch.randint(0, len(x), (len(dead),), generator=generator)
-        noise = 0.01 * x.std() * torch.randn(len(dead), self.dim, generator=generator)
+        pick = torch.randint(0, len(x), (len(dead),), generator=generator).to(x.device)  # the CPU generator's draws
+        noise = 0.01 * x.std() * torch.randn(len(dead), self.dim, generator=generator).to(x.device)
         self.codebook.data[dead] = x[pick] + noise
         self.usage[dead] = 1.0 / self.n_codes
         self.restarts[dead] += 1

@@ -8,7 +8,7 @@ from collections import defaultdict
 from pathlib import Path
 
 CORE = Path(__file__).resolve().parents[2] / "genie4d_core"
-BASE = {"<root>", "types", "errors", "envinfo", "blas", "lr_schedule", "geometry", "config", "io", "eval"}
+BASE = {"<root>", "types", "errors", "envinfo", "blas", "lr_schedule", "compute", "geometry", "config", "io", "eval"}
 TOP = {"benchmark": {"cli"}, "cli": set()}
 """Package -> the packages allowed to import it (besides itself)."""
 

@@ -1,0 +1,420 @@
+"""``genie4d export``'s folder: the graphs of one model (``graphs``), ``manifest.json`` (the checkpoint and its
+SHA-256, the opset, the fixed image size, every graph's inputs and outputs) and ``parity.json`` (ONNX Runtime
+against torch on held-out inputs: ``max_abs_diff``, ``mean_abs_diff`` and the latency of both at batch 1); and its
+loading by the runners (``load_bundle``, :class:`Semantic4DOnnx`, :class:`OrtDenoiser`, ``use_onnx_world_model``).
+Held-out inputs come from synthetic seed 1000 and up, which no training run uses."""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from genie4d_core.errors import ConfigError
+from genie4d_core.export.graphs import refiner_graphs, semantic4d_graphs, world_model_graphs
+from genie4d_core.export.onnx_graph import OPSET, GraphSpec, OrtGraph, compare_latency, export_graph, parity
+
+log = logging.getLogger(__name__)
+MODELS = ("semantic4d", "refiner", "world-model")
+FORMAT = "genie4d-onnx-1"
+HELD_OUT_SEED = 1000
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_bundle(model: str, specs: list[GraphSpec], out_dir: str | Path, sources: dict[str, str],
+                 image_hw: tuple[int, int] | None, opset: int = OPSET) -> dict:
+    """Export every spec to OUT and write OUT/manifest.json; returns the manifest. ``sources``: role -> checkpoint
+    path (their SHA-256 is recorded so that a runner refuses graphs of another checkpoint)."""
+    out = Path(out_dir)
+    graphs = {}
+    for spec in specs:
+        path = export_graph(spec, out, opset)
+        graphs[spec.name] = {"file": path.name,
+                             "inputs": {n: list(t.shape[1:]) for n, t in zip(spec.input_names, spec.example,
+                                                                            strict=True)},
+                             "outputs": list(spec.output_names)}
+    import onnx
+    import onnxruntime
+
+    manifest = {"format": FORMAT, "model": model, "opset": opset, "batch": "dynamic",
+                "image_hw": list(image_hw) if image_hw else None,
+                "checkpoints": {role: {"path": str(p), "sha256": file_sha256(p)} for role, p in sources.items()},
+                "graphs": graphs, "torch": torch.__version__, "onnx": onnx.__version__,
+                "onnxruntime": onnxruntime.__version__}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return manifest
+
+
+def load_bundle(folder: str | Path, model: str, sources: dict[str, str | Path] | None = None,
+                image_hw: tuple[int, int] | None = None, threads: int = 1) -> dict[str, OrtGraph]:
+    """The graphs of an exported folder as :class:`OrtGraph` by name. ConfigError when it is not an export of
+    ``model``, was exported from other checkpoints than ``sources`` (role -> path), or for another image size."""
+    d = Path(folder)
+    mpath = d / "manifest.json"
+    if not mpath.is_file():
+        raise ConfigError(f"onnx_dir {d}: no manifest.json (write one with genie4d export --model {model})")
+    try:
+        m = json.loads(mpath.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"onnx_dir {d}: unreadable manifest.json: {exc}") from None
+    if m.get("format") != FORMAT or m.get("model") != model:
+        raise ConfigError(f"onnx_dir {d}: an export of {m.get('model')!r} ({m.get('format')}), not of {model!r}")
+    for role, p in (sources or {}).items():
+        want = m.get("checkpoints", {}).get(role, {}).get("sha256")
+        if want != file_sha256(p):
+            raise ConfigError(f"onnx_dir {d}: exported from another {role} checkpoint than {p}; re-export with "
+                              f"genie4d export --model {model}")
+    if image_hw is not None and m.get("image_hw") and tuple(m["image_hw"]) != tuple(image_hw):
+        raise ConfigError(f"onnx_dir {d}: exported for {m['image_hw'][1]}x{m['image_hw'][0]} images, the input is "
+                          f"{image_hw[1]}x{image_hw[0]}; re-export with --height {image_hw[0]} --width {image_hw[1]}")
+    graphs = {}
+    for name, g in m["graphs"].items():
+        path = d / g["file"]
+        if not path.is_file():
+            raise ConfigError(f"onnx_dir {d}: {g['file']} is missing")
+        graphs[name] = OrtGraph(path, threads)
+    return graphs
+
+
+def check_bundle(specs: list[GraphSpec], graphs: dict[str, OrtGraph], held_out: dict[str, list[tuple]],
+                 repeats: int = 20) -> dict[str, dict]:
+    """Parity of every graph on its held-out input sets and the latency of both backends at batch 1."""
+    report = {}
+    for spec in specs:
+        sets = held_out.get(spec.name) or [spec.example]
+        row = parity(spec, graphs[spec.name], sets)
+        one = next((s for s in sets if s[0].shape[0] == 1), spec.example)
+        row.update(compare_latency(spec, graphs[spec.name], one, repeats))
+        report[spec.name] = row
+    return report
+
+
+# --- semantic 4D -----------------------------------------------------------------------------------------------------
+def held_out_images(preset: str, resolution_scale: float, multiple: int, hw: tuple[int, int] | None,
+                    n: int = 4) -> torch.Tensor:
+    """[n, 3, H, W] frames of held-out synthetic sequence HELD_OUT_SEED (resized to ``hw`` when given)."""
+    from genie4d_core.semantic4d.data import SequenceFrames
+
+    seq = SequenceFrames(preset, HELD_OUT_SEED, 1.0, resolution_scale, multiple=multiple)
+    step = max(1, seq.n_frames // n)
+    img = torch.stack([torch.from_numpy(seq.frame(k * step)["image"]) for k in range(n)])
+    if hw is not None and tuple(img.shape[-2:]) != tuple(hw):
+        img = nn.functional.interpolate(img, size=hw, mode="bilinear", align_corners=False).clamp(0, 1)
+    return img
+
+
+def _semantic4d_sets(specs: list[GraphSpec], images: torch.Tensor) -> dict[str, list[tuple]]:
+    """Held-out input sets for each semantic-4D graph: batches of 1 and 2 built from ``images`` through the torch
+    pieces (each graph sees the inputs its predecessor gives it)."""
+    by = {s.name: s for s in specs}
+    sets: dict[str, list[tuple]] = {}
+    batches = [images[:1], images[1:3]]
+    sems = [by["semantic_encoder"].run_torch((b,))[0] if "semantic_encoder" in by else None for b in batches]
+    if "semantic_encoder" in by:
+        sets["semantic_encoder"] = [(b,) for b in batches]
+    tok_sets = [(b, s) if s is not None and len(by["frame_tokens"].input_names) == 2 else (b,)
+                for b, s in zip(batches, sems, strict=True)]
+    sets["frame_tokens"] = tok_sets
+    toks = [by["frame_tokens"].run_torch(ts)[0] for ts in tok_sets]
+    other = [by["frame_tokens"].run_torch(((images[3:4] if len(b) == 1 else images[2:4]),
+                                           *ts[1:]))[0] for b, ts in zip(batches, tok_sets, strict=True)]
+    n_dec = len(by["pair_decoder"].input_names)
+    sets["pair_decoder"] = [(t, o, b, b)[:n_dec] for t, o, b in zip(toks, other, batches, strict=True)]
+    n_bb = len(by["backbone"].input_names)
+    sets["backbone"] = [(b, b.flip(0), s, s.flip(0))[:n_bb] if s is not None else (b, b.flip(0))
+                        for b, s in zip(batches, sems, strict=True)]
+    if "label_probe" in by:
+        sets["label_probe"] = [(s, b) for b, s in zip(batches, sems, strict=True)]
+    return sets
+
+
+def semantic4d_specs(model: nn.Module, encoder: nn.Module | None, probe: nn.Module | None,
+                     image_hw: tuple[int, int]) -> list[GraphSpec]:
+    return semantic4d_graphs(model, encoder, probe, torch.rand(1, 3, *image_hw))
+
+
+class Semantic4DOnnx:
+    """The pieces :class:`~genie4d_core.semantic4d.infer.Semantic4DRunner` calls, run in ONNX Runtime."""
+
+    def __init__(self, graphs: dict[str, OrtGraph]) -> None:
+        self.graphs = graphs
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:
+        return self.graphs["semantic_encoder"](image)
+
+    def tokens(self, image: torch.Tensor, sem: torch.Tensor | None) -> torch.Tensor:
+        g = self.graphs["frame_tokens"]
+        return g(image, sem) if len(g.input_names) == 2 else g(image)
+
+    def decode(self, ti: torch.Tensor, tj: torch.Tensor, img_i: torch.Tensor, img_j: torch.Tensor):
+        from genie4d_core.semantic4d.model import PairOutput
+
+        g = self.graphs["pair_decoder"]
+        out = g(ti, tj, img_i, img_j) if len(g.input_names) == 4 else g(ti, tj)
+        return PairOutput(*out)
+
+    def probe_logits(self, sem: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        return self.graphs["label_probe"](sem, image)
+
+
+class OrtDenoiser:
+    """A refiner's denoiser with ``condition`` and the step in ONNX Runtime; the state's (un)patching and the DDIM
+    loop stay the torch net's."""
+
+    def __init__(self, net: nn.Module, graphs: dict[str, OrtGraph]) -> None:
+        self.torch_net, self.graphs = net, graphs
+
+    def condition(self, xc_n: torch.Tensor, F_i: torch.Tensor, F_j: torch.Tensor):
+        from genie4d_core.semantic4d.refiner import Conditioning
+
+        return Conditioning(*self.graphs["refiner_condition"](xc_n, F_i, F_j))
+
+    def __call__(self, z: torch.Tensor, t: torch.Tensor, cond) -> torch.Tensor:
+        return self.graphs["refiner_denoise"](z, t, cond.c0, cond.c1, cond.film1, cond.film0)
+
+    def __getattr__(self, name: str):  # state_shape, state_maps, cfg, ... of the torch net
+        return getattr(self.torch_net, name)
+
+
+def refiner_specs(refiner, out, fused_i: torch.Tensor, fused_j: torch.Tensor) -> list[GraphSpec]:
+    """Refiner graphs for one backbone output ``out`` (PairOutput, batch 1) and the frames' fused tokens."""
+    from genie4d_core.semantic4d.refiner import pointmap_scale, tokens_to_grid
+
+    H, W = out.X_track.shape[-2:]
+    xc = torch.cat([out.X_track, out.X_recon], dim=1).float()
+    return refiner_graphs(refiner.net, xc / pointmap_scale(xc), tokens_to_grid(fused_i.float(), H, W),
+                          tokens_to_grid(fused_j.float(), H, W))
+
+
+def _refiner_sets(specs: list[GraphSpec], model: nn.Module, sem_fn, images: torch.Tensor) -> dict[str, list[tuple]]:
+    from genie4d_core.semantic4d.refiner import pointmap_scale, tokens_to_grid
+
+    by = {s.name: s for s in specs}
+    sets: dict[str, list[tuple]] = {"refiner_condition": [], "refiner_denoise": []}
+    gen = torch.Generator().manual_seed(HELD_OUT_SEED)
+    for a, b in ((images[:1], images[3:4]), (images[:2], images[2:4])):
+        with torch.no_grad():
+            o = model(a, b, sem_fn(a), sem_fn(b))
+        H, W = o.X_track.shape[-2:]
+        xc = torch.cat([o.X_track, o.X_recon], dim=1)
+        ins = (xc / pointmap_scale(xc), tokens_to_grid(o.F_fused_i, H, W), tokens_to_grid(o.F_fused_j, H, W))
+        sets["refiner_condition"].append(ins)
+        cond = by["refiner_condition"].run_torch(ins)
+        z = torch.randn(by["refiner_denoise"].example[0].shape[1:], generator=gen).expand(len(a), -1, -1, -1)
+        t = torch.full((len(a),), 300, dtype=torch.long)
+        sets["refiner_denoise"].append((z.contiguous(), t, *cond))
+    return sets
+
+
+# --- world model -----------------------------------------------------------------------------------------------------
+class _LeadingDims(nn.Module):
+    """A graph over [B, ...] called with any leading dims, like ``StateEncoder`` ([..., n, 3] -> [..., T, d])."""
+
+    def __init__(self, graph: OrtGraph, trailing_in: int) -> None:
+        super().__init__()
+        self.graph, self.trailing_in = graph, trailing_in
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[: x.ndim - self.trailing_in]
+        y = self.graph(x.reshape(-1, *x.shape[x.ndim - self.trailing_in:]))
+        return y.reshape(*lead, *y.shape[1:])
+
+
+def use_onnx_world_model(model: nn.Module, graphs: dict[str, OrtGraph]) -> nn.Module:
+    """``model`` with its encoder, latent-action MLP, predictor and decoder replaced by the exported graphs (the
+    codebook and the glue between the pieces stay the torch model's)."""
+    model.encoder = _LeadingDims(graphs["state_encoder"], 2)
+    model.lam.net = graphs["latent_action"]
+    model.predictor = graphs["predictor"]
+    model.decoder = graphs["point_decoder"]
+    return model
+
+
+def world_model_specs(model: nn.Module, n_points: int) -> list[GraphSpec]:
+    specs = world_model_graphs(model, torch.randn(2, n_points, 3))
+    return [_lam_net_spec(model, specs[0].example[0]) if s.name == "latent_action" else s for s in specs]
+
+
+def _lam_net_spec(model: nn.Module, points: torch.Tensor) -> GraphSpec:
+    """The latent-action MLP (``lam.net``) with the input ``lam.encode`` gives it (latents and motion features)."""
+    from genie4d_core.export.graphs import _Call
+    from genie4d_core.worldmodel.model import pair_motion
+
+    with torch.no_grad():
+        z = model.encoder(points)
+        motion = pair_motion(points[:-1], points[1:]) if model.cfg.lam_motion else None
+        seen, _ = _inputs_of(model.lam.net, partial(model.lam.encode, z[:-1], z[1:], motion))
+    return GraphSpec("latent_action", _Call(model.lam.net, "forward"), (seen[0],), ("features",), ("action",))
+
+
+def _inputs_of(module: nn.Module, call) -> tuple[list[torch.Tensor], object]:
+    """(the first positional inputs ``module`` receives while ``call()`` runs, what ``call()`` returns)."""
+    seen: list[torch.Tensor] = []
+    h = module.register_forward_pre_hook(lambda _m, args: seen.append(args[0]))
+    try:
+        result = call()
+    finally:
+        h.remove()
+    return seen, result
+
+
+def _world_model_sets(specs: list[GraphSpec], model: nn.Module, cfg) -> dict[str, list[tuple]]:
+    from genie4d_core.worldmodel.data import DataConfig, WindowSampler, build_dataset
+    from genie4d_core.worldmodel.model import pair_motion
+
+    data = DataConfig(seeds=(HELD_OUT_SEED,), duration_s=6.0, n_points=cfg.data.n_points)
+    trajs = build_dataset(data)
+    if not trajs:
+        raise ConfigError(f"held-out scene {HELD_OUT_SEED} has no moving object to draw world-model inputs from")
+    sampler = WindowSampler(trajs, cfg.window, seed=HELD_OUT_SEED, augment=None, **cfg.model.frame_kwargs())
+    pts = torch.from_numpy(sampler.sample(2)["points"])  # (2, L, n, 3)
+    sets: dict[str, list[tuple]] = {k: [] for k in ("state_encoder", "latent_action", "predictor", "point_decoder")}
+    C = model.cfg.context
+    for b in (1, 2):
+        p = pts[:b]
+        with torch.no_grad():
+            z = model.encoder(p)  # (b, L, T, d)
+            motion = pair_motion(p[:, 1], p[:, 2]) if model.cfg.lam_motion else None
+            seen, vq = _inputs_of(model.lam.net, partial(model.lam, z[:, 1], z[:, 2], motion))
+        sets["state_encoder"].append((p[:, 0].contiguous(),))
+        sets["latent_action"].append((seen[0],))
+        sets["predictor"].append((z[:, 2 - C + 1:3].contiguous() if C <= 3 else torch.stack([z[:, 0]] * C, 1),
+                                  vq.quantized.detach()))
+        sets["point_decoder"].append((z[:, 2].contiguous(),))
+    return sets
+
+
+# --- the command -----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ExportRequest:
+    """What ``genie4d export`` was asked for."""
+
+    model: str
+    out_dir: str
+    checkpoint: str | None = None
+    """semantic4d: the pairwise model (default the shipped one); refiner: the refiner checkpoint (default the
+    shipped one); world-model: the world model (default the shipped one)."""
+    labels: str | None = None
+    """semantic4d: the label probe (default the shipped one; 'none' = no probe graph)."""
+    backbone: str | None = None
+    """refiner: its backbone (default the shipped adapter_semloss.pt)."""
+    height: int | None = None
+    width: int | None = None
+    """semantic4d / refiner: the fixed input size (default the model's training size)."""
+    opset: int = OPSET
+    repeats: int = 20
+    """Latency runs per backend and graph."""
+    threads: int = 1
+    """Intra-op threads of both torch and ONNX Runtime in the latency comparison (the nodes run 1)."""
+
+
+def export_model(req: ExportRequest) -> dict:
+    """Export, check, compare; writes OUT/{*.onnx, manifest.json, parity.json}; returns the parity report."""
+    if req.model not in MODELS:
+        raise ConfigError(f"--model {req.model!r}: expected one of {', '.join(MODELS)}")
+    torch.set_num_threads(max(1, req.threads))
+    out = Path(req.out_dir)
+    if req.model == "world-model":
+        from genie4d_core.worldmodel.evaluate import DEFAULT_CHECKPOINT
+        from genie4d_core.worldmodel.train import load_checkpoint
+
+        ck = req.checkpoint or str(DEFAULT_CHECKPOINT)
+        model, cfg, _ = load_checkpoint(ck)
+        specs = world_model_specs(model, cfg.data.n_points)
+        held = _world_model_sets(specs, model, cfg)
+        sources, hw = {"world_model": ck}, None
+    else:
+        s4 = _load_semantic4d(req)
+        model, encoder, probe, hw = s4["model"], s4["encoder"], s4["probe"], s4["hw"]
+        images = held_out_images(s4["preset"], s4["scale"], model.cfg.patch_size, hw)
+        hw = tuple(images.shape[-2:])
+        if req.model == "semantic4d":
+            specs = semantic4d_specs(model, encoder, probe, hw)
+            held = _semantic4d_sets(specs, images)
+            sources = {"semantic4d": s4["checkpoint"]}
+            if probe is not None:
+                sources["labels"] = s4["labels"]
+        else:
+            from genie4d_core.semantic4d.refiner import load_refiner
+
+            refiner = load_refiner(req.checkpoint)
+            if refiner is None:
+                raise ConfigError("no refiner checkpoint is installed; pass --checkpoint")
+            refiner.check_backbone(model)
+
+            def sem_fn(x: torch.Tensor) -> torch.Tensor | None:
+                return encoder.encode(x) if encoder is not None and model.cfg.use_adapter else None
+
+            with torch.no_grad():
+                o = model(images[:1], images[3:4], sem_fn(images[:1]), sem_fn(images[3:4]))
+            specs = refiner_specs(refiner, o, o.F_fused_i, o.F_fused_j)
+            held = _refiner_sets(specs, model, sem_fn, images)
+            sources = {"refiner": str(refiner.path), "semantic4d": s4["checkpoint"]}
+    log.info("exporting %d graph(s) of %s to %s", len(specs), req.model, out)
+    manifest = write_bundle(req.model, specs, out, sources, hw, req.opset)
+    graphs = load_bundle(out, req.model, threads=req.threads)
+    report = {"model": req.model, "image_hw": manifest["image_hw"], "opset": req.opset, "threads": req.threads,
+              "held_out_seed": HELD_OUT_SEED, "graphs": check_bundle(specs, graphs, held, req.repeats)}
+    diffs = [g["max_abs_diff"] for g in report["graphs"].values()]
+    report["max_abs_diff"] = float(max(diffs))
+    (out / "parity.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def _load_semantic4d(req: ExportRequest) -> dict:
+    from genie4d_core.semantic4d.encoders import build_encoder
+    from genie4d_core.semantic4d.infer import DEFAULT_CHECKPOINT
+    from genie4d_core.semantic4d.labels import DEFAULT_CHECKPOINT as LABELS
+    from genie4d_core.semantic4d.labels import load_probe
+    from genie4d_core.semantic4d.train import load_checkpoint
+
+    ck = (req.backbone if req.model == "refiner" else req.checkpoint) or str(DEFAULT_CHECKPOINT)
+    model, tcfg, _ = load_checkpoint(ck)
+    probe, labels = None, None
+    if req.model == "semantic4d" and (req.labels or "") != "none":
+        labels = req.labels or str(LABELS)
+        probe, _, _ = load_probe(labels)
+    encoder = None
+    if model.cfg.use_adapter or probe is not None:
+        enc_cfg = tcfg.encoder if model.cfg.use_adapter else probe.cfg.encoder
+        if probe is not None and probe.cfg.encoder != enc_cfg:
+            raise ConfigError(f"label probe reads encoder {probe.cfg.encoder} but the model uses {enc_cfg}")
+        encoder = build_encoder(enc_cfg)
+    hw = None
+    if req.height is not None or req.width is not None:
+        if req.height is None or req.width is None:
+            raise ConfigError("--height and --width go together")
+        p = model.cfg.patch_size
+        if req.height % p or req.width % p or req.height < p or req.width < p:
+            raise ConfigError(f"--height/--width must be positive multiples of the patch size {p}")
+        hw = (req.height, req.width)
+    return {"model": model, "encoder": encoder, "probe": probe, "hw": hw, "checkpoint": ck, "labels": labels,
+            "preset": tcfg.data.preset, "scale": tcfg.data.resolution_scale}
+
+
+def export_for_runner(model: nn.Module, encoder: nn.Module | None, probe: nn.Module | None, refiner,
+                      image_hw: tuple[int, int], out_dir: Path, sources: dict[str, str]) -> None:
+    """Export what a semantic-4D runner loaded (backbone, encoder, probe and, when present, the refiner's graphs
+    into OUT/refiner) for one image size: the runner's cache when no ``onnx_dir`` is given."""
+    specs = semantic4d_specs(model, encoder, probe, image_hw)
+    write_bundle("semantic4d", specs, out_dir, {k: v for k, v in sources.items() if k != "refiner"}, image_hw)
+    if refiner is not None:
+        img = torch.rand(1, 3, *image_hw)
+        sem = encoder.encode(img) if encoder is not None and model.cfg.use_adapter else None
+        with torch.no_grad():
+            o = model(img, img, sem, sem)
+        write_bundle("refiner", refiner_specs(refiner, o, o.F_fused_i, o.F_fused_j), out_dir / "refiner",
+                     {k: v for k, v in sources.items() if k in ("refiner", "semantic4d")}, image_hw)
+
