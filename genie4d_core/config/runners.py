@@ -36,7 +36,16 @@ class RunnerConfig:
     prior_depth_m: float = setting(3.0, unit="m", min=0.1, max=1000.0)
     """Median scene depth assumed before any depth / VIO-baseline scale exists."""
     threads: int = setting(1, min=1, max=64)
-    """torch intra-op threads."""
+    """torch (or ONNX Runtime) intra-op threads."""
+    backend: str = setting("torch", choices=("torch", "onnxruntime"))
+    """Where the networks run: ``torch``, or ``onnxruntime`` (CPU execution provider) on graphs exported from the
+    very checkpoints loaded here (``genie4d export``)."""
+    onnx_dir: str = setting("")
+    """backend onnxruntime: a ``genie4d export --model semantic4d`` folder (with the refiner's graphs in
+    ``refiner/`` when a refiner runs); empty = export the loaded checkpoints at the first keyframe of each image
+    size into the cache (``$XDG_CACHE_HOME/genie4d/onnx``)."""
+    device: str = setting("cpu", choices=("cpu", "cuda", "auto"))
+    """backend torch: ``cpu``, ``cuda`` or ``auto`` (CUDA when available)."""
 
     def validate(self) -> RunnerConfig:
         """Self, or a ConfigError naming the first setting out of range (for configs built in code)."""
@@ -47,7 +56,11 @@ class RunnerConfig:
                   (self.max_width >= 16, "max_width must be >= 16"),
                   (0.0 <= self.min_track_confidence < 1.0, "min_track_confidence must be in [0, 1)"),
                   (self.min_baseline_m > 0, "min_baseline_m must be > 0"),
-                  (self.prior_depth_m > 0, "prior_depth_m must be > 0"), (self.threads >= 1, "threads >= 1")]
+                  (self.prior_depth_m > 0, "prior_depth_m must be > 0"), (self.threads >= 1, "threads >= 1"),
+                  (self.backend in ("torch", "onnxruntime"), f"backend {self.backend!r}: torch or onnxruntime"),
+                  (self.backend == "torch" or self.device == "cpu",
+                   f"device {self.device!r}: the onnxruntime backend runs on the CPU (device cpu)"),
+                  (self.backend == "onnxruntime" or not self.onnx_dir, "onnx_dir is read by backend onnxruntime only")]
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(f"semantic4d runner: {msg}")

@@ -57,6 +57,18 @@ def write_bundle(model: str, specs: list[GraphSpec], out_dir: str | Path, source
     return manifest
 
 
+def cache_dir(sources: dict[str, str], image_hw: tuple[int, int] | None) -> Path:
+    """Where a runner keeps the graphs it exported itself: $XDG_CACHE_HOME/genie4d/onnx/<the checkpoints'
+    hash>/<W>x<H> (a different checkpoint or size gets its own folder)."""
+    import os
+
+    h = hashlib.sha256()
+    for role in sorted(sources):
+        h.update(f"{role}={file_sha256(sources[role])};".encode())
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "genie4d" / "onnx"
+    return base / h.hexdigest()[:16] / (f"{image_hw[1]}x{image_hw[0]}" if image_hw else "any")
+
+
 def load_bundle(folder: str | Path, model: str, sources: dict[str, str | Path] | None = None,
                 image_hw: tuple[int, int] | None = None, threads: int = 1) -> dict[str, OrtGraph]:
     """The graphs of an exported folder as :class:`OrtGraph` by name. ConfigError when it is not an export of
@@ -375,9 +387,9 @@ def export_model(req: ExportRequest) -> dict:
 
 def _load_semantic4d(req: ExportRequest) -> dict:
     from genie4d_core.semantic4d.encoders import build_encoder
-    from genie4d_core.semantic4d.infer import DEFAULT_CHECKPOINT
     from genie4d_core.semantic4d.labels import DEFAULT_CHECKPOINT as LABELS
     from genie4d_core.semantic4d.labels import load_probe
+    from genie4d_core.semantic4d.refiner_train import DEFAULT_BACKBONE as DEFAULT_CHECKPOINT
     from genie4d_core.semantic4d.train import load_checkpoint
 
     ck = (req.backbone if req.model == "refiner" else req.checkpoint) or str(DEFAULT_CHECKPOINT)

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -254,19 +254,25 @@ class Semantic4DRunner:
     """Keyframes in, :class:`Points4D` out (see the module docstring). Not thread-safe: one caller at a time."""
 
     def __init__(self, cfg: RunnerConfig | None = None) -> None:
+        from genie4d_core.compute.device import resolve_device
         from genie4d_core.semantic4d.encoders import build_encoder
+        from genie4d_core.semantic4d.labels import DEFAULT_CHECKPOINT as LABELS_CHECKPOINT
         from genie4d_core.semantic4d.labels import class_names, load_probe
         from genie4d_core.semantic4d.train import load_checkpoint
 
         self.cfg = (cfg or RunnerConfig()).validate()
         torch.set_num_threads(self.cfg.threads)
-        self.model, self.train_cfg, _ = load_checkpoint(self.cfg.checkpoint or DEFAULT_CHECKPOINT)
+        self.device = resolve_device(self.cfg.device)
+        self.checkpoint = str(self.cfg.checkpoint or DEFAULT_CHECKPOINT)
+        self.model, self.train_cfg, _ = load_checkpoint(self.checkpoint)
         self.patch = self.model.cfg.patch_size
         needs_sem = self.model.cfg.use_adapter
         self.probe = None
         self.label_names = class_names()
+        self.labels_path: str | None = None
         if self.cfg.labels_checkpoint != "none":
             self.probe, self.label_names, _ = load_probe(self.cfg.labels_checkpoint)
+            self.labels_path = str(self.cfg.labels_checkpoint or LABELS_CHECKPOINT)
             needs_sem = True
         self.encoder = None
         if needs_sem:
@@ -283,6 +289,11 @@ class Semantic4DRunner:
                     raise
                 self.refiner, self.refiner_status = None, f"refiner not used: {exc}"
         log.info(self.refiner_status)
+        for net in (self.model, self.encoder, self.probe, self.refiner.net if self.refiner is not None else None):
+            if net is not None:
+                net.to(self.device)
+        self._onnx: dict[tuple[int, int], tuple[object, object]] = {}
+        """backend onnxruntime: image (H, W) -> (Semantic4DOnnx, refiner running its graphs or None)."""
         self.reference: _Reference | None = None
         self.since_anchor = 0
         self.epoch = -1
@@ -290,21 +301,84 @@ class Semantic4DRunner:
         self.counts = {"keyframes": 0, "references": 0, "points": 0, "scale_estimates": 0, "pnp_failures": 0}
 
     # --- model pieces --------------------------------------------------------------------------------------------
+    def _sources(self) -> dict[str, str]:
+        """Checkpoint role -> path of what this runner loaded (recorded in, and checked against, an export)."""
+        src = {"semantic4d": self.checkpoint}
+        if self.probe is not None and self.labels_path is not None:
+            src["labels"] = self.labels_path
+        if self.refiner is not None and self.refiner.path is not None:
+            src["refiner"] = str(self.refiner.path)
+        return src
+
+    def _onnx_for(self, hw: tuple[int, int]) -> tuple[object, object]:
+        """(Semantic4DOnnx, refiner on its graphs or None) for images of size hw (backend onnxruntime)."""
+        if hw in self._onnx:
+            return self._onnx[hw]
+        import copy
+
+        from genie4d_core.export.bundle import OrtDenoiser, Semantic4DOnnx, cache_dir, export_for_runner, load_bundle
+
+        src = self._sources()
+        folder = Path(self.cfg.onnx_dir) if self.cfg.onnx_dir else cache_dir(src, hw)
+        if not self.cfg.onnx_dir and not (folder / "manifest.json").is_file():
+            log.info("exporting the loaded checkpoints to ONNX for %dx%d images: %s", hw[1], hw[0], folder)
+            export_for_runner(self.model, self.encoder, self.probe, self.refiner, hw, folder, src)
+        own = {k: v for k, v in src.items() if k != "refiner"}
+        nets = Semantic4DOnnx(load_bundle(folder, "semantic4d", own, hw, self.cfg.threads))
+        refiner = None
+        if self.refiner is not None:
+            rdir = folder / "refiner"
+            if not (rdir / "manifest.json").is_file():
+                raise ConfigError(f"onnx_dir {folder}: the refiner runs but {rdir} holds no export of it (genie4d "
+                                  f"export --model refiner --out {rdir}), or set refiner:=none")
+            rsrc = {k: v for k, v in src.items() if k in ("refiner", "semantic4d")}
+            refiner = copy.copy(self.refiner)
+            refiner.net = OrtDenoiser(self.refiner.net, load_bundle(rdir, "refiner", rsrc, hw, self.cfg.threads))
+        self._onnx[hw] = (nets, refiner)
+        return nets, refiner
+
     @torch.no_grad()
     def _tokens(self, prep: PreparedImage) -> tuple[torch.Tensor, torch.Tensor | None, int, int]:
-        sem = self.encoder.encode(prep.image) if self.encoder is not None else None
-        tok, h, w = self.model.encode_frame(prep.image)
+        image = prep.image.to(self.device)
+        p = self.patch
+        h, w = image.shape[-2] // p, image.shape[-1] // p
+        if self.cfg.backend == "onnxruntime":
+            nets, _ = self._onnx_for(tuple(image.shape[-2:]))
+            sem = nets.features(image) if self.encoder is not None else None
+            return nets.tokens(image, sem if self.model.cfg.use_adapter else None), sem, h, w
+        sem = self.encoder.encode(image) if self.encoder is not None else None
+        tok, h, w = self.model.encode_frame(image)
         if self.model.cfg.use_adapter:
             tok = self.model.inject(tok, sem)
         return tok, sem, h, w
 
     @torch.no_grad()
+    def _labels(self, sem: torch.Tensor, prep: PreparedImage) -> tuple[torch.Tensor, torch.Tensor]:
+        """(label, probability) [1, H, W] of the reference's pixels, on the CPU."""
+        from genie4d_core.semantic4d.labels import labels_from_logits
+
+        image = prep.image.to(self.device)
+        if self.cfg.backend == "onnxruntime":
+            nets, _ = self._onnx_for(tuple(image.shape[-2:]))
+            return labels_from_logits(nets.probe_logits(sem, image))
+        lab, conf = self.probe.predict(sem, image)
+        return lab.cpu(), conf.cpu()
+
+    @torch.no_grad()
     def _pair(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int, img_i: torch.Tensor,
               img_j: torch.Tensor) -> PairOutput:
-        out = self.model.decode(ti, tj, h, w, img_i, img_j)
-        if self.refiner is not None:
-            out = self.refiner.refine_outputs(out, ti, tj)
-        return out
+        """Both heads for (reference, target), refined when a refiner runs; the head tensors on the CPU."""
+        img_i, img_j = img_i.to(self.device), img_j.to(self.device)
+        refiner = self.refiner
+        if self.cfg.backend == "onnxruntime":
+            nets, refiner = self._onnx_for(tuple(img_i.shape[-2:]))
+            out = nets.decode(ti, tj, img_i, img_j)
+        else:
+            out = self.model.decode(ti, tj, h, w, img_i, img_j)
+        if refiner is not None:
+            out = refiner.refine_outputs(out, ti, tj)
+        return replace(out, X_track=out.X_track.cpu(), conf_track=out.conf_track.cpu(), X_recon=out.X_recon.cpu(),
+                       conf_recon=out.conf_recon.cpu())
 
     def _anchor(self, kf: KeyframeInput, prep: PreparedImage) -> _Reference:
         tok, sem, gh, gw = self._tokens(prep)
@@ -314,7 +388,7 @@ class Semantic4DRunner:
         vv, uu = np.mgrid[stride // 2:h:stride, stride // 2:w:stride]
         sample = (vv * w + uu).ravel()[:per_slice]
         if self.probe is not None:
-            lab, conf = self.probe.predict(sem, prep.image)
+            lab, conf = self._labels(sem, prep)
             label = lab[0].numpy().ravel()[sample].astype(np.uint8)
             label_conf = conf[0].numpy().ravel()[sample].astype(np.float32)
         else:

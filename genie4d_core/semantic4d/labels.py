@@ -104,9 +104,14 @@ class LabelProbe(nn.Module):
     @torch.no_grad()
     def predict(self, feats: torch.Tensor, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(label [B, H, W] int64, probability of that label [B, H, W] float32)."""
-        p = torch.softmax(self.forward(feats, image).float(), dim=1)
-        conf, label = p.max(dim=1)
-        return label, conf
+        return labels_from_logits(self.forward(feats, image))
+
+
+def labels_from_logits(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Class logits [B, n, H, W] -> (label [B, H, W] int64, probability of that label [B, H, W] float32)."""
+    p = torch.softmax(logits.float(), dim=1)
+    conf, label = p.max(dim=1)
+    return label, conf
 
 
 def to_grey_rgb(image: torch.Tensor) -> torch.Tensor:

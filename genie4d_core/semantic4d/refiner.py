@@ -191,18 +191,20 @@ def _ddim_update(sched: Schedule, z_t: torch.Tensor, x0: torch.Tensor, eps: torc
 
 def sample(eps_fn: Callable[[torch.Tensor, int], torch.Tensor], sched: Schedule, shape: tuple[int, ...], K: int,
            eta: float = 0.0, generator: torch.Generator | None = None, clip_x0: float | None = None,
-           z_T: torch.Tensor | None = None, noise_scale: float = 1.0, predicts_x0: bool = False) -> torch.Tensor:
+           z_T: torch.Tensor | None = None, noise_scale: float = 1.0, predicts_x0: bool = False,
+           device: torch.device | None = None) -> torch.Tensor:
     """K-step reverse process from pure noise z_T ~ N(0, noise_scale²·I) (or the given z_T); eps_fn(z_t, t) -> ε̂
-    (same shape), or x̂0 with ``predicts_x0`` (same updates, see ``ddim_step_x0``). Returns x̂0 [shape]."""
+    (same shape), or x̂0 with ``predicts_x0`` (same updates, see ``ddim_step_x0``). Returns x̂0 [shape]. The noise
+    is drawn from ``generator`` on the CPU (the same draws on every device) and moved to ``device``."""
     step = ddim_step_x0 if predicts_x0 else ddim_step
     ts = sample_timesteps(sched.T, check_steps(K))
     if not (noise_scale >= 0.0 and eta >= 0.0):
         raise ConfigError(f"refiner: noise_scale and eta must be >= 0, got {noise_scale} and {eta}")
-    z = noise_scale * torch.randn(shape, generator=generator) if z_T is None else z_T
+    z = (noise_scale * torch.randn(shape, generator=generator)).to(device) if z_T is None else z_T
     x0 = z
     for k, t in enumerate(ts):
         t_prev = ts[k + 1] if k + 1 < len(ts) else -1
-        n = torch.randn(shape, generator=generator) if eta > 0 and t_prev >= 0 else None
+        n = torch.randn(shape, generator=generator).to(device) if eta > 0 and t_prev >= 0 else None
         z, x0 = step(sched, z, eps_fn(z, t), t, t_prev, eta=eta if t_prev >= 0 else 0.0, noise=n, clip_x0=clip_x0)
     return x0
 
@@ -479,11 +481,12 @@ class Refiner:
         B, _, H, W = xc.shape
 
         def x0_fn(z: torch.Tensor, t: int) -> torch.Tensor:
-            return self.net(z, torch.full((B,), t, dtype=torch.long), cond)
+            return self.net(z, torch.full((B,), t, dtype=torch.long, device=xc.device), cond)
 
         x0 = sample(x0_fn, self.schedule, self.net.state_shape(B, H, W), K,
                     eta=self.cfg.eta if eta is None else eta, generator=gen, clip_x0=self.cfg.clip_x0,
-                    noise_scale=self.cfg.init_noise_scale if noise_scale is None else noise_scale, predicts_x0=True)
+                    noise_scale=self.cfg.init_noise_scale if noise_scale is None else noise_scale, predicts_x0=True,
+                    device=xc.device)
         return x0 * (self.cfg.residual_std * s_c)
 
     def refine_outputs(self, out: PairOutput, fused_i: torch.Tensor | None = None,
