@@ -130,7 +130,7 @@ def cmd_train_refiner(args: argparse.Namespace) -> int:
     if net_over:
         cfg = replace(cfg, refiner=replace(cfg.refiner, **net_over))
     res = train_refiner(cfg, args.out, backbone=args.backbone or DEFAULT_BACKBONE, resume=args.resume,
-                        export=args.export, progress=not args.quiet)
+                        export=args.export, progress=not args.quiet, device=args.device)
     last = res.rows[-1] if res.rows else {}
     print(f"checkpoint: {res.checkpoint}  steps: {cfg.steps}  wall: {res.wall_s:.1f} s (+ cache {res.cache_s:.1f} s)  "
           f"parameters: {res.parameters}  last: {last}" + (f"  exported: {res.exported}" if res.exported else ""))
@@ -216,5 +216,6 @@ def register(parser: argparse.ArgumentParser) -> None:
                         "default: the config's, 4; 1 = every pixel)")
     r.add_argument("--ch0", type=int, help="denoiser channels at 1/4 resolution (default: the config's, 16)")
     r.add_argument("--ch1", type=int, help="denoiser channels at 1/8 resolution (default: the config's, 32)")
+    add_device_options(r, distributed=False)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_train_refiner)

@@ -26,7 +26,7 @@ def cmd_train_world_model(args: argparse.Namespace) -> int:
     if args.max_minutes is not None:
         over["max_wall_s"] = 60.0 * args.max_minutes
     cfg = preset_config(args.config, **over)
-    res = train(cfg, args.out, progress=not args.quiet)
+    res = train(cfg, args.out, progress=not args.quiet, device=args.device)
     last = res.rows[-1] if res.rows else {}
     print(f"checkpoint: {res.checkpoint}  wall: {res.wall_s:.1f} s  parameters: {res.parameters['total']}  "
           f"last: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in last.items()))
@@ -82,6 +82,9 @@ def register_train(sub) -> None:
     p.add_argument("--max-minutes", type=float, help="stop (and save) after this much wall time")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, metrics.csv, metrics.json)")
     p.add_argument("--ship", action="store_true", help="also copy the checkpoint to the shipped default")
+    from genie4d_core.cli.train import add_device_options
+
+    add_device_options(p, distributed=False)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_world_model)
 

@@ -198,6 +198,13 @@ class WorldModelSettings:
     """Longest rollout [steps]; longer requests are capped."""
     frame_id: str = setting("odom")
     """Frame of the rollout when no points arrived yet."""
+    backend: str = setting("torch", choices=("torch", "onnxruntime"))
+    """Where the networks run: ``torch``, or ``onnxruntime`` (CPU) on graphs exported from this checkpoint."""
+    onnx_dir: str = setting("")
+    """backend onnxruntime: a ``genie4d export --model world-model`` folder of the checkpoint (empty = export it at
+    start-up into the cache, ``$XDG_CACHE_HOME/genie4d/onnx``)."""
+    device: str = setting("cpu", choices=("cpu", "cuda", "auto"))
+    """backend torch: ``cpu``, ``cuda`` or ``auto`` (CUDA when available)."""
 
 
 NODE_SCHEMAS: dict[str, type] = {"ingest": IngestSettings, "vigs_slam": VigsSlamSettings,

@@ -55,8 +55,9 @@ def export_graph(spec: GraphSpec, out_dir: Path, opset: int = OPSET) -> Path:
     path = out_dir / f"{spec.name}.onnx"
     axes = {n: {0: "batch"} for n in (*spec.input_names, *spec.output_names)} if spec.batch_dynamic else None
     spec.module.eval()
-    with warnings.catch_warnings(), torch.enable_grad():  # under no_grad, attention takes a fast path that has
-        warnings.simplefilter("ignore")                       # no ONNX symbolic (also when the caller is in no_grad)  # TracerWarnings about constant shapes (checked by parity at 2 batch sizes)
+    # not under no_grad (also when the caller is): there, attention takes a fast path with no ONNX symbolic
+    with warnings.catch_warnings(), torch.enable_grad():
+        warnings.simplefilter("ignore")  # TracerWarnings about fixed sizes (parity runs at two batch sizes)
         torch.onnx.export(spec.module, spec.example, str(path), dynamo=False, opset_version=opset,
                           input_names=list(spec.input_names), output_names=list(spec.output_names),
                           dynamic_axes=axes, do_constant_folding=True)

@@ -290,11 +290,18 @@ def export_refiner(src: str | Path, dst: str | Path, **sampling: object) -> Path
 
 def train_refiner(cfg: RefinerTrainConfig, out_dir: str | Path, *, backbone: str | Path | tuple = DEFAULT_BACKBONE,
                   resume: str | Path | None = None, export: str | Path | None = None, progress: bool = True,
-                  on_step: Callable[[int, dict], None] | None = None) -> RefinerTrainResult:
+                  on_step: Callable[[int, dict], None] | None = None, device: str = "cpu") -> RefinerTrainResult:
     """Train ``cfg.steps`` steps; writes OUT/{cache.pt, checkpoint.pt, metrics.csv, metrics.json} (+ ``export``).
 
     backbone: frozen backbone checkpoint path (or an in-memory (model, TrainConfig) pair, tests). resume: a
-    checkpoint of THIS run to continue from (denoiser, optimizer, RNG states, step)."""
+    checkpoint of THIS run to continue from (denoiser, optimizer, RNG states, step). device: where the denoiser
+    trains (``cpu`` / ``cuda`` / ``auto``; the cache is built on the CPU and the noise drawn from the CPU generator,
+    so a seed gives the same draws on every device). One process (the frozen-backbone cache is built once)."""
+    from genie4d_core.compute.device import resolve_device
+    from genie4d_core.compute.distributed import refuse_distributed
+
+    refuse_distributed("refiner training", "its frozen-backbone cache is built by one process")
+    dev = resolve_device(device)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, cfg.threads))
@@ -320,9 +327,9 @@ def train_refiner(cfg: RefinerTrainConfig, out_dir: str | Path, *, backbone: str
     cfg = replace(cfg, refiner=rcfg)
     net = Denoiser(rcfg)
     sched = linear_schedule(rcfg.train_steps, rcfg.beta_start, rcfg.beta_end)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([int(cfg.seed), 0xD1FF])
     step0, rows, wall0 = 0, [], 0.0
+    blob = None
     if resume is not None:
         rp = Path(resume)
         if not rp.is_file():
@@ -331,11 +338,14 @@ def train_refiner(cfg: RefinerTrainConfig, out_dir: str | Path, *, backbone: str
         if blob.get("kind") != "refiner" or "optimizer" not in blob:
             raise ConfigError(f"--resume {rp}: not a refiner training checkpoint (with optimizer state)")
         net.load_state_dict(blob["model"])
-        opt.load_state_dict(blob["optimizer"])
         torch.set_rng_state(blob["torch_rng"])
         rng.bit_generator.state = blob["batch_rng"]
         step0, wall0 = int(blob["step"]), float(blob.get("wall_s", 0.0))
         rows = resumed_rows(out, step0)
+    net.to(dev)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if blob is not None:
+        opt.load_state_dict(blob["optimizer"])
     ckpt = out / "checkpoint.pt"
     net.train()
     t0 = time.perf_counter()
@@ -350,6 +360,7 @@ def train_refiner(cfg: RefinerTrainConfig, out_dir: str | Path, *, backbone: str
         t = torch.randint(0, rcfg.train_steps, (cfg.batch,))
         noise = (net.to_patches(torch.randn_like(b["r"])) if rcfg.residual_pool == 1
                  else torch.randn(net.state_shape(cfg.batch, *b["r"].shape[-2:])))
+        b, t, noise = {k: v.to(dev) for k, v in b.items()}, t.to(dev), noise.to(dev)
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
         loss = denoise_loss(net, sched, b, rcfg, t, noise)

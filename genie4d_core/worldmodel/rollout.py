@@ -86,14 +86,46 @@ class WorldModelRunner:
         self._rng = np.random.default_rng(0)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path | None = None) -> WorldModelRunner:
-        """Load a checkpoint (None = the shipped ``checkpoints/default.pt``)."""
+    def from_checkpoint(cls, path: str | Path | None = None, backend: str = "torch", onnx_dir: str = "",
+                        device: str = "cpu") -> WorldModelRunner:
+        """Load a checkpoint (None = the shipped ``checkpoints/default.pt``). backend ``onnxruntime``: its encoder,
+        latent-action MLP, predictor and decoder run as ONNX graphs (``onnx_dir``, a ``genie4d export --model
+        world-model`` folder of this checkpoint; empty = exported now into the cache); device: backend torch only."""
+        from genie4d_core.compute.device import resolve_device
         from genie4d_core.worldmodel.evaluate import DEFAULT_CHECKPOINT
         from genie4d_core.worldmodel.train import load_checkpoint
 
         torch.set_num_threads(1)
-        model, cfg, _ = load_checkpoint(Path(path) if path is not None else DEFAULT_CHECKPOINT)
+        ck = str(path) if path is not None else str(DEFAULT_CHECKPOINT)
+        model, cfg, _ = load_checkpoint(ck)
+        if backend not in ("torch", "onnxruntime"):
+            raise ConfigError(f"world model backend {backend!r}: torch or onnxruntime")
+        if backend == "onnxruntime":
+            if device != "cpu":
+                raise ConfigError(f"device {device!r}: the onnxruntime backend runs on the CPU (device cpu)")
+            from genie4d_core.export.bundle import (
+                cache_dir,
+                load_bundle,
+                use_onnx_world_model,
+                world_model_specs,
+                write_bundle,
+            )
+
+            src = {"world_model": ck}
+            folder = Path(onnx_dir) if onnx_dir else cache_dir(src, None)
+            if not onnx_dir and not (folder / "manifest.json").is_file():
+                write_bundle("world-model", world_model_specs(model, cfg.data.n_points), folder, src, None)
+            model = use_onnx_world_model(model, load_bundle(folder, "world-model", src))
+        elif onnx_dir:
+            raise ConfigError("onnx_dir is read by backend onnxruntime only")
+        else:
+            model = model.to(resolve_device(device))
         return cls(model, cfg.data.step_s, cfg.data.n_points)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the model's tensors live (the CPU for the onnxruntime backend)."""
+        return self.model.lam.vq.codebook.device
 
     # ------------------------------------------------------------------ observation
     def _groups(self, points: np.ndarray) -> list[tuple[int | None, int, np.ndarray]]:
@@ -177,7 +209,7 @@ class WorldModelRunner:
                 yaw = float(motion_aligned_yaw(np.float64(yaw), hist[-1].mean(axis=0) - hist[-2].mean(axis=0)))
         if yaw:
             hist = rotate_yaw(hist, np.full(len(hist), -yaw))
-        pts = torch.as_tensor(hist, dtype=torch.float32)
+        pts = torch.as_tensor(hist, dtype=torch.float32, device=self.device)
         return self.model.encoder(pts), anchor, yaw, pts
 
     def observe(self, points: np.ndarray, stamp_s: float) -> list[InferredAction]:
@@ -217,9 +249,9 @@ class WorldModelRunner:
                     d = self.model.lam.vq.distances(e)[0]
                     cb = self.model.lam.vq.codebook
                     scale = float((torch.cdist(cb, cb) ** 2).sum() / max(len(cb) * (len(cb) - 1), 1))
-                    p = torch.softmax(-d / max(0.1 * scale, 1e-9), dim=0).double().numpy()
+                    p = torch.softmax(-d / max(0.1 * scale, 1e-9), dim=0).double().cpu().numpy()
                 p = p / p.sum()
-                a = int(np.argmin(d.numpy()))
+                a = int(np.argmin(d.cpu().numpy()))
                 obj.last_action = a
                 out.append(InferredAction(oid, a, p))
         self.objects = new
@@ -259,9 +291,10 @@ class WorldModelRunner:
                     steps[k].append(self._pack(pts, (k + 1) * self.step_s, obj.label))
                 continue
             z, anchor, yaw, _ = self._encode(obj)
-            zs = self.model.rollout(z[None], torch.full((1, int(horizon)), act, dtype=torch.long))[0]
+            zs = self.model.rollout(z[None], torch.full((1, int(horizon)), act, dtype=torch.long,
+                                                        device=self.device))[0]
             dec, _ = self.model.decoder(zs)
-            dec = rotate_yaw(dec.numpy().astype(np.float64), np.full(len(dec), yaw)) + anchor
+            dec = rotate_yaw(dec.cpu().numpy().astype(np.float64), np.full(len(dec), yaw)) + anchor
             for k in range(int(horizon)):
                 steps[k].append(self._pack(dec[k], (k + 1) * self.step_s, obj.label))
         return [np.concatenate(s) if s else np.zeros(0, ROLLOUT_DTYPE) for s in steps]

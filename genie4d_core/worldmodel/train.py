@@ -173,8 +173,16 @@ def _lr(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
 
 
-def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> TrainResult:
-    """Train from scratch; writes OUT/checkpoint.pt (model + config + git hash + metrics), metrics.csv, metrics.json."""
+def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, device: str = "cpu") -> TrainResult:
+    """Train from scratch; writes OUT/checkpoint.pt (model + config + git hash + metrics), metrics.csv, metrics.json.
+    device: ``cpu`` / ``cuda`` / ``auto`` (the random draws stay on the CPU generator, so a seed gives the same
+    batches on every device). One process: SIGReg, the VQ usage and the encoder's BatchNorm are statistics of the
+    whole batch, which data-parallel shards would change."""
+    from genie4d_core.compute.device import resolve_device
+    from genie4d_core.compute.distributed import refuse_distributed
+
+    refuse_distributed("world-model training", "SIGReg, the codebook usage and BatchNorm are whole-batch statistics")
+    dev = resolve_device(device)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out = Path(out_dir)
@@ -182,7 +190,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> Train
     t_start = time.perf_counter()
     trajs = build_dataset(cfg.data)
     sampler = WindowSampler(trajs, cfg.window, seed=cfg.seed, augment=cfg.augment, **cfg.model.frame_kwargs())
-    model = WorldModel(cfg.model)
+    model = WorldModel(cfg.model).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     rows: list[dict] = []
@@ -202,13 +210,13 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> Train
             g["lr"] = _lr(cfg, step)
         b = sampler.sample(cfg.batch)
         model.train()
-        losses = window_losses(model, torch.from_numpy(b["points"]), cfg, gen,
-                               torch.from_numpy(b["points_full"]) if cfg.motion_from_full else None)
+        losses = window_losses(model, torch.from_numpy(b["points"]).to(dev), cfg, gen,
+                               torch.from_numpy(b["points_full"]).to(dev) if cfg.motion_from_full else None)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
-        counts += np.bincount(losses["codes"].numpy(), minlength=cfg.model.n_codes)
+        counts += np.bincount(losses["codes"].cpu().numpy(), minlength=cfg.model.n_codes)
         restarted: list[int] = []
         if cfg.restart_every and (step + 1) % cfg.restart_every == 0 and step < cfg.restart_until * cfg.steps:
             restarted = model.lam.vq.restart_dead_codes(generator=gen)
@@ -230,6 +238,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> Train
     if bar is not None:
         bar.close()
     recalibrate_norm(model, sampler, cfg.batch)
+    model.cpu()
     wall = time.perf_counter() - t_start
     ckpt = out / "checkpoint.pt"
     save_checkpoint(ckpt, model, cfg, {"steps_done": step + 1, "wall_s": wall, "data_s": data_s,
@@ -255,7 +264,7 @@ def recalibrate_norm(model: WorldModel, sampler: WindowSampler, batch: int, n_ba
     model.eval()
     norm.train()
     for _ in range(n_batches):
-        model.encoder(torch.from_numpy(sampler.sample(batch)["points"]))
+        model.encoder(torch.from_numpy(sampler.sample(batch)["points"]).to(norm.running_mean.device))
     norm.momentum = momentum
     model.eval()
 

@@ -78,10 +78,11 @@ class WorldModelNode(Node):
             self.get_logger().error(self.unavailable)
         else:
             try:
-                self.runner = WorldModelRunner.from_checkpoint(cfg.checkpoint or None)
+                self.runner = WorldModelRunner.from_checkpoint(cfg.checkpoint or None, backend=cfg.backend,
+                                                             onnx_dir=cfg.onnx_dir, device=cfg.device)
             except Genie4DError as exc:
-                if cfg.checkpoint:
-                    raise  # a checkpoint the user named: refuse the configuration (exit 2)
+                if cfg.checkpoint or (cfg.backend, cfg.onnx_dir, cfg.device) != ("torch", "", "cpu"):
+                    raise  # a checkpoint or backend the user named: refuse the configuration (exit 2)
                 self.unavailable = f"world model not available (no shipped checkpoint: {exc})"
                 self.get_logger().error(self.unavailable)
         if self.runner is not None:
