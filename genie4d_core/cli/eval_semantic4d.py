@@ -37,7 +37,7 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
     seeds = tuple(args.seed) if args.seed else EvalConfig().seeds
     res = evaluate_semantic4d(ckpts, EvalConfig(preset=args.source, seeds=seeds), with_classical=not args.no_classical,
                               no_refiner=args.no_refiner, refiner=args.refiner,
-                              refiner_steps=tuple(args.refiner_steps))
+                              refiner_steps=tuple(args.refiner_steps), device=args.device)
     if args.json:  # first: a figure that can not be written must not lose the evaluation
         print(f"wrote {write_json(res, args.json)}")
     cols = ("apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic", "chamfer_cm")
@@ -105,6 +105,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-refiner", action="store_true",
                         help="evaluate without the diffusion refiner (no 'full' variant)")
     parser.add_argument("--refiner", help="refiner checkpoint (default: the shipped checkpoints/refiner.pt if present)")
+    parser.add_argument("--device", default="cpu", help="where the networks run: cpu (default), cuda, auto")
     parser.add_argument("--refiner-steps", type=int, nargs="+", default=[1, 2, 5, 10], metavar="K",
                         help="refiner step counts of the accuracy/latency curve (default 1 2 5 10)")
     parser.add_argument("--png", help="save the refiner accuracy/latency-vs-K curve here")

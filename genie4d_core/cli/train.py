@@ -13,8 +13,10 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
+from genie4d_core.cli.options import add_device_options
 
-def spawn_torchrun(args: argparse.Namespace, argv: list[str]) -> int | None:
+
+def spawn_torchrun(args: argparse.Namespace) -> int | None:
     """With ``--nproc N`` > 1 outside torchrun: run this same command as N torchrun processes and return their exit
     code; None when the command should run here (one process, or already a torchrun rank)."""
     import os
@@ -24,7 +26,11 @@ def spawn_torchrun(args: argparse.Namespace, argv: list[str]) -> int | None:
 
     if args.nproc is None or args.nproc == 1 or "WORLD_SIZE" in os.environ:
         return None
-    cmd = torchrun_command(args.nproc, "genie4d_core.cli", argv)
+    from genie4d_core.errors import ConfigError
+
+    if getattr(args, "argv", None) is None:
+        raise ConfigError("--nproc needs the command line it re-runs (genie4d_core.cli.run sets it)")
+    cmd = torchrun_command(args.nproc, "genie4d_core.cli", strip_nproc(args.argv))
     print("running: " + " ".join(cmd), flush=True)
     return subprocess.call(cmd)
 
@@ -45,7 +51,7 @@ def strip_nproc(argv: list[str]) -> list[str]:
 def cmd_train_semantic4d(args: argparse.Namespace) -> int:
     from genie4d_core.errors import ConfigError
 
-    code = spawn_torchrun(args, strip_nproc(args.argv))
+    code = spawn_torchrun(args)
     if code is not None:
         return code
     from genie4d_core.semantic4d.train import preset_config, train
@@ -135,18 +141,6 @@ def cmd_train_refiner(args: argparse.Namespace) -> int:
     print(f"checkpoint: {res.checkpoint}  steps: {cfg.steps}  wall: {res.wall_s:.1f} s (+ cache {res.cache_s:.1f} s)  "
           f"parameters: {res.parameters}  last: {last}" + (f"  exported: {res.exported}" if res.exported else ""))
     return 0
-
-
-def add_device_options(p: argparse.ArgumentParser, distributed: bool) -> None:
-    """--device (and, for a loop that supports it, --nproc) of a training command."""
-    from genie4d_core.compute import DEVICES  # torch-free: --help imports no torch
-
-    p.add_argument("--device", default="cpu", metavar="{" + ",".join(DEVICES) + "}",
-                   help="where to train: cpu (default), cuda (cuda:N), auto (CUDA when available)")
-    if distributed:
-        p.add_argument("--nproc", type=int, metavar="N",
-                       help="data-parallel processes on this machine (runs the command under torchrun; gloo on "
-                            "CPU, NCCL on CUDA); or start it with torchrun yourself")
 
 
 def register(parser: argparse.ArgumentParser) -> None:

@@ -82,7 +82,7 @@ def register_train(sub) -> None:
     p.add_argument("--max-minutes", type=float, help="stop (and save) after this much wall time")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, metrics.csv, metrics.json)")
     p.add_argument("--ship", action="store_true", help="also copy the checkpoint to the shipped default")
-    from genie4d_core.cli.train import add_device_options
+    from genie4d_core.cli.options import add_device_options
 
     add_device_options(p, distributed=False)
     p.add_argument("--quiet", action="store_true", help="no progress bar")

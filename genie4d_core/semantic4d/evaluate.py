@@ -45,16 +45,30 @@ class ModelRunner:
     refiner: a ``refiner.Refiner`` applied to every pair's output (``refiner_steps`` = K, None = its default), or
     None for the coarse backbone output."""
 
-    def __init__(self, model, cfg, refiner=None, refiner_steps: int | None = None) -> None:
+    def __init__(self, model, cfg, refiner=None, refiner_steps: int | None = None, device: str = "cpu") -> None:
+        from genie4d_core.compute.device import resolve_device
         from genie4d_core.semantic4d.encoders import FeatureCache, build_encoder
 
-        self.model, self.cfg = model.eval(), cfg
-        self.feats = FeatureCache(build_encoder(cfg.encoder)) if cfg.model.use_adapter else None
-        self.refiner, self.refiner_steps = refiner, refiner_steps
+        self.device = resolve_device(device)
+        self.model, self.cfg = model.eval().to(self.device), cfg
+        self.feats = (FeatureCache(build_encoder(cfg.encoder).to(self.device)) if cfg.model.use_adapter else None)
+        self.refiner_steps = refiner_steps
+        self.refiner = refiner
+
+    @property
+    def refiner(self):
+        """The refiner applied to every pair (its denoiser on this runner's device), or None."""
+        return self._refiner
+
+    @refiner.setter
+    def refiner(self, ref) -> None:
+        if ref is not None:
+            ref.net.to(self.device)
+        self._refiner = ref
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, refiner: str | Path | None = None, no_refiner: bool = False,
-                        refiner_steps: int | None = None) -> ModelRunner:
+                        refiner_steps: int | None = None, device: str = "cpu") -> ModelRunner:
         """Runner of a backbone checkpoint with the refiner ON when one is present: ``refiner`` None = the shipped
         ``checkpoints/refiner.pt`` if it exists and was trained on this backbone (else off); an explicit path must
         fit the backbone (ConfigError otherwise); ``no_refiner`` turns it off."""
@@ -62,7 +76,7 @@ class ModelRunner:
 
         model, mcfg, _ = load_checkpoint(path)
         ref = None if no_refiner else resolve_refiner(model, refiner)[0]
-        return cls(model, mcfg, ref, refiner_steps)
+        return cls(model, mcfg, ref, refiner_steps, device)
 
     @torch.no_grad()
     def coarse(self, frames: SequenceFrames, clip: list[int]) -> tuple[list, float]:
@@ -72,6 +86,7 @@ class ModelRunner:
         busy = 0.0
         for j in clip:
             b = collate([frames.pair(ref, j)])
+            b = {k: b[k].to(self.device) for k in ("img_i", "img_j")}
             t0 = time.perf_counter()
             si = sj = None
             if self.feats is not None:
@@ -99,8 +114,8 @@ class ModelRunner:
 
 
 def to_clip_prediction(outs: list, latency_s: float, refiner_latency_s: float = 0.0) -> ClipPrediction:
-    return ClipPrediction(np.stack([o.X_track[0].numpy() for o in outs]),
-                          np.stack([o.X_recon[0].numpy() for o in outs]), latency_s, refiner_latency_s)
+    return ClipPrediction(np.stack([o.X_track[0].cpu().numpy() for o in outs]),
+                          np.stack([o.X_recon[0].cpu().numpy() for o in outs]), latency_s, refiner_latency_s)
 
 
 def resolve_refiner(backbone, refiner: str | Path | None = None):
@@ -170,12 +185,12 @@ FULL_BASE = "adapter_semloss"
 def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | None = None,
                         with_classical: bool = True, *, no_refiner: bool = False,
                         refiner: str | Path | None = None, refiner_steps: tuple[int, ...] = REFINER_STEPS,
-                        full_base: str = FULL_BASE) -> dict:
+                        full_base: str = FULL_BASE, device: str = "cpu") -> dict:
     """Evaluate every variant checkpoint (``{"baseline": path, "adapter": path, "adapter_semloss": path}``, any
     subset) and the classical KLT baseline on the held-out clips. Returns the issue's JSON layout:
     ``{"variants": {name: M}, "runtime": {...}, "benchmark": {...}, "refiner": {...}}`` with M holding apd_0.1,
     apd_0.3, apd_0.5, apd_1, apd_mean, epe_m, apd_0.3_dynamic, epe_m_dynamic, chamfer_cm (model variants), averaged
-    over clips.
+    over clips. ``device``: where the networks run (``cpu`` / ``cuda`` / ``auto``).
 
     Diffusion refiner (issue #8): unless ``no_refiner``, the refiner (``refiner`` path, None = the shipped one if it
     fits the ``full_base`` backbone) refines the ``full_base`` variant's backbone outputs (the same forward pass,
@@ -189,7 +204,7 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
     params = {}
     for name, path in checkpoints.items():
         model, mcfg, _ = load_checkpoint(path)
-        runners[name] = ModelRunner(model, mcfg)
+        runners[name] = ModelRunner(model, mcfg, device=device)
         params[name] = model.parameter_counts()
     ref, note = (None, "disabled (no_refiner)") if no_refiner else (None, f"no {full_base} variant to refine")
     if not no_refiner and full_base in runners:

@@ -114,8 +114,10 @@ class Semantic4DNode(Node):
 
         self.odom_frame = cfg.odom_frame
         self.runner = Semantic4DRunner(cfg)  # the settings are a RunnerConfig; ConfigError -> exit 2
-        self.get_logger().info(f"semantic4d ready: {self.runner.refiner_status}; labels "
-                               f"{', '.join(self.runner.label_names)}")
+        where = (f"({cfg.onnx_dir or 'graphs exported to the cache at the first keyframe of each size'})"
+                 if cfg.backend == "onnxruntime" else f"on {self.runner.device}")
+        self.get_logger().info(f"semantic4d ready: backend {cfg.backend} {where}; {self.runner.refiner_status}; "
+                               f"labels {', '.join(self.runner.label_names)}")
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                              reliability=ReliabilityPolicy.RELIABLE)
         self.pub_points = self.create_publisher(PointCloud2, "genie4d/points4d",

@@ -86,7 +86,7 @@ class WorldModelNode(Node):
                 self.unavailable = f"world model not available (no shipped checkpoint: {exc})"
                 self.get_logger().error(self.unavailable)
         if self.runner is not None:
-            self.get_logger().info(f"world model ready: codebook {self.runner.codebook_size}, "
+            self.get_logger().info(f"world model ready: backend {cfg.backend}, codebook {self.runner.codebook_size}, "
                                    f"step {self.runner.step_s:.3f} s")
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_latent = self.create_publisher(ActionToken, "genie4d/latent_action", reliable)

@@ -136,3 +136,70 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
 
 def _value(status, key: str) -> str | None:
     return next((v.value for v in status.values if v.key == key), None)
+
+
+def _points_from_node(ros_env, rclpy_context, params: list[str], msgs) -> tuple[list, str]:
+    """Run the node with ``params``, publish ``msgs`` (spaced: no drops) and return (the clouds it published, its
+    log)."""
+    import rclpy
+    from genie4d_msgs.msg import Keyframe
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import String
+
+    from genie4d_ros import conversions as conv
+
+    node = rclpy.create_node("semantic4d_backend_test", context=rclpy_context)
+    points, labels = [], []
+    node.create_subscription(PointCloud2, "genie4d/points4d", points.append, 20)
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(String, "genie4d/labels", labels.append, latched)
+    pub = node.create_publisher(Keyframe, "genie4d/keyframe", QoSProfile(depth=10,
+                                                                         reliability=ReliabilityPolicy.RELIABLE))
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.semantic4d", "--ros-args",
+                             "-p", "max_points:=1000", "-p", "clip_window:=1", *params],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def spin_until(cond, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not cond() and time.monotonic() < deadline and proc.poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+
+    try:
+        spin_until(lambda: pub.get_subscription_count() > 0 and labels, 40)
+        for k, m in enumerate(msgs, start=1):
+            pub.publish(m)
+            spin_until(lambda k=k: len(points) >= k, 20)  # one at a time: nothing is dropped
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=20)[0]
+        executor.shutdown()
+        node.destroy_node()
+    return [conv.cloud_to_structured(p) for p in points], out
+
+
+def test_onnxruntime_backend_publishes_the_points_of_torch(ros_env, rclpy_context, tmp_path) -> None:
+    """backend:=onnxruntime (graphs exported by the node from the same checkpoints, refiner included) publishes
+    what backend torch publishes, within float tolerance."""
+    ros_env = {**ros_env, "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    msgs = keyframes(3, bad_at=-1)
+    torch_pts, log_t = _points_from_node(ros_env, rclpy_context, [], msgs)
+    ort_pts, log_o = _points_from_node(ros_env, rclpy_context, ["-p", "backend:=onnxruntime"], msgs)
+    assert len(torch_pts) == len(ort_pts) == 3, log_t[-2000:] + log_o[-2000:]
+    assert "semantic4d ready: backend onnxruntime" in log_o and "backend torch on cpu" in log_t, log_o[-2000:]
+    for a, b in zip(torch_pts, ort_pts, strict=True):
+        assert len(a) == len(b) > 0
+        assert (a["track_id"] == b["track_id"]).all() and (a["label"] == b["label"]).mean() > 0.99
+        for f in ("x", "y", "z"):
+            assert np.abs(a[f] - b[f]).max() < 1e-3, f
+    assert list((tmp_path / "cache" / "genie4d" / "onnx").glob("*/*/manifest.json"))  # the cache was written
+
+
+def test_a_bad_backend_setting_is_refused_at_start(ros_env) -> None:
+    p = subprocess.run([sys.executable, "-m", "genie4d_ros.nodes.semantic4d", "--ros-args", "-p",
+                        "backend:=onnxruntime", "-p", "device:=cuda"], env=ros_env, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 2 and "runs on the CPU" in p.stdout + p.stderr, p.stdout[-1500:] + p.stderr[-1500:]

@@ -39,7 +39,8 @@ def points4d_cloud(k: int, person: bool = True):
     return conv.structured_to_cloud(a, "odom", T0_NS + k * 200_000_000)
 
 
-def test_world_model_node(ros_env, rclpy_context) -> None:
+@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+def test_world_model_node(ros_env, rclpy_context, backend, tmp_path) -> None:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from genie4d_msgs.msg import ActionToken
@@ -60,7 +61,9 @@ def test_world_model_node(ros_env, rclpy_context) -> None:
     pub_tok = node.create_publisher(ActionToken, "genie4d/action_cmd", reliable)
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
-    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.world_model", "--ros-args", "-p", "horizon:=2"],
+    ros_env = {**ros_env, "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.world_model", "--ros-args", "-p", "horizon:=2",
+                             "-p", f"backend:={backend}"],
                             env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
     def spin_until(cond, timeout_s: float) -> None:
@@ -98,6 +101,7 @@ def test_world_model_node(ros_env, rclpy_context) -> None:
         executor.shutdown()
         node.destroy_node()
     assert alive and proc.returncode == 0, out
+    assert f"world model ready: backend {backend}," in out, out
     assert got["latent"], out
     lat = got["latent"][-1]
     assert lat.source == "inferred" and lat.codebook_size == 8 and 0 <= lat.action < 8
