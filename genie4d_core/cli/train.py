@@ -150,7 +150,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     sub.required = True
     p = sub.add_parser("semantic4d", help="pairwise 4D model (+ Semantic Injection Adapter, semantic loss)",
                        description="train the pairwise semantic-4D model on synthetic tum-dynamic sequences")
-    p.add_argument("--config", choices=("tiny", "default"), default="default", help="model/data size preset")
+    p.add_argument("--config", choices=("tiny", "default", "large"), default="default",  # train.PRESETS
+                   help="model/data size preset (large: the one-GPU recipe of docs/training.md)")
     p.add_argument("--variant", choices=("baseline", "adapter", "adapter_semloss"), default="adapter_semloss",
                    help="ablation variant: no adapter / + adapter / + adapter and semantic loss")
     p.add_argument("--steps", type=int, help="optimiser steps (default: the config's)")

@@ -31,6 +31,8 @@ from genie4d_core.semantic4d.losses import LossConfig, pair_loss
 from genie4d_core.semantic4d.model import ModelConfig, PairwiseModel, load_state_with_new_modules
 
 VARIANTS = ("baseline", "adapter", "adapter_semloss")
+PRESETS = ("tiny", "default", "large")
+"""Size presets: ``tiny`` (tests), ``default`` (the shipped models, one CPU), ``large`` (the one-GPU recipe)."""
 SEM_CHANNELS = {"efficientnet-lite0": {8: 40, 16: 112}}
 LAMBDA_SEM = 2.0
 """Weight of the semantic-consistency loss in the ``adapter_semloss`` variant. Chosen on validation
@@ -80,8 +82,9 @@ class TrainConfig:
 
 
 def preset_config(name: str = "default", variant: str = "adapter_semloss", **overrides: object) -> TrainConfig:
-    """``tiny`` (tests: 64x48 random-conv features, 2 tiny seeds) or ``default`` (160x120 tum-dynamic,
-    EfficientNet-Lite0 stride 8); ``variant`` in VARIANTS; overrides replace TrainConfig fields."""
+    """``tiny`` (tests: 64x48 random-conv features, 2 tiny seeds), ``default`` (160x120 tum-dynamic,
+    EfficientNet-Lite0 stride 8) or ``large`` (320x240, width 256, depth 4+4, 128 scenes, batch 8: meant for one
+    GPU); ``variant`` in VARIANTS; overrides replace TrainConfig fields."""
     if variant not in VARIANTS:
         raise ConfigError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
     if name == "tiny":
@@ -94,8 +97,14 @@ def preset_config(name: str = "default", variant: str = "adapter_semloss", **ove
     elif name == "default":
         enc = EncoderConfig(name="efficientnet-lite0", efficientnet_stride=8)
         cfg = TrainConfig(model=ModelConfig(sem_channels=40), encoder=enc)
+    elif name == "large":  # the one-GPU scaling recipe (docs/training.md): 320 x 240, 4x the width, 128 scenes
+        enc = EncoderConfig(name="efficientnet-lite0", efficientnet_stride=8)
+        model = ModelConfig(dim=256, heads=8, enc_depth=4, dec_depth=4, mlp_ratio=4.0, sem_channels=40)
+        data = DataConfig(seeds=tuple(range(128)), resolution_scale=0.5)
+        cfg = TrainConfig(model=model, encoder=enc, data=data, steps=20000, batch=8, lr=1e-4, lr_schedule="cosine",
+                          ckpt_every=1000)
     else:
-        raise ConfigError(f"unknown config {name!r}; expected tiny or default")
+        raise ConfigError(f"unknown config {name!r}; expected {', '.join(PRESETS)}")
     cfg = replace(cfg, model=replace(cfg.model, use_adapter=variant != "baseline"),
                   loss=replace(cfg.loss, lambda_sem=LAMBDA_SEM if variant == "adapter_semloss" else 0.0))
     return replace(cfg, **overrides) if overrides else cfg
@@ -277,13 +286,16 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
                 (terms.total / len(local)).backward()
             for name, v in terms.as_dict().items():
                 sums[name] = sums.get(name, 0.0) + v / len(local)
-        d = mean_over_ranks(sums, ctx)
+        logged = step % cfg.log_every == 0 or step == cfg.steps
+        # the terms of rank 0's shard between log rows: one collective less per step (a shard's loss is as good a
+        # progress display as the mean, and every rank must take part in a mean)
+        d = mean_over_ranks(sums, ctx) if logged or on_step is not None else sums
         gnorm = float(torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip))
         lr = scheduled_lr(cfg.lr_schedule, step, cfg.steps, cfg.lr, cfg.lr_final_scale)
         for g in opt.param_groups:
             g["lr"] = lr
         opt.step()
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        if logged:
             wall = wall0 + time.perf_counter() - t0
             rows.append({"step": step, **{k: round(v, 6) for k, v in d.items()}, "lr": round(lr, 9),
                          "grad_norm": round(gnorm, 4), "wall_s": round(wall, 2),

@@ -125,3 +125,41 @@ def test_bad_schedule_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="lr_final_scale"):
         train(preset_config("tiny", "baseline", steps=1, lr_schedule="cosine", lr_final_scale=0.0), tmp_path / "b",
               progress=False)
+
+
+def test_large_recipe_runs_on_the_cpu(tmp_path):
+    """The one-GPU recipe (docs/training.md) as a CPU smoke test: one step of one pair on one scene, 320 x 240."""
+    from dataclasses import replace
+
+    cfg = preset_config("large")
+    assert (cfg.model.dim, cfg.data.resolution_scale, len(cfg.data.seeds), cfg.batch) == (256, 0.5, 128, 8)
+    cfg = replace(cfg, steps=1, batch=1, data=replace(cfg.data, seeds=(0,), duration_s=3.0, clip_len=4))
+    res = train(cfg, tmp_path, progress=False)
+    assert res.parameters["total"] > 30 * preset_config("default").model.dim ** 2 * 8  # 12.6 M against 0.35 M
+    assert torch.isfinite(torch.tensor(res.rows[-1]["loss"]))
+    model, loaded, _ = load_checkpoint(res.checkpoint)
+    assert loaded.model.dim == 256 and loaded.batch == 1
+
+
+def test_global_batch_is_the_mean_over_its_pairs(tmp_path):
+    """batch 2 in one process: two pairs per step and the step's loss is the mean of theirs (what DDP's ranks
+    share out), recomputed here from the same seed at the initial weights."""
+    from genie4d_core.semantic4d.data import PairSampler, collate
+    from genie4d_core.semantic4d.losses import pair_loss
+    from genie4d_core.semantic4d.model import PairwiseModel
+    from genie4d_core.semantic4d.train import seed_everything
+
+    cfg = preset_config("tiny", "baseline", steps=3, batch=2)
+    rows = train(cfg, tmp_path, progress=False).rows
+    assert [r["step"] for r in rows] == [1, 2, 3] and all(r["pairs_per_s"] > 0 for r in rows)
+    seed_everything(cfg.seed)  # what train() does first: the same initial weights and the same pairs
+    model, sampler = PairwiseModel(cfg.model), PairSampler(cfg.data, seed=cfg.seed)
+    losses = []
+    with torch.no_grad():
+        for _ in range(2):
+            b = collate([sampler.sample()[1]])
+            losses.append(float(pair_loss(model(b["img_i"], b["img_j"]), b, cfg.loss).total))
+    assert rows[0]["loss"] == pytest.approx(sum(losses) / 2, rel=1e-5)
+    assert abs(losses[0] - losses[1]) > 1e-4  # two different pairs, so the mean is not either one
+    with pytest.raises(Exception, match="batch must be >= 1"):
+        train(preset_config("tiny", "baseline", steps=1, batch=0), tmp_path / "x", progress=False)
