@@ -135,10 +135,10 @@ def test_large_recipe_runs_on_the_cpu(tmp_path):
     assert (cfg.model.dim, cfg.data.resolution_scale, len(cfg.data.seeds), cfg.batch) == (256, 0.5, 128, 8)
     cfg = replace(cfg, steps=1, batch=1, data=replace(cfg.data, seeds=(0,), duration_s=3.0, clip_len=4))
     res = train(cfg, tmp_path, progress=False)
-    assert res.parameters["total"] > 30 * preset_config("default").model.dim ** 2 * 8  # 12.6 M against 0.35 M
+    assert res.parameters["total"] > 12_000_000  # the default model has 0.35 M
     assert torch.isfinite(torch.tensor(res.rows[-1]["loss"]))
     model, loaded, _ = load_checkpoint(res.checkpoint)
-    assert loaded.model.dim == 256 and loaded.batch == 1
+    assert loaded.model.dim == 256 and loaded.batch == 1 and model.parameter_counts() == res.parameters
 
 
 def test_global_batch_is_the_mean_over_its_pairs(tmp_path):
