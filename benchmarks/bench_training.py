@@ -2,10 +2,10 @@
 
     .venv/bin/python benchmarks/bench_training.py --out benchmarks/results/training
 
-1. **Data-parallel throughput**: ``genie4d train semantic4d --config default`` at a global batch of 2 pairs, as one
-   process with one thread and as ``--nproc 2`` (two gloo processes, one thread each), from the same seed: pairs/s
-   over the steps after ``--warmup`` (the frame renders of the first steps are cached later), and the largest
-   relative difference of the two loss curves (they train the same steps).
+1. **Data-parallel throughput**: ``genie4d train semantic4d --config default`` at global batches of 2 and 8
+   pairs, as one process with one thread and as ``--nproc 2`` (two gloo processes, one thread each), from the same
+   seed: pairs/s over the steps after ``--warmup`` (the frame renders of the first steps are cached later), and the
+   largest relative difference of the two loss curves (they train the same steps), to step 50 and over all.
 2. **ONNX Runtime against torch**: ``genie4d export`` of the three shipped models: per graph the max / mean
    |difference| on held-out inputs and the latency of both at batch 1 (one thread each).
 3. **The one-GPU recipe on this CPU** (``--config large``): seconds per step at its batch of 8, and what the
@@ -51,15 +51,18 @@ def steady_rate(rows: list[dict], warmup: int, batch: int) -> float:
     return (b["step"] - a["step"]) * batch / max(b["wall_s"] - a["wall_s"], 1e-9)
 
 
-def throughput(tmp: Path, steps: int, warmup: int) -> dict:
-    one, wall1 = train_run(tmp / "one", 1, steps)
-    two, wall2 = train_run(tmp / "two", 2, steps)
-    r1, r2 = steady_rate(one, warmup, 2), steady_rate(two, warmup, 2)
+def throughput(tmp: Path, steps: int, warmup: int, batch: int) -> dict:
+    one, wall1 = train_run(tmp / f"one{batch}", 1, steps, batch=batch)
+    two, wall2 = train_run(tmp / f"two{batch}", 2, steps, batch=batch)
+    r1, r2 = steady_rate(one, warmup, batch), steady_rate(two, warmup, batch)
     by = {r["step"]: r["loss"] for r in one}
-    rel = max(abs(r["loss"] - by[r["step"]]) / abs(by[r["step"]]) for r in two if r["step"] in by)
-    return {"steps": steps, "warmup_steps": warmup, "global_batch": 2, "pairs_per_s_1proc_1thread": round(r1, 3),
+    rels = {r["step"]: abs(r["loss"] - by[r["step"]]) / abs(by[r["step"]]) for r in two if r["step"] in by}
+    rel = max(rels.values())
+    rel50 = max(v for k, v in rels.items() if k <= 50)
+    return {"steps": steps, "warmup_steps": warmup, "global_batch": batch,
+            "pairs_per_s_1proc_1thread": round(r1, 3),
             "pairs_per_s_2proc_gloo": round(r2, 3), "speedup": round(r2 / r1, 3), "wall_s_1proc": round(wall1, 1),
-            "wall_s_2proc": round(wall2, 1), "loss_max_rel_diff": rel}
+            "wall_s_2proc": round(wall2, 1), "loss_max_rel_diff": rel, "loss_max_rel_diff_to_step_50": rel50}
 
 
 def exports(tmp: Path, repeats: int) -> dict:
@@ -84,15 +87,20 @@ def large_recipe(tmp: Path, steps: int) -> dict:
 
 
 def markdown(res: dict) -> str:
-    t = res["throughput"]
     lines = ["# Training beyond one process, exported models", "",
              f"`benchmarks/bench_training.py` on {res['machine']}.", "",
-             "## Data-parallel training (semantic-4D, `--config default`, global batch 2)", "",
-             "| processes | threads each | pairs/s (after warm-up) | wall [s] |", "|---|---|---|---|",
-             f"| 1 | 1 | {t['pairs_per_s_1proc_1thread']} | {t['wall_s_1proc']} |",
-             f"| 2 (gloo) | 1 | {t['pairs_per_s_2proc_gloo']} | {t['wall_s_2proc']} |", "",
-             f"Speed-up **{t['speedup']}x** (target >= {TARGETS['ddp_speedup']}x); loss curves of the two runs "
-             f"differ by at most {t['loss_max_rel_diff']:.1e} (relative).", "",
+             "## Data-parallel training (semantic-4D, `--config default`)", "",
+             "Pairs/s over the steps after the warm-up; one process with one thread against two gloo processes "
+             "with one thread each, from the same seed.", "",
+             "| global batch | steps | 1 process [pairs/s] | 2 processes [pairs/s] | speed-up | loss curves, max "
+             "relative difference to step 50 / over all steps |", "|---|---|---|---|---|---|"]
+    for t in res["throughput"]:
+        lines.append(f"| {t['global_batch']} | {t['steps']} (warm-up {t['warmup_steps']}) | "
+                     f"{t['pairs_per_s_1proc_1thread']} | {t['pairs_per_s_2proc_gloo']} | **{t['speedup']}x** | "
+                     f"{t['loss_max_rel_diff_to_step_50']:.1e} / {t['loss_max_rel_diff']:.1e} |")
+    lines += ["", f"Target: >= {TARGETS['ddp_speedup']}x. The two runs take the same steps; they differ only in the "
+              "order of floating-point sums (per-rank gradient accumulation), which training amplifies over the "
+              "steps.", "",
              "## ONNX Runtime against torch (held-out inputs, batch 1 latency, one thread each)", "",
              "| model | graph | max abs diff | mean abs diff | torch [ms] | ONNX Runtime [ms] |",
              "|---|---|---|---|---|---|"]
@@ -119,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "training"))
     ap.add_argument("--steps", type=int, default=120, help="training steps of each throughput run")
     ap.add_argument("--warmup", type=int, default=40, help="steps left out of the throughput figure")
+    ap.add_argument("--batches", type=int, nargs="+", default=[2, 8], help="global batches of the throughput runs")
     ap.add_argument("--repeats", type=int, default=50, help="latency runs per graph and backend")
     ap.add_argument("--large-steps", type=int, default=3, help="steps of the --config large timing (0 = skip)")
     a = ap.parse_args(argv)
@@ -127,15 +136,17 @@ def main(argv: list[str] | None = None) -> int:
     res: dict = {"machine": f"{platform.machine()}, {os.cpu_count()} cores"}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        res["throughput"] = throughput(tmp, a.steps, a.warmup)
-        print(json.dumps(res["throughput"]), flush=True)
+        res["throughput"] = []
+        for b in a.batches:
+            res["throughput"].append(throughput(tmp, a.steps, a.warmup, b))
+            print(json.dumps(res["throughput"][-1]), flush=True)
         res["exports"] = exports(tmp, a.repeats)
         if a.large_steps > 0:
             res["large"] = large_recipe(tmp, a.large_steps)
     bb = res["exports"]["semantic4d"]["graphs"]["backbone"]
     res["targets"] = TARGETS
     res["passes"] = {
-        "ddp_speedup": res["throughput"]["speedup"] >= TARGETS["ddp_speedup"],
+        "ddp_speedup": all(t["speedup"] >= TARGETS["ddp_speedup"] for t in res["throughput"]),
         "max_abs_diff": all(r["max_abs_diff"] <= TARGETS["max_abs_diff"] for r in res["exports"].values()),
         "backbone_ort_over_torch": bb["onnxruntime_ms"] <= bb["torch_ms"]}
     (out / "training.json").write_text(json.dumps(res, indent=1))

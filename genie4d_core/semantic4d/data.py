@@ -168,12 +168,21 @@ class PairSampler:
                                   f"stride {max(cfg.strides)} needs {need}: raise duration_s")
         self.rng = np.random.default_rng([int(seed), 0x5E4D])
 
-    def sample(self) -> tuple[int, dict[str, torch.Tensor]]:
-        """(sequence index, pair dict)."""
+    def draw(self) -> tuple[int, int, int]:
+        """The next pair's (sequence index, reference frame, target frame), without rendering anything."""
         q = int(self.rng.integers(len(self.sequences)))
         s = self.sequences[q]
         stride = int(self.rng.choice(self.cfg.strides))
         start = int(self.rng.integers(0, s.n_frames - (self.cfg.clip_len - 1) * stride))
         frames = clip_frames(s.n_frames, start, stride, self.cfg.clip_len)
         j = frames[int(self.rng.integers(len(frames)))]
-        return q, s.pair(frames[0], j)
+        return q, frames[0], j
+
+    def pair(self, drawn: tuple[int, int, int]) -> tuple[int, dict[str, torch.Tensor]]:
+        """(sequence index, pair dict) of a ``draw()`` (rendered and cached by its sequence)."""
+        q, i, j = drawn
+        return q, self.sequences[q].pair(i, j)
+
+    def sample(self) -> tuple[int, dict[str, torch.Tensor]]:
+        """(sequence index, pair dict): ``pair(draw())``."""
+        return self.pair(self.draw())

@@ -267,11 +267,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
         bar = tqdm(total=cfg.steps, initial=step0, desc=f"train semantic4d ({variant_of(cfg)})", unit="step")
     adapter = cfg.model.use_adapter
     for step in range(step0 + 1, cfg.steps + 1):
-        pairs = [sampler.sample() for _ in range(cfg.batch)]  # the same global batch on every rank
-        local = shard(pairs, ctx)
+        drawn = [sampler.draw() for _ in range(cfg.batch)]  # the same global batch on every rank ...
+        local = shard(drawn, ctx)  # ... of which each renders and trains on its own shard
         opt.zero_grad(set_to_none=True)
         sums: dict[str, float] = {}
-        for k, (q, pair) in enumerate(local):
+        for k, d_k in enumerate(local):
+            q, pair = sampler.pair(d_k)
             batch = to_device(collate([pair]), dev)
             F_i = F_j = None
             if feats is not None:
