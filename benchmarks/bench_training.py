@@ -8,7 +8,8 @@
    largest relative difference of the two loss curves (they train the same steps), to step 50 and over all.
 2. **ONNX Runtime against torch**: ``genie4d export`` of the three shipped models: per graph the max / mean
    |difference| on held-out inputs and the latency of both at batch 1 (one thread each).
-3. **The one-GPU recipe on this CPU** (``--config large``): seconds per step at its batch of 8, and what the
+3. **The semantic-4D runner** with backend torch and onnxruntime: median milliseconds per keyframe.
+4. **The one-GPU recipe on this CPU** (``--config large``): seconds per step at its batch of 8, and what the
    recipe's steps would take here; no GPU figure is given, none was measured.
 
 Writes ``training.json`` and ``training.md``. Targets (the issue's): throughput >= 1.5x, parity <= 1e-4, ONNX
@@ -72,6 +73,30 @@ def exports(tmp: Path, repeats: int) -> dict:
             for m in ("semantic4d", "refiner", "world-model")}
 
 
+def runner_latency(n: int) -> dict:
+    """Per-keyframe latency of Semantic4DRunner (the semantic4d node's library, shipped checkpoints, refiner on)
+    with backend torch and onnxruntime on the same held-out keyframes: median ``infer_ms`` after the first."""
+    import numpy as np
+
+    from genie4d_core.config.runners import RunnerConfig
+    from genie4d_core.semantic4d.infer import KeyframeInput, Semantic4DRunner
+    from genie4d_core.synth import generate
+
+    seq = generate("tum-dynamic", 1001, 4.0, resolution_scale=0.25, distort=False)
+    kfs = []
+    for k in range(n):
+        f = seq.render_frame(3 * k)
+        kfs.append(KeyframeInput(t_ns=int(f.t_ns), keyframe_id=k, image=f.image, K=seq.camera.K,
+                                 T_odom_camera=np.asarray(f.T_world_cam)))
+    out = {}
+    for backend in ("torch", "onnxruntime"):
+        runner = Semantic4DRunner(RunnerConfig(backend=backend))
+        ms = [runner.process(kf).infer_ms for kf in kfs]
+        out[f"{backend}_ms"] = round(float(np.median(ms[1:])), 2)
+    out["keyframes"] = n
+    return out
+
+
 def large_recipe(tmp: Path, steps: int) -> dict:
     from genie4d_core.semantic4d.train import preset_config
 
@@ -82,7 +107,7 @@ def large_recipe(tmp: Path, steps: int) -> dict:
             cfg.model.dec_depth], "scenes": len(cfg.data.seeds), "batch": cfg.batch, "recipe_steps": cfg.steps,
             "steps_measured": steps, "s_per_step_cpu_1thread": round(per_step, 2),
             "recipe_hours_cpu_1thread": round(per_step * cfg.steps / 3600, 1),
-            "note": "measured on this CPU with 8 of the 128 scenes (the renders of the first steps included); "
+            "note": "Measured on this CPU with 8 of the 128 scenes (the renders of the first steps included); "
                     "no GPU was available, so no GPU time is claimed"}
 
 
@@ -111,6 +136,11 @@ def markdown(res: dict) -> str:
     bb = res["exports"]["semantic4d"]["graphs"]["backbone"]
     lines += ["", f"Semantic-4D backbone at batch 1: ONNX Runtime {bb['onnxruntime_ms']:.2f} ms, torch "
               f"{bb['torch_ms']:.2f} ms.", ""]
+    if "runner" in res:
+        r = res["runner"]
+        lines += [f"The semantic-4D runner (the `semantic4d` node's library; backbone pieces, label probe and the "
+                  f"K = 5 refiner), median per keyframe over {r['keyframes']} held-out keyframes: ONNX Runtime "
+                  f"{r['onnxruntime_ms']} ms, torch {r['torch_ms']} ms.", ""]
     if "large" in res:
         g = res["large"]
         lines += ["## The one-GPU recipe on this CPU", "",
@@ -129,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=40, help="steps left out of the throughput figure")
     ap.add_argument("--batches", type=int, nargs="+", default=[2, 8], help="global batches of the throughput runs")
     ap.add_argument("--repeats", type=int, default=50, help="latency runs per graph and backend")
+    ap.add_argument("--keyframes", type=int, default=20, help="keyframes of the runner latency comparison")
     ap.add_argument("--large-steps", type=int, default=3, help="steps of the --config large timing (0 = skip)")
     a = ap.parse_args(argv)
     out = Path(a.out)
@@ -141,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
             res["throughput"].append(throughput(tmp, a.steps, a.warmup, b))
             print(json.dumps(res["throughput"][-1]), flush=True)
         res["exports"] = exports(tmp, a.repeats)
+        os.environ["XDG_CACHE_HOME"] = str(tmp / "cache")  # the runner's own export stays in the temporary folder
+        res["runner"] = runner_latency(a.keyframes)
         if a.large_steps > 0:
             res["large"] = large_recipe(tmp, a.large_steps)
     bb = res["exports"]["semantic4d"]["graphs"]["backbone"]

@@ -45,11 +45,27 @@ def keyframes(n: int, bad_at: int):
     return out
 
 
+def _start_node(node, rclpy_context, ros_env, params: list[str]):
+    """(executor spinning the test's ``node``, the semantic4d node's process, spin_until(cond, timeout_s))."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.semantic4d", "--ros-args", *params],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def spin_until(cond, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not cond() and time.monotonic() < deadline and proc.poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+
+    return executor, proc, spin_until
+
+
 def test_semantic4d_node(ros_env, rclpy_context) -> None:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from genie4d_msgs.msg import Keyframe
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import String
@@ -70,16 +86,8 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
     node.create_subscription(DiagnosticStatus, STATE_TOPIC, got["state"].append, WATCH_QOS)
     pub = node.create_publisher(Keyframe, "genie4d/keyframe",
                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
-    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.semantic4d", "--ros-args",
-                             "-p", "max_points:=2000", "-p", "clip_window:=2", "-p", "reanchor_every:=4"],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-    def spin_until(cond, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not cond() and time.monotonic() < deadline and proc.poll() is None:
-            executor.spin_once(timeout_sec=0.05)
+    executor, proc, spin_until = _start_node(node, rclpy_context, ros_env, [
+        "-p", "max_points:=2000", "-p", "clip_window:=2", "-p", "reanchor_every:=4"])
 
     try:
         spin_until(lambda: pub.get_subscription_count() > 0 and got["labels"], 40)
@@ -143,7 +151,6 @@ def _points_from_node(ros_env, rclpy_context, params: list[str], msgs) -> tuple[
     log)."""
     import rclpy
     from genie4d_msgs.msg import Keyframe
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import String
@@ -157,16 +164,8 @@ def _points_from_node(ros_env, rclpy_context, params: list[str], msgs) -> tuple[
     node.create_subscription(String, "genie4d/labels", labels.append, latched)
     pub = node.create_publisher(Keyframe, "genie4d/keyframe", QoSProfile(depth=10,
                                                                          reliability=ReliabilityPolicy.RELIABLE))
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
-    proc = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.semantic4d", "--ros-args",
-                             "-p", "max_points:=1000", "-p", "clip_window:=1", *params],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-    def spin_until(cond, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not cond() and time.monotonic() < deadline and proc.poll() is None:
-            executor.spin_once(timeout_sec=0.05)
+    executor, proc, spin_until = _start_node(node, rclpy_context, ros_env,
+                                             ["-p", "max_points:=1000", "-p", "clip_window:=1", *params])
 
     try:
         spin_until(lambda: pub.get_subscription_count() > 0 and labels, 40)
