@@ -92,7 +92,7 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
 
             cfg = replace(cfg, model=replace(cfg.model, sem_channels=build_encoder(cfg.encoder).out_channels))
     res = train(cfg, args.out, resume=args.resume, init_from=args.init_from, progress=not args.quiet,
-                device=args.device)
+                device=args.device, workers=args.workers)
     last = res.rows[-1] if res.rows else {}
     import os
 
@@ -179,6 +179,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, metavar="B",
                    help="pairs per step over all processes (default 1; a multiple of --nproc)")
     add_device_options(p, distributed=True)
+    p.add_argument("--workers", type=int, default=0, metavar="N",
+                   help="DataLoader processes rendering the coming pairs ahead of the model (default 0: in the "
+                        "training process); the same pairs either way")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_semantic4d)
     from genie4d_core.cli import world_model

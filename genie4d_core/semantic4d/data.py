@@ -186,3 +186,33 @@ class PairSampler:
     def sample(self) -> tuple[int, dict[str, torch.Tensor]]:
         """(sequence index, pair dict): ``pair(draw())``."""
         return self.pair(self.draw())
+
+
+class PairStream(torch.utils.data.IterableDataset):
+    """The pairs one rank trains on, in the order the training loop consumes them, for DataLoader workers.
+
+    Replays the run's sampler from ``rng_state`` (its state at the first step to come): of each step's ``batch``
+    draws, this rank takes those at ``rank``, ``rank + world``, ...; worker w of k renders every k-th of them, and the
+    DataLoader hands them out in order. Items: (draw (q, i, j), sequence index q, pair dict)."""
+
+    def __init__(self, cfg: DataConfig, seed: int, rng_state: dict, steps: int, batch: int, rank: int = 0,
+                 world: int = 1) -> None:
+        super().__init__()
+        self.cfg, self.seed, self.rng_state = cfg, int(seed), rng_state
+        self.steps, self.batch, self.rank, self.world = int(steps), int(batch), int(rank), int(world)
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        w, k = (info.id, info.num_workers) if info is not None else (0, 1)
+        sampler = PairSampler(self.cfg, seed=self.seed)
+        sampler.rng.bit_generator.state = self.rng_state
+        n = 0
+        for _ in range(self.steps):
+            for b in range(self.batch):
+                d = sampler.draw()
+                if b % self.world != self.rank:
+                    continue
+                if n % k == w:
+                    q, pair = sampler.pair(d)
+                    yield d, q, pair
+                n += 1

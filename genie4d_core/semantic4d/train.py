@@ -25,7 +25,7 @@ import torch
 
 from genie4d_core.errors import ConfigError
 from genie4d_core.lr_schedule import SCHEDULES, scheduled_lr
-from genie4d_core.semantic4d.data import DataConfig, PairSampler, collate
+from genie4d_core.semantic4d.data import DataConfig, PairSampler, PairStream, collate
 from genie4d_core.semantic4d.encoders import EncoderConfig, FeatureCache, build_encoder
 from genie4d_core.semantic4d.losses import LossConfig, pair_loss
 from genie4d_core.semantic4d.model import ModelConfig, PairwiseModel, load_state_with_new_modules
@@ -199,7 +199,8 @@ def _unwrap(model: torch.nn.Module) -> PairwiseModel:
 
 def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = None,
           init_from: str | Path | None = None, progress: bool = True,
-          on_step: Callable[[int, dict], None] | None = None, device: str = "cpu") -> TrainResult:
+          on_step: Callable[[int, dict], None] | None = None, device: str = "cpu", workers: int = 0
+          ) -> TrainResult:
     """Train ``cfg.steps`` steps; writes out_dir/{checkpoint.pt, metrics.csv, metrics.json}.
 
     resume: a checkpoint of THIS run (model, optimizer, RNG states, step) to continue from.
@@ -207,6 +208,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
     zero-initialised adapter then starts exactly at the baseline; the same for a pixel head the source lacks); step
     counting starts at 0.
     device: ``cpu`` / ``cuda`` / ``auto`` (``compute.device.resolve_device``).
+    workers: DataLoader worker processes that render the coming pairs ahead of the model (0 = render in this
+    process); the same pairs in the same order either way (``data.PairStream``).
 
     Under torchrun (WORLD_SIZE > 1) the run is data-parallel (``compute.distributed``): every rank draws the same
     global batch of ``cfg.batch`` pairs and trains on its shard; DDP averages the gradients, so the steps equal a
@@ -266,13 +269,26 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
         from tqdm import tqdm
         bar = tqdm(total=cfg.steps, initial=step0, desc=f"train semantic4d ({variant_of(cfg)})", unit="step")
     adapter = cfg.model.use_adapter
+    if workers < 0:
+        raise ConfigError(f"workers must be >= 0, got {workers}")
+    stream = None
+    if workers > 0 and cfg.steps > step0:
+        ds = PairStream(cfg.data, cfg.seed, sampler.rng.bit_generator.state, cfg.steps - step0, cfg.batch, ctx.rank,
+                        ctx.world_size)
+        stream = iter(torch.utils.data.DataLoader(ds, batch_size=None, num_workers=workers, prefetch_factor=4,
+                                                  multiprocessing_context="spawn"))
     for step in range(step0 + 1, cfg.steps + 1):
         drawn = [sampler.draw() for _ in range(cfg.batch)]  # the same global batch on every rank ...
         local = shard(drawn, ctx)  # ... of which each renders and trains on its own shard
         opt.zero_grad(set_to_none=True)
         sums: dict[str, float] = {}
         for k, d_k in enumerate(local):
-            q, pair = sampler.pair(d_k)
+            if stream is None:
+                q, pair = sampler.pair(d_k)
+            else:
+                got, q, pair = next(stream)
+                if tuple(int(x) for x in got) != d_k:
+                    raise RuntimeError(f"data worker out of step: pair {got} where {d_k} was drawn")
             batch = to_device(collate([pair]), dev)
             F_i = F_j = None
             if feats is not None:

@@ -163,3 +163,16 @@ def test_global_batch_is_the_mean_over_its_pairs(tmp_path):
     assert abs(losses[0] - losses[1]) > 1e-4  # two different pairs, so the mean is not either one
     with pytest.raises(Exception, match="batch must be >= 1"):
         train(preset_config("tiny", "baseline", steps=1, batch=0), tmp_path / "x", progress=False)
+
+
+def test_dataloader_workers_give_the_same_run(tmp_path):
+    """--workers 2: the pairs rendered in DataLoader processes are the pairs drawn, in order, so the run is the
+    same as rendering in the training process; resuming with workers continues it."""
+    cfg = preset_config("tiny", "baseline", steps=6, batch=2)
+    plain = train(cfg, tmp_path / "plain", progress=False).rows
+    half = train(preset_config("tiny", "baseline", steps=3, batch=2), tmp_path / "w", progress=False, workers=2)
+    assert [r["loss"] for r in half.rows] == [r["loss"] for r in plain[:3]]
+    rows = train(cfg, tmp_path / "w", progress=False, workers=2, resume=half.checkpoint).rows
+    assert [r["loss"] for r in rows] == [r["loss"] for r in plain]
+    with pytest.raises(Exception, match="workers must be >= 0"):
+        train(cfg, tmp_path / "x", progress=False, workers=-1)
