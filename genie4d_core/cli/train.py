@@ -91,8 +91,13 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
             from genie4d_core.semantic4d.encoders import build_encoder
 
             cfg = replace(cfg, model=replace(cfg.model, sem_channels=build_encoder(cfg.encoder).out_channels))
-    res = train(cfg, args.out, resume=args.resume, init_from=args.init_from, progress=not args.quiet,
-                device=args.device, workers=args.workers)
+    from genie4d_core.compute.distributed import shutdown
+
+    try:
+        res = train(cfg, args.out, resume=args.resume, init_from=args.init_from, progress=not args.quiet,
+                    device=args.device, workers=args.workers)
+    finally:
+        shutdown()  # a torchrun rank leaves its process group (nothing to do for one process)
     last = res.rows[-1] if res.rows else {}
     import os
 

@@ -100,13 +100,12 @@ def barrier(ctx: DistContext) -> None:
         dist.barrier()
 
 
-def shutdown(ctx: DistContext) -> None:
-    """Leave the process group (no-op for one process)."""
-    if ctx.distributed:
-        import torch.distributed as dist
+def shutdown() -> None:
+    """Leave the process group this process joined (no-op when there is none)."""
+    import torch.distributed as dist
 
-        if dist.is_initialized():
-            dist.destroy_process_group()
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def refuse_distributed(what: str, why: str) -> None:
