@@ -84,7 +84,7 @@ def one_run(run: Run) -> dict:
 
     motion = next(m for m in MOTIONS if m.name == run.motion)
     t0 = time.perf_counter()
-    traj = recorded_trajectory(TESTDATA / motion.file, run.preset if run.placed else None)
+    traj = recorded_trajectory(TESTDATA / motion.file, run.preset if run.placed else None, camera_of=run.preset)
     duration = min(motion.duration_s, float(traj.duration_s), run.max_duration_s or np.inf)
     inp = synthetic_odometry_inputs(run.preset, run.seed, duration, traj)
     render_s = time.perf_counter() - t0

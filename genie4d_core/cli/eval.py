@@ -59,7 +59,7 @@ def eval_vio(args: argparse.Namespace) -> int:
         if args.trajectory:
             from genie4d_core.synth.recorded import recorded_trajectory
 
-            trajectory = recorded_trajectory(args.trajectory, place_in_preset=args.source)
+            trajectory = recorded_trajectory(args.trajectory, place_in_preset=args.source, camera_of=args.source)
         print(f"rendering {args.source} seed {args.seed}, {args.duration:.0f} s ...", file=sys.stderr)
         inp = synthetic_odometry_inputs(args.source, args.seed, args.duration, trajectory)
         camera, noise, gt, duration = inp.camera, inp.imu_noise, inp.gt, inp.duration_s

@@ -42,7 +42,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     overrides = {k: v for k, v in ((k, getattr(args, k)) for k in OVERRIDABLE) if v is not None}
-    trajectory = (recorded_trajectory(args.trajectory, args.preset if args.place_in_scene else None)
+    trajectory = (recorded_trajectory(args.trajectory, args.preset if args.place_in_scene else None,
+                                      camera_of=args.preset)
                   if args.trajectory else None)
     seq = generate(args.preset, args.seed, args.duration, trajectory, **overrides)
     gt_root = ground_truth_dir(out, args.format)

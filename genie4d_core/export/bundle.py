@@ -84,7 +84,10 @@ def load_bundle(folder: str | Path, model: str, sources: dict[str, str | Path] |
     if m.get("format") != FORMAT or m.get("model") != model:
         raise ConfigError(f"onnx_dir {d}: an export of {m.get('model')!r} ({m.get('format')}), not of {model!r}")
     for role, p in (sources or {}).items():
-        want = m.get("checkpoints", {}).get(role, {}).get("sha256")
+        if role not in m.get("checkpoints", {}):
+            raise ConfigError(f"onnx_dir {d}: exported without a {role} checkpoint, and this runner loaded {p}; "
+                              f"re-export with genie4d export --model {model} (or run without it)")
+        want = m["checkpoints"][role].get("sha256")
         if want != file_sha256(p):
             raise ConfigError(f"onnx_dir {d}: exported from another {role} checkpoint than {p}; re-export with "
                               f"genie4d export --model {model}")

@@ -324,7 +324,13 @@ class Semantic4DRunner:
             log.info("exporting the loaded checkpoints to ONNX for %dx%d images: %s", hw[1], hw[0], folder)
             export_for_runner(self.model, self.encoder, self.probe, self.refiner, hw, folder, src)
         own = {k: v for k, v in src.items() if k != "refiner"}
-        nets = Semantic4DOnnx(load_bundle(folder, "semantic4d", own, hw, self.cfg.threads))
+        graphs = load_bundle(folder, "semantic4d", own, hw, self.cfg.threads)
+        need = {"frame_tokens", "pair_decoder"} | ({"semantic_encoder"} if self.encoder is not None else set()) | (
+            {"label_probe"} if self.probe is not None else set())
+        if need - set(graphs):
+            raise ConfigError(f"onnx_dir {folder}: no {', '.join(sorted(need - set(graphs)))} graph for what this "
+                              "runner loaded (export it with the same --labels, or set labels_checkpoint:=none)")
+        nets = Semantic4DOnnx(graphs)
         refiner = None
         if self.refiner is not None:
             rdir = folder / "refiner"

@@ -17,9 +17,13 @@ from genie4d_core.synth.trajectory import RECORDED_SMOOTHING_S, SplineTrajectory
 
 
 def recorded_trajectory(path: str | Path, place_in_preset: str | None = None,
-                        smoothing_s: float = RECORDED_SMOOTHING_S) -> SplineTrajectory:
-    """A SplineTrajectory along the poses of ``path`` (``.csv``: EuRoC state; else TUM); with ``place_in_preset``
-    the motion is first moved into that preset's street (rigid yaw + translation). Bad files raise ConfigError."""
+                        smoothing_s: float = RECORDED_SMOOTHING_S, camera_of: str | None = None) -> SplineTrajectory:
+    """A SplineTrajectory of BODY poses along the motion of ``path`` (``.csv``: EuRoC state, the body itself; else
+    TUM). With ``camera_of`` (a preset name), a TUM file's poses are taken as the poses of that preset's camera, as
+    TUM RGB-D ground truth is (the colour camera's optical centre), and turned into body poses through the preset's
+    ``T_body_cam``: the rendered camera then moves and looks as the recorded camera did. Without it they are body
+    poses. With ``place_in_preset`` the motion is then moved into that preset's street (rigid yaw + translation).
+    Bad files raise ConfigError."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"--trajectory {path}: no such file")
@@ -33,9 +37,25 @@ def recorded_trajectory(path: str | Path, place_in_preset: str | None = None,
         t = np.array([s.t_ns for s in poses], np.int64)
         p = np.array([s.p_parent_m for s in poses]).reshape(-1, 3)
         q = np.array([s.quat_xyzw for s in poses]).reshape(-1, 4)
+        if camera_of is not None and len(p):
+            p, q = camera_to_body_poses(p, q, get_preset(camera_of).T_body_cam)
     if place_in_preset is not None and len(p):
         p, q, _ = place_in_scene(p, q, get_preset(place_in_preset))
     try:
         return SplineTrajectory.from_recorded(t, p, q, smoothing_s=smoothing_s)
     except ValueError as exc:
         raise ConfigError(f"--trajectory {path}: {exc}") from None
+
+
+def camera_to_body_poses(p_world_cam: np.ndarray, q_world_cam_xyzw: np.ndarray, T_body_cam: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Camera poses (N, 3) positions and (N, 4) xyzw quaternions -> the body poses of a rig with that
+    ``T_body_cam``: T_world_body = T_world_cam · T_body_cam⁻¹."""
+    from genie4d_core.geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+
+    R_cb = T_body_cam[:3, :3].T
+    t_cb = -R_cb @ T_body_cam[:3, 3]
+    R_wc = np.stack([quat_xyzw_to_matrix(x) for x in q_world_cam_xyzw])
+    p_wb = p_world_cam + np.einsum("nij,j->ni", R_wc, t_cb)
+    q_wb = np.stack([matrix_to_quat_xyzw(R @ R_cb) for R in R_wc])
+    return p_wb, q_wb

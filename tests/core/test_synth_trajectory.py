@@ -141,3 +141,37 @@ def test_recorded_motion_is_low_passed_not_differentiated_noise() -> None:
     err_raw = np.sqrt(np.mean((raw.a_world_mps2 - truth.a_world_mps2) ** 2))
     assert err_raw > 50.0 and err_smooth < 1.0, (err_raw, err_smooth)
     assert np.sqrt(np.mean((got.omega_body_radps - truth.omega_body_radps) ** 2)) < 0.1
+
+
+def test_a_recorded_camera_motion_is_rendered_from_the_recorded_camera(tmp_path) -> None:
+    """A TUM file holds camera poses: with ``camera_of`` the rendered camera (body · T_body_cam) takes the file's
+    poses, for presets whose cameras are mounted differently (the phone's looks along its IMU's -z); without it the
+    poses are the body's, and the camera looks elsewhere."""
+    from genie4d_core.geometry.so3_batch import exp as so3_exp
+    from genie4d_core.geometry.so3_batch import matrix_to_quat_xyzw
+    from genie4d_core.synth.presets import get_preset
+    from genie4d_core.synth.recorded import camera_to_body_poses, recorded_trajectory
+
+    rng = np.random.default_rng(3)
+    t_s = np.arange(0.0, 6.0, 0.02)
+    p = np.stack([0.3 * np.sin(t_s), 0.2 * np.cos(0.7 * t_s), 1.5 + 0.05 * np.sin(2 * t_s)], axis=1)
+    R_look_down = np.array([[0.0, -0.6, 0.8], [-1.0, 0.0, 0.0], [0.0, -0.8, -0.6]])  # optical axis 37 deg down
+    R = R_look_down @ so3_exp(0.1 * np.stack([np.sin(t_s), np.cos(1.3 * t_s), rng.normal(0, 0.01, len(t_s))], 1))
+    q = matrix_to_quat_xyzw(R)
+    path = tmp_path / "cam.txt"
+    path.write_text("".join(f"{1.0e9 + t:.4f} {x:.6f} {y:.6f} {z:.6f} {a:.8f} {b:.8f} {c:.8f} {d:.8f}\n"
+                            for t, (x, y, z), (a, b, c, d) in zip(t_s, p, q, strict=True)))
+    for preset in ("phone", "tum-dynamic"):
+        T_bc = get_preset(preset).T_body_cam
+        pb, qb = camera_to_body_poses(p, q, T_bc)
+        back_p, back_q = camera_to_body_poses(pb, qb, np.linalg.inv(T_bc))  # the inverse mount undoes it
+        np.testing.assert_allclose(back_p, p, atol=1e-9)
+        np.testing.assert_allclose(np.abs(np.sum(back_q * q, axis=1)), 1.0, atol=1e-9)
+        traj = recorded_trajectory(path, camera_of=preset, smoothing_s=0.0)
+        tq = np.array([1.0, 2.5, 4.0])
+        T_wc = traj.T_world_body(tq) @ T_bc
+        k = np.searchsorted(t_s, tq)
+        np.testing.assert_allclose(T_wc[:, :3, 3], p[k], atol=1e-6)
+        assert np.abs(log(np.swapaxes(T_wc[:, :3, :3], -1, -2) @ R[k])).max() < 1e-6
+        body = recorded_trajectory(path, smoothing_s=0.0).T_world_body(tq) @ T_bc
+        assert np.abs(log(np.swapaxes(body[:, :3, :3], -1, -2) @ R[k])).max() > 0.5  # the old reading: elsewhere

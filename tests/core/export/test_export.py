@@ -124,6 +124,11 @@ def test_semantic4d_runner_onnxruntime_matches_torch(tmp_path) -> None:
     assert run(COMMANDS, ["export", "--model", "semantic4d", "--out", str(tmp_path / "s4d"), "--repeats", "1"]) == 0
     with pytest.raises(ConfigError, match="holds no export of it"):
         Semantic4DRunner(RunnerConfig(backend="onnxruntime", onnx_dir=str(tmp_path / "s4d"))).process(kfs[0])
+    assert run(COMMANDS, ["export", "--model", "semantic4d", "--out", str(tmp_path / "nolabels"), "--labels", "none",
+                          "--repeats", "1"]) == 0
+    with pytest.raises(ConfigError, match="exported without a labels checkpoint"):
+        Semantic4DRunner(RunnerConfig(backend="onnxruntime", onnx_dir=str(tmp_path / "nolabels"),
+                                      refiner="none")).process(kfs[0])
     plain = Semantic4DRunner(RunnerConfig(backend="onnxruntime", onnx_dir=str(tmp_path / "s4d"), refiner="none"))
     ref = Semantic4DRunner(RunnerConfig(refiner="none"))
     a, b = ref.process(kfs[0]), plain.process(kfs[0])
