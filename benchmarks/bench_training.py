@@ -79,15 +79,9 @@ def runner_latency(n: int) -> dict:
     import numpy as np
 
     from genie4d_core.config.runners import RunnerConfig
-    from genie4d_core.semantic4d.infer import KeyframeInput, Semantic4DRunner
-    from genie4d_core.synth import generate
+    from genie4d_core.semantic4d.infer import Semantic4DRunner, synthetic_keyframes
 
-    seq = generate("tum-dynamic", 1001, 4.0, resolution_scale=0.25, distort=False)
-    kfs = []
-    for k in range(n):
-        f = seq.render_frame(3 * k)
-        kfs.append(KeyframeInput(t_ns=int(f.t_ns), keyframe_id=k, image=f.image, K=seq.camera.K,
-                                 T_odom_camera=np.asarray(f.T_world_cam)))
+    kfs = synthetic_keyframes(n, seed=1001, stride=3)
     out = {}
     for backend in ("torch", "onnxruntime"):
         runner = Semantic4DRunner(RunnerConfig(backend=backend))

@@ -202,6 +202,23 @@ def prepare_image(image: np.ndarray, K: np.ndarray, depth_m: np.ndarray | None, 
     return PreparedImage(tensor, rgb, K2, depth)
 
 
+def synthetic_keyframes(n: int, seed: int = 1001, stride: int = 3, preset: str = "tum-dynamic",
+                        resolution_scale: float = 0.25) -> list[KeyframeInput]:
+    """``n`` keyframes (every ``stride``-th frame, ground-truth poses, no depth) of a synthetic sequence: inputs for
+    comparisons and tests of the runner (seeds >= 1000 are held out from training)."""
+    from genie4d_core.synth import generate
+    from genie4d_core.synth.presets import get_preset
+
+    rate_hz = get_preset(preset).frame_rate_hz
+    seq = generate(preset, seed, (n * stride + 1) / rate_hz + 0.5, resolution_scale=resolution_scale, distort=False)
+    out = []
+    for k in range(n):
+        f = seq.render_frame(stride * k)
+        out.append(KeyframeInput(t_ns=int(f.t_ns), keyframe_id=k, image=f.image, K=seq.camera.K,
+                                 T_odom_camera=np.asarray(f.T_world_cam)))
+    return out
+
+
 def load_refiner_auto(spec: str) -> tuple[object | None, str]:
     """(refiner or None, human-readable status) for ``RunnerConfig.refiner``."""
     if spec == "none":

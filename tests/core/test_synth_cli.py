@@ -73,9 +73,10 @@ def test_synth_along_a_given_trajectory(tmp_path) -> None:
     proc = synth("--preset", "euroc", "--format", "mcap", "--out", str(out), "--trajectory", str(tmp_path / "traj.txt"),
                  "--no-gt-frames", *SMALL)
     assert proc.returncode == 0, proc.stderr
-    body = read_tum_trajectory(tmp_path / "along" / "gt" / "groundtruth_body_tum.txt")
+    # a TUM file holds camera poses (as TUM RGB-D ground truth does): the rendered camera takes them
+    cams = read_tum_trajectory(tmp_path / "along" / "gt" / "groundtruth_camera_tum.txt")
     by_t = {p.t_ns: p for p in poses}
-    hits = [b for b in body if b.t_ns in by_t]
+    hits = [b for b in cams if b.t_ns in by_t]
     assert hits, "ground truth shares stamps with the given trajectory"
     # The recorded motion is low-passed (motion-capture jitter is not motion); on this smooth motion that moves it
     # by well under a millimetre, away from the first and last 0.1 s (where the filter holds the end values).
@@ -83,6 +84,7 @@ def test_synth_along_a_given_trajectory(tmp_path) -> None:
     inner = [b for b in hits if t0 <= b.t_ns <= t1]
     assert len(inner) > 0.8 * len(hits)
     assert max(np.linalg.norm(b.p_parent_m - by_t[b.t_ns].p_parent_m) for b in inner) < 1e-3
+    assert min(abs(float(np.dot(b.quat_xyzw, by_t[b.t_ns].quat_xyzw))) for b in inner) > 1 - 1e-5
 
 
 def test_synth_refuses_bad_requests(tmp_path) -> None:

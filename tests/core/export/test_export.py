@@ -93,16 +93,9 @@ def test_folders_are_refused_for_another_model_checkpoint_or_size(tiny_checkpoin
 
 
 def _keyframes(n: int):
-    from genie4d_core.semantic4d.infer import KeyframeInput
-    from genie4d_core.synth import generate
+    from genie4d_core.semantic4d.infer import synthetic_keyframes
 
-    seq = generate("tum-dynamic", 1001, 2.0, resolution_scale=0.25, distort=False)
-    out = []
-    for k in range(n):
-        f = seq.render_frame(4 * k)
-        out.append(KeyframeInput(t_ns=int(f.t_ns), keyframe_id=k, image=f.image, K=seq.camera.K,
-                                 T_odom_camera=np.asarray(f.T_world_cam)))
-    return out
+    return synthetic_keyframes(n, seed=1001, stride=4)
 
 
 def test_semantic4d_runner_onnxruntime_matches_torch(tmp_path) -> None:
