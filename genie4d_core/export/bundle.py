@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from genie4d_core.errors import ConfigError
-from genie4d_core.export.graphs import refiner_graphs, semantic4d_graphs, world_model_graphs
+from genie4d_core.export.graphs import inputs_of, refiner_graphs, semantic4d_graphs, world_model_graphs
 from genie4d_core.export.onnx_graph import OPSET, GraphSpec, OrtGraph, compare_latency, export_graph, parity
 
 log = logging.getLogger(__name__)
@@ -258,31 +258,7 @@ def use_onnx_world_model(model: nn.Module, graphs: dict[str, OrtGraph]) -> nn.Mo
 
 
 def world_model_specs(model: nn.Module, n_points: int) -> list[GraphSpec]:
-    specs = world_model_graphs(model, torch.randn(2, n_points, 3))
-    return [_lam_net_spec(model, specs[0].example[0]) if s.name == "latent_action" else s for s in specs]
-
-
-def _lam_net_spec(model: nn.Module, points: torch.Tensor) -> GraphSpec:
-    """The latent-action MLP (``lam.net``) with the input ``lam.encode`` gives it (latents and motion features)."""
-    from genie4d_core.export.graphs import _Call
-    from genie4d_core.worldmodel.model import pair_motion
-
-    with torch.no_grad():
-        z = model.encoder(points)
-        motion = pair_motion(points[:-1], points[1:]) if model.cfg.lam_motion else None
-        seen, _ = _inputs_of(model.lam.net, partial(model.lam.encode, z[:-1], z[1:], motion))
-    return GraphSpec("latent_action", _Call(model.lam.net, "forward"), (seen[0],), ("features",), ("action",))
-
-
-def _inputs_of(module: nn.Module, call) -> tuple[list[torch.Tensor], object]:
-    """(the first positional inputs ``module`` receives while ``call()`` runs, what ``call()`` returns)."""
-    seen: list[torch.Tensor] = []
-    h = module.register_forward_pre_hook(lambda _m, args: seen.append(args[0]))
-    try:
-        result = call()
-    finally:
-        h.remove()
-    return seen, result
+    return world_model_graphs(model, torch.randn(2, n_points, 3))
 
 
 def _world_model_sets(specs: list[GraphSpec], model: nn.Module, cfg) -> dict[str, list[tuple]]:
@@ -302,7 +278,7 @@ def _world_model_sets(specs: list[GraphSpec], model: nn.Module, cfg) -> dict[str
         with torch.no_grad():
             z = model.encoder(p)  # (b, L, T, d)
             motion = pair_motion(p[:, 1], p[:, 2]) if model.cfg.lam_motion else None
-            seen, vq = _inputs_of(model.lam.net, partial(model.lam, z[:, 1], z[:, 2], motion))
+            seen, vq = inputs_of(model.lam.net, partial(model.lam, z[:, 1], z[:, 2], motion))
         sets["state_encoder"].append((p[:, 0].contiguous(),))
         sets["latent_action"].append((seen[0],))
         sets["predictor"].append((z[:, 2 - C + 1:3].contiguous() if C <= 3 else torch.stack([z[:, 0]] * C, 1),

@@ -151,19 +151,35 @@ class _Call(nn.Module):
         return getattr(self.owner, self.method)(*args)
 
 
+def inputs_of(module: nn.Module, call) -> tuple[list[torch.Tensor], object]:
+    """(the first positional inputs ``module`` receives while ``call()`` runs, what ``call()`` returns)."""
+    seen: list[torch.Tensor] = []
+    h = module.register_forward_pre_hook(lambda _m, args: seen.append(args[0]))
+    try:
+        result = call()
+    finally:
+        h.remove()
+    return seen, result
+
+
 def world_model_graphs(model: nn.Module, points: torch.Tensor) -> list[GraphSpec]:
-    """Graphs of a world model for object point sets shaped like ``points`` [B, n, 3] (B >= 2 windows' steps)."""
+    """Graphs of a world model for object point sets shaped like ``points`` [B, n, 3] (B >= 2 windows' steps).
+    ``latent_action`` is the latent-action MLP (``lam.net``) on the features ``lam.encode`` gives it (latents and
+    motion features): the glue before it stays the torch model's."""
+    from functools import partial
+
+    from genie4d_core.worldmodel.model import pair_motion
+
     model.eval()
     cfg = model.cfg
     with torch.no_grad():
         z = model.encoder(points)
-        motion = torch.zeros(len(points) - 1, 4)
-        lam_in = (z[:-1], z[1:], motion) if cfg.lam_motion else (z[:-1], z[1:])
+        motion = pair_motion(points[:-1], points[1:]) if cfg.lam_motion else None
+        seen, _ = inputs_of(model.lam.net, partial(model.lam.encode, z[:-1], z[1:], motion))
         action = model.lam.vq.lookup(torch.zeros(len(points), dtype=torch.long))
     ctx = torch.stack([z] * cfg.context, dim=1)  # (B, C, T, d)
     return [GraphSpec("state_encoder", _Call(model.encoder, "forward"), (points,), ("points",), ("z",)),
-            GraphSpec("latent_action", _Call(model.lam, "encode"), lam_in, ("z_t", "z_next", "motion")[: len(lam_in)],
-                      ("action",)),
+            GraphSpec("latent_action", _Call(model.lam.net, "forward"), (seen[0],), ("features",), ("action",)),
             GraphSpec("predictor", _Call(model.predictor, "forward"), (ctx, action), ("context", "action"),
                       ("z_next",)),
             GraphSpec("point_decoder", _Call(model.decoder, "forward"), (z,), ("z",), ("points", "centroid"))]

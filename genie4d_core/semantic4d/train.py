@@ -192,11 +192,6 @@ class SemanticFeatures:
         return torch.stack(fi), torch.stack(fj)
 
 
-def _unwrap(model: torch.nn.Module) -> PairwiseModel:
-    """The PairwiseModel inside a DistributedDataParallel wrapper (or the model itself)."""
-    return model.module if isinstance(model, torch.nn.parallel.DistributedDataParallel) else model
-
-
 def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = None,
           init_from: str | Path | None = None, progress: bool = True,
           on_step: Callable[[int, dict], None] | None = None, device: str = "cpu", workers: int = 0
