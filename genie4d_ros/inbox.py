@@ -55,6 +55,11 @@ class DropOldestInbox(Generic[T]):
         with self._cv:
             return len(self._items)
 
+    @property
+    def closed(self) -> bool:
+        with self._cv:
+            return self._closed
+
     def close(self) -> None:
         with self._cv:
             self._closed = True

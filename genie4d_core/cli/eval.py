@@ -38,6 +38,10 @@ def print_odometry(result: dict) -> None:
     print(f"         first metric pose after {_fmt(v['first_metric_pose_s'], '.2f')} s (error "
           f"{_fmt(v['first_pose_error_m'])} m), largest pose jump {_fmt(v['max_jump_m'])} m, optimiser failures "
           f"{v['optimiser_failures']}, smoother restarts {v['smoother_restarts']}")
+    if "loop_closures" in v:
+        print(f"loops    {v['loop_closures']} closed ({v['false_loops']} false), odometry ATE se3 "
+              f"{_fmt(v['ate_rmse_se3_m_odometry'])} m -> optimised {_fmt(v['ate_rmse_se3_m'])} m, "
+              f"{_fmt(v['loop_ms_per_keyframe'], '.1f')} ms per keyframe")
     for key, label in (("imu_only", "IMU-only"), ("mono_vo", "mono VO")):
         if key in result:
             b = result[key]
@@ -46,6 +50,7 @@ def print_odometry(result: dict) -> None:
 
 
 def eval_vio(args: argparse.Namespace) -> int:
+    from genie4d_core.config.loop_closure import LoopClosureConfig
     from genie4d_core.slam.evaluate import evaluate_odometry
     from genie4d_core.types import ImageFrame, ImuNoise, ImuSample
 
@@ -83,7 +88,8 @@ def eval_vio(args: argparse.Namespace) -> int:
         name = path.name
     result = evaluate_odometry(samples, camera, noise or ImuNoise(), gt,
                                duration, out_png=out / "vio_trajectory.png", title=f"VIO on {name}",
-                               baselines=not args.no_baselines, out_trajectories=out)
+                               baselines=not args.no_baselines, out_trajectories=out,
+                               loop_closure=LoopClosureConfig() if args.loop_closure else None)
     result.update({"source": args.source, "seed": args.seed if args.source in PRESETS else None,
                    "trajectory": getattr(args, "trajectory", None),
                    "duration_s": duration, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
@@ -165,6 +171,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     vio.add_argument("--json", help="where to write the JSON (default: OUT/vio.json)")
     vio.add_argument("--out", default="out/eval_vio", help="folder for the JSON and the PNG")
     vio.add_argument("--no-baselines", action="store_true", help="skip IMU-only and mono VO")
+    vio.add_argument("--loop-closure", action="store_true",
+                     help="close loops over the keyframes (place recognition + 4-DoF pose graph): score the optimised "
+                          "trajectory, the odometry's ATE as ate_rmse_se3_m_odometry, loop_closures and false_loops")
     vio.set_defaults(func=eval_vio)
     every = sub.add_parser("all", help="every evaluation on the held-out synthetic benchmark: report.html + JSON + PNG",
                            description="genie4d eval all: " + (__doc__ or "").split("\n\n")[2])

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 from genie4d_core.config.runners import RunnerConfig
 from genie4d_core.config.schema import setting
+from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.types import ImuNoise
 
 _NOISE = ImuNoise()
@@ -126,6 +127,21 @@ class MapSettings:
 
 
 @dataclass(frozen=True)
+class LoopClosureSettings(LoopClosureConfig):
+    """``vigs_slam`` loop closure (``loop_closure.*``): the core settings
+    (:class:`~genie4d_core.config.loop_closure.LoopClosureConfig`, one definition) plus the node's own. Runs in a worker
+    thread beside the odometry; publishes ``/tf`` map -> odom, ``genie4d/map_path`` and ``genie4d/loop_closures``."""
+
+    enable: bool = setting(False)
+    """Close loops: place recognition over the keyframes, a 4-DoF pose graph, the correction as map -> odom."""
+    map_frame: str = setting("map")
+    """Parent of the correction (REP-105: map -> odom; the odometry itself stays continuous in odom)."""
+    queue_depth: int = setting(8, min=1, max=1000)
+    """Keyframes waiting for the loop worker; when full the oldest is dropped (counted; the graph joins the
+    neighbours of a dropped keyframe), odometry never waits."""
+
+
+@dataclass(frozen=True)
 class VigsSlamSettings:
     """``vigs_slam`` node: metric VIO, keyframes and the Gaussian map."""
 
@@ -163,6 +179,8 @@ class VigsSlamSettings:
     the marginal is ignored)."""
     map: MapSettings = field(default_factory=MapSettings)
     """Gaussian mapping."""
+    loop_closure: LoopClosureSettings = field(default_factory=LoopClosureSettings)
+    """Loop closure and the map frame."""
 
 
 @dataclass(frozen=True)

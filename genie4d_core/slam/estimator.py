@@ -50,6 +50,10 @@ class EstimatorConfig:
     """Fixed-lag window [s]: keyframes and landmarks older than this are marginalised."""
     smoother: str = "isam2"
     """``batch`` (BatchFixedLagSmoother, LM over the window) or ``isam2`` (IncrementalFixedLagSmoother)."""
+    isam2_relinearize_threshold: float = 0.05
+    """iSAM2: a variable is relinearised when its update exceeds this (tangent-space norm)."""
+    isam2_relinearize_skip: int = 1
+    """iSAM2: check for relinearisation every N updates."""
     lm_max_iterations: int = 6
     """LM iterations per update (batch smoother)."""
     pixel_sigma_px: float = 1.0
@@ -197,8 +201,8 @@ class SlidingWindowEstimator:
         gbs = cfg.prior_gyro_bias_sigma_radps if gyro_bias_sigma_radps is None else gyro_bias_sigma_radps
         if cfg.smoother == "isam2":
             p = gtsam.ISAM2Params()
-            p.setRelinearizeThreshold(0.05)
-            p.relinearizeSkip = 1
+            p.setRelinearizeThreshold(cfg.isam2_relinearize_threshold)
+            p.relinearizeSkip = cfg.isam2_relinearize_skip
             # A fixed-lag smoother removes factors all the time (marginalised keyframes, landmarks): without this
             # iSAM2 leaves a null slot per removed factor and its factor graph (and variable index) grows for the
             # whole run — ~2 MB/min of RSS and a slowly rising update time at 1x on the bundled sample.
@@ -553,6 +557,13 @@ class SlidingWindowEstimator:
         joint = isam.jointMarginalCovariance(keys)  # one Bayes-tree query for the three
         return (np.asarray(joint.at(X(index), X(index))), np.asarray(joint.at(V(index), V(index))),
                 np.asarray(joint.at(B(index), B(index))))
+
+    def landmark_positions(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(mask (N,) bool, positions (M, 3)) of the given track ids that are landmarks in the window (world)."""
+        ids = np.asarray(ids, np.int64).ravel()
+        mask = np.array([int(t) in self._landmarks for t in ids], bool)
+        pts = np.array([self._landmarks[int(t)] for t in ids[mask]]).reshape(-1, 3)
+        return mask, pts
 
     @property
     def landmarks_world(self) -> np.ndarray:

@@ -19,9 +19,15 @@ from genie4d_core.eval.trajectory import ate, rpe
 from genie4d_core.geometry import make_T, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from genie4d_core.io.groundtruth import write_tum_trajectory
 from genie4d_core.slam.baselines import MonoVo, imu_dead_reckoning
+from genie4d_core.config.loop_closure import LoopClosureConfig
+from genie4d_core.slam.loop.closure import LoopCloser
 from genie4d_core.slam.vio import VioConfig, VioPipeline, outputs_to_pose_samples
 from genie4d_core.types import CameraModel, ImageFrame, ImuNoise, ImuSample, PoseSample
 
+FALSE_LOOP_M = 0.3
+"""A loop whose relative pose is farther than this from the ground truth's is false [m]."""
+FALSE_LOOP_DEG = 5.0
+"""... or turned by more than this [deg]."""
 CAMERA_GT_FRAMES = ("kinect", "camera", "camera_optical_frame", "cam0", "openni_rgb_optical_frame")
 
 
@@ -57,10 +63,34 @@ def score(est: list[PoseSample], gt: list[PoseSample], wall_s: float, duration_s
             "_ate": aligned}
 
 
+def _pose_T(p: PoseSample) -> np.ndarray:
+    return make_T(quat_xyzw_to_matrix(p.quat_xyzw), p.p_parent_m)
+
+
+def false_loops(events: list, gt_body: list[PoseSample], max_m: float = FALSE_LOOP_M,
+                max_deg: float = FALSE_LOOP_DEG) -> int:
+    """Accepted loops whose measured relative pose (``T_match_query``) disagrees with the ground truth's by more
+    than ``max_m`` or ``max_deg``."""
+    if not events:
+        return 0
+    t = np.array([p.t_ns for p in gt_body], np.int64)
+
+    def at(t_ns: int) -> np.ndarray:
+        return _pose_T(gt_body[int(np.argmin(np.abs(t - t_ns)))])
+
+    bad = 0
+    for e in events:
+        T_true = np.linalg.inv(at(e.match_t_ns)) @ at(e.t_ns)
+        D = np.linalg.inv(T_true) @ e.T_match_query
+        ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+        bad += int(np.linalg.norm(D[:3, 3]) > max_m or ang > max_deg)
+    return bad
+
+
 def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], camera: CameraModel,
                       imu_noise: ImuNoise, gt: list[PoseSample], duration_s: float, out_png: Path | None = None,
                       title: str = "", config: VioConfig | None = None, baselines: bool = True,
-                      out_trajectories: Path | None = None) -> dict:
+                      out_trajectories: Path | None = None, loop_closure: LoopClosureConfig | None = None) -> dict:
     """Run the VIO (and the baselines) over ``samples()`` (called once per method, so a bag streams each time).
 
     Returns a JSON-ready dict: ``vio``, ``imu_only``, ``mono_vo`` metrics (see :func:`score`) plus frames,
@@ -68,7 +98,14 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
     published metric pose); writes a trajectory-vs-ground-truth PNG when ``out_png`` is given, and with
     ``out_trajectories`` (a folder) the scored estimate ``vio_estimate_tum.txt`` and the ground truth it was scored
     against ``vio_groundtruth_tum.txt`` (TUM format, both in the frame named by ``estimate_frame``: the body, or the
-    camera when the ground truth is a camera's), so evo or any other tool can rescore it."""
+    camera when the ground truth is a camera's), so evo or any other tool can rescore it.
+
+    With ``loop_closure`` (a :class:`LoopClosureConfig`) a :class:`LoopCloser` takes every keyframe; the scored
+    trajectory is then the optimised one (each pose moved by its keyframe's final ``T_map_odom``), the odometry's
+    figures move to ``ate_rmse_se3_m_odometry``/``ate_rmse_sim3_m_odometry``, and ``loop_closures``,
+    ``false_loops`` (relative pose off the ground truth's by > 0.3 m or 5 deg), ``loop_ms_per_keyframe`` and the
+    loops join ``vio``; its estimate file is the optimised trajectory, ``vio_odometry_tum.txt`` the odometry. The
+    real-time factor counts the odometry alone."""
     if len(gt) < 3:
         raise EvalError("the recording has no ground truth (at least 3 poses are needed to score the odometry)")
     camera_gt = gt[0].child_frame in CAMERA_GT_FRAMES
@@ -76,6 +113,7 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
     express = (lambda poses: to_camera_frame(poses, T_body_cam)) if camera_gt else (lambda poses: poses)
 
     vio = VioPipeline(camera, imu_noise, config or VioConfig())
+    closer = LoopCloser(camera, loop_closure) if loop_closure is not None else None
     outs, imu = [], []
     t0 = time.perf_counter()
     for s in samples():
@@ -87,10 +125,36 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
             out = vio.add_image(s)
             if out is not None:
                 outs.append(out)
-    wall = time.perf_counter() - t0
+                if closer is not None and out.is_keyframe and out.T_world_body is not None:
+                    closer.add_keyframe(out.t_ns, s.image, out.T_world_body, *vio.keyframe_landmarks(),
+                                        track_px=vio.last_features.px if vio.last_features is not None else None)
+    # The odometry's own time (loop closure runs beside it, off the odometry path, in the node).
+    wall = time.perf_counter() - t0 - (closer.stats.seconds_total if closer is not None else 0.0)
     est = express(outputs_to_pose_samples(outs))
+    odometry_est = est
     rep = vio.report()
     m = score(est, gt, wall, duration_s, metric=True)
+    loop = None
+    if closer is not None:
+        # The optimised trajectory: every pose moved by the correction of its keyframe after the last optimisation.
+        odom = outputs_to_pose_samples(outs)
+        corr = closer.map_from_odom_at(np.array([p.t_ns for p in odom], np.int64))
+        mapped = [PoseSample(p.t_ns, (C @ _pose_T(p))[:3, 3], matrix_to_quat_xyzw((C @ _pose_T(p))[:3, :3]),
+                             "map", p.child_frame) for p, C in zip(odom, corr, strict=True)]
+        est = express(mapped)
+        mm = score(est, gt, wall, duration_s, metric=True)
+        gt_body = gt if not camera_gt else [
+            PoseSample(p.t_ns, (_pose_T(p) @ np.linalg.inv(T_body_cam))[:3, 3],
+                       matrix_to_quat_xyzw((_pose_T(p) @ np.linalg.inv(T_body_cam))[:3, :3]), p.parent_frame, "body")
+            for p in gt]
+        lr = closer.report()
+        loop = {"ate_rmse_se3_m_odometry": m.get("ate_rmse_se3_m"), "ate_rmse_sim3_m_odometry": m.get("ate_rmse_sim3_m"),
+                "loop_closures": lr["loop_closures"], "false_loops": false_loops(closer.events, gt_body),
+                "loop_ms_per_keyframe": lr["ms_per_keyframe"], "loop_report": lr,
+                "loops": [{"t_s": (e.t_ns - outs[0].t_ns) * 1e-9, "match_t_s": (e.match_t_ns - outs[0].t_ns) * 1e-9,
+                           "inliers": e.inliers, "correction_m": e.correction_m, "correction_deg": e.correction_deg}
+                          for e in closer.events]}
+        m = mm
     counts = rep["counts"]
     first = next((o for o in outs if o.T_world_body is not None), None)
     result = {"vio": {**{k: v for k, v in m.items() if not k.startswith("_")},
@@ -100,11 +164,14 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
                       "optimiser_failures": rep["estimator"].get("optimiser_failures", 0),
                       "smoother_restarts": rep["estimator"].get("smoother_restarts", 0),
                       "first_metric_pose_s": (first.t_ns - outs[0].t_ns) * 1e-9 if first is not None else None,
-                      "segments": rep["segments"], "counts": counts},
+                      "segments": rep["segments"], "counts": counts, **(loop or {})},
               "camera_frame_ground_truth": camera_gt, "estimate_frame": "camera" if camera_gt else "body"}
     if out_trajectories is not None:
         out_trajectories = Path(out_trajectories)
         write_tum_trajectory(out_trajectories / "vio_estimate_tum.txt", est)
+        if closer is not None:  # the scored estimate is the optimised one; the odometry beside it
+            write_tum_trajectory(out_trajectories / "vio_odometry_tum.txt", odometry_est)
+            result["odometry_tum"] = str(out_trajectories / "vio_odometry_tum.txt")
         write_tum_trajectory(out_trajectories / "vio_groundtruth_tum.txt", gt)
         result["estimate_tum"] = str(out_trajectories / "vio_estimate_tum.txt")
         result["groundtruth_tum"] = str(out_trajectories / "vio_groundtruth_tum.txt")

@@ -19,7 +19,7 @@ import numpy as np
 
 from genie4d_core.geometry.so3 import make_T, matrix_to_quat_xyzw, quat_xyzw_to_wxyz, so3_exp
 from genie4d_core.slam.estimator import EstimatorConfig, SlidingWindowEstimator, Status
-from genie4d_core.slam.frontend import FeatureTracker, FrontendConfig, KeyframeSelector
+from genie4d_core.slam.frontend import FeatureTracker, FrameFeatures, FrontendConfig, KeyframeSelector
 from genie4d_core.slam.imu import StaticInitConfig, is_still, static_initialise
 from genie4d_core.slam.initialization import SFM_FAILED, MovingInit, MovingInitConfig, align_visual_inertial
 from genie4d_core.types import CameraModel, GroundTruthState, ImageFrame, ImuNoise, ImuSample, PoseSample
@@ -119,6 +119,8 @@ class VioPipeline:
         self._segment = 0
         self._anchor: tuple[np.ndarray, float] | None = None  # last good (position, yaw) for the next segment
         self._first_frame = True
+        self.last_features: FrameFeatures | None = None
+        """The tracks of the last image (pixels and ids), for stages that use the keyframes' landmarks."""
         self.counts.clear()
         self.segment_log = []
         self.outputs = deque(maxlen=self.max_outputs) if self.max_outputs else []
@@ -156,6 +158,7 @@ class VioPipeline:
             return None
         R_prev_cur_cam = self._gyro_rotation(frame.t_ns) if self.config.use_gyro_prediction else None
         feats = self.tracker.track(frame.t_ns, frame.image, R_prev_cur_cam)
+        self.last_features = feats
         return self._process(frame.t_ns, feats.ids, feats.norm, feats.is_keyframe, feats.parallax_px)
 
     def add_tracks(self, t_ns: int, ids: np.ndarray, norm: np.ndarray) -> VioOutput | None:
@@ -265,6 +268,15 @@ class VioPipeline:
         return VioOutput(t_ns, Status.TRACKING, est.reason, is_kf, self._segment, T.copy(), np.asarray(v).copy(),
                          st.accel_bias_mps2.copy(), st.gyro_bias_radps.copy(), None, n_tracks,
                          st.landmarks_in_window)
+
+    def keyframe_landmarks(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last image's tracks that are landmarks now: (pixels (M, 2) in that image, positions (M, 3) in the
+        world/odom frame). Call right after ``add_image`` returned a keyframe."""
+        f = self.last_features
+        if f is None or not self.estimator.initialised:
+            return np.zeros((0, 2)), np.zeros((0, 3))
+        mask, pts = self.estimator.landmark_positions(f.ids)
+        return f.px[mask], pts
 
     # --- initialisation and segments -----------------------------------------------------------------------------
     def _anchored(self, T_world_body: np.ndarray) -> np.ndarray:

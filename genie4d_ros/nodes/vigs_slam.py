@@ -27,6 +27,12 @@ goes into a bounded queue (oldest dropped and counted: odometry never waits); a 
 process (its own interpreter: the mapping never holds the VIO's GIL) that runs the core mapping pipeline
 (:mod:`genie4d_core.slam.mapping`, depth from the landmarks or the dense BA, ``map.depth``). ``genie4d/map``
 (PointCloud2, frame ``odom_frame``, transient local) is republished every ``map.publish_period_s`` when it changed.
+Loop closure (``loop_closure.*``, off by default): every keyframe with its landmarks goes to a worker thread
+(:mod:`genie4d_ros.loop_worker`, a bounded drop-oldest queue) running :class:`genie4d_core.slam.loop.LoopCloser`; the
+correction is published as TF ``map -> odom`` beside every ``odom -> base_link`` (REP-105: the odometry, the
+keyframes, the Gaussian map and points4d stay in ``odom``, continuous), the corrected keyframes as
+``genie4d/map_path`` (Path in ``map``, transient local) and each accepted loop on ``genie4d/loop_closures``
+(DiagnosticArray); counts in ``/diagnostics``.
 Readiness and counters go to ``genie4d/node_state`` (:mod:`genie4d_ros.health`).
 """
 from __future__ import annotations
@@ -60,6 +66,7 @@ from genie4d_core.types import CameraModel, ImuNoise
 from genie4d_ros import conversions as conv
 from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.inbox import DropOldestInbox
+from genie4d_ros.loop_worker import LoopWorker
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.params import declare_settings, settings_summary
 
@@ -261,6 +268,8 @@ class VigsSlamNode(Node):
         self.vio: VioPipeline | None = None
         self.covariance: OdometryCovariance | None = None
         self.mapping: MapWorker | None = None
+        self.loop: LoopWorker | None = None
+        self.map_frame = cfg.loop_closure.map_frame
         self._map_published = 0
         self._last_gyro: np.ndarray | None = None
         self.info: CameraInfo | None = None
@@ -306,6 +315,10 @@ class VigsSlamNode(Node):
         self.pub_tf = self.create_publisher(TFMessage, "/tf", 50)
         self.pub_keyframe = self.create_publisher(Keyframe, "genie4d/keyframe", 5)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        if cfg.loop_closure.enable:
+            self.pub_map_path = self.create_publisher(PathMsg, "genie4d/map_path", QoSProfile(
+                depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
+            self.pub_loops = self.create_publisher(DiagnosticArray, "genie4d/loop_closures", 10)
         self.pub_map = self.create_publisher(PointCloud2, "genie4d/map", QoSProfile(
             depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
         if cfg.map.enable:
@@ -354,6 +367,8 @@ class VigsSlamNode(Node):
             self.covariance = OdometryCovariance(self.vio, self.imu_noise, self.settings.covariance_keyframe_stride)
         if self.mapping is not None:
             self.mapping.start(camera)
+        if self.settings.loop_closure.enable:
+            self.loop = LoopWorker(camera, self.settings.loop_closure, self.get_logger(), self._on_loop)
         mount = "found" if frame_id in self.mounts else "assumed"
         self.get_logger().info(f"VIO started: {camera.width}x{camera.height} f={camera.fx:.1f} "
                                f"{camera.distortion_model}, mount of {frame_id!r} {mount}")
@@ -492,8 +507,11 @@ class VigsSlamNode(Node):
         if len(self.path.poses) > self.path_length:
             del self.path.poses[: len(self.path.poses) - self.path_length]
         self.pub_path.publish(self.path)
-        self.pub_tf.publish(TFMessage(transforms=[conv.matrix_to_transform(T, self.odom_frame, self.base_frame,
-                                                                           out.t_ns)]))
+        transforms = [conv.matrix_to_transform(T, self.odom_frame, self.base_frame, out.t_ns)]
+        if self.loop is not None:  # REP-105: the correction lives in map -> odom, the odometry stays continuous
+            transforms.append(conv.matrix_to_transform(self.loop.T_map_odom, self.map_frame, self.odom_frame,
+                                                       out.t_ns))
+        self.pub_tf.publish(TFMessage(transforms=transforms))
         if out.is_keyframe:
             T_odom_cam = T @ np.asarray(self.vio.camera.T_body_cam, float)
             kf = Keyframe(keyframe_id=self.counts["keyframes"])
@@ -512,7 +530,33 @@ class VigsSlamNode(Node):
                     self.mapping.put(out.t_ns, frame.image, T_odom_cam, p_cam)
                 else:
                     self.mapping.counts["skipped_few_landmarks"] += 1
+            if self.loop is not None:
+                feats = self.vio.last_features
+                self.loop.put(out.t_ns, frame.image, T, *self.vio.keyframe_landmarks(),
+                              track_px=None if feats is None else feats.px)
             self.counts["keyframes"] += 1
+
+    def _on_loop(self, event, keyframes: list[tuple[int, np.ndarray]]) -> None:
+        """Loop worker thread, after an accepted loop: the corrected keyframe path and the loop itself."""
+        path = PathMsg()
+        path.header.frame_id = self.map_frame
+        path.header.stamp = conv.time_from_ns(event.t_ns)
+        for t_ns, T in keyframes:
+            p = PoseStamped()
+            p.header.frame_id = self.map_frame
+            p.header.stamp = conv.time_from_ns(t_ns)
+            _pose_fields(p.pose, T)
+            path.poses.append(p)
+        self.pub_map_path.publish(path)
+        status = DiagnosticStatus(name="genie4d/loop_closure", hardware_id="vio", level=DiagnosticStatus.OK,
+                                  message=f"loop closed: keyframe at {event.t_ns} matched {event.match_t_ns}")
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in (
+            ("query_stamp_ns", event.t_ns), ("match_stamp_ns", event.match_t_ns), ("inliers", event.inliers),
+            ("score", f"{event.score:.3f}"), ("correction_m", f"{event.correction_m:.4f}"),
+            ("correction_deg", f"{event.correction_deg:.3f}"))]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = conv.time_from_ns(event.t_ns)
+        self.pub_loops.publish(msg)
 
     def publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name="genie4d/vigs_slam", hardware_id="vio")
@@ -533,6 +577,8 @@ class VigsSlamNode(Node):
                 values.update({f"covariance_{k}": v for k, v in self.covariance.counts.items()})
                 if self.covariance.last_error:
                     values["covariance_last_error"] = self.covariance.last_error
+            if self.loop is not None:
+                values.update(self.loop.counts())
             if self.mapping is not None:
                 m = self.mapping
                 values.update({f"map_keyframes_{k}": v for k, v in m.counts.items()})
@@ -558,6 +604,10 @@ class VigsSlamNode(Node):
         with self._lock:
             if self.vio is not None:
                 self.vio.reset()
+            if self.loop is not None:  # the odometry starts again: so does the map
+                self.loop.close()
+                self.loop = LoopWorker(self.vio.camera, self.settings.loop_closure, self.get_logger(),
+                                       self._on_loop)
             self.path.poses.clear()
             self.trajectory.clear()
             self.keyframe_poses.clear()
@@ -602,6 +652,9 @@ class VigsSlamNode(Node):
         if self.mapping is not None:
             self.mapping.close()
             self.get_logger().info(f"map: {self.mapping.counts}")
+        if self.loop is not None:
+            self.loop.close()
+            self.get_logger().info(f"loop closure: {self.loop.counts()}")
         if self.trajectory_path and self.vio is not None:
             try:
                 self.save(Path(self.trajectory_path))

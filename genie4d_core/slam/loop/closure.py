@@ -1,0 +1,349 @@
+"""Loop closure over VIO keyframes: place recognition (ORB bag of words, inverted file), geometric verification
+(query ORB keypoints against the candidate keyframe's VIO landmarks, PnP + RANSAC, gravity and drift checks),
+temporal consistency (two verified matches in a row that agree) and a 4-DoF pose graph that yields ``T_map_odom``.
+
+A false loop is worse than none, so a match must pass every check:
+- the candidate is older than ``min_age_s`` and scores at least ``min_score`` and ``min_score_ratio`` x the query's
+  score against its previous keyframe (how alike consecutive views are here);
+- PnP finds ``min_inliers`` inliers (and ``min_inlier_ratio`` of the matches) at ``pnp_threshold_px``;
+- the matched attitude's gravity direction agrees with the VIO's within ``max_tilt_deg`` (roll and pitch are
+  observable, so a match that tilts the camera is wrong);
+- the correction it implies is within the drift the odometry can have accumulated since the candidate
+  (``drift_abs_m`` + ``drift_rel`` x the path length, ``drift_yaw_deg`` + ``drift_yaw_deg_per_m`` x the path length):
+  a look-alike place (a repeated façade) elsewhere implies an impossible jump;
+- a second verified match within ``consistency_keyframes`` query keyframes lands near the same candidate (within
+  ``consistency_window_s``) with a correction within ``consistency_m`` / ``consistency_deg`` of the first.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from genie4d_core.config.loop_closure import LoopClosureConfig
+from genie4d_core.slam.frontend import undistort_points
+from genie4d_core.slam.loop.database import PlaceDatabase
+from genie4d_core.slam.loop.pose_graph import EdgeNoise, PoseGraph4Dof, relative_4dof
+from genie4d_core.slam.loop.vocabulary import Vocabulary
+from genie4d_core.types import CameraModel
+
+log = logging.getLogger("genie4d.slam.loop")
+
+DEFAULT_VOCABULARY = Path(__file__).with_name("orb_vocabulary_1024.npz")
+"""The vocabulary that ships (trained by ``genie4d train place-vocabulary`` on synthetic training worlds)."""
+
+
+@dataclass(frozen=True)
+class LoopEvent:
+    """One accepted loop: query keyframe ``query`` matched keyframe ``match``; ``T_match_query`` is the query's body
+    pose in the match's body frame as the match measured it; ``correction_m``/``correction_deg`` what it changed at
+    the query (before optimisation)."""
+
+    t_ns: int
+    query: int
+    match: int
+    match_t_ns: int
+    T_match_query: np.ndarray
+    inliers: int
+    score: float
+    correction_m: float
+    correction_deg: float
+
+
+@dataclass
+class _Keyframe:
+    key: int
+    t_ns: int
+    T_odom_body: np.ndarray
+    path_m: float  # path length from the first keyframe
+    lm_desc: np.ndarray  # (M, 32) descriptors at the landmarks' pixels
+    lm_world: np.ndarray  # (M, 3) landmarks in the odom frame (as the VIO had them)
+
+
+@dataclass
+class _Verified:
+    query_index: int
+    event: LoopEvent
+    correction: np.ndarray  # (4,) dx dy dz dyaw of the query's pose implied by the match
+
+
+@dataclass
+class LoopStats:
+    keyframes: int = 0
+    queries: int = 0
+    candidates: int = 0
+    verified: int = 0
+    accepted: int = 0
+    rejected: dict = field(default_factory=dict)
+    seconds_total: float = 0.0
+
+    def reject(self, why: str) -> None:
+        self.rejected[why] = self.rejected.get(why, 0) + 1
+
+
+class LoopCloser:
+    """Feed every VIO keyframe (in time order); read :attr:`events`, :meth:`map_from_odom` and
+    :meth:`corrected_keyframes`."""
+
+    def __init__(self, camera: CameraModel, config: LoopClosureConfig | None = None,
+                 vocabulary: Vocabulary | None = None) -> None:
+        self.camera = camera
+        self.config = config or LoopClosureConfig()
+        self.vocabulary = vocabulary or Vocabulary.load(self.config.vocabulary or DEFAULT_VOCABULARY)
+        self.T_body_cam = np.asarray(camera.T_body_cam, float)
+        self.focal_px = 0.5 * (camera.fx + camera.fy)
+        self.orb = cv2.ORB_create(nfeatures=self.config.orb_features, fastThreshold=10)
+        self.db = PlaceDatabase(self.vocabulary.size)
+        self.graph = PoseGraph4Dof()
+        self.keyframes: list[_Keyframe] = []
+        self.events: list[LoopEvent] = []
+        self.stats = LoopStats()
+        self._recent: list[_Verified] = []
+        self._prev_bow: tuple[np.ndarray, np.ndarray] | None = None
+
+    # --- input ---------------------------------------------------------------------------------------------------
+    def add_keyframe(self, t_ns: int, image: np.ndarray, T_odom_body: np.ndarray, lm_px: np.ndarray,
+                     lm_world: np.ndarray, track_px: np.ndarray | None = None) -> LoopEvent | None:
+        """One keyframe: its image (gray or colour, distorted), the VIO pose, and its landmarks: (M, 2) distorted
+        pixels in this image and (M, 3) positions in the odom frame; ``track_px`` (K, 2): the front-end's corners in
+        this image (matched against older landmarks beside the ORB keypoints: the same detector finds the same
+        corners again). Returns the loop accepted here, if any."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        T = np.asarray(T_odom_body, float)
+        key = len(self.keyframes)
+        kps, desc = self.orb.detectAndCompute(gray, None)
+        desc = np.zeros((0, 32), np.uint8) if desc is None else desc
+        bow = self.vocabulary.bow(desc)
+        angle = self._gravity_angle_deg(T)
+        lm_desc, lm_world_kept = self._landmark_descriptors(gray, np.asarray(lm_px, float).reshape(-1, 2),
+                                                            np.asarray(lm_world, float).reshape(-1, 3), angle)
+        # Query corners: the same detector as the front-end's (Shi–Tomasi), denser, so the corners an older
+        # keyframe's landmarks sit on are found again; with the front-end's own tracks.
+        dense = cv2.goodFeaturesToTrack(gray, cfg.query_corners, 0.001, cfg.query_min_distance_px)
+        query_px = np.zeros((0, 2)) if dense is None else dense.reshape(-1, 2).astype(float)
+        if track_px is not None and len(track_px):
+            track_px = np.asarray(track_px, float).reshape(-1, 2)
+            if len(query_px):  # a corner on a tracked corner would fail the ratio test against itself
+                d2 = ((query_px[:, None, :] - track_px[None, :, :]) ** 2).sum(-1).min(axis=1)
+                query_px = query_px[d2 > 4.0]
+            query_px = np.concatenate([track_px, query_px])
+        q_desc, q_px = self._describe(gray, query_px, angle)
+        path = 0.0 if not self.keyframes else \
+            self.keyframes[-1].path_m + float(np.linalg.norm(T[:3, 3] - self.keyframes[-1].T_odom_body[:3, 3]))
+        kf = _Keyframe(key, int(t_ns), T, path, lm_desc, lm_world_kept)
+        self.graph.add_node(key, T)
+        if self.keyframes:
+            prev = self.keyframes[-1]
+            d = float(np.linalg.norm(T[:3, 3] - prev.T_odom_body[:3, 3]))
+            self.graph.add_odometry(prev.key, key, EdgeNoise(
+                max(cfg.odom_sigma_min_m, cfg.odom_sigma_rel * d), max(cfg.odom_sigma_min_m, cfg.odom_sigma_rel * d),
+                cfg.odom_yaw_sigma_rad + cfg.odom_yaw_sigma_rad_per_m * d))
+        self.keyframes.append(kf)
+        self.stats.keyframes += 1
+        event = self._detect(kf, q_px, q_desc, bow)
+        self.db.add(key, bow)
+        self._prev_bow = bow
+        self.stats.seconds_total += time.perf_counter() - t0
+        return event
+
+    # --- detection -----------------------------------------------------------------------------------------------
+    def _gravity_angle_deg(self, T_odom_body: np.ndarray) -> float:
+        """Orientation for every descriptor of this image: the image direction of gravity at the centre (so
+        descriptors of a revisit agree whatever the camera's roll, without each corner's own orientation)."""
+        R_world_cam = T_odom_body[:3, :3] @ self.T_body_cam[:3, :3]
+        g = R_world_cam.T @ np.array([0.0, 0.0, -1.0])
+        return float(np.degrees(np.arctan2(g[1], g[0])))
+
+    def _describe(self, gray: np.ndarray, px: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+        """Descriptors at the given pixels (finest level, fixed orientation): (descriptors (K, 32), their pixels
+        (K, 2)); pixels too near the border are dropped."""
+        if len(px) == 0:
+            return np.zeros((0, 32), np.uint8), np.zeros((0, 2))
+        kps = [cv2.KeyPoint(float(x), float(y), 31.0, angle_deg, 0, 0, i) for i, (x, y) in enumerate(px)]
+        kps, desc = self.orb.compute(gray, kps)
+        if desc is None or not kps:
+            return np.zeros((0, 32), np.uint8), np.zeros((0, 2))
+        return desc, px[np.array([k.class_id for k in kps], np.int64)]
+
+    def _landmark_descriptors(self, gray: np.ndarray, px: np.ndarray, world: np.ndarray, angle_deg: float
+                              ) -> tuple[np.ndarray, np.ndarray]:
+        n = min(len(px), self.config.max_landmarks_per_keyframe)
+        if n == 0:
+            return np.zeros((0, 32), np.uint8), np.zeros((0, 3))
+        kps = [cv2.KeyPoint(float(x), float(y), 31.0, angle_deg, 0, 0, i) for i, (x, y) in enumerate(px[:n])]
+        kps, desc = self.orb.compute(gray, kps)
+        if desc is None or not kps:
+            return np.zeros((0, 32), np.uint8), np.zeros((0, 3))
+        return desc, world[np.array([k.class_id for k in kps], np.int64)]
+
+    def _detect(self, kf: _Keyframe, q_px: np.ndarray, desc: np.ndarray, bow) -> LoopEvent | None:
+        cfg = self.config
+        newest_ok = kf.t_ns - int(cfg.min_age_s * 1e9)
+        max_key = None
+        for old in reversed(self.keyframes[:-1]):
+            if old.t_ns <= newest_ok:
+                max_key = old.key
+                break
+        if max_key is None or len(desc) < cfg.min_inliers:
+            return None
+        self.stats.queries += 1
+        ref = 0.0
+        if self._prev_bow is not None:
+            common, ia, ib = np.intersect1d(bow[0], self._prev_bow[0], assume_unique=True, return_indices=True)
+            ref = float(np.minimum(bow[1][ia], self._prev_bow[1][ib]).sum()) if len(common) else 0.0
+        threshold = max(cfg.min_score, cfg.min_score_ratio * ref)
+        norm = undistort_points(self.camera, q_px)
+        index = len(self.keyframes) - 1
+        self._recent = [v for v in self._recent if index - v.query_index <= cfg.consistency_keyframes]
+        for cand_key, score in self.db.query(bow, max_key=max_key, top=cfg.candidates):
+            if score < threshold:
+                self.stats.reject("score")
+                continue
+            self.stats.candidates += 1
+            verified = self._verify(kf, self.keyframes[cand_key], desc, norm, score, index)
+            if verified is None:
+                continue
+            self.stats.verified += 1
+            partner = self._consistent(verified)
+            self._recent.append(verified)
+            if partner is None:
+                self.stats.reject("awaiting consistency")
+                return None
+            return self._accept(partner, verified)
+        return None
+
+    def _verify(self, q: _Keyframe, c: _Keyframe, desc: np.ndarray, norm: np.ndarray, score: float,
+                index: int) -> _Verified | None:
+        cfg = self.config
+        if len(c.lm_desc) < cfg.min_inliers:
+            self.stats.reject("few landmarks")
+            return None
+        # Guided matching: each of the candidate's landmarks, projected with the query's VIO pose (the drift since
+        # the candidate is bounded), looks for its corner among the query corners within guided_radius_px, by
+        # descriptor (ratio test among those); a query corner claimed by several landmarks keeps the closest.
+        T_cam_odom = np.linalg.inv(q.T_odom_body @ self.T_body_cam)
+        pc = c.lm_world @ T_cam_odom[:3, :3].T + T_cam_odom[:3, 3]
+        front = pc[:, 2] > 0.1
+        if np.count_nonzero(front) < cfg.min_inliers or len(desc) == 0:
+            self.stats.reject("few matches")
+            return None
+        pred = pc[front, :2] / pc[front, 2:3]
+        lm_idx = np.flatnonzero(front)
+        near = ((pred[:, None, :] - norm[None, :, :]) ** 2).sum(-1) < (cfg.guided_radius_px / self.focal_px) ** 2
+        ham = _hamming(c.lm_desc[lm_idx], desc).astype(float)
+        ham[~near] = np.inf
+        order = np.argsort(ham, axis=1)[:, :2]
+        rows = np.arange(len(lm_idx))
+        d1 = ham[rows, order[:, 0]]
+        d2 = ham[rows, order[:, 1]] if ham.shape[1] > 1 else np.full(len(rows), np.inf)
+        ok = (d1 <= cfg.max_hamming) & (d1 < cfg.match_ratio * d2)
+        best: dict[int, tuple[float, int]] = {}
+        for r in np.flatnonzero(ok):
+            j = int(order[r, 0])
+            if j not in best or d1[r] < best[j][0]:
+                best[j] = (float(d1[r]), int(lm_idx[r]))
+        if len(best) < cfg.min_inliers:
+            self.stats.reject("few matches")
+            return None
+        obj = np.array([c.lm_world[i] for _, i in best.values()], np.float64)
+        img = np.array([norm[j] for j in best], np.float64)
+        n_matches = len(best)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, np.eye(3), None, iterationsCount=200,
+                                                 reprojectionError=cfg.pnp_threshold_px / self.focal_px,
+                                                 confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inl is None or len(inl) < cfg.min_inliers or len(inl) < cfg.min_inlier_ratio * n_matches:
+            self.stats.reject("pnp")
+            return None
+        inl = inl.ravel()
+        ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], np.eye(3), None, rvec, tvec, True,
+                                      cv2.SOLVEPNP_ITERATIVE)
+        if not ok:
+            self.stats.reject("pnp")
+            return None
+        R_cam_odom = cv2.Rodrigues(rvec)[0]
+        T_odom_cam = np.eye(4)
+        T_odom_cam[:3, :3] = R_cam_odom.T
+        T_odom_cam[:3, 3] = -R_cam_odom.T @ tvec.ravel()
+        T_match = T_odom_cam @ np.linalg.inv(self.T_body_cam)  # the query's body in the candidate's odom estimate
+        z_m = T_match[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        z_v = q.T_odom_body[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        if np.degrees(np.arccos(np.clip(z_m @ z_v, -1.0, 1.0))) > cfg.max_tilt_deg:
+            self.stats.reject("gravity")
+            return None
+        # The correction this match implies at the query: the VIO's pose vs the matched one, both relative to c.
+        corr = relative_4dof(q.T_odom_body, T_match)
+        path = q.path_m - c.path_m
+        if np.linalg.norm(corr[:3]) > cfg.drift_abs_m + cfg.drift_rel * path or \
+                abs(np.degrees(corr[3])) > cfg.drift_yaw_deg + cfg.drift_yaw_deg_per_m * path:
+            self.stats.reject("drift bound")
+            return None
+        T_c_q = np.linalg.inv(c.T_odom_body) @ T_match
+        ev = LoopEvent(q.t_ns, q.key, c.key, c.t_ns, T_c_q, int(len(inl)), float(score),
+                       float(np.linalg.norm(corr[:3])), float(abs(np.degrees(corr[3]))))
+        return _Verified(index, ev, corr)
+
+    def _consistent(self, v: _Verified) -> _Verified | None:
+        cfg = self.config
+        for old in reversed(self._recent):
+            if old.query_index == v.query_index:
+                continue
+            if abs(old.event.match_t_ns - v.event.match_t_ns) * 1e-9 > cfg.consistency_window_s:
+                continue
+            if np.linalg.norm(old.correction[:3] - v.correction[:3]) > cfg.consistency_m or \
+                    abs(np.degrees(old.correction[3] - v.correction[3])) > cfg.consistency_deg:
+                continue
+            return old
+        return None
+
+    def _accept(self, first: _Verified, second: _Verified) -> LoopEvent:
+        cfg = self.config
+        noise = EdgeNoise(cfg.loop_sigma_m, cfg.loop_sigma_m, cfg.loop_yaw_sigma_rad)
+        known = {(e.match, e.query) for e in self.events}
+        for v in (first, second):
+            if (v.event.match, v.event.query) not in known:
+                self.graph.add_loop(v.event.match, v.event.query, v.event.T_match_query, noise)
+        self.graph.optimise()
+        self.events.append(second.event)
+        self.stats.accepted += 1
+        log.info("loop closed: keyframe %d matched %d (%.1f s earlier, %d inliers, correction %.3f m, %.2f deg)",
+                 second.event.query, second.event.match, (second.event.t_ns - second.event.match_t_ns) * 1e-9,
+                 second.event.inliers, second.event.correction_m, second.event.correction_deg)
+        self._recent = []
+        return second.event
+
+    # --- output --------------------------------------------------------------------------------------------------
+    def map_from_odom(self) -> np.ndarray:
+        """T_map_odom now (4x4): identity until a loop closes."""
+        return self.graph.map_from_odom_latest()
+
+    def corrected_keyframes(self) -> list[tuple[int, np.ndarray]]:
+        """(t_ns, T_map_body) of every keyframe after the last optimisation."""
+        return [(kf.t_ns, self.graph.corrected[kf.key]) for kf in self.keyframes]
+
+    def map_from_odom_at(self, t_ns: np.ndarray) -> list[np.ndarray]:
+        """T_map_odom of the last keyframe at or before each stamp (identity before the first keyframe)."""
+        stamps = np.array([kf.t_ns for kf in self.keyframes], np.int64)
+        out = []
+        for t in np.asarray(t_ns, np.int64):
+            i = int(np.searchsorted(stamps, t, side="right")) - 1
+            out.append(np.eye(4) if i < 0 else self.graph.map_from_odom(self.keyframes[i].key))
+        return out
+
+    def report(self) -> dict:
+        s = self.stats
+        return {"keyframes": s.keyframes, "queries": s.queries, "candidates": s.candidates, "verified": s.verified,
+                "loop_closures": s.accepted, "rejected": dict(s.rejected),
+                "ms_per_keyframe": 1e3 * s.seconds_total / max(s.keyframes, 1)}
+
+
+def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(M, K) Hamming distances between (M, 32) and (K, 32) uint8 descriptors (as a ±1 bit matrix product)."""
+    sa = np.unpackbits(a, axis=1).astype(np.float32) * 2.0 - 1.0
+    sb = np.unpackbits(b, axis=1).astype(np.float32) * 2.0 - 1.0
+    return np.rint((256.0 - sa @ sb.T) * 0.5).astype(np.int32)
