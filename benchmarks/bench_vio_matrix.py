@@ -68,6 +68,8 @@ class Run:
     seed: int
     split: str
     max_duration_s: float | None = None
+    loop_closure: bool = False
+    """Also close loops (``benchmarks/bench_loop_closure.py``): the row gets the loop-closure figures."""
 
 
 
@@ -89,15 +91,18 @@ def one_run(run: Run) -> dict:
     inp = synthetic_odometry_inputs(run.preset, run.seed, duration, traj)
     render_s = time.perf_counter() - t0
     try:
+        from genie4d_core.config.loop_closure import LoopClosureConfig
+
         res = evaluate_odometry(lambda: inp.samples, inp.camera, inp.imu_noise, inp.gt, inp.duration_s,
-                                baselines=False)
+                                baselines=False, loop_closure=LoopClosureConfig() if run.loop_closure else None)
         v = res["vio"]
     except Exception as exc:  # a crash is a result of the matrix, not the end of it
         v = {"error": f"{type(exc).__name__}: {exc}"}
     keys = ("ate_rmse_se3_m", "ate_rmse_sim3_m", "sim3_scale", "lost_segments", "optimiser_failures",
             "smoother_restarts",
             "first_metric_pose_s", "first_pose_error_m", "max_jump_m", "realtime_factor", "frames", "tracked_frames",
-            "keyframes", "error")
+            "keyframes", "error", "ate_rmse_se3_m_odometry", "ate_rmse_sim3_m_odometry", "loop_closures",
+            "false_loops", "loop_ms_per_keyframe")
     row = {"motion": run.motion, "preset": run.preset, "placed": run.placed, "seed": run.seed, "split": run.split,
            "slow": motion.slow, "duration_s": duration, "render_s": render_s,
            **{k: v.get(k) for k in keys if k in v}}

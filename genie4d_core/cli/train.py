@@ -148,6 +148,20 @@ def cmd_train_refiner(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_place_vocabulary(args: argparse.Namespace) -> int:
+    from genie4d_core.errors import ConfigError
+    from genie4d_core.slam.loop.train import train_place_vocabulary
+
+    seeds = parse_seeds(args.seeds)
+    if any(s < 500 for s in seeds):
+        raise ConfigError("--seeds: the place vocabulary trains on worlds 500 and up (below 500: evaluation seeds)")
+    vocab = train_place_vocabulary(args.out, presets=[p for p in args.presets.split(",") if p], seeds=seeds,
+                                   duration_s=args.duration, every_n_frames=args.every, n_words=args.words,
+                                   progress=not args.quiet)
+    print(f"vocabulary: {vocab.size} words -> {args.out}")
+    return 0
+
+
 def register(parser: argparse.ArgumentParser) -> None:
     from genie4d_core.lr_schedule import SCHEDULES
 
@@ -222,3 +236,15 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_device_options(r, distributed=False)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_train_refiner)
+
+    v = sub.add_parser("place-vocabulary", help="ORB visual vocabulary of the loop closure's place recognition",
+                       description="render synthetic training worlds and cluster their ORB descriptors into the "
+                                   "binary vocabulary loop closure uses (the shipped one: the defaults)")
+    v.add_argument("--out", required=True, help="vocabulary file (.npz)")
+    v.add_argument("--presets", default="euroc,tum-dynamic,phone", help="comma-separated presets")
+    v.add_argument("--seeds", default="500-505", help="training worlds, e.g. 500-505 (>= 500: not evaluation seeds)")
+    v.add_argument("--duration", type=float, default=30.0, help="seconds of each world [s]")
+    v.add_argument("--every", type=int, default=10, help="use every N-th frame")
+    v.add_argument("--words", type=int, default=1024, help="vocabulary size")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=cmd_train_place_vocabulary)

@@ -1,5 +1,6 @@
-"""Loop-closure settings (:class:`LoopClosureConfig`), one definition for :class:`~genie4d_core.slam.loop.LoopCloser`,
-``genie4d eval vio --loop-closure`` and the ``vigs_slam`` node's ``loop_closure.*`` parameters. Free of heavy imports."""
+"""Loop-closure settings (:class:`LoopClosureConfig`): one definition for
+:class:`~genie4d_core.slam.loop.LoopCloser`, ``genie4d eval vio --loop-closure`` and the ``vigs_slam`` node's
+``loop_closure.*`` parameters. Free of heavy imports."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -43,7 +44,7 @@ class LoopClosureConfig:
     """Largest angle between the matched attitude's and the VIO's gravity directions [deg]."""
     drift_abs_m: float = setting(0.3, unit="m", min=0.0, max=1e6)
     """Drift bound: position correction allowed at any path length [m]."""
-    drift_rel: float = setting(0.05, min=0.0, max=1e6)
+    drift_rel: float = setting(0.03, min=0.0, max=1e6)
     """... plus this fraction of the path length since the candidate."""
     drift_yaw_deg: float = setting(3.0, unit="deg", min=0.0, max=1e6)
     """Drift bound: yaw correction allowed at any path length [deg]."""

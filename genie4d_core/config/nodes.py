@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.config.runners import RunnerConfig
 from genie4d_core.config.schema import setting
-from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.types import ImuNoise
 
 _NOISE = ImuNoise()

@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
+from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.eval.errors import EvalError
 from genie4d_core.eval.plot import plot_trajectories
 from genie4d_core.eval.trajectory import ate, rpe
 from genie4d_core.geometry import make_T, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from genie4d_core.io.groundtruth import write_tum_trajectory
 from genie4d_core.slam.baselines import MonoVo, imu_dead_reckoning
-from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.slam.loop.closure import LoopCloser
 from genie4d_core.slam.vio import VioConfig, VioPipeline, outputs_to_pose_samples
 from genie4d_core.types import CameraModel, ImageFrame, ImuNoise, ImuSample, PoseSample
@@ -65,6 +65,10 @@ def score(est: list[PoseSample], gt: list[PoseSample], wall_s: float, duration_s
 
 def _pose_T(p: PoseSample) -> np.ndarray:
     return make_T(quat_xyzw_to_matrix(p.quat_xyzw), p.p_parent_m)
+
+
+def _pose_sample(T: np.ndarray, t_ns: int, parent: str, child: str) -> PoseSample:
+    return PoseSample(t_ns, T[:3, 3].copy(), matrix_to_quat_xyzw(T[:3, :3]), parent, child)
 
 
 def false_loops(events: list, gt_body: list[PoseSample], max_m: float = FALSE_LOOP_M,
@@ -139,22 +143,20 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
         # The optimised trajectory: every pose moved by the correction of its keyframe after the last optimisation.
         odom = outputs_to_pose_samples(outs)
         corr = closer.map_from_odom_at(np.array([p.t_ns for p in odom], np.int64))
-        mapped = [PoseSample(p.t_ns, (C @ _pose_T(p))[:3, 3], matrix_to_quat_xyzw((C @ _pose_T(p))[:3, :3]),
-                             "map", p.child_frame) for p, C in zip(odom, corr, strict=True)]
-        est = express(mapped)
-        mm = score(est, gt, wall, duration_s, metric=True)
-        gt_body = gt if not camera_gt else [
-            PoseSample(p.t_ns, (_pose_T(p) @ np.linalg.inv(T_body_cam))[:3, 3],
-                       matrix_to_quat_xyzw((_pose_T(p) @ np.linalg.inv(T_body_cam))[:3, :3]), p.parent_frame, "body")
-            for p in gt]
+        est = express([_pose_sample(C @ _pose_T(p), p.t_ns, "map", p.child_frame)
+                       for p, C in zip(odom, corr, strict=True)])
+        T_cam_body = np.linalg.inv(T_body_cam)
+        gt_body = gt if not camera_gt else [_pose_sample(_pose_T(p) @ T_cam_body, p.t_ns, p.parent_frame, "body")
+                                            for p in gt]
         lr = closer.report()
-        loop = {"ate_rmse_se3_m_odometry": m.get("ate_rmse_se3_m"), "ate_rmse_sim3_m_odometry": m.get("ate_rmse_sim3_m"),
+        loop = {"ate_rmse_se3_m_odometry": m.get("ate_rmse_se3_m"),
+                "ate_rmse_sim3_m_odometry": m.get("ate_rmse_sim3_m"),
                 "loop_closures": lr["loop_closures"], "false_loops": false_loops(closer.events, gt_body),
                 "loop_ms_per_keyframe": lr["ms_per_keyframe"], "loop_report": lr,
                 "loops": [{"t_s": (e.t_ns - outs[0].t_ns) * 1e-9, "match_t_s": (e.match_t_ns - outs[0].t_ns) * 1e-9,
                            "inliers": e.inliers, "correction_m": e.correction_m, "correction_deg": e.correction_deg}
                           for e in closer.events]}
-        m = mm
+        m = score(est, gt, wall, duration_s, metric=True)
     counts = rep["counts"]
     first = next((o for o in outs if o.T_world_body is not None), None)
     result = {"vio": {**{k: v for k, v in m.items() if not k.startswith("_")},

@@ -189,3 +189,59 @@ def test_a_camera_mount_that_arrives_after_the_first_images_is_used(ros_env, rcl
         node.destroy_node()
     assert "mount of 'camera_optical_frame' found" in out, out[-3000:]
     assert "assuming camera = IMU frame" not in out, out[-3000:]
+
+
+def test_vigs_slam_node_loop_closure(ros_env, rclpy_context) -> None:
+    """loop_closure.enable: map -> odom is published beside every odom -> base_link (REP-105), odom -> base_link stays
+    continuous (no jump where a loop closes), loops close on the revisiting sample (genie4d/map_path in map,
+    genie4d/loop_closures) and the loop counts reach /diagnostics."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from tf2_msgs.msg import TFMessage
+
+    node = rclpy.create_node("vigs_slam_loop_test", context=rclpy_context)
+    got: dict[str, list] = {"tf": [], "diag": [], "path": [], "loops": []}
+    node.create_subscription(TFMessage, "/tf", got["tf"].append, 200)
+    node.create_subscription(PathMsg, "genie4d/map_path", got["path"].append, QoSProfile(
+        depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(DiagnosticArray, "genie4d/loop_closures", got["loops"].append, 10)
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: got["diag"].extend(s for s in m.status if s.name == "genie4d/vigs_slam"), 10)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam", "--ros-args",
+                             "-p", "map.enable:=false", "-p", "loop_closure.enable:=true",
+                             "-p", "loop_closure.min_age_s:=3.0"],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ingest = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p",
+                               f"path:={BAG}", "-p", "rate:=1.0", "-p", "wait_for_subscribers:=1"],
+                              env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        spin_while_running(executor, ingest, 90, linger_s=3.0)
+    finally:
+        for p in (ingest, slam):
+            if p.poll() is None:
+                p.terminate()
+        slam_out = slam.communicate(timeout=20)[0]
+        ingest.communicate(timeout=20)
+        executor.shutdown()
+        node.destroy_node()
+    from genie4d_ros import conversions as conv
+
+    assert slam.returncode == 0, slam_out
+    pairs = [(t.header.frame_id, t.child_frame_id) for m in got["tf"] for t in m.transforms]
+    n_odom = pairs.count(("odom", "base_link"))
+    assert n_odom > 50 and pairs.count(("map", "odom")) == n_odom, slam_out
+    odom = np.array([conv.transform_to_matrix(t)[:3, 3] for m in got["tf"] for t in m.transforms
+                     if t.header.frame_id == "odom"])
+    assert np.linalg.norm(np.diff(odom, axis=0), axis=1).max() < 0.2  # continuous: corrections live in map -> odom
+    last = {kv.key: kv.value for kv in got["diag"][-1].values}
+    assert "loop_keyframes" in last and int(last["loop_keyframes"]) > 5, sorted(last)
+    assert int(last["loop_closures"]) >= 1 and got["loops"] and got["path"], (last, slam_out[-3000:])
+    path = got["path"][-1]
+    assert path.header.frame_id == "map" and len(path.poses) > 5
+    loop = {kv.key: kv.value for kv in got["loops"][0].status[0].values}
+    assert int(loop["inliers"]) >= 20 and int(loop["match_stamp_ns"]) < int(loop["query_stamp_ns"])

@@ -117,7 +117,7 @@ class LoopCloser:
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         T = np.asarray(T_odom_body, float)
         key = len(self.keyframes)
-        kps, desc = self.orb.detectAndCompute(gray, None)
+        _, desc = self.orb.detectAndCompute(gray, None)  # the place descriptor's words only
         desc = np.zeros((0, 32), np.uint8) if desc is None else desc
         bow = self.vocabulary.bow(desc)
         angle = self._gravity_angle_deg(T)
@@ -284,7 +284,7 @@ class LoopCloser:
             self.stats.reject("drift bound")
             return None
         T_c_q = np.linalg.inv(c.T_odom_body) @ T_match
-        ev = LoopEvent(q.t_ns, q.key, c.key, c.t_ns, T_c_q, int(len(inl)), float(score),
+        ev = LoopEvent(q.t_ns, q.key, c.key, c.t_ns, T_c_q, len(inl), float(score),
                        float(np.linalg.norm(corr[:3])), float(abs(np.degrees(corr[3]))))
         return _Verified(index, ev, corr)
 

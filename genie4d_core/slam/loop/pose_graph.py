@@ -18,7 +18,7 @@ from genie4d_core.geometry.so3 import make_T, matrix_to_quat_xyzw
 
 def yaw_of(R_world_body: np.ndarray) -> float:
     """Twist angle of an attitude about the world z axis [rad]."""
-    x, y, z, w = matrix_to_quat_xyzw(np.asarray(R_world_body, float))
+    _x, _y, z, w = matrix_to_quat_xyzw(np.asarray(R_world_body, float))
     return float(2.0 * np.arctan2(z, w))
 
 

@@ -44,6 +44,26 @@ def test_eval_vio_on_a_preset(tmp_path) -> None:
     assert abs(ate(est, gt, "se3").rmse_m - v["ate_rmse_se3_m"]) < 1e-6
 
 
+def test_eval_vio_with_loop_closure(tmp_path) -> None:
+    """--loop-closure scores the optimised trajectory beside the odometry's; loops close on the preset's oscillating
+    motion, none of them false; the estimate file is the optimised trajectory, the odometry beside it."""
+    proc = eval_vio("--source", "euroc", "--seed", "2", "--duration", "25", "--no-baselines", "--loop-closure",
+                    "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    v = json.loads((tmp_path / "vio.json").read_text())["vio"]
+    assert v["loop_closures"] >= 1 and v["false_loops"] == 0, v.get("loop_report")
+    assert v["ate_rmse_se3_m"] < 0.1 and v["ate_rmse_se3_m_odometry"] < 0.1, "loose bounds: catch breakage"
+    assert v["loop_ms_per_keyframe"] > 0 and "loops    " in proc.stdout
+    from genie4d_core.eval.trajectory import ate
+    from genie4d_core.io.groundtruth import read_tum_trajectory
+
+    gt = read_tum_trajectory(tmp_path / "vio_groundtruth_tum.txt")
+    assert abs(ate(read_tum_trajectory(tmp_path / "vio_estimate_tum.txt"), gt, "se3").rmse_m
+               - v["ate_rmse_se3_m"]) < 1e-6
+    assert abs(ate(read_tum_trajectory(tmp_path / "vio_odometry_tum.txt"), gt, "se3").rmse_m
+               - v["ate_rmse_se3_m_odometry"]) < 1e-6
+
+
 def test_eval_vio_on_a_recording_and_without_ground_truth(tmp_path) -> None:
     bag = tmp_path / "s.mcap"
     proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "synth", "--preset", "euroc", "--duration", "4",

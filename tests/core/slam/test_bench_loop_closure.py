@@ -1,0 +1,37 @@
+"""benchmarks/bench_loop_closure.py: one short run per split end to end (rows with both ATEs, summary, table)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def _bench():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("bench_loop_closure", ROOT / "benchmarks" / "bench_loop_closure.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_one_short_run_per_split(tmp_path):
+    b = _bench()
+    if not (b.matrix.TESTDATA / "V102_groundtruth.csv").exists():
+        pytest.skip("evo's test data is fetched by make setup")
+    rc = b.main(["--motions", "V1_02", "--placement", "raw", "--dev-seeds", "0", "--heldout-seeds", "100",
+                 "--max-duration", "12", "--out", str(tmp_path)])
+    assert rc == 0
+    out = json.loads((tmp_path / "loop_closure.json").read_text())
+    assert [r["split"] for r in out["runs"]] == ["dev", "held-out"]
+    for r in out["runs"]:
+        assert r["ate_rmse_se3_m_odometry"] is not None and r["ate_rmse_se3_m"] is not None
+        assert r["false_loops"] == 0 and r["loop_ms_per_keyframe"] > 0
+    assert {s["split"] for s in out["summary"]} == {"dev", "held-out"} and out["overall"]["false_loops"] == 0
+    assert "V1_02/euroc/raw | held-out | 100 |" in (tmp_path / "loop_closure.md").read_text()
+    assert b.main(["--motions", "KITTI_00", "--out", str(tmp_path)]) == 2
