@@ -40,6 +40,10 @@ class LoopClosureConfig:
     """PnP inliers a match needs."""
     min_inlier_ratio: float = setting(0.3, min=0.0, max=1.0)
     """... and this fraction of the descriptor matches."""
+    match_pixel_sigma_px: float = setting(0.7, unit="px", min=0.01, max=100.0)
+    """Smallest reprojection noise assumed for a match's covariance [px]."""
+    max_match_sigma_m: float = setting(0.05, unit="m", min=0.0, max=1e6)
+    """A match whose position standard deviation (PnP covariance) exceeds this is refused [m]."""
     max_tilt_deg: float = setting(3.0, unit="deg", min=0.0, max=1e6)
     """Largest angle between the matched attitude's and the VIO's gravity directions [deg]."""
     drift_abs_m: float = setting(0.3, unit="m", min=0.0, max=1e6)
@@ -66,10 +70,10 @@ class LoopClosureConfig:
     """Odometry edge: yaw sigma floor [rad]."""
     odom_yaw_sigma_rad_per_m: float = setting(0.003, unit="rad/m", min=0.0, max=1e6)
     """Odometry edge: yaw sigma per metre between the keyframes [rad/m]."""
-    loop_sigma_m: float = setting(0.03, unit="m", min=0.0, max=1e6)
-    """Loop edge: position sigma [m]."""
-    loop_yaw_sigma_rad: float = setting(0.01, unit="rad", min=0.0, max=1e6)
-    """Loop edge: yaw sigma [rad]."""
+    loop_sigma_m: float = setting(0.02, unit="m", min=0.0, max=1e6)
+    """Loop edge: position sigma added (in quadrature) to the match's own [m] (the landmarks' error)."""
+    loop_yaw_sigma_rad: float = setting(0.005, unit="rad", min=0.0, max=1e6)
+    """Loop edge: yaw sigma added (in quadrature) to the match's own [rad]."""
     max_landmarks_per_keyframe: int = setting(400, min=0, max=1_000_000)
     """Landmarks kept per keyframe for later verification (memory per keyframe)."""
 

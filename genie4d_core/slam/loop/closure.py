@@ -27,7 +27,7 @@ import numpy as np
 from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.slam.frontend import undistort_points
 from genie4d_core.slam.loop.database import PlaceDatabase
-from genie4d_core.slam.loop.pose_graph import EdgeNoise, PoseGraph4Dof, relative_4dof
+from genie4d_core.slam.loop.pose_graph import EdgeNoise, PoseGraph4Dof, relative_4dof, wrap, yaw_of
 from genie4d_core.slam.loop.vocabulary import Vocabulary
 from genie4d_core.types import CameraModel
 
@@ -52,6 +52,10 @@ class LoopEvent:
     score: float
     correction_m: float
     correction_deg: float
+    sigma_m: float = 0.0
+    """Standard deviation of the matched position (PnP's, from its reprojection Jacobian) [m]."""
+    sigma_yaw_rad: float = 0.0
+    """... of the matched yaw [rad]."""
 
 
 @dataclass
@@ -266,11 +270,11 @@ class LoopCloser:
         if not ok:
             self.stats.reject("pnp")
             return None
-        R_cam_odom = cv2.Rodrigues(rvec)[0]
-        T_odom_cam = np.eye(4)
-        T_odom_cam[:3, :3] = R_cam_odom.T
-        T_odom_cam[:3, 3] = -R_cam_odom.T @ tvec.ravel()
-        T_match = T_odom_cam @ np.linalg.inv(self.T_body_cam)  # the query's body in the candidate's odom estimate
+        T_match = self._body_from_pnp(rvec, tvec)  # the query's body in the candidate's odom estimate
+        sigma_m, sigma_yaw = self._pnp_sigmas(obj[inl], img[inl], rvec, tvec)
+        if sigma_m > cfg.max_match_sigma_m:
+            self.stats.reject("uncertain match")
+            return None
         z_m = T_match[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         z_v = q.T_odom_body[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         if np.degrees(np.arccos(np.clip(z_m @ z_v, -1.0, 1.0))) > cfg.max_tilt_deg:
@@ -285,8 +289,40 @@ class LoopCloser:
             return None
         T_c_q = np.linalg.inv(c.T_odom_body) @ T_match
         ev = LoopEvent(q.t_ns, q.key, c.key, c.t_ns, T_c_q, len(inl), float(score),
-                       float(np.linalg.norm(corr[:3])), float(abs(np.degrees(corr[3]))))
+                       float(np.linalg.norm(corr[:3])), float(abs(np.degrees(corr[3]))), sigma_m, sigma_yaw)
         return _Verified(index, ev, corr)
+
+    def _body_from_pnp(self, rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+        R_cam_odom = cv2.Rodrigues(np.asarray(rvec, float).reshape(3, 1))[0]
+        T_odom_cam = np.eye(4)
+        T_odom_cam[:3, :3] = R_cam_odom.T
+        T_odom_cam[:3, 3] = -R_cam_odom.T @ np.asarray(tvec, float).ravel()
+        return T_odom_cam @ np.linalg.inv(self.T_body_cam)
+
+    def _pnp_sigmas(self, obj: np.ndarray, img: np.ndarray, rvec: np.ndarray, tvec: np.ndarray
+                    ) -> tuple[float, float]:
+        """Standard deviations of the matched body position (largest axis) [m] and yaw [rad]: the Gauss–Newton
+        covariance of the PnP pose (reprojection Jacobian, noise = the inliers' RMS residual, at least
+        ``match_pixel_sigma_px``) carried to the body's position and yaw; it grows as inliers cluster or thin."""
+        cfg = self.config
+        proj, jac = cv2.projectPoints(obj, rvec, tvec, np.eye(3), None)
+        resid_px = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1) * self.focal_px
+        sigma_px = max(float(np.sqrt(np.mean(resid_px ** 2))), cfg.match_pixel_sigma_px)
+        J = jac[:, :6] * self.focal_px  # d(pixel)/d(rvec, tvec)
+        try:
+            cov = np.linalg.inv(J.T @ J) * sigma_px ** 2
+        except np.linalg.LinAlgError:
+            return float("inf"), float("inf")
+        x0 = np.concatenate([np.ravel(rvec), np.ravel(tvec)]).astype(float)
+        D = np.zeros((4, 6))  # d(position, yaw)/d(rvec, tvec), central differences
+        for i in range(6):
+            dx = np.zeros(6)
+            dx[i] = 1e-6
+            Tp, Tm = self._body_from_pnp(*np.split(x0 + dx, 2)), self._body_from_pnp(*np.split(x0 - dx, 2))
+            D[:3, i] = (Tp[:3, 3] - Tm[:3, 3]) / 2e-6
+            D[3, i] = wrap(yaw_of(Tp[:3, :3]) - yaw_of(Tm[:3, :3])) / 2e-6
+        C = D @ cov @ D.T
+        return float(np.sqrt(max(np.linalg.eigvalsh(C[:3, :3]).max(), 0.0))), float(np.sqrt(max(C[3, 3], 0.0)))
 
     def _consistent(self, v: _Verified) -> _Verified | None:
         cfg = self.config
@@ -303,11 +339,13 @@ class LoopCloser:
 
     def _accept(self, first: _Verified, second: _Verified) -> LoopEvent:
         cfg = self.config
-        noise = EdgeNoise(cfg.loop_sigma_m, cfg.loop_sigma_m, cfg.loop_yaw_sigma_rad)
         known = {(e.match, e.query) for e in self.events}
         for v in (first, second):
             if (v.event.match, v.event.query) not in known:
-                self.graph.add_loop(v.event.match, v.event.query, v.event.T_match_query, noise)
+                # The match's own uncertainty and a floor for the landmarks' (they were estimated by the VIO).
+                s_m = float(np.hypot(cfg.loop_sigma_m, v.event.sigma_m))
+                s_yaw = float(np.hypot(cfg.loop_yaw_sigma_rad, v.event.sigma_yaw_rad))
+                self.graph.add_loop(v.event.match, v.event.query, v.event.T_match_query, EdgeNoise(s_m, s_m, s_yaw))
         self.graph.optimise()
         self.events.append(second.event)
         self.stats.accepted += 1
