@@ -1,11 +1,13 @@
 """Loop closure over VIO keyframes: place recognition (ORB bag of words, inverted file), geometric verification
-(query ORB keypoints against the candidate keyframe's VIO landmarks, PnP + RANSAC, gravity and drift checks),
+(the candidate keyframe's VIO landmarks, projected with the query's VIO pose, matched to the query's corners by
+gravity-steered ORB descriptors; PnP + RANSAC; its covariance, gravity and drift checks),
 temporal consistency (two verified matches in a row that agree) and a 4-DoF pose graph that yields ``T_map_odom``.
 
 A false loop is worse than none, so a match must pass every check:
 - the candidate is older than ``min_age_s`` and scores at least ``min_score`` and ``min_score_ratio`` x the query's
   score against its previous keyframe (how alike consecutive views are here);
-- PnP finds ``min_inliers`` inliers (and ``min_inlier_ratio`` of the matches) at ``pnp_threshold_px``;
+- PnP finds ``min_inliers`` inliers (and ``min_inlier_ratio`` of the matches) at ``pnp_threshold_px``, and its
+  pose is certain within ``max_match_sigma_m`` (Gauss–Newton covariance);
 - the matched attitude's gravity direction agrees with the VIO's within ``max_tilt_deg`` (roll and pitch are
   observable, so a match that tilts the camera is wrong);
 - the correction it implies is within the drift the odometry can have accumulated since the candidate
@@ -113,9 +115,8 @@ class LoopCloser:
     def add_keyframe(self, t_ns: int, image: np.ndarray, T_odom_body: np.ndarray, lm_px: np.ndarray,
                      lm_world: np.ndarray, track_px: np.ndarray | None = None) -> LoopEvent | None:
         """One keyframe: its image (gray or colour, distorted), the VIO pose, and its landmarks: (M, 2) distorted
-        pixels in this image and (M, 3) positions in the odom frame; ``track_px`` (K, 2): the front-end's corners in
-        this image (matched against older landmarks beside the ORB keypoints: the same detector finds the same
-        corners again). Returns the loop accepted here, if any."""
+        pixels in this image and (M, 3) positions in the odom frame; ``track_px`` (K, 2): the front-end's tracked
+        corners in this image (query corners beside the dense ones). Returns the loop accepted here, if any."""
         t0 = time.perf_counter()
         cfg = self.config
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
@@ -125,8 +126,9 @@ class LoopCloser:
         desc = np.zeros((0, 32), np.uint8) if desc is None else desc
         bow = self.vocabulary.bow(desc)
         angle = self._gravity_angle_deg(T)
-        lm_desc, lm_world_kept = self._landmark_descriptors(gray, np.asarray(lm_px, float).reshape(-1, 2),
-                                                            np.asarray(lm_world, float).reshape(-1, 3), angle)
+        lm_px = np.asarray(lm_px, float).reshape(-1, 2)[:cfg.max_landmarks_per_keyframe]
+        lm_desc, kept = self._describe(gray, lm_px, angle)
+        lm_world_kept = np.asarray(lm_world, float).reshape(-1, 3)[kept]
         # Query corners: the same detector as the front-end's (Shi–Tomasi), denser, so the corners an older
         # keyframe's landmarks sit on are found again; with the front-end's own tracks.
         dense = cv2.goodFeaturesToTrack(gray, cfg.query_corners, 0.001, cfg.query_min_distance_px)
@@ -137,7 +139,8 @@ class LoopCloser:
                 d2 = ((query_px[:, None, :] - track_px[None, :, :]) ** 2).sum(-1).min(axis=1)
                 query_px = query_px[d2 > 4.0]
             query_px = np.concatenate([track_px, query_px])
-        q_desc, q_px = self._describe(gray, query_px, angle)
+        q_desc, kept = self._describe(gray, query_px, angle)
+        q_px = query_px[kept]
         path = 0.0 if not self.keyframes else \
             self.keyframes[-1].path_m + float(np.linalg.norm(T[:3, 3] - self.keyframes[-1].T_odom_body[:3, 3]))
         kf = _Keyframe(key, int(t_ns), T, path, lm_desc, lm_world_kept)
@@ -165,26 +168,15 @@ class LoopCloser:
         return float(np.degrees(np.arctan2(g[1], g[0])))
 
     def _describe(self, gray: np.ndarray, px: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
-        """Descriptors at the given pixels (finest level, fixed orientation): (descriptors (K, 32), their pixels
-        (K, 2)); pixels too near the border are dropped."""
+        """Descriptors at the given pixels (finest level, one orientation): (descriptors (K, 32), the indices (K,)
+        of the pixels they belong to; pixels too near the border have none)."""
         if len(px) == 0:
-            return np.zeros((0, 32), np.uint8), np.zeros((0, 2))
+            return np.zeros((0, 32), np.uint8), np.zeros(0, np.int64)
         kps = [cv2.KeyPoint(float(x), float(y), 31.0, angle_deg, 0, 0, i) for i, (x, y) in enumerate(px)]
         kps, desc = self.orb.compute(gray, kps)
         if desc is None or not kps:
-            return np.zeros((0, 32), np.uint8), np.zeros((0, 2))
-        return desc, px[np.array([k.class_id for k in kps], np.int64)]
-
-    def _landmark_descriptors(self, gray: np.ndarray, px: np.ndarray, world: np.ndarray, angle_deg: float
-                              ) -> tuple[np.ndarray, np.ndarray]:
-        n = min(len(px), self.config.max_landmarks_per_keyframe)
-        if n == 0:
-            return np.zeros((0, 32), np.uint8), np.zeros((0, 3))
-        kps = [cv2.KeyPoint(float(x), float(y), 31.0, angle_deg, 0, 0, i) for i, (x, y) in enumerate(px[:n])]
-        kps, desc = self.orb.compute(gray, kps)
-        if desc is None or not kps:
-            return np.zeros((0, 32), np.uint8), np.zeros((0, 3))
-        return desc, world[np.array([k.class_id for k in kps], np.int64)]
+            return np.zeros((0, 32), np.uint8), np.zeros(0, np.int64)
+        return desc, np.array([k.class_id for k in kps], np.int64)
 
     def _detect(self, kf: _Keyframe, q_px: np.ndarray, desc: np.ndarray, bow) -> LoopEvent | None:
         cfg = self.config
