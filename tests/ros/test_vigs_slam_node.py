@@ -17,6 +17,29 @@ pytestmark = pytest.mark.ros
 BAG = Path(__file__).resolve().parents[2] / "bags" / "euroc_synth_10s.mcap"
 
 
+def _start(ros_env, *slam_args: str) -> tuple[subprocess.Popen, subprocess.Popen]:
+    """The vigs_slam node (with ``slam_args`` as --ros-args) and a 1x replay of the sample into it."""
+    slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam", *(("--ros-args", *slam_args)
+                                                                                   if slam_args else ())],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ingest = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p",
+                               f"path:={BAG}", "-p", "rate:=1.0", "-p", "wait_for_subscribers:=1"],
+                              env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return slam, ingest
+
+
+def _stop(slam: subprocess.Popen, ingest: subprocess.Popen, executor, node) -> str:
+    """Terminate both (when still running) and tear down the test node; returns vigs_slam's output."""
+    for p in (ingest, slam):
+        if p.poll() is None:
+            p.terminate()
+    slam_out = slam.communicate(timeout=20)[0]
+    ingest.communicate(timeout=20)
+    executor.shutdown()
+    node.destroy_node()
+    return slam_out
+
+
 def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -40,11 +63,7 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
                              lambda m: got["diag"].extend(s for s in m.status if s.name == "genie4d/vigs_slam"), 10)
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
-    slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam"], env=ros_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    ingest = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p",
-                               f"path:={BAG}", "-p", "rate:=1.0", "-p", "wait_for_subscribers:=1"],
-                              env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    slam, ingest = _start(ros_env)
     try:
         spin_while_running(executor, ingest, 90, linger_s=2.0)
         save = node.create_client(SaveMap, "/vigs_slam/save_map")
@@ -59,13 +78,7 @@ def test_vigs_slam_node(ros_env, rclpy_context, tmp_path) -> None:
         executor.spin_until_future_complete(future, timeout_sec=20)
         was_reset = future.result()
     finally:
-        for p in (ingest, slam):
-            if p.poll() is None:
-                p.terminate()
-        slam_out = slam.communicate(timeout=20)[0]
-        ingest.communicate(timeout=20)
-        executor.shutdown()
-        node.destroy_node()
+        slam_out = _stop(slam, ingest, executor, node)
     from genie4d_core.slam.gaussians import POINTCLOUD_DTYPE
     from genie4d_ros import conversions as conv
 
@@ -192,20 +205,23 @@ def test_a_camera_mount_that_arrives_after_the_first_images_is_used(ros_env, rcl
 
 
 def test_vigs_slam_node_loop_closure(ros_env, rclpy_context) -> None:
-    """loop_closure.enable: map -> odom is published beside every odom -> base_link (REP-105), odom -> base_link stays
-    continuous, every keyframe reaches the loop worker and its counts reach /diagnostics; a loop accepted on the
-    short sample comes with genie4d/map_path in map and a genie4d/loop_closures status. (That loops close and
-    remove drift: tests/core/slam/test_loop_closure.py and test_slam_eval_cli.py, through the same LoopCloser.)"""
+    """loop_closure.enable: map -> odom is published beside every odom -> base_link (REP-105); odom -> base_link stays
+    the odometry itself (no correction in it); every keyframe reaches the loop worker and its counts reach
+    /diagnostics; a loop accepted on the short sample comes with genie4d/map_path in map and a
+    genie4d/loop_closures status. (That loops close and remove drift: tests/core/slam/test_loop_closure.py and
+    test_slam_eval_cli.py, through the same LoopCloser.)"""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
     from nav_msgs.msg import Path as PathMsg
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from tf2_msgs.msg import TFMessage
 
     node = rclpy.create_node("vigs_slam_loop_test", context=rclpy_context)
-    got: dict[str, list] = {"tf": [], "diag": [], "path": [], "loops": []}
+    got: dict[str, list] = {"tf": [], "diag": [], "path": [], "loops": [], "odom": []}
     node.create_subscription(TFMessage, "/tf", got["tf"].append, 200)
+    node.create_subscription(Odometry, "genie4d/odometry", got["odom"].append, 200)
     node.create_subscription(PathMsg, "genie4d/map_path", got["path"].append, QoSProfile(
         depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
     node.create_subscription(DiagnosticArray, "genie4d/loop_closures", got["loops"].append, 10)
@@ -213,32 +229,25 @@ def test_vigs_slam_node_loop_closure(ros_env, rclpy_context) -> None:
                              lambda m: got["diag"].extend(s for s in m.status if s.name == "genie4d/vigs_slam"), 10)
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
-    slam = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam", "--ros-args",
-                             "-p", "map.enable:=false", "-p", "loop_closure.enable:=true",
-                             "-p", "loop_closure.min_age_s:=3.0"],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    ingest = subprocess.Popen([sys.executable, "-m", "genie4d_ros.nodes.ingest", "--ros-args", "-p",
-                               f"path:={BAG}", "-p", "rate:=1.0", "-p", "wait_for_subscribers:=1"],
-                              env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    slam, ingest = _start(ros_env, "-p", "map.enable:=false", "-p", "loop_closure.enable:=true",
+                          "-p", "loop_closure.min_age_s:=3.0")
     try:
         spin_while_running(executor, ingest, 90, linger_s=3.0)
     finally:
-        for p in (ingest, slam):
-            if p.poll() is None:
-                p.terminate()
-        slam_out = slam.communicate(timeout=20)[0]
-        ingest.communicate(timeout=20)
-        executor.shutdown()
-        node.destroy_node()
+        slam_out = _stop(slam, ingest, executor, node)
     from genie4d_ros import conversions as conv
 
     assert slam.returncode == 0, slam_out
     pairs = [(t.header.frame_id, t.child_frame_id) for m in got["tf"] for t in m.transforms]
     n_odom = pairs.count(("odom", "base_link"))
     assert n_odom > 50 and pairs.count(("map", "odom")) == n_odom, slam_out
-    odom = np.array([conv.transform_to_matrix(t)[:3, 3] for m in got["tf"] for t in m.transforms
-                     if t.header.frame_id == "odom"])
-    assert np.linalg.norm(np.diff(odom, axis=0), axis=1).max() < 0.2  # continuous: corrections live in map -> odom
+    # The corrections live in map -> odom only: odom -> base_link is the odometry itself, pose for pose.
+    tf_odom = {conv.ns_from_time(t.header.stamp): conv.transform_to_matrix(t)[:3, 3]
+               for m in got["tf"] for t in m.transforms if t.header.frame_id == "odom"}
+    odometry = {conv.ns_from_time(o.header.stamp): np.array([o.pose.pose.position.x, o.pose.pose.position.y,
+                                                             o.pose.pose.position.z]) for o in got["odom"]}
+    common = sorted(set(tf_odom) & set(odometry))
+    assert len(common) > 50 and max(np.abs(tf_odom[t] - odometry[t]).max() for t in common) < 1e-9
     last = {kv.key: kv.value for kv in got["diag"][-1].values}
     assert "loop_keyframes" in last and int(last["loop_keyframes"]) > 5, sorted(last)
     assert int(last["loop_queries"]) > 0 and int(last["loop_errors"]) == 0, last
