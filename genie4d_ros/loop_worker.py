@@ -11,9 +11,20 @@ from collections.abc import Callable
 import numpy as np
 
 from genie4d_core.config.nodes import LoopClosureSettings
-from genie4d_core.slam.loop import LoopCloser, LoopEvent
+from genie4d_core.errors import ConfigError
+from genie4d_core.slam.loop import DEFAULT_VOCABULARY, LoopCloser, LoopEvent, Vocabulary
 from genie4d_core.types import CameraModel
 from genie4d_ros.inbox import DropOldestInbox
+
+
+def load_vocabulary(settings: LoopClosureSettings) -> Vocabulary:
+    """The place vocabulary the settings name (empty: the shipped one); ConfigError with the parameter's name when it
+    cannot be read, so a bad path stops the node at start-up instead of its worker thread later."""
+    path = settings.vocabulary or DEFAULT_VOCABULARY
+    try:
+        return Vocabulary.load(path)
+    except ValueError as exc:
+        raise ConfigError(f"loop_closure.vocabulary: {exc}") from exc
 
 
 class LoopWorker:
@@ -21,8 +32,9 @@ class LoopWorker:
     the corrected keyframes ``[(t_ns, T_map_body)]``."""
 
     def __init__(self, camera: CameraModel, settings: LoopClosureSettings, logger,
-                 on_loop: Callable[[LoopEvent, list[tuple[int, np.ndarray]]], None]) -> None:
-        self.closer = LoopCloser(camera, settings)
+                 on_loop: Callable[[LoopEvent, list[tuple[int, np.ndarray]]], None],
+                 vocabulary: Vocabulary | None = None) -> None:
+        self.closer = LoopCloser(camera, settings, vocabulary)
         self.settings = settings
         self.logger = logger
         self.on_loop = on_loop

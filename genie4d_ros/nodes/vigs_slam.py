@@ -66,7 +66,7 @@ from genie4d_core.types import CameraModel, ImuNoise
 from genie4d_ros import conversions as conv
 from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.inbox import DropOldestInbox
-from genie4d_ros.loop_worker import LoopWorker
+from genie4d_ros.loop_worker import LoopWorker, load_vocabulary
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.params import declare_settings, settings_summary
 
@@ -315,6 +315,7 @@ class VigsSlamNode(Node):
         self.pub_tf = self.create_publisher(TFMessage, "/tf", 50)
         self.pub_keyframe = self.create_publisher(Keyframe, "genie4d/keyframe", 5)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.vocabulary = load_vocabulary(cfg.loop_closure) if cfg.loop_closure.enable else None
         if cfg.loop_closure.enable:
             self.pub_map_path = self.create_publisher(PathMsg, "genie4d/map_path", QoSProfile(
                 depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
@@ -368,7 +369,8 @@ class VigsSlamNode(Node):
         if self.mapping is not None:
             self.mapping.start(camera)
         if self.settings.loop_closure.enable:
-            self.loop = LoopWorker(camera, self.settings.loop_closure, self.get_logger(), self._on_loop)
+            self.loop = LoopWorker(camera, self.settings.loop_closure, self.get_logger(), self._on_loop,
+                                   self.vocabulary)
         mount = "found" if frame_id in self.mounts else "assumed"
         self.get_logger().info(f"VIO started: {camera.width}x{camera.height} f={camera.fx:.1f} "
                                f"{camera.distortion_model}, mount of {frame_id!r} {mount}")
@@ -607,7 +609,7 @@ class VigsSlamNode(Node):
             if self.loop is not None:  # the odometry starts again: so does the map
                 self.loop.close()
                 self.loop = LoopWorker(self.vio.camera, self.settings.loop_closure, self.get_logger(),
-                                       self._on_loop)
+                                       self._on_loop, self.vocabulary)
             self.path.poses.clear()
             self.trajectory.clear()
             self.keyframe_poses.clear()

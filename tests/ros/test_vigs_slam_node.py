@@ -257,3 +257,16 @@ def test_vigs_slam_node_loop_closure(ros_env, rclpy_context) -> None:
         assert path.header.frame_id == "map" and len(path.poses) > 5
         loop = {kv.key: kv.value for kv in got["loops"][0].status[0].values}
         assert int(loop["inliers"]) >= 20 and int(loop["match_stamp_ns"]) < int(loop["query_stamp_ns"])
+
+
+def test_vigs_slam_node_refuses_an_unreadable_vocabulary(ros_env, tmp_path) -> None:
+    """A loop_closure.vocabulary that is not a vocabulary stops the node at start-up with a message naming the
+    parameter (not its worker thread later, mid-run)."""
+    bad = tmp_path / "vocab.npz"
+    bad.write_bytes(b"not a vocabulary")
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam", "--ros-args", "-p",
+                           "loop_closure.enable:=true", "-p", f"loop_closure.vocabulary:={bad}"],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert "loop_closure.vocabulary" in proc.stderr + proc.stdout and "not a genie4d place vocabulary" in \
+        proc.stderr + proc.stdout, proc.stderr[-2000:]
