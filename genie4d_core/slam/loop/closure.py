@@ -30,7 +30,7 @@ from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.slam.frontend import undistort_points
 from genie4d_core.slam.loop.database import PlaceDatabase
 from genie4d_core.slam.loop.pose_graph import EdgeNoise, PoseGraph4Dof, relative_4dof, wrap, yaw_of
-from genie4d_core.slam.loop.vocabulary import Vocabulary
+from genie4d_core.slam.loop.vocabulary import Vocabulary, bow_score
 from genie4d_core.types import CameraModel
 
 log = logging.getLogger("genie4d.slam.loop")
@@ -101,6 +101,7 @@ class LoopCloser:
         self.config = config or LoopClosureConfig()
         self.vocabulary = vocabulary or Vocabulary.load(self.config.vocabulary or DEFAULT_VOCABULARY)
         self.T_body_cam = np.asarray(camera.T_body_cam, float)
+        self.T_cam_body = np.linalg.inv(self.T_body_cam)
         self.focal_px = 0.5 * (camera.fx + camera.fy)
         self.orb = cv2.ORB_create(nfeatures=self.config.orb_features, fastThreshold=10)
         self.db = PlaceDatabase(self.vocabulary.size)
@@ -189,10 +190,7 @@ class LoopCloser:
         if max_key is None or len(desc) < cfg.min_inliers:
             return None
         self.stats.queries += 1
-        ref = 0.0
-        if self._prev_bow is not None:
-            common, ia, ib = np.intersect1d(bow[0], self._prev_bow[0], assume_unique=True, return_indices=True)
-            ref = float(np.minimum(bow[1][ia], self._prev_bow[1][ib]).sum()) if len(common) else 0.0
+        ref = bow_score(bow, self._prev_bow) if self._prev_bow is not None else 0.0
         threshold = max(cfg.min_score, cfg.min_score_ratio * ref)
         norm = undistort_points(self.camera, q_px)
         index = len(self.keyframes) - 1
@@ -289,7 +287,7 @@ class LoopCloser:
         T_odom_cam = np.eye(4)
         T_odom_cam[:3, :3] = R_cam_odom.T
         T_odom_cam[:3, 3] = -R_cam_odom.T @ np.asarray(tvec, float).ravel()
-        return T_odom_cam @ np.linalg.inv(self.T_body_cam)
+        return T_odom_cam @ self.T_cam_body
 
     def _pnp_sigmas(self, obj: np.ndarray, img: np.ndarray, rvec: np.ndarray, tvec: np.ndarray
                     ) -> tuple[float, float]:
@@ -359,11 +357,9 @@ class LoopCloser:
     def map_from_odom_at(self, t_ns: np.ndarray) -> list[np.ndarray]:
         """T_map_odom of the last keyframe at or before each stamp (identity before the first keyframe)."""
         stamps = np.array([kf.t_ns for kf in self.keyframes], np.int64)
-        out = []
-        for t in np.asarray(t_ns, np.int64):
-            i = int(np.searchsorted(stamps, t, side="right")) - 1
-            out.append(np.eye(4) if i < 0 else self.graph.map_from_odom(self.keyframes[i].key))
-        return out
+        per_keyframe = [self.graph.map_from_odom(kf.key) for kf in self.keyframes]
+        index = np.searchsorted(stamps, np.asarray(t_ns, np.int64), side="right") - 1
+        return [np.eye(4) if i < 0 else per_keyframe[i] for i in index]
 
     def report(self) -> dict:
         s = self.stats
