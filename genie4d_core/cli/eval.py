@@ -42,6 +42,23 @@ def print_odometry(result: dict) -> None:
         print(f"loops    {v['loop_closures']} closed ({v['false_loops']} false), odometry ATE se3 "
               f"{_fmt(v['ate_rmse_se3_m_odometry'])} m -> optimised {_fmt(v['ate_rmse_se3_m'])} m, "
               f"{_fmt(v['loop_ms_per_keyframe'], '.1f')} ms per keyframe")
+    if "blackout" in v:
+        b = v["blackout"]
+        e = b["error_after_m"] or {}
+        print(f"blackout {b['length_s']:.1f} s at {b['start_s']:.1f} s ({b['images_dropped']} images): "
+              + ("the odometry bridged it" if not b["segments_after"] else
+                 f"re-joined {b['rejoined_after_s']:.2f} s after the images returned" if b["rejoined"] else
+                 "lost track and never re-joined") + f", {b['frames']} frame(s) at the end, live error after it median "
+              f"{_fmt(e.get('median'))} m, max {_fmt(e.get('max'))} m")
+    if "localisation" in v:
+        lo = v["localisation"]
+        e = lo["error_m"] or {}
+        print(f"map      {lo['map_keyframes']} keyframes from {lo['map']}: "
+              + (f"localised after {lo['localised_after_s']:.2f} s" if lo["localised"] else "not localised")
+              + f", live error median {_fmt(e.get('median'))} m, p95 {_fmt(e.get('p95'))} m, max "
+                f"{_fmt(e.get('max'))} m")
+    if "saved_map" in v:
+        print(f"map      {v['saved_map']['keyframes']} keyframes saved to {v['saved_map']['folder']}")
     for key, label in (("imu_only", "IMU-only"), ("mono_vo", "mono VO")):
         if key in result:
             b = result[key]
@@ -61,12 +78,15 @@ def eval_vio(args: argparse.Namespace) -> int:
         from genie4d_core.synth.inputs import synthetic_odometry_inputs
 
         trajectory = None
+        if args.trajectory_start and not args.trajectory:
+            raise ConfigError("--trajectory-start needs --trajectory")
         if args.trajectory:
             from genie4d_core.synth.recorded import recorded_trajectory
 
-            trajectory = recorded_trajectory(args.trajectory, place_in_preset=args.source, camera_of=args.source)
+            trajectory = recorded_trajectory(args.trajectory, place_in_preset=args.source, camera_of=args.source,
+                                             start_s=args.trajectory_start)
         print(f"rendering {args.source} seed {args.seed}, {args.duration:.0f} s ...", file=sys.stderr)
-        inp = synthetic_odometry_inputs(args.source, args.seed, args.duration, trajectory)
+        inp = synthetic_odometry_inputs(args.source, args.seed, args.duration, trajectory, args.sensor_seed)
         camera, noise, gt, duration = inp.camera, inp.imu_noise, inp.gt, inp.duration_s
         samples = lambda: inp.samples  # noqa: E731
         name = inp.name
@@ -86,10 +106,22 @@ def eval_vio(args: argparse.Namespace) -> int:
         stamps = [g.t_ns for g in gt]
         duration = (stamps[-1] - stamps[0]) * 1e-9 if stamps else 0.0
         name = path.name
+    blackout = None
+    if args.blackout:
+        try:
+            start, length = (float(x) for x in args.blackout.split(":"))
+        except ValueError:
+            raise ConfigError(f"--blackout {args.blackout!r}: expected START:LENGTH in seconds, e.g. 30:3") from None
+        if start < 0 or length <= 0:
+            raise ConfigError(f"--blackout {args.blackout!r}: START must be >= 0 and LENGTH > 0")
+        blackout = (start, length)
+    loops = args.loop_closure or args.save_map or args.load_map
     result = evaluate_odometry(samples, camera, noise or ImuNoise(), gt,
                                duration, out_png=out / "vio_trajectory.png", title=f"VIO on {name}",
                                baselines=not args.no_baselines, out_trajectories=out,
-                               loop_closure=LoopClosureConfig() if args.loop_closure else None)
+                               loop_closure=LoopClosureConfig() if loops else None, blackout_s=blackout,
+                               save_map=Path(args.save_map) if args.save_map else None,
+                               load_map=Path(args.load_map) if args.load_map else None)
     result.update({"source": args.source, "seed": args.seed if args.source in PRESETS else None,
                    "trajectory": getattr(args, "trajectory", None),
                    "duration_s": duration, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
@@ -165,6 +197,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                          description="genie4d eval vio: " + (__doc__ or "").split("\n\n")[1])
     vio.add_argument("--source", required=True, help=f"recording with ground truth, or a preset: {', '.join(PRESETS)}")
     vio.add_argument("--seed", type=int, default=0, help="seed of a generated preset")
+    vio.add_argument("--sensor-seed", type=int,
+                     help="seed of a generated preset's sensor noise (IMU, image), default --seed: the same world "
+                          "seen again with other sensor noise")
     vio.add_argument("--duration", type=float, default=60.0, help="length of a generated preset [s]")
     vio.add_argument("--trajectory", help="with a preset: follow this recorded EuRoC CSV / TUM trajectory, placed in "
                                           "the street (rigid yaw + translation)")
@@ -174,6 +209,18 @@ def register(parser: argparse.ArgumentParser) -> None:
     vio.add_argument("--loop-closure", action="store_true",
                      help="close loops over the keyframes (place recognition + 4-DoF pose graph): score the optimised "
                           "trajectory, the odometry's ATE as ate_rmse_se3_m_odometry, loop_closures and false_loops")
+    vio.add_argument("--trajectory-start", type=float, default=0.0,
+                     help="with --trajectory: begin this far into the file [s] (placed as the whole file is: a later "
+                          "run through the same places)")
+    vio.add_argument("--blackout", metavar="START:LENGTH",
+                     help="drop the camera's images for LENGTH s from START s (the IMU goes on): the VIO loses track; "
+                          "with loop closure, reports when the next segment re-joins the map")
+    vio.add_argument("--save-map", metavar="DIR",
+                     help="write the run's place map (keyframes, landmarks, optimised poses, its alignment to the "
+                          "ground truth) to DIR (implies --loop-closure)")
+    vio.add_argument("--load-map", metavar="DIR",
+                     help="localise in a place map saved by --save-map: when, and the live pose error under the "
+                          "map's stored alignment (implies --loop-closure)")
     vio.set_defaults(func=eval_vio)
     every = sub.add_parser("all", help="every evaluation on the held-out synthetic benchmark: report.html + JSON + PNG",
                            description="genie4d eval all: " + (__doc__ or "").split("\n\n")[2])

@@ -74,6 +74,9 @@ class LoopClosureConfig:
     """Loop edge: position sigma added (in quadrature) to the match's own [m] (the landmarks' error)."""
     loop_yaw_sigma_rad: float = setting(0.005, unit="rad", min=0.0, max=1e6)
     """Loop edge: yaw sigma added (in quadrature) to the match's own [rad]."""
+    unguided_min_inliers: int = setting(30, min=6, max=1_000_000)
+    """A match across frames with no known relation (after a lost segment, or against a loaded map), found without
+    the VIO pose's guidance and with no drift bound, needs this many PnP inliers."""
     max_landmarks_per_keyframe: int = setting(400, min=0, max=1_000_000)
     """Landmarks kept per keyframe for later verification (memory per keyframe)."""
 

@@ -103,7 +103,8 @@ class EstimatorConfig:
     """Depth prior of a low-parallax landmark, sigma = this x the median depth it is placed at; 0 disables them."""
     max_vision_gap_s: float = 3.0
     """Keyframes without any landmark observation for longer than this, after landmarks existed, mean LOST; a
-    shorter visual gap is bridged by the IMU alone."""
+    shorter visual gap is bridged by the IMU alone. Time without images (a camera pause the pipeline bridges, see
+    :meth:`SlidingWindowEstimator.exclude_from_vision_gap`) does not count."""
     restart_vel_sigma_mps: float = 0.1
     """Smoother restart after a failed solve: prior on the last good keyframe's velocity [m/s]."""
     restart_rot_sigma_rad: float = 0.01
@@ -183,6 +184,12 @@ class SlidingWindowEstimator:
 
     def reset(self) -> None:
         self._clear()
+
+    def exclude_from_vision_gap(self, off_ns: int) -> None:
+        """The camera was off for ``off_ns``: that time does not count toward ``max_vision_gap_s`` (which detects
+        images that come without anything to track, not a pause of the images themselves)."""
+        if self._last_vision_t_ns is not None and off_ns > 0:
+            self._last_vision_t_ns += int(off_ns)
 
     def initialise(self, t_ns: int, T_world_body: np.ndarray, v_world_mps: np.ndarray,
                    accel_bias_mps2: np.ndarray, gyro_bias_radps: np.ndarray,

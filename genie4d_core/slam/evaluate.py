@@ -91,10 +91,77 @@ def false_loops(events: list, gt_body: list[PoseSample], max_m: float = FALSE_LO
     return bad
 
 
+def _live_map_poses(odom: list[PoseSample], closer: LoopCloser) -> list[PoseSample]:
+    """Each odometry pose moved by the ``T_map_odom`` the loop closer had at that time (what a live consumer got)."""
+    stamps = np.array([t for t, _ in closer.causal], np.int64)
+    out = []
+    for p in odom:
+        i = int(np.searchsorted(stamps, p.t_ns, side="right")) - 1
+        M = closer.causal[i][1] if i >= 0 else np.eye(4)
+        out.append(_pose_sample(M @ _pose_T(p), p.t_ns, "map", p.child_frame))
+    return out
+
+
+def _errors_under(est: list[PoseSample], gt: list[PoseSample], R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Position errors [m] of ``est`` moved by a given rigid alignment (``R @ p + t``) against the nearest ground-truth
+    pose (within 20 ms)."""
+    tg = np.array([g.t_ns for g in gt], np.int64)
+    pg = np.array([g.p_parent_m for g in gt], float)
+    errs = []
+    for p in est:
+        i = int(np.clip(np.searchsorted(tg, p.t_ns), 1, len(tg) - 1))
+        i = i - 1 if abs(tg[i - 1] - p.t_ns) < abs(tg[i] - p.t_ns) else i
+        if abs(tg[i] - p.t_ns) <= 20_000_000:
+            errs.append(float(np.linalg.norm(R @ p.p_parent_m + t - pg[i])))
+    return np.array(errs)
+
+
+def _stats(e: np.ndarray) -> dict | None:
+    if not len(e):
+        return None
+    return {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)), "max": float(e.max()), "poses": len(e)}
+
+
+def _blackout_report(closer: LoopCloser, live: list[PoseSample], gt: list[PoseSample], t_first: int, end_ns: int,
+                     blackout_s: tuple[float, float], dropped: int) -> dict:
+    joins = [j for j in closer.joins if j.t_ns >= end_ns]
+    before = [p for p in live if p.t_ns < t_first + int(round(blackout_s[0] * 1e9))]
+    after = [p for p in live if p.t_ns >= (joins[0].t_ns if joins else end_ns)]
+    err = None
+    if len(before) >= 3:
+        try:
+            a = ate(before, gt, "se3")
+            err = _stats(_errors_under(after, gt, np.asarray(a.R_ref_est), np.asarray(a.t_ref_est_m)))
+        except EvalError:
+            err = None
+    lost = sum(1 for kf_seg in {kf.segment for kf in closer.keyframes} if kf_seg > 0)
+    return {"start_s": blackout_s[0], "length_s": blackout_s[1], "images_dropped": dropped,
+            "segments_after": lost, "rejoined": bool(joins),
+            "rejoined_after_s": (joins[0].t_ns - end_ns) * 1e-9 if joins else None,
+            "frames": closer.frames, "error_after_m": err,
+            "error_after_from": "the re-join" if joins else "the images' return"}
+
+
+def _localisation_report(closer: LoopCloser, live: list[PoseSample], gt: list[PoseSample], t_start: int,
+                         meta: dict | None, folder: Path) -> dict:
+    joins = [j for j in closer.joins if j.into_frame == 0]
+    align = (meta or {}).get("groundtruth_alignment")
+    err = None
+    if joins and align:
+        after = [p for p in live if p.t_ns >= joins[0].t_ns]
+        err = _stats(_errors_under(after, gt, np.asarray(align["R_gt_map"], float),
+                                   np.asarray(align["t_gt_map_m"], float)))
+    return {"map": str(folder), "map_keyframes": closer.report()["map_keyframes"], "localised": bool(joins),
+            "localised_after_s": (joins[0].t_ns - t_start) * 1e-9 if joins else None, "error_m": err,
+            "error_alignment": "the map's groundtruth_alignment" if align else None}
+
+
 def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], camera: CameraModel,
                       imu_noise: ImuNoise, gt: list[PoseSample], duration_s: float, out_png: Path | None = None,
                       title: str = "", config: VioConfig | None = None, baselines: bool = True,
-                      out_trajectories: Path | None = None, loop_closure: LoopClosureConfig | None = None) -> dict:
+                      out_trajectories: Path | None = None, loop_closure: LoopClosureConfig | None = None,
+                      blackout_s: tuple[float, float] | None = None, save_map: Path | None = None,
+                      load_map: Path | None = None) -> dict:
     """Run the VIO (and the baselines) over ``samples()`` (called once per method, so a bag streams each time).
 
     Returns a JSON-ready dict: ``vio``, ``imu_only``, ``mono_vo`` metrics (see :func:`score`) plus frames,
@@ -109,7 +176,16 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
     figures move to ``ate_rmse_se3_m_odometry``/``ate_rmse_sim3_m_odometry``, and ``loop_closures``,
     ``false_loops`` (relative pose off the ground truth's by > 0.3 m or 5 deg), ``loop_ms_per_keyframe`` and the
     loops join ``vio``; its estimate file is the optimised trajectory, ``vio_odometry_tum.txt`` the odometry. The
-    real-time factor counts the odometry alone."""
+    real-time factor counts the odometry alone.
+
+    ``blackout_s`` (start, length) after the first sample: the camera's images in that window are dropped (the IMU
+    goes on), so the VIO loses track; ``vio.blackout`` then says when the segment after it re-joined the map
+    (``rejoined_after_s``, from the images' return), ``frames`` at the end (1: one frame) and the error of the poses
+    published live after the blackout (``error_after_m``: each pose moved by the ``T_map_odom`` known at that time,
+    under the alignment of the poses before the blackout). ``save_map`` (a folder, with loop closure): the place map
+    of the run, with the SE(3) alignment of its map frame to the ground truth's world (``groundtruth_alignment``).
+    ``load_map``: localise in such a map; ``vio.localisation`` says when (``localised_after_s``) and how well: the
+    live poses under the map's stored alignment, no new alignment (``error_m``)."""
     if len(gt) < 3:
         raise EvalError("the recording has no ground truth (at least 3 poses are needed to score the odometry)")
     camera_gt = gt[0].child_frame in CAMERA_GT_FRAMES
@@ -117,21 +193,35 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
     express = (lambda poses: to_camera_frame(poses, T_body_cam)) if camera_gt else (lambda poses: poses)
 
     vio = VioPipeline(camera, imu_noise, config or VioConfig())
+    if (save_map is not None or load_map is not None) and loop_closure is None:
+        raise EvalError("saving or loading a place map needs loop closure")
     closer = LoopCloser(camera, loop_closure) if loop_closure is not None else None
+    map_meta = None
+    if load_map is not None:
+        from genie4d_core.slam.loop.place_map import read_place_map
+
+        map_meta = read_place_map(load_map).meta
+        closer.load_map(load_map)
     outs, imu = [], []
+    t_first, dropped = None, 0
     t0 = time.perf_counter()
     for s in samples():
+        t_first = s.t_ns if t_first is None else t_first
         if isinstance(s, ImuSample):
             vio.add_imu(s)
             if baselines:
                 imu.append(s)
         elif s.sensor == "cam0":
+            if blackout_s is not None and 0.0 <= (s.t_ns - t_first) * 1e-9 - blackout_s[0] < blackout_s[1]:
+                dropped += 1
+                continue
             out = vio.add_image(s)
             if out is not None:
                 outs.append(out)
                 if closer is not None and out.is_keyframe and out.T_world_body is not None:
                     closer.add_keyframe(out.t_ns, s.image, out.T_world_body, *vio.keyframe_landmarks(),
-                                        track_px=vio.last_features.px if vio.last_features is not None else None)
+                                        track_px=vio.last_features.px if vio.last_features is not None else None,
+                                        segment=out.segment)
     # The odometry's own time (loop closure runs beside it, off the odometry path, in the node).
     wall = time.perf_counter() - t0 - (closer.stats.seconds_total if closer is not None else 0.0)
     est = express(outputs_to_pose_samples(outs))
@@ -151,12 +241,26 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
         lr = closer.report()
         loop = {"ate_rmse_se3_m_odometry": m.get("ate_rmse_se3_m"),
                 "ate_rmse_sim3_m_odometry": m.get("ate_rmse_sim3_m"),
-                "loop_closures": lr["loop_closures"], "false_loops": false_loops(closer.events, gt_body),
+                "loop_closures": lr["loop_closures"], "false_loops": false_loops([e for e in closer.events if e.match >= lr["map_keyframes"]],
+                                           gt_body),
                 "loop_ms_per_keyframe": lr["ms_per_keyframe"], "loop_report": lr,
                 "loops": [{"t_s": (e.t_ns - outs[0].t_ns) * 1e-9, "match_t_s": (e.match_t_ns - outs[0].t_ns) * 1e-9,
                            "inliers": e.inliers, "correction_m": e.correction_m, "correction_deg": e.correction_deg}
                           for e in closer.events]}
         m = score(est, gt, wall, duration_s, metric=True)
+        live = express(_live_map_poses(odom, closer))
+        if blackout_s is not None:
+            end_ns = t_first + int(round((blackout_s[0] + blackout_s[1]) * 1e9))
+            loop["blackout"] = _blackout_report(closer, live, gt, t_first, end_ns, blackout_s, dropped)
+        if load_map is not None:
+            loop["localisation"] = _localisation_report(closer, live, gt, outs[0].t_ns if outs else 0, map_meta,
+                                                        load_map)
+        if save_map is not None and "_ate" in m:
+            a = m["_ate"]
+            n = closer.save_map(save_map, {"groundtruth_alignment": {
+                "R_gt_map": np.asarray(a.R_ref_est).tolist(), "t_gt_map_m": np.asarray(a.t_ref_est_m).tolist(),
+                "ate_rmse_se3_m": a.rmse_m, "source": title}})
+            loop["saved_map"] = {"folder": str(save_map), "keyframes": n}
     counts = rep["counts"]
     first = next((o for o in outs if o.T_world_body is not None), None)
     result = {"vio": {**{k: v for k, v in m.items() if not k.startswith("_")},

@@ -44,8 +44,9 @@ class VioConfig:
     (static when the IMU is still at the first frames, else moving)."""
     camera_sensor: str = "cam0"
     """Sensor name of the images to use; other ImageFrames (depth, labels...) are ignored."""
-    max_camera_gap_s: float = 1.0
-    """A longer pause between images ends the segment (tracks cannot bridge it) [s]."""
+    max_camera_gap_s: float = 4.0
+    """A pause between images up to this is bridged by the IMU (the tracks start again after it; the off time does
+    not count toward the estimator's ``max_vision_gap_s``); a longer one ends the segment [s]."""
     use_gyro_prediction: bool = True
     """Seed KLT with the gyro-integrated rotation and compensate the keyframe parallax."""
     imu_buffer_s: float = 8.0
@@ -114,6 +115,7 @@ class VioPipeline:
         self._imu: deque[ImuSample] = deque()
         self._last_imu_ns: int | None = None
         self._last_image_ns: int | None = None
+        self._frame_interval_ns: float | None = None  # the camera's usual interval (a running average)
         self._last_frame_imu_ns: int | None = None
         self._init_frames: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._segment = 0
@@ -180,9 +182,19 @@ class VioPipeline:
         if self._last_image_ns is not None and t_ns <= self._last_image_ns:
             self.counts["image_out_of_order"] += 1
             return False
-        if self._last_image_ns is not None and (t_ns - self._last_image_ns) * 1e-9 > self.config.max_camera_gap_s:
-            self.counts["camera_gaps"] += 1
-            self._end_segment(f"camera gap of {(t_ns - self._last_image_ns) * 1e-9:.2f} s")
+        if self._last_image_ns is not None:
+            dt_ns = t_ns - self._last_image_ns
+            if dt_ns * 1e-9 > self.config.max_camera_gap_s:
+                self.counts["camera_gaps"] += 1
+                self._end_segment(f"camera gap of {dt_ns * 1e-9:.2f} s")
+            elif self._frame_interval_ns is not None and dt_ns > 3.0 * self._frame_interval_ns:
+                # Images stopped and came back: the IMU bridged it, and the camera's off time is not a starving
+                # tracker (the estimator's max_vision_gap_s counts the time images came without landmarks).
+                self.counts["camera_gaps_bridged"] += 1
+                self.estimator.exclude_from_vision_gap(int(dt_ns - self._frame_interval_ns))
+            else:
+                self._frame_interval_ns = float(dt_ns) if self._frame_interval_ns is None else \
+                    0.9 * self._frame_interval_ns + 0.1 * dt_ns
         self._last_image_ns = t_ns
         self.counts["frames"] += 1
         return True

@@ -19,13 +19,15 @@ class OdometryInputs:
     frames: int
 
 
-def synthetic_odometry_inputs(preset: str, seed: int, duration_s: float, trajectory=None) -> OdometryInputs:
-    """Render a preset once (along ``trajectory`` when given) and keep IMU + camera samples in memory (the camera
-    renamed ``cam0``), with the ground-truth body poses."""
+def synthetic_odometry_inputs(preset: str, seed: int, duration_s: float, trajectory=None,
+                              sensor_seed: int | None = None) -> OdometryInputs:
+    """Render a preset once (along ``trajectory`` when given; the sensors' noise from ``sensor_seed``, default
+    ``seed``) and keep IMU + camera samples in memory (the camera renamed ``cam0``), with the ground-truth body
+    poses."""
     from genie4d_core.geometry import quat_wxyz_to_xyzw
     from genie4d_core.synth import generate
 
-    seq = generate(preset, seed, duration_s, trajectory)
+    seq = generate(preset, seed, duration_s, trajectory, sensor_seed=sensor_seed)
     sensor = seq.preset.image_sensor
     cached = [s if not (isinstance(s, ImageFrame) and s.sensor == sensor) else
               ImageFrame(s.t_ns, s.image, s.encoding, "cam0", s.frame_id) for s in seq.iter_samples(["imu", sensor])]

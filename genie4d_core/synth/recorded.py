@@ -17,13 +17,15 @@ from genie4d_core.synth.trajectory import RECORDED_SMOOTHING_S, SplineTrajectory
 
 
 def recorded_trajectory(path: str | Path, place_in_preset: str | None = None,
-                        smoothing_s: float = RECORDED_SMOOTHING_S, camera_of: str | None = None) -> SplineTrajectory:
+                        smoothing_s: float = RECORDED_SMOOTHING_S, camera_of: str | None = None,
+                        start_s: float = 0.0) -> SplineTrajectory:
     """A SplineTrajectory of BODY poses along the motion of ``path`` (``.csv``: EuRoC state, the body itself; else
     TUM). With ``camera_of`` (a preset name), a TUM file's poses are taken as the poses of that preset's camera, as
     TUM RGB-D ground truth is (the colour camera's optical centre), and turned into body poses through the preset's
     ``T_body_cam``: the rendered camera then moves and looks as the recorded camera did. Without it they are body
     poses. With ``place_in_preset`` the motion is then moved into that preset's street (rigid yaw + translation).
-    Bad files raise ConfigError."""
+    ``start_s``: begin this far into the file (placed as the whole file is, so two windows of one file move through
+    the same places: a later run on the same place). Bad files raise ConfigError."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"--trajectory {path}: no such file")
@@ -41,6 +43,12 @@ def recorded_trajectory(path: str | Path, place_in_preset: str | None = None,
             p, q = camera_to_body_poses(p, q, get_preset(camera_of).T_body_cam)
     if place_in_preset is not None and len(p):
         p, q, _ = place_in_scene(p, q, get_preset(place_in_preset))
+    if start_s:
+        length_s = (t[-1] - t[0]) * 1e-9 if len(t) else 0.0
+        if not 0.0 <= start_s < length_s:
+            raise ConfigError(f"--trajectory {path}: start {start_s} s is outside the file's {length_s:.1f} s")
+        keep = t >= t[0] + int(round(start_s * 1e9))
+        t, p, q = t[keep], p[keep], q[keep]
     try:
         return SplineTrajectory.from_recorded(t, p, q, smoothing_s=smoothing_s)
     except ValueError as exc:

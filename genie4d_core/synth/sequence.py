@@ -70,9 +70,11 @@ class SyntheticSequence:
     """
 
     def __init__(self, preset: SynthPreset, seed: int, duration_s: float, trajectory: Trajectory,
-                 t0_ns: int) -> None:
+                 t0_ns: int, sensor_seed: int | None = None) -> None:
         self.preset = preset
         self.seed = int(seed)
+        self.sensor_seed = self.seed if sensor_seed is None else int(sensor_seed)
+        """Seed of the sensors' noise (IMU noise and biases, image noise and exposure); the world is ``seed``'s."""
         self.duration_s = float(duration_s)
         self.trajectory = trajectory
         self.t0_ns = int(t0_ns)
@@ -81,7 +83,7 @@ class SyntheticSequence:
         self.mono = preset.encoding == "mono8"
         self.scene: Scene = build_scene(self.seed, self.duration_s, n_cyclists=preset.n_cyclists,
                                         n_walkers=preset.n_walkers, mono=self.mono)
-        self.realism = RealismOptions(self.seed, preset.exposure_variation, preset.motion_blur,
+        self.realism = RealismOptions(self.sensor_seed, preset.exposure_variation, preset.motion_blur,
                                       preset.exposure_time_s, preset.noise_sigma_dn)
         self._renderer: Renderer | None = None
         self._imu: ImuData | None = None
@@ -141,7 +143,7 @@ class SyntheticSequence:
         if self._imu is None:
             p = self.preset
             self._imu = synthesize_imu(self.trajectory, self.imu_times_ns(), self.t0_ns, noise=self.imu_noise,
-                                       seed=self.seed,
+                                       seed=self.sensor_seed,
                                        bias_init_std=(p.gyro_bias_init_std_radps, p.accel_bias_init_std_mps2))
         return self._imu
 
@@ -284,6 +286,7 @@ class SyntheticSequence:
             "generator": "genie4d_core.synth",
             "preset": dataclasses.asdict(self.preset),
             "seed": self.seed,
+            "sensor_seed": self.sensor_seed,
             "duration_s": self.duration_s,
             "t0_ns": self.t0_ns,
             "n_frames": len(self.frame_times_ns()),
@@ -337,14 +340,15 @@ class SyntheticSequence:
 
 
 def generate(preset: str | SynthPreset, seed: int, duration_s: float, trajectory: Trajectory | None = None,
-             **overrides: object) -> SyntheticSequence:
+             sensor_seed: int | None = None, **overrides: object) -> SyntheticSequence:
     """A synthetic sequence of ``duration_s`` seconds.
 
     preset: a name in ``PRESETS`` (``euroc``, ``tum-dynamic``, ``phone``) or a SynthPreset; overrides: SynthPreset
     fields to replace (e.g. ``distort=False, resolution_scale=0.5``). trajectory: the body trajectory (default: a
     seeded SmoothTrajectory from the preset's ``traj_*`` fields, looking at the north façade). When the trajectory has
     an absolute origin (``t0_ns``, e.g. a SplineTrajectory from a file) the stamps start there unless ``t0_ns`` is
-    overridden. Raises ConfigError for an unknown preset/field, a bad value or a too-short trajectory.
+    overridden. ``sensor_seed``: another draw of the sensors' noise in the same world (a later run through the same
+    place); default ``seed``. Raises ConfigError for an unknown preset/field, a bad value or a too-short trajectory.
     """
     p = get_preset(preset) if isinstance(preset, str) else preset
     if not isinstance(p, SynthPreset):
@@ -368,4 +372,7 @@ def generate(preset: str | SynthPreset, seed: int, duration_s: float, trajectory
     traj_t0 = getattr(trajectory, "t0_ns", None)
     if traj_t0 is not None and "t0_ns" not in overrides:
         t0 = int(traj_t0)
-    return SyntheticSequence(p, int(seed), float(duration_s), trajectory, t0)
+    if sensor_seed is not None and (isinstance(sensor_seed, bool) or not isinstance(sensor_seed, (int, np.integer))
+                                    or sensor_seed < 0):
+        raise ConfigError(f"sensor_seed must be a non-negative integer, got {sensor_seed!r}")
+    return SyntheticSequence(p, int(seed), float(duration_s), trajectory, t0, sensor_seed)

@@ -15,6 +15,14 @@ A false loop is worse than none, so a match must pass every check:
   a look-alike place (a repeated façade) elsewhere implies an impossible jump;
 - a second verified match within ``consistency_keyframes`` query keyframes lands near the same candidate (within
   ``consistency_window_s``) with a correction within ``consistency_m`` / ``consistency_deg`` of the first.
+
+Segments and frames (relocalisation): each keyframe carries the VIO's segment. A lost segment re-initialises the VIO
+anchored at the last good pose, but where the camera went meanwhile is unknown, so a new segment starts a new
+*frame*: it stays joined to the previous keyframe by an :data:`~genie4d_core.slam.loop.pose_graph.UNRELATED` edge
+(the pose stays continuous) and is matched against the older frames without guidance (descriptors over the whole
+image, ``unguided_min_inliers``, no drift bound; gravity and consistency still apply). The first accepted loop into an
+older frame moves the whole newer frame onto it (re-joins the map: one frame again). A loaded map
+(:meth:`LoopCloser.load_map`) is frame 0, held fixed; the run localises into it the same way.
 """
 from __future__ import annotations
 
@@ -27,9 +35,11 @@ import cv2
 import numpy as np
 
 from genie4d_core.config.loop_closure import LoopClosureConfig
+from genie4d_core.errors import ConfigError
 from genie4d_core.slam.frontend import undistort_points
 from genie4d_core.slam.loop.database import PlaceDatabase
-from genie4d_core.slam.loop.pose_graph import EdgeNoise, PoseGraph4Dof, relative_4dof, wrap, yaw_of
+from genie4d_core.geometry.so3 import make_T
+from genie4d_core.slam.loop.pose_graph import UNRELATED, EdgeNoise, PoseGraph4Dof, relative_4dof, rot_z, wrap, yaw_of
 from genie4d_core.slam.loop.vocabulary import Vocabulary, bow_score
 from genie4d_core.types import CameraModel
 
@@ -68,6 +78,8 @@ class _Keyframe:
     path_m: float  # path length from the first keyframe
     lm_desc: np.ndarray  # (M, 32) descriptors at the landmarks' pixels
     lm_world: np.ndarray  # (M, 3) landmarks in the odom frame (as the VIO had them)
+    segment: int = 0  # the VIO segment (offset past a loaded map's)
+    bow: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -75,6 +87,20 @@ class _Verified:
     query_index: int
     event: LoopEvent
     correction: np.ndarray  # (4,) dx dy dz dyaw of the query's pose implied by the match
+    frames: tuple[int, int] = (0, 0)  # (query's frame, match's frame) when verified
+
+
+@dataclass(frozen=True)
+class Join:
+    """A newer frame moved onto an older one by an accepted loop (a relocalisation, or a localisation in a loaded
+    map): at the query keyframe's time ``t_ns``, segment ``segment`` (and the frame it was in) joined ``into_frame``,
+    shifted by ``shift_m`` / ``shift_deg``."""
+
+    t_ns: int
+    segment: int
+    into_frame: int
+    shift_m: float
+    shift_deg: float
 
 
 @dataclass
@@ -111,13 +137,70 @@ class LoopCloser:
         self.stats = LoopStats()
         self._recent: list[_Verified] = []
         self._prev_bow: tuple[np.ndarray, np.ndarray] | None = None
+        self._frame: dict[int, int] = {}  # segment -> frame (segments related by the VIO or by a loop)
+        self._segment_offset = 0  # a run's VIO segment s is segment s + offset (past a loaded map's)
+        self._segment_start_key = 0
+        self._run_start = 0  # keyframes before this index came from a loaded map
+        self.loaded_map: Path | None = None
+        self.joins: list[Join] = []
+        self.causal: list[tuple[int, np.ndarray]] = []
+        """(t_ns, T_map_odom) after each keyframe of this run: what a live consumer had at that time."""
+
+    # --- saved maps ----------------------------------------------------------------------------------------------
+    def load_map(self, folder: str | Path) -> int:
+        """Localise against a saved place map (:meth:`save_map`): its keyframes become frame 0, fixed; this run's
+        keyframes start a new frame and join it at their first accepted loop (:attr:`localised`). Only before the
+        first keyframe. Returns the keyframes loaded; ConfigError for a folder that is not a place map or was made
+        with another vocabulary."""
+        from genie4d_core.slam.loop.place_map import read_place_map, vocabulary_digest
+
+        if self.keyframes:
+            raise ValueError("load_map: only before the first keyframe")
+        saved = read_place_map(folder)
+        if saved.vocabulary_sha256 != vocabulary_digest(self.vocabulary):
+            raise ConfigError(f"place map {folder}: built with another place vocabulary than this loop closer's "
+                              f"(loop_closure.vocabulary); use the vocabulary it was saved with")
+        for s in saved.keyframes:
+            key = len(self.keyframes)
+            self.keyframes.append(_Keyframe(key, s.t_ns, s.T_map_body, s.path_m, s.lm_desc, s.lm_map, s.segment,
+                                            s.bow))
+            self.graph.add_fixed_node(key, s.T_map_body)
+            self.db.add(key, s.bow)
+            self._frame[s.segment] = 0
+        self._run_start = self._segment_start_key = len(self.keyframes)
+        self._segment_offset = max((s.segment for s in saved.keyframes), default=-1) + 1
+        self.loaded_map = Path(folder)
+        log.info("place map %s: %d keyframes loaded", folder, len(saved.keyframes))
+        return len(saved.keyframes)
+
+    def save_map(self, folder: str | Path, meta: dict | None = None) -> int:
+        """Write the keyframes in the map's frame (a loaded map's and this run's that joined it; a segment that
+        never re-joined is left out) with their optimised poses and landmarks moved into the map frame, to
+        ``folder``; ``meta`` joins places.json. Returns the keyframes written."""
+        from genie4d_core.slam.loop.place_map import SavedKeyframe, write_place_map
+
+        frame0 = self._frame[self.keyframes[0].segment] if self.keyframes else 0
+        out = []
+        for kf in self.keyframes:
+            if self._frame[kf.segment] != frame0:
+                continue
+            M = self.graph.map_from_odom(kf.key)
+            out.append(SavedKeyframe(kf.t_ns, kf.segment, kf.path_m, self.graph.corrected[kf.key], kf.bow,
+                                     kf.lm_desc, kf.lm_world @ M[:3, :3].T + M[:3, 3]))
+        write_place_map(folder, out, self.vocabulary,
+                        {"camera": {"fx": float(self.camera.fx), "fy": float(self.camera.fy),
+                                    "cx": float(self.camera.cx), "cy": float(self.camera.cy),
+                                    "width": int(self.camera.width), "height": int(self.camera.height)},
+                         "loops": len(self.events), **(meta or {})})
+        return len(out)
 
     # --- input ---------------------------------------------------------------------------------------------------
     def add_keyframe(self, t_ns: int, image: np.ndarray, T_odom_body: np.ndarray, lm_px: np.ndarray,
-                     lm_world: np.ndarray, track_px: np.ndarray | None = None) -> LoopEvent | None:
+                     lm_world: np.ndarray, track_px: np.ndarray | None = None, segment: int = 0) -> LoopEvent | None:
         """One keyframe: its image (gray or colour, distorted), the VIO pose, and its landmarks: (M, 2) distorted
         pixels in this image and (M, 3) positions in the odom frame; ``track_px`` (K, 2): the front-end's tracked
-        corners in this image (query corners beside the dense ones). Returns the loop accepted here, if any."""
+        corners in this image (query corners beside the dense ones); ``segment``: the VIO's segment (a change means
+        the VIO lost track in between). Returns the loop accepted here, if any."""
         t0 = time.perf_counter()
         cfg = self.config
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
@@ -142,21 +225,27 @@ class LoopCloser:
             query_px = np.concatenate([track_px, query_px])
         q_desc, kept = self._describe(gray, query_px, angle)
         q_px = query_px[kept]
-        path = 0.0 if not self.keyframes else \
-            self.keyframes[-1].path_m + float(np.linalg.norm(T[:3, 3] - self.keyframes[-1].T_odom_body[:3, 3]))
-        kf = _Keyframe(key, int(t_ns), T, path, lm_desc, lm_world_kept)
+        segment = int(segment) + self._segment_offset
+        prev = self.keyframes[-1] if self.keyframes else None
+        same_segment = prev is not None and len(self.keyframes) > self._run_start and prev.segment == segment
+        if not same_segment:  # a run's first keyframe, or the VIO lost track: a new frame until a loop relates it
+            self._frame[segment] = max(self._frame.values(), default=-1) + 1
+            self._segment_start_key = key
+        path = 0.0 if prev is None else prev.path_m + (
+            0.0 if key == self._run_start else float(np.linalg.norm(T[:3, 3] - prev.T_odom_body[:3, 3])))
+        kf = _Keyframe(key, int(t_ns), T, path, lm_desc, lm_world_kept, segment, bow)
         self.graph.add_node(key, T)
-        if self.keyframes:
-            prev = self.keyframes[-1]
+        if prev is not None:
             d = float(np.linalg.norm(T[:3, 3] - prev.T_odom_body[:3, 3]))
             self.graph.add_odometry(prev.key, key, EdgeNoise(
                 max(cfg.odom_sigma_min_m, cfg.odom_sigma_rel * d), max(cfg.odom_sigma_min_m, cfg.odom_sigma_rel * d),
-                cfg.odom_yaw_sigma_rad + cfg.odom_yaw_sigma_rad_per_m * d))
+                cfg.odom_yaw_sigma_rad + cfg.odom_yaw_sigma_rad_per_m * d) if same_segment else UNRELATED)
         self.keyframes.append(kf)
         self.stats.keyframes += 1
         event = self._detect(kf, q_px, q_desc, bow)
         self.db.add(key, bow)
         self._prev_bow = bow
+        self.causal.append((int(t_ns), self.map_from_odom()))
         self.stats.seconds_total += time.perf_counter() - t0
         return event
 
@@ -181,9 +270,11 @@ class LoopCloser:
 
     def _detect(self, kf: _Keyframe, q_px: np.ndarray, desc: np.ndarray, bow) -> LoopEvent | None:
         cfg = self.config
+        # Candidates: this segment's keyframes older than min_age_s, and every keyframe of the earlier segments
+        # (and of a loaded map): across a lost segment even the last view before it is a revisit to find.
         newest_ok = kf.t_ns - int(cfg.min_age_s * 1e9)
-        max_key = None
-        for old in reversed(self.keyframes[:-1]):
+        max_key = self._segment_start_key - 1 if self._segment_start_key > 0 else None
+        for old in reversed(self.keyframes[self._segment_start_key:-1]):
             if old.t_ns <= newest_ok:
                 max_key = old.key
                 break
@@ -212,26 +303,47 @@ class LoopCloser:
             return self._accept(partner, verified)
         return None
 
+    def _predicted(self, q: _Keyframe, c: _Keyframe) -> np.ndarray:
+        """The query's body pose in the candidate's odom frame as the odometry (and earlier loops) have it: the VIO
+        pose itself within a segment, else through both keyframes' current map corrections."""
+        if q.segment == c.segment:
+            return q.T_odom_body
+        return np.linalg.inv(self.graph.map_from_odom(c.key)) @ self.graph.map_from_odom(q.key) @ q.T_odom_body
+
     def _verify(self, q: _Keyframe, c: _Keyframe, desc: np.ndarray, norm: np.ndarray, score: float,
                 index: int) -> _Verified | None:
         cfg = self.config
-        if len(c.lm_desc) < cfg.min_inliers:
+        frames = (self._frame[q.segment], self._frame[c.segment])
+        guided = frames[0] == frames[1]
+        min_inliers = cfg.min_inliers if guided else max(cfg.min_inliers, cfg.unguided_min_inliers)
+        if len(desc) == 0 or (guided and len(c.lm_desc) < min_inliers):
             self.stats.reject("few landmarks")
             return None
-        # Guided matching: each of the candidate's landmarks, projected with the query's VIO pose (the drift since
-        # the candidate is bounded), looks for its corner among the query corners within guided_radius_px, by
-        # descriptor (ratio test among those); a query corner claimed by several landmarks keeps the closest.
-        T_cam_odom = np.linalg.inv(q.T_odom_body @ self.T_body_cam)
-        pc = c.lm_world @ T_cam_odom[:3, :3].T + T_cam_odom[:3, 3]
-        front = pc[:, 2] > 0.1
-        if np.count_nonzero(front) < cfg.min_inliers or len(desc) == 0:
-            self.stats.reject("few matches")
-            return None
-        pred = pc[front, :2] / pc[front, 2:3]
-        lm_idx = np.flatnonzero(front)
-        near = ((pred[:, None, :] - norm[None, :, :]) ** 2).sum(-1) < (cfg.guided_radius_px / self.focal_px) ** 2
-        ham = _hamming(c.lm_desc[lm_idx], desc).astype(float)
-        ham[~near] = np.inf
+        T_pred = self._predicted(q, c)
+        lm_desc, lm_world = c.lm_desc, c.lm_world
+        if not guided:  # the candidate's neighbours in its segment see the same place: match their landmarks too
+            near_kfs = [k for k in self.keyframes[max(c.key - 2, 0):c.key + 3] if k.segment == c.segment]
+            lm_desc = np.concatenate([k.lm_desc for k in near_kfs])
+            lm_world = np.concatenate([k.lm_world for k in near_kfs])
+        ham = _hamming(lm_desc, desc).astype(float)
+        lm_idx = np.arange(len(lm_desc))
+        if guided:
+            # Guided matching: each of the candidate's landmarks, projected with the query's predicted pose (the
+            # drift since the candidate is bounded), looks for its corner among the query corners within
+            # guided_radius_px, by descriptor (ratio test among those); a query corner claimed by several landmarks
+            # keeps the closest.
+            T_cam_odom = np.linalg.inv(T_pred @ self.T_body_cam)
+            pc = c.lm_world @ T_cam_odom[:3, :3].T + T_cam_odom[:3, 3]
+            front = pc[:, 2] > 0.1
+            if np.count_nonzero(front) < min_inliers:
+                self.stats.reject("few matches")
+                return None
+            pred = pc[front, :2] / pc[front, 2:3]
+            lm_idx = np.flatnonzero(front)
+            near = ((pred[:, None, :] - norm[None, :, :]) ** 2).sum(-1) < (cfg.guided_radius_px / self.focal_px) ** 2
+            ham = ham[lm_idx]
+            ham[~near] = np.inf
+        # Unguided (no known relation between the frames): the ratio test over every query corner.
         order = np.argsort(ham, axis=1)[:, :2]
         rows = np.arange(len(lm_idx))
         d1 = ham[rows, order[:, 0]]
@@ -242,16 +354,16 @@ class LoopCloser:
             j = int(order[r, 0])
             if j not in best or d1[r] < best[j][0]:
                 best[j] = (float(d1[r]), int(lm_idx[r]))
-        if len(best) < cfg.min_inliers:
+        if len(best) < min_inliers:
             self.stats.reject("few matches")
             return None
-        obj = np.array([c.lm_world[i] for _, i in best.values()], np.float64)
+        obj = np.array([lm_world[i] for _, i in best.values()], np.float64)
         img = np.array([norm[j] for j in best], np.float64)
         n_matches = len(best)
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, np.eye(3), None, iterationsCount=200,
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, np.eye(3), None, iterationsCount=200 if guided else 1000,
                                                  reprojectionError=cfg.pnp_threshold_px / self.focal_px,
                                                  confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-        if not ok or inl is None or len(inl) < cfg.min_inliers or len(inl) < cfg.min_inlier_ratio * n_matches:
+        if not ok or inl is None or len(inl) < min_inliers or len(inl) < cfg.min_inlier_ratio * n_matches:
             self.stats.reject("pnp")
             return None
         inl = inl.ravel()
@@ -270,17 +382,17 @@ class LoopCloser:
         if np.degrees(np.arccos(np.clip(z_m @ z_v, -1.0, 1.0))) > cfg.max_tilt_deg:
             self.stats.reject("gravity")
             return None
-        # The correction this match implies at the query: the VIO's pose vs the matched one, both relative to c.
-        corr = relative_4dof(q.T_odom_body, T_match)
+        # The correction this match implies at the query: the predicted pose vs the matched one, both relative to c.
+        corr = relative_4dof(T_pred, T_match)
         path = q.path_m - c.path_m
-        if np.linalg.norm(corr[:3]) > cfg.drift_abs_m + cfg.drift_rel * path or \
-                abs(np.degrees(corr[3])) > cfg.drift_yaw_deg + cfg.drift_yaw_deg_per_m * path:
+        if guided and (np.linalg.norm(corr[:3]) > cfg.drift_abs_m + cfg.drift_rel * path or
+                       abs(np.degrees(corr[3])) > cfg.drift_yaw_deg + cfg.drift_yaw_deg_per_m * path):
             self.stats.reject("drift bound")
             return None
         T_c_q = np.linalg.inv(c.T_odom_body) @ T_match
         ev = LoopEvent(q.t_ns, q.key, c.key, c.t_ns, T_c_q, len(inl), float(score),
                        float(np.linalg.norm(corr[:3])), float(abs(np.degrees(corr[3]))), sigma_m, sigma_yaw)
-        return _Verified(index, ev, corr)
+        return _Verified(index, ev, corr, frames)
 
     def _body_from_pnp(self, rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
         R_cam_odom = cv2.Rodrigues(np.asarray(rvec, float).reshape(3, 1))[0]
@@ -317,7 +429,7 @@ class LoopCloser:
     def _consistent(self, v: _Verified) -> _Verified | None:
         cfg = self.config
         for old in reversed(self._recent):
-            if old.query_index == v.query_index:
+            if old.query_index == v.query_index or old.frames != v.frames:
                 continue
             if abs(old.event.match_t_ns - v.event.match_t_ns) * 1e-9 > cfg.consistency_window_s:
                 continue
@@ -329,6 +441,8 @@ class LoopCloser:
 
     def _accept(self, first: _Verified, second: _Verified) -> LoopEvent:
         cfg = self.config
+        if second.frames[0] != second.frames[1]:
+            self._join(second.event)
         known = {(e.match, e.query) for e in self.events}
         for v in (first, second):
             if (v.event.match, v.event.query) not in known:
@@ -345,26 +459,65 @@ class LoopCloser:
         self._recent = []
         return second.event
 
+    def _join(self, e: LoopEvent) -> None:
+        """Relate two frames by the loop ``e``: the newer frame (higher id) moves rigidly (yaw + translation) so
+        that the loop holds, and its segments join the older frame."""
+        q, c = self.keyframes[e.query], self.keyframes[e.match]
+        fq, fc = self._frame[q.segment], self._frame[c.segment]
+        T_map_q_matched = self.graph.corrected[c.key] @ e.T_match_query  # the query where the match puts it
+        T_map_q_now = self.graph.corrected[q.key]
+        if fq > fc:
+            moving, into, G = fq, fc, T_map_q_matched @ np.linalg.inv(T_map_q_now)
+        else:
+            moving, into, G = fc, fq, T_map_q_now @ np.linalg.inv(T_map_q_matched)
+        yaw = yaw_of(G[:3, :3])
+        G4 = make_T(rot_z(yaw), G[:3, 3])
+        for kf in self.keyframes:
+            if self._frame[kf.segment] == moving:
+                self.graph.set_estimate(kf.key, G4 @ self.graph.corrected[kf.key])
+        for seg, f in self._frame.items():
+            if f == moving:
+                self._frame[seg] = into
+        self.joins.append(Join(q.t_ns, q.segment, into, float(np.linalg.norm(G4[:3, 3])),
+                               float(abs(np.degrees(yaw)))))
+        log.info("relocalised: segment %d joined frame %d (shift %.2f m, %.1f deg)", q.segment, into,
+                 np.linalg.norm(G4[:3, 3]), abs(np.degrees(yaw)))
+
     # --- output --------------------------------------------------------------------------------------------------
     def map_from_odom(self) -> np.ndarray:
         """T_map_odom now (4x4): identity until a loop closes."""
         return self.graph.map_from_odom_latest()
 
     def corrected_keyframes(self) -> list[tuple[int, np.ndarray]]:
-        """(t_ns, T_map_body) of every keyframe after the last optimisation."""
-        return [(kf.t_ns, self.graph.corrected[kf.key]) for kf in self.keyframes]
+        """(t_ns, T_map_body) of every keyframe of this run after the last optimisation."""
+        return [(kf.t_ns, self.graph.corrected[kf.key]) for kf in self.keyframes[self._run_start:]]
+
+    @property
+    def frames(self) -> int:
+        """Frames of this run's keyframes (and a loaded map) not related to each other: 1 when every lost segment
+        has re-joined (and the run has localised in a loaded map)."""
+        segments = {kf.segment for kf in self.keyframes}
+        return len({self._frame[s] for s in segments})
+
+    @property
+    def localised(self) -> bool:
+        """This run's newest keyframe is in the frame of the first keyframe (of a loaded map, when one is)."""
+        return bool(self.keyframes) and self._frame[self.keyframes[-1].segment] == self._frame[
+            self.keyframes[0].segment]
 
     def map_from_odom_at(self, t_ns: np.ndarray) -> list[np.ndarray]:
-        """T_map_odom of the last keyframe at or before each stamp (identity before the first keyframe)."""
-        stamps = np.array([kf.t_ns for kf in self.keyframes], np.int64)
-        per_keyframe = [self.graph.map_from_odom(kf.key) for kf in self.keyframes]
+        """T_map_odom of this run's last keyframe at or before each stamp (identity before the first keyframe)."""
+        run = self.keyframes[self._run_start:]
+        stamps = np.array([kf.t_ns for kf in run], np.int64)
+        per_keyframe = [self.graph.map_from_odom(kf.key) for kf in run]
         index = np.searchsorted(stamps, np.asarray(t_ns, np.int64), side="right") - 1
         return [np.eye(4) if i < 0 else per_keyframe[i] for i in index]
 
     def report(self) -> dict:
         s = self.stats
         return {"keyframes": s.keyframes, "queries": s.queries, "candidates": s.candidates, "verified": s.verified,
-                "loop_closures": s.accepted, "rejected": dict(s.rejected),
+                "loop_closures": s.accepted, "rejected": dict(s.rejected), "frames": self.frames,
+                "joins": len(self.joins), "map_keyframes": self._run_start,
                 "ms_per_keyframe": 1e3 * s.seconds_total / max(s.keyframes, 1)}
 
 

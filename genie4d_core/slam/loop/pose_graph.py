@@ -55,6 +55,12 @@ class EdgeNoise:
     yaw_rad: float
 
 
+UNRELATED = EdgeNoise(100.0, 100.0, 3.0)
+"""Noise of the edge between keyframes whose relation the VIO does not know (either side of a lost segment, a new run
+and a loaded map): it keeps the graph connected (the later one stays where the VIO anchored it) and gives way to any
+loop."""
+
+
 class PoseGraph4Dof:
     """Keyframes (their VIO poses) joined by odometry edges and loop edges; :meth:`optimise` returns the corrected
     poses."""
@@ -86,6 +92,31 @@ class PoseGraph4Dof:
             self.graph.add(gtsam.PriorFactorVector(_zkey(key), np.array([p[2]]),
                                                    gtsam.noiseModel.Isotropic.Sigma(1, 1e-6)))
 
+    def add_fixed_node(self, key: int, T_map_body: np.ndarray, sigma_m: float = 1e-3,
+                       sigma_yaw_rad: float = 1e-4) -> None:
+        """A keyframe of a loaded map: its pose is already in the map frame and held there by a tight prior (the
+        map is localised against, not re-optimised)."""
+        T = np.asarray(T_map_body, float)
+        self.T_odom[key] = T
+        self.corrected[key] = T
+        p, yaw = T[:3, 3], yaw_of(T[:3, :3])
+        self.values.insert(_pkey(key), gtsam.Pose2(p[0], p[1], yaw))
+        self.values.insert(_zkey(key), np.array([p[2]]))
+        self.graph.add(gtsam.PriorFactorPose2(_pkey(key), gtsam.Pose2(p[0], p[1], yaw),
+                                              gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_m, sigma_m,
+                                                                                          sigma_yaw_rad]))))
+        self.graph.add(gtsam.PriorFactorVector(_zkey(key), np.array([p[2]]),
+                                               gtsam.noiseModel.Isotropic.Sigma(1, sigma_m)))
+
+    def set_estimate(self, key: int, T_map_body: np.ndarray) -> None:
+        """Move a keyframe's current estimate (the start of the next optimisation), e.g. a whole segment onto the
+        map it was just matched into, so the optimiser starts near the answer."""
+        T = np.asarray(T_map_body, float)
+        p, yaw = T[:3, 3], yaw_of(T[:3, :3])
+        self.values.update(_pkey(key), gtsam.Pose2(p[0], p[1], yaw))
+        self.values.update(_zkey(key), np.array([p[2]]))
+        self.corrected[key] = make_T(rot_z(yaw - yaw_of(self.T_odom[key][:3, :3])) @ self.T_odom[key][:3, :3], p)
+
     def _between(self, a: int, b: int, rel: np.ndarray, noise: EdgeNoise, robust: bool) -> None:
         m2 = gtsam.noiseModel.Diagonal.Sigmas(np.array([noise.xy_m, noise.xy_m, noise.yaw_rad]))
         m1 = gtsam.noiseModel.Isotropic.Sigma(1, noise.z_m)
@@ -96,7 +127,8 @@ class PoseGraph4Dof:
         self.graph.add(gtsam.BetweenFactorVector(_zkey(a), _zkey(b), np.array([rel[2]]), m1))
 
     def add_odometry(self, a: int, b: int, noise: EdgeNoise) -> None:
-        """An edge from the VIO's relative pose between keyframes a and b."""
+        """An edge from the VIO's relative pose between keyframes a and b (across a lost segment, with
+        :data:`UNRELATED` noise: it only keeps the graph connected until a loop relates the two)."""
         self._between(a, b, relative_4dof(self.T_odom[a], self.T_odom[b]), noise, robust=False)
 
     def add_loop(self, a: int, b: int, T_a_b: np.ndarray, noise: EdgeNoise) -> None:
