@@ -54,7 +54,19 @@ def _round(x, digits: int):
     return None if x is None else round(float(x), digits)
 
 
-def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain: int) -> dict:
+def loop_closure_config(work: Path) -> Path:
+    """The euroc preset with ``vigs_slam.loop_closure.enable`` (written to ``work``)."""
+    import yaml
+
+    data = yaml.safe_load((ROOT / "config" / "euroc.yaml").read_text())
+    data.setdefault("vigs_slam", {}).setdefault("ros__parameters", {})["loop_closure"] = {"enable": True}
+    path = work / "euroc_loop_closure.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain: int,
+            config: Path | None = None) -> dict:
     from tests.outside_planner import run_beside
 
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
@@ -65,7 +77,8 @@ def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain
     t0 = time.monotonic()
     try:
         code, output, planner = run_beside([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(bag),
-                                            "--out", str(out), "--rate", str(rate), "--quiet"], env,
+                                            "--out", str(out), "--rate", str(rate), "--quiet",
+                                            *(("--config", str(config)) if config else ())], env,
                                            work / f"planner_n{n_load}_r{repeat}", timeout_s=900)
     finally:
         for h in hogs:
@@ -193,14 +206,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bag", default=str(DEFAULT_BAG))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "graph_load"))
     parser.add_argument("--keep", action="store_true", help="keep the run folders (printed)")
+    parser.add_argument("--loop-closure", action="store_true",
+                        help="run vigs_slam with loop closure on (the euroc preset + loop_closure.enable)")
     args = parser.parse_args(argv)
     loads = [int(x) for x in args.loads.split(",")]
     work = Path(tempfile.mkdtemp(prefix="genie4d_graph_load_"))
+    config = loop_closure_config(work) if args.loop_closure else None
     rows = []
     try:
         for repeat in range(args.repeats):
             for n in loads:
-                rows.append(one_run(n, repeat, Path(args.bag), args.rate, work, 60 + len(rows) % 30))
+                rows.append(one_run(n, repeat, Path(args.bag), args.rate, work, 60 + len(rows) % 30, config))
     finally:
         if args.keep:
             print(f"run folders in {work}")
@@ -209,7 +225,9 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise(rows)
     doc = {"machine": f"{os.cpu_count()} cores, {platform.processor() or platform.machine()}",
            "command": " ".join(["benchmarks/bench_graph_load.py", f"--loads {args.loads}",
-                                f"--repeats {args.repeats}", f"--rate {args.rate}"]),
+                                f"--repeats {args.repeats}", f"--rate {args.rate}"]
+                               + (["--loop-closure"] if args.loop_closure else [])),
+           "loop_closure": bool(args.loop_closure),
            "bag": str(Path(args.bag).name), "runs": rows, "summary": {str(k): v for k, v in summary.items()},
            "targets": check_targets(summary)}
     write_outputs(Path(args.out), doc)

@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import os
 import platform
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -101,17 +99,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     rows = []
-    pool = ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=matrix._worker_init) if args.jobs > 1 else None
-    results = pool.map(matrix.one_run, runs) if pool else map(matrix.one_run, runs)
-    for i, row in enumerate(results, 1):
+    for i, row in enumerate(matrix.run_all(matrix.one_run, runs, args.jobs), 1):
         rows.append(row)
         print(f"[{i}/{len(runs)} {time.perf_counter() - t0:6.0f} s] {matrix.config_key(row)} seed {row['seed']:>3} "
               f"({row['split']}): odometry {matrix._f(row.get('ate_rmse_se3_m_odometry'), '.4f')} m -> "
               f"{matrix._f(row.get('ate_rmse_se3_m'), '.4f')} m, loops {row.get('loop_closures')}, "
               f"false {row.get('false_loops')}" + (f"  {row['error']}" if "error" in row else ""), flush=True)
-    if pool:
-        pool.shutdown()
     summary = summarise(rows)
     meta = {"command": "benchmarks/bench_loop_closure.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "machine": f"{platform.machine()}, {os.cpu_count()} cores", "jobs": args.jobs,

@@ -19,7 +19,6 @@ each); ``--jobs 1`` runs in this process with the libraries' own threading.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import multiprocessing
 import os
@@ -109,6 +108,17 @@ def one_run(run: Run) -> dict:
     row["segments"] = [{k: s.get(k) for k in ("init", "end_reason")} for s in v.get("segments", [])]
     row["passes"] = passes(row)
     return row
+
+
+def run_all(fn, items: Sequence, jobs: int):
+    """``fn`` over ``items`` in order: in this process with ``jobs`` 1, else in ``jobs`` spawned workers of one
+    thread each (a fork of a process that already runs OpenMP or BLAS threads can hang in the child)."""
+    if jobs <= 1:
+        yield from map(fn, items)
+        return
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_worker_init) as pool:
+        yield from pool.map(fn, items)
 
 
 def _worker_init() -> None:
@@ -268,20 +278,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     t0 = time.perf_counter()
-    # One job runs in this process; more use spawned workers (a fork of a process that already runs OpenMP or BLAS
-    # threads can hang in the child).
-    pool = ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_worker_init) if args.jobs > 1 else None
-    with pool or contextlib.nullcontext():
-        for i, row in enumerate(pool.map(one_run, runs) if pool else map(one_run, runs), 1):
-            rows.append(row)
-            print(f"[{i}/{len(runs)} {time.perf_counter() - t0:6.0f} s] "
-                  f"{config_key(row)} "
-                  f"seed {row['seed']:>3} ({row['split']}): ATE se3 {_f(row.get('ate_rmse_se3_m'), '.4f')} m, "
-                  f"scale {_f(row.get('sim3_scale'), '.4f')}, lost {row.get('lost_segments', '-')}, "
-                  f"first pose {_f(row.get('first_metric_pose_s'), '.2f')} s, "
-                  f"rt x{_f(row.get('realtime_factor'), '.1f')}{'' if row['passes'] else '  FAILS'}"
-                  f"{'  ' + row['error'] if 'error' in row else ''}", flush=True)
+    for i, row in enumerate(run_all(one_run, runs, args.jobs), 1):
+        rows.append(row)
+        print(f"[{i}/{len(runs)} {time.perf_counter() - t0:6.0f} s] "
+              f"{config_key(row)} "
+              f"seed {row['seed']:>3} ({row['split']}): ATE se3 {_f(row.get('ate_rmse_se3_m'), '.4f')} m, "
+              f"scale {_f(row.get('sim3_scale'), '.4f')}, lost {row.get('lost_segments', '-')}, "
+              f"first pose {_f(row.get('first_metric_pose_s'), '.2f')} s, "
+              f"rt x{_f(row.get('realtime_factor'), '.1f')}{'' if row['passes'] else '  FAILS'}"
+              f"{'  ' + row['error'] if 'error' in row else ''}", flush=True)
     summary = summarise(rows)
     euroc_rt = [r["realtime_factor"] for r in rows if r["preset"] == "euroc" and r.get("realtime_factor")]
     meta = {"command": "benchmarks/bench_vio_matrix.py " + " ".join(argv if argv is not None else sys.argv[1:]),

@@ -27,6 +27,20 @@ def load_vocabulary(settings: LoopClosureSettings) -> Vocabulary:
         raise ConfigError(f"loop_closure.vocabulary: {exc}") from exc
 
 
+def check_place_map(settings: LoopClosureSettings, vocabulary: Vocabulary) -> None:
+    """ConfigError with the parameter's name when ``loop_closure.map_path`` is not a place map made with this
+    vocabulary (checked at start-up, before the worker loads it)."""
+    from genie4d_core.slam.loop.place_map import read_place_map, vocabulary_digest
+
+    try:
+        saved = read_place_map(settings.map_path)
+    except ConfigError as exc:
+        raise ConfigError(f"loop_closure.map_path: {exc}") from exc
+    if saved.vocabulary_sha256 != vocabulary_digest(vocabulary):
+        raise ConfigError(f"loop_closure.map_path: {settings.map_path} was saved with another place vocabulary than "
+                          f"loop_closure.vocabulary")
+
+
 class LoopWorker:
     """Loop closure in a thread. ``on_loop(event, path)`` runs on the worker thread after each accepted loop, with
     the corrected keyframes ``[(t_ns, T_map_body)]``."""
@@ -35,12 +49,15 @@ class LoopWorker:
                  on_loop: Callable[[LoopEvent, list[tuple[int, np.ndarray]]], None],
                  vocabulary: Vocabulary | None = None) -> None:
         self.closer = LoopCloser(camera, settings, vocabulary)
+        if settings.map_path:
+            self.closer.load_map(settings.map_path)
         self.settings = settings
         self.logger = logger
         self.on_loop = on_loop
         self.inbox: DropOldestInbox = DropOldestInbox(settings.queue_depth)
         self._T_map_odom = np.eye(4)
         self._lock = threading.Lock()
+        self._closer_lock = threading.Lock()  # the closer is used by the worker and by save_map
         self.errors = 0
         self.last_error = ""
         self._thread = threading.Thread(target=self._run, name="vigs-slam-loop", daemon=True)
@@ -52,10 +69,15 @@ class LoopWorker:
             return self._T_map_odom.copy()
 
     def put(self, t_ns: int, image: np.ndarray, T_odom_body: np.ndarray, lm_px: np.ndarray, lm_world: np.ndarray,
-            track_px: np.ndarray | None) -> None:
-        """Queue a keyframe; never blocks."""
+            track_px: np.ndarray | None, segment: int = 0) -> None:
+        """Queue a keyframe (``segment``: the VIO's); never blocks."""
         self.inbox.put((t_ns, image, np.array(T_odom_body, float), np.array(lm_px), np.array(lm_world),
-                        None if track_px is None else np.array(track_px)))
+                        None if track_px is None else np.array(track_px), int(segment)))
+
+    def save_map(self, folder) -> int:
+        """Write the place map (:meth:`LoopCloser.save_map`) between two keyframes; returns the keyframes written."""
+        with self._closer_lock:
+            return self.closer.save_map(folder)
 
     def _run(self) -> None:
         while True:
@@ -65,11 +87,14 @@ class LoopWorker:
                     return
                 continue
             try:
-                event = self.closer.add_keyframe(*item[:5], track_px=item[5])
+                with self._closer_lock:
+                    event = self.closer.add_keyframe(*item[:5], track_px=item[5], segment=item[6])
+                    T_map_odom = self.closer.map_from_odom()
+                    keyframes = self.closer.corrected_keyframes() if event is not None else None
                 with self._lock:
-                    self._T_map_odom = self.closer.map_from_odom()
+                    self._T_map_odom = T_map_odom
                 if event is not None:
-                    self.on_loop(event, self.closer.corrected_keyframes())
+                    self.on_loop(event, keyframes)
             except Exception as exc:  # a failing keyframe is counted; the odometry and later keyframes go on
                 self.errors += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"
@@ -80,10 +105,12 @@ class LoopWorker:
     def counts(self) -> dict:
         r = self.closer.report()
         out = {k if k.startswith("loop_") else f"loop_{k}": v for k, v in r.items()
-               if k not in ("rejected", "ms_per_keyframe")}
+               if k not in ("rejected", "ms_per_keyframe", "map_keyframes") or (k == "map_keyframes" and v)}
         out.update({f"loop_rejected_{k.replace(' ', '_')}": v for k, v in r["rejected"].items()})
         out["loop_ms_per_keyframe"] = f"{r['ms_per_keyframe']:.1f}"
         out["loop_keyframes_dropped"] = self.inbox.dropped
+        if self.closer.loaded_map is not None:
+            out["loop_localised"] = self.closer.localised
         out["loop_errors"] = self.errors
         return out
 

@@ -139,6 +139,9 @@ class LoopClosureSettings(LoopClosureConfig):
     queue_depth: int = setting(8, min=1, max=1000)
     """Keyframes waiting for the loop worker; when full the oldest is dropped (counted; the graph joins the
     neighbours of a dropped keyframe), odometry never waits."""
+    map_path: str = setting("")
+    """A place map saved by ``~/save_map`` (or ``genie4d eval vio --save-map``): localise in it; ``map`` is then the
+    saved map's frame, and map -> odom is the identity until the first match into it. Empty: a new map."""
 
 
 @dataclass(frozen=True)

@@ -125,7 +125,7 @@ def _stats(e: np.ndarray) -> dict | None:
 def _blackout_report(closer: LoopCloser, live: list[PoseSample], gt: list[PoseSample], t_first: int, end_ns: int,
                      blackout_s: tuple[float, float], dropped: int) -> dict:
     joins = [j for j in closer.joins if j.t_ns >= end_ns]
-    before = [p for p in live if p.t_ns < t_first + int(round(blackout_s[0] * 1e9))]
+    before = [p for p in live if p.t_ns < t_first + round(blackout_s[0] * 1e9)]
     after = [p for p in live if p.t_ns >= (joins[0].t_ns if joins else end_ns)]
     err = None
     if len(before) >= 3:
@@ -241,8 +241,8 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
         lr = closer.report()
         loop = {"ate_rmse_se3_m_odometry": m.get("ate_rmse_se3_m"),
                 "ate_rmse_sim3_m_odometry": m.get("ate_rmse_sim3_m"),
-                "loop_closures": lr["loop_closures"], "false_loops": false_loops([e for e in closer.events if e.match >= lr["map_keyframes"]],
-                                           gt_body),
+                "loop_closures": lr["loop_closures"],
+                "false_loops": false_loops([e for e in closer.events if e.match >= lr["map_keyframes"]], gt_body),
                 "loop_ms_per_keyframe": lr["ms_per_keyframe"], "loop_report": lr,
                 "loops": [{"t_s": (e.t_ns - outs[0].t_ns) * 1e-9, "match_t_s": (e.match_t_ns - outs[0].t_ns) * 1e-9,
                            "inliers": e.inliers, "correction_m": e.correction_m, "correction_deg": e.correction_deg}
@@ -250,7 +250,7 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
         m = score(est, gt, wall, duration_s, metric=True)
         live = express(_live_map_poses(odom, closer))
         if blackout_s is not None:
-            end_ns = t_first + int(round((blackout_s[0] + blackout_s[1]) * 1e9))
+            end_ns = t_first + round((blackout_s[0] + blackout_s[1]) * 1e9)
             loop["blackout"] = _blackout_report(closer, live, gt, t_first, end_ns, blackout_s, dropped)
         if load_map is not None:
             loop["localisation"] = _localisation_report(closer, live, gt, outs[0].t_ns if outs else 0, map_meta,

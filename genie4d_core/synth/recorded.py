@@ -47,7 +47,7 @@ def recorded_trajectory(path: str | Path, place_in_preset: str | None = None,
         length_s = (t[-1] - t[0]) * 1e-9 if len(t) else 0.0
         if not 0.0 <= start_s < length_s:
             raise ConfigError(f"--trajectory {path}: start {start_s} s is outside the file's {length_s:.1f} s")
-        keep = t >= t[0] + int(round(start_s * 1e9))
+        keep = t >= t[0] + round(start_s * 1e9)
         t, p, q = t[keep], p[keep], q[keep]
     try:
         return SplineTrajectory.from_recorded(t, p, q, smoothing_s=smoothing_s)

@@ -32,7 +32,9 @@ Loop closure (``loop_closure.*``, off by default): every keyframe with its landm
 correction is published as TF ``map -> odom`` beside every ``odom -> base_link`` (REP-105: the odometry, the
 keyframes, the Gaussian map and points4d stay in ``odom``, continuous), the corrected keyframes as
 ``genie4d/map_path`` (Path in ``map``, transient local) and each accepted loop on ``genie4d/loop_closures``
-(DiagnosticArray); counts in ``/diagnostics``.
+(DiagnosticArray); counts in ``/diagnostics``. After a lost segment the new one is matched to the map without
+guidance and re-joins it; ``~/save_map`` also writes the place map (``<stem>_places/``), and
+``loop_closure.map_path`` localises a new run in a saved one.
 Readiness and counters go to ``genie4d/node_state`` (:mod:`genie4d_ros.health`).
 """
 from __future__ import annotations
@@ -66,7 +68,7 @@ from genie4d_core.types import CameraModel, ImuNoise
 from genie4d_ros import conversions as conv
 from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.inbox import DropOldestInbox
-from genie4d_ros.loop_worker import LoopWorker, load_vocabulary
+from genie4d_ros.loop_worker import LoopWorker, check_place_map, load_vocabulary
 from genie4d_ros.nodes._main import run_node
 from genie4d_ros.params import declare_settings, settings_summary
 
@@ -316,6 +318,8 @@ class VigsSlamNode(Node):
         self.pub_keyframe = self.create_publisher(Keyframe, "genie4d/keyframe", 5)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.vocabulary = load_vocabulary(cfg.loop_closure) if cfg.loop_closure.enable else None
+        if cfg.loop_closure.enable and cfg.loop_closure.map_path:  # a bad map stops the node now, with its name
+            check_place_map(cfg.loop_closure, self.vocabulary)
         if cfg.loop_closure.enable:
             self.pub_map_path = self.create_publisher(PathMsg, "genie4d/map_path", QoSProfile(
                 depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE))
@@ -535,7 +539,7 @@ class VigsSlamNode(Node):
             if self.loop is not None:
                 feats = self.vio.last_features
                 self.loop.put(out.t_ns, frame.image, T, *self.vio.keyframe_landmarks(),
-                              track_px=None if feats is None else feats.px)
+                              track_px=None if feats is None else feats.px, segment=out.segment)
             self.counts["keyframes"] += 1
 
     def _on_loop(self, event, keyframes: list[tuple[int, np.ndarray]]) -> None:
@@ -618,13 +622,17 @@ class VigsSlamNode(Node):
         return response
 
     def save(self, path: Path) -> tuple[Path, Path | None]:
-        """Write ``<path>`` (TUM trajectory of the body), ``<path stem>_keyframes.txt`` (keyframe camera poses) and,
-        when a Gaussian map exists, ``<path stem>.ply`` (3DGS layout). Returns (trajectory, PLY or None)."""
+        """Write ``<path>`` (TUM trajectory of the body), ``<path stem>_keyframes.txt`` (keyframe camera poses), with
+        loop closure the place map in ``<path stem>_places/`` (what ``loop_closure.map_path`` loads) and, when a
+        Gaussian map exists, ``<path stem>.ply`` (3DGS layout). Returns (trajectory, PLY or None)."""
         with self._lock:
             poses = self.trajectory.pose_samples()
             keyframes = self.keyframe_poses.pose_samples()
         write_tum_trajectory(path, poses)
         write_tum_trajectory(path.with_name(path.stem + "_keyframes.txt"), keyframes)
+        if self.loop is not None:
+            n = self.loop.save_map(path.with_name(path.stem + "_places"))
+            self.get_logger().info(f"place map: {n} keyframes in {path.with_name(path.stem + '_places')}")
         raw = None if self.mapping is None else self.mapping.raw_snapshot
         if raw is None:
             return path, None
@@ -638,8 +646,9 @@ class VigsSlamNode(Node):
             traj, ply = self.save(target)
             response.saved_path = str(traj)
             response.success = True
-            response.message = (f"trajectory, keyframe poses and Gaussian map ({ply})" if ply is not None else
-                                "trajectory and keyframe poses (no Gaussian map yet)")
+            places = f", place map ({target.with_name(target.stem + '_places')})" if self.loop is not None else ""
+            response.message = (f"trajectory, keyframe poses{places} and Gaussian map ({ply})" if ply is not None
+                                 else f"trajectory, keyframe poses{places} (no Gaussian map yet)")
         except OSError as exc:
             response.success, response.message = False, f"cannot write {target}: {exc.strerror or exc}"
         return response

@@ -190,3 +190,18 @@ def test_euroc_imu_at_rest_reads_gravity_on_x_like_the_real_dataset() -> None:
     assert np.linalg.norm(mean) == pytest.approx(9.81, abs=1e-2)
     assert mean[0] > 9.6  # body x is up (EuRoC), the camera looks 0.1 rad down: the rest is on z
     assert np.abs((imu.gyro_radps - imu.gyro_bias_radps).mean(axis=0)).max() < 1e-3
+
+
+def test_sensor_seed_keeps_the_world_and_draws_other_noise() -> None:
+    """sensor_seed: the same world (scene, trajectory, ground truth) seen with another draw of IMU and image noise."""
+    a = generate("euroc", 4, 2.0)
+    b = generate("euroc", 4, 2.0, sensor_seed=9)
+    assert generate("euroc", 4, 2.0, sensor_seed=4).imu().accel_mps2.tobytes() == a.imu().accel_mps2.tobytes()
+    np.testing.assert_array_equal(a.states()[10].p_world_m, b.states()[10].p_world_m)
+    assert not np.allclose(a.imu().accel_mps2, b.imu().accel_mps2)
+    fa, fb = a.render_frame(5), b.render_frame(5)
+    np.testing.assert_array_equal(fa.depth_m, fb.depth_m)  # the same geometry in view
+    assert np.abs(fa.image.astype(int) - fb.image.astype(int)).mean() > 0.1  # other image noise
+    assert b.describe()["sensor_seed"] == 9
+    with pytest.raises(ConfigError, match="sensor_seed"):
+        generate("euroc", 4, 2.0, sensor_seed=-1)

@@ -175,3 +175,24 @@ def test_a_recorded_camera_motion_is_rendered_from_the_recorded_camera(tmp_path)
         assert np.abs(log(np.swapaxes(T_wc[:, :3, :3], -1, -2) @ R[k])).max() < 1e-6
         body = recorded_trajectory(path, smoothing_s=0.0).T_world_body(tq) @ T_bc
         assert np.abs(log(np.swapaxes(body[:, :3, :3], -1, -2) @ R[k])).max() > 0.5  # the old reading: elsewhere
+
+
+def test_recorded_trajectory_from_a_later_start_is_the_same_motion_placed_the_same(tmp_path) -> None:
+    """start_s begins later in the file; with placement, the later window is placed as the whole file is (a later
+    run through the same places), not re-centred on its own; a start outside the file is refused."""
+    from genie4d_core.errors import ConfigError
+    from genie4d_core.synth.recorded import recorded_trajectory
+
+    t_s = np.arange(0.0, 20.0, 0.01)
+    p = np.stack([np.sin(0.3 * t_s) * 2, 0.5 * t_s, 1.0 + 0.1 * np.cos(t_s)], axis=1)
+    path = tmp_path / "traj.txt"
+    path.write_text("".join(f"{1.0e9 + t:.4f} {x:.6f} {y:.6f} {z:.6f} 0 0 0 1\n" for t, (x, y, z) in zip(t_s, p,
+                                                                                                      strict=True)))
+    whole = recorded_trajectory(path, place_in_preset="euroc", smoothing_s=0.0)
+    later = recorded_trajectory(path, place_in_preset="euroc", smoothing_s=0.0, start_s=8.0)
+    assert later.duration_s == pytest.approx(whole.duration_s - 8.0, abs=0.02)
+    assert later.t0_ns == pytest.approx(whole.t0_ns + 8e9, abs=1e7)
+    tq = np.array([0.5, 3.0, 7.0])
+    np.testing.assert_allclose(later.T_world_body(tq)[:, :3, 3], whole.T_world_body(tq + 8.0)[:, :3, 3], atol=1e-4)
+    with pytest.raises(ConfigError, match="outside the file"):
+        recorded_trajectory(path, start_s=25.0)

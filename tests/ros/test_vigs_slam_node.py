@@ -270,3 +270,63 @@ def test_vigs_slam_node_refuses_an_unreadable_vocabulary(ros_env, tmp_path) -> N
     assert proc.returncode != 0
     assert "loop_closure.vocabulary" in proc.stderr + proc.stdout and "not a genie4d place vocabulary" in \
         proc.stderr + proc.stdout, proc.stderr[-2000:]
+
+
+def _replay_with_diagnostics(ros_env, rclpy_context, *slam_args: str) -> tuple[subprocess.Popen, str, list, list]:
+    """One replay of the sample into vigs_slam (``slam_args``): (the node's process, its output, its /diagnostics
+    statuses, the /tf messages)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from tf2_msgs.msg import TFMessage
+
+    node = rclpy.create_node("vigs_slam_place_map_test", context=rclpy_context)
+    diag, tf = [], []
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: diag.extend(s for s in m.status if s.name == "genie4d/vigs_slam"), 10)
+    node.create_subscription(TFMessage, "/tf", tf.append, 200)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    slam, ingest = _start(ros_env, *slam_args)
+    try:
+        spin_while_running(executor, ingest, 90, linger_s=3.0)
+    finally:
+        out = _stop(slam, ingest, executor, node)
+    return slam, out, diag, tf
+
+
+def test_vigs_slam_node_saves_a_place_map_and_localises_in_it(ros_env, rclpy_context, tmp_path) -> None:
+    """With loop closure the node's saved map (trajectory_path at shutdown, as ~/save_map) includes the place map
+    ``<stem>_places/``; a second run with loop_closure.map_path loads it and localises in it (loop_localised), with
+    map -> odom beside every odom -> base_link. (How fast and how well on a later run through the same place:
+    ``genie4d eval vio --load-map``, benchmarks/bench_loop_closure.py.)"""
+    from genie4d_core.slam.loop.place_map import read_place_map
+
+    first = tmp_path / "run1.txt"
+    slam, out, _diag, _tf = _replay_with_diagnostics(
+        ros_env, rclpy_context, "-p", "map.enable:=false", "-p", "loop_closure.enable:=true",
+        "-p", f"trajectory_path:={first}")
+    assert slam.returncode == 0, out[-3000:]
+    saved = read_place_map(tmp_path / "run1_places")
+    assert len(saved.keyframes) > 5 and sum(len(k.lm_desc) for k in saved.keyframes) > 100
+    slam, out, diag, tf = _replay_with_diagnostics(
+        ros_env, rclpy_context, "-p", "map.enable:=false", "-p", "loop_closure.enable:=true",
+        "-p", f"loop_closure.map_path:={tmp_path / 'run1_places'}")
+    assert slam.returncode == 0, out[-3000:]
+    last = {kv.key: kv.value for kv in diag[-1].values}
+    assert int(last["loop_map_keyframes"]) == len(saved.keyframes), last
+    assert last["loop_localised"] == "True" and int(last["loop_joins"]) >= 1, last
+    pairs = [(t.header.frame_id, t.child_frame_id) for m in tf for t in m.transforms]
+    assert pairs.count(("odom", "base_link")) > 50 and pairs.count(("map", "odom")) == pairs.count(
+        ("odom", "base_link"))
+
+
+def test_vigs_slam_node_refuses_a_bad_place_map(ros_env, tmp_path) -> None:
+    """A loop_closure.map_path that is not a place map stops the node at start-up, naming the parameter."""
+    (tmp_path / "places.json").write_text('{"format": "something else"}')
+    proc = subprocess.run([sys.executable, "-m", "genie4d_ros.nodes.vigs_slam", "--ros-args", "-p",
+                           "loop_closure.enable:=true", "-p", f"loop_closure.map_path:={tmp_path}"],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    text = proc.stderr + proc.stdout
+    assert "loop_closure.map_path" in text and "not a genie4d-place-map" in text, text[-2000:]

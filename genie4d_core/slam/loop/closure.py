@@ -36,9 +36,9 @@ import numpy as np
 
 from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.errors import ConfigError
+from genie4d_core.geometry.so3 import make_T
 from genie4d_core.slam.frontend import undistort_points
 from genie4d_core.slam.loop.database import PlaceDatabase
-from genie4d_core.geometry.so3 import make_T
 from genie4d_core.slam.loop.pose_graph import UNRELATED, EdgeNoise, PoseGraph4Dof, relative_4dof, rot_z, wrap, yaw_of
 from genie4d_core.slam.loop.vocabulary import Vocabulary, bow_score
 from genie4d_core.types import CameraModel
@@ -88,6 +88,8 @@ class _Verified:
     event: LoopEvent
     correction: np.ndarray  # (4,) dx dy dz dyaw of the query's pose implied by the match
     frames: tuple[int, int] = (0, 0)  # (query's frame, match's frame) when verified
+    T_map_matched: np.ndarray | None = None  # across frames: the query's body where the match puts it (map frame)
+    T_map_query: np.ndarray | None = None  # ... and where the map had it then
 
 
 @dataclass(frozen=True)
@@ -321,19 +323,31 @@ class LoopCloser:
             return None
         T_pred = self._predicted(q, c)
         lm_desc, lm_world = c.lm_desc, c.lm_world
-        if not guided:  # the candidate's neighbours in its segment see the same place: match their landmarks too
+        project = guided
+        if not guided:
+            # The candidate's neighbours in its segment see the same place: match their landmarks too. A match
+            # across these frames verified a moment ago (awaiting its consistent second) is a hypothesis of how the
+            # frames stand: with it, this query is matched as a guided one is.
             near_kfs = [k for k in self.keyframes[max(c.key - 2, 0):c.key + 3] if k.segment == c.segment]
             lm_desc = np.concatenate([k.lm_desc for k in near_kfs])
             lm_world = np.concatenate([k.lm_world for k in near_kfs])
+            hyp = next((v for v in reversed(self._recent) if v.frames == frames and v.T_map_matched is not None),
+                       None)
+            if hyp is not None:
+                G = hyp.T_map_matched @ np.linalg.inv(hyp.T_map_query)
+                G = make_T(rot_z(yaw_of(G[:3, :3])), G[:3, 3])
+                T_pred = np.linalg.inv(self.graph.map_from_odom(c.key)) @ G @ self.graph.map_from_odom(q.key) @ \
+                    q.T_odom_body
+                project = True
         ham = _hamming(lm_desc, desc).astype(float)
         lm_idx = np.arange(len(lm_desc))
-        if guided:
+        if project:
             # Guided matching: each of the candidate's landmarks, projected with the query's predicted pose (the
             # drift since the candidate is bounded), looks for its corner among the query corners within
             # guided_radius_px, by descriptor (ratio test among those); a query corner claimed by several landmarks
             # keeps the closest.
             T_cam_odom = np.linalg.inv(T_pred @ self.T_body_cam)
-            pc = c.lm_world @ T_cam_odom[:3, :3].T + T_cam_odom[:3, 3]
+            pc = lm_world @ T_cam_odom[:3, :3].T + T_cam_odom[:3, 3]
             front = pc[:, 2] > 0.1
             if np.count_nonzero(front) < min_inliers:
                 self.stats.reject("few matches")
@@ -343,11 +357,19 @@ class LoopCloser:
             near = ((pred[:, None, :] - norm[None, :, :]) ** 2).sum(-1) < (cfg.guided_radius_px / self.focal_px) ** 2
             ham = ham[lm_idx]
             ham[~near] = np.inf
-        # Unguided (no known relation between the frames): the ratio test over every query corner.
-        order = np.argsort(ham, axis=1)[:, :2]
-        rows = np.arange(len(lm_idx))
-        d1 = ham[rows, order[:, 0]]
-        d2 = ham[rows, order[:, 1]] if ham.shape[1] > 1 else np.full(len(rows), np.inf)
+            order = np.argsort(ham, axis=1)[:, :2]
+            rows = np.arange(len(lm_idx))
+            d1 = ham[rows, order[:, 0]]
+            d2 = ham[rows, order[:, 1]] if ham.shape[1] > 1 else np.full(len(rows), np.inf)
+        else:
+            # Unguided (no known relation between the frames): the ratio test over every query corner, its second
+            # best among corners away from the best (dense corners a few pixels apart describe the same spot).
+            rows = np.arange(len(lm_idx))
+            j1 = np.argmin(ham, axis=1)
+            d1 = ham[rows, j1]
+            apart = ((norm[j1][:, None, :] - norm[None, :, :]) ** 2).sum(-1) > (8.0 / self.focal_px) ** 2
+            d2 = np.where(apart, ham, np.inf).min(axis=1)
+            order = j1[:, None]
         ok = (d1 <= cfg.max_hamming) & (d1 < cfg.match_ratio * d2)
         best: dict[int, tuple[float, int]] = {}
         for r in np.flatnonzero(ok):
@@ -392,7 +414,10 @@ class LoopCloser:
         T_c_q = np.linalg.inv(c.T_odom_body) @ T_match
         ev = LoopEvent(q.t_ns, q.key, c.key, c.t_ns, T_c_q, len(inl), float(score),
                        float(np.linalg.norm(corr[:3])), float(abs(np.degrees(corr[3]))), sigma_m, sigma_yaw)
-        return _Verified(index, ev, corr, frames)
+        if guided:
+            return _Verified(index, ev, corr, frames)
+        return _Verified(index, ev, corr, frames, self.graph.map_from_odom(c.key) @ T_match,
+                         self.graph.map_from_odom(q.key) @ q.T_odom_body)
 
     def _body_from_pnp(self, rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
         R_cam_odom = cv2.Rodrigues(np.asarray(rvec, float).reshape(3, 1))[0]
@@ -433,8 +458,15 @@ class LoopCloser:
                 continue
             if abs(old.event.match_t_ns - v.event.match_t_ns) * 1e-9 > cfg.consistency_window_s:
                 continue
-            if np.linalg.norm(old.correction[:3] - v.correction[:3]) > cfg.consistency_m or \
-                    abs(np.degrees(old.correction[3] - v.correction[3])) > cfg.consistency_deg:
+            if v.T_map_matched is not None:
+                # Across frames the two must agree on where the frames stand to each other: the older match's
+                # frame shift, applied to this query, lands where this match puts it.
+                G = old.T_map_matched @ np.linalg.inv(old.T_map_query)
+                G = make_T(rot_z(yaw_of(G[:3, :3])), G[:3, 3])
+                d = relative_4dof(G @ v.T_map_query, v.T_map_matched)
+            else:
+                d = old.correction - v.correction
+            if np.linalg.norm(d[:3]) > cfg.consistency_m or abs(np.degrees(wrap(d[3]))) > cfg.consistency_deg:
                 continue
             return old
         return None
@@ -502,7 +534,7 @@ class LoopCloser:
     @property
     def localised(self) -> bool:
         """This run's newest keyframe is in the frame of the first keyframe (of a loaded map, when one is)."""
-        return bool(self.keyframes) and self._frame[self.keyframes[-1].segment] == self._frame[
+        return len(self.keyframes) > self._run_start and self._frame[self.keyframes[-1].segment] == self._frame[
             self.keyframes[0].segment]
 
     def map_from_odom_at(self, t_ns: np.ndarray) -> list[np.ndarray]:

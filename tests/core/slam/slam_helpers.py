@@ -1,5 +1,9 @@
-"""Shared helpers of the slam tests: run a pipeline on a LandmarkWorld and score it."""
+"""Shared helpers of the slam tests: run a pipeline on a LandmarkWorld and score it; load a benchmark script."""
 from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -38,3 +42,16 @@ def assert_finite(outs: list[VioOutput]) -> None:
         for a in (o.T_world_body, o.v_world_mps, o.accel_bias_mps2, o.gyro_bias_radps):
             if a is not None:
                 assert np.all(np.isfinite(a))
+
+
+def load_benchmark(name: str):
+    """``benchmarks/<name>.py`` as a module (registered in sys.modules: dataclasses look their module up there; the
+    benchmarks folder on the path: they import each other)."""
+    root = Path(__file__).resolve().parents[3]
+    if str(root / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(root / "benchmarks"))
+    spec = importlib.util.spec_from_file_location(name, root / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod

@@ -1,23 +1,17 @@
 """benchmarks/bench_loop_closure.py: one short run per split end to end (rows with both ATEs, summary, table)."""
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
+from slam_helpers import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[3]
 
 
 def _bench():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("bench_loop_closure", ROOT / "benchmarks" / "bench_loop_closure.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_loop_closure")
 
 
 def test_one_short_run_per_split(tmp_path):

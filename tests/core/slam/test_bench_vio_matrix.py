@@ -1,22 +1,17 @@
 """benchmarks/bench_vio_matrix.py: the per-run targets, and one short run end to end (files, tables, figure)."""
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
+from slam_helpers import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[3]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_vio_matrix", ROOT / "benchmarks" / "bench_vio_matrix.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_vio_matrix")
 
 
 def test_targets_per_run():

@@ -208,3 +208,80 @@ def test_train_place_vocabulary_cli(tmp_path) -> None:
     assert Vocabulary.load(out).size == 64 and "64 words" in proc.stdout
     bad = subprocess.run([*cmd, "--seeds", "3"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "evaluation seeds" in bad.stderr
+
+
+def _moved(frames, T_new_old: np.ndarray):
+    """The keyframes as a VIO in another frame would report them: poses and landmarks moved by ``T_new_old``."""
+    return [(t, img, T_new_old @ T, px, pw @ T_new_old[:3, :3].T + T_new_old[:3, 3]) for t, img, T, px, pw in frames]
+
+
+def test_a_lost_segment_is_matched_without_guidance_and_rejoins_the_map(revisit_keyframes) -> None:
+    """After 8 s the VIO loses track and its new segment starts 4 m and 35 deg off (where it anchored, not where the
+    camera is): no drift bound applies across a lost segment, so the new segment is matched to the old keyframes
+    without guidance, joins the first frame (one frame again) and lands where the truth is."""
+    camera, frames = revisit_keyframes
+    t_loss = frames[0][0] + int(8.0 * 1e9)
+    off = make_T(rot_z(np.radians(35.0)), np.array([4.0, -1.0, 0.3]))
+    before = [f for f in frames if f[0] < t_loss]
+    after = _moved([f for f in frames if f[0] >= t_loss], off)
+    closer = LoopCloser(camera, LoopClosureConfig(min_age_s=5.0))
+    for kf in before:
+        closer.add_keyframe(*kf, segment=0)
+    assert closer.frames == 1
+    for kf in after:
+        closer.add_keyframe(*kf, segment=1)
+    assert closer.frames == 1 and closer.localised, closer.report()
+    assert closer.joins and closer.joins[0].segment == 1 and closer.joins[0].shift_m > 2.0
+    truth = {t: T for t, _, T, _, _ in frames}
+    late = [(t, T) for t, T in closer.corrected_keyframes() if t >= closer.joins[0].t_ns]
+    err = [np.linalg.norm(T[:3, 3] - truth[t][:3, 3]) for t, T in late]
+    assert late and max(err) < 0.1, err
+    # Without the segment change the same jump is a look-alike the drift bound refuses (the test above).
+
+
+def test_place_map_round_trip_and_localisation(revisit_keyframes, tmp_path) -> None:
+    """A map saved from the first 10 s; a new run over the last 10 s in a frame of its own (its VIO started elsewhere)
+    loads it, localises, and its keyframes land in the map's frame; a corrupt folder or another vocabulary is
+    refused with a clear error."""
+    from genie4d_core.errors import ConfigError
+    from genie4d_core.slam.loop.place_map import read_place_map
+
+    camera, frames = revisit_keyframes
+    t_half = frames[0][0] + int(10.0 * 1e9)
+    cfg = LoopClosureConfig(min_age_s=5.0)
+    first = LoopCloser(camera, cfg)
+    for kf in (f for f in frames if f[0] < t_half):
+        first.add_keyframe(*kf)
+    n = first.save_map(tmp_path / "map", {"note": "test"})
+    saved = read_place_map(tmp_path / "map")
+    assert n == len(saved.keyframes) == sum(1 for f in frames if f[0] < t_half) and saved.meta["note"] == "test"
+
+    second = LoopCloser(camera, cfg)
+    assert second.load_map(tmp_path / "map") == n and not second.localised
+    off = make_T(rot_z(np.radians(-60.0)), np.array([-2.0, 5.0, 0.0]))
+    for kf in _moved([f for f in frames if f[0] >= t_half], off):
+        second.add_keyframe(*kf)
+    assert second.localised and second.frames == 1, second.report()
+    assert len(second.corrected_keyframes()) == sum(1 for f in frames if f[0] >= t_half)  # this run's only
+    truth = {t: T for t, _, T, _, _ in frames}
+    t_loc = second.joins[0].t_ns
+    err = [np.linalg.norm(T[:3, 3] - truth[t][:3, 3]) for t, T in second.corrected_keyframes() if t >= t_loc]
+    assert max(err) < 0.1, err
+    # what a live consumer had: identity before localising, the map's frame after
+    live = [(t, M) for t, M in second.causal]
+    assert np.allclose(live[0][1], np.eye(4))
+    t_last, M_last = live[-1]
+    assert np.linalg.norm((M_last @ _moved(frames[-1:], off)[0][2])[:3, 3] - truth[t_last][:3, 3]) < 0.1
+
+    with pytest.raises(ValueError, match="before the first keyframe"):
+        second.load_map(tmp_path / "map")
+    (tmp_path / "map" / "places.npz").write_bytes(b"truncated")
+    with pytest.raises(ConfigError, match=r"places\.npz"):
+        LoopCloser(camera, cfg).load_map(tmp_path / "map")
+    with pytest.raises(ConfigError, match="no such folder"):
+        LoopCloser(camera, cfg).load_map(tmp_path / "missing")
+    first.save_map(tmp_path / "map2")
+    other = train_vocabulary([np.random.default_rng(i).integers(0, 256, (300, 32), dtype=np.uint8) for i in range(3)],
+                             n_words=16, iterations=2)
+    with pytest.raises(ConfigError, match="another place vocabulary"):
+        LoopCloser(camera, cfg, other).load_map(tmp_path / "map2")

@@ -64,6 +64,34 @@ def test_eval_vio_with_loop_closure(tmp_path) -> None:
                - v["ate_rmse_se3_m_odometry"]) < 1e-6
 
 
+def test_eval_vio_blackout_and_a_saved_map(tmp_path) -> None:
+    """--blackout drops the images for a while (the IMU bridges 2 s: no lost segment, one frame); --save-map writes
+    the run's place map with its ground-truth alignment, and a second run of the same world with other sensor noise
+    (--sensor-seed) --load-map localises in it and reports when and how well; bad values are refused."""
+    proc = eval_vio("--source", "euroc", "--seed", "2", "--duration", "14", "--no-baselines", "--blackout", "6:2",
+                    "--save-map", str(tmp_path / "map"), "--out", str(tmp_path / "a"))
+    assert proc.returncode == 0, proc.stderr
+    v = json.loads((tmp_path / "a" / "vio.json").read_text())["vio"]
+    b = v["blackout"]
+    assert b["images_dropped"] == 40 and v["counts"]["camera_gaps_bridged"] == 1 and v["lost_segments"] == 0
+    assert b["frames"] == 1 and b["error_after_m"]["median"] < 0.2, b
+    assert v["saved_map"]["keyframes"] > 10 and "blackout 2.0 s at 6.0 s" in proc.stdout
+    info = json.loads((tmp_path / "map" / "places.json").read_text())
+    assert info["keyframes"] == v["saved_map"]["keyframes"] and len(info["groundtruth_alignment"]["R_gt_map"]) == 3
+    proc = eval_vio("--source", "euroc", "--seed", "2", "--sensor-seed", "7", "--duration", "10", "--no-baselines",
+                    "--load-map", str(tmp_path / "map"), "--out", str(tmp_path / "b"))
+    assert proc.returncode == 0, proc.stderr
+    lo = json.loads((tmp_path / "b" / "vio.json").read_text())["vio"]["localisation"]
+    assert lo["localised"] and lo["map_keyframes"] == info["keyframes"], lo
+    assert lo["error_m"]["median"] < 0.2, "loose bound: catches breakage (benchmark: bench_relocalisation.py)"
+    assert "localised after" in proc.stdout
+    for bad, message in ((("--blackout", "x"), "START:LENGTH"), (("--load-map", str(tmp_path / "none")),
+                                                                 "no such folder"),
+                         (("--trajectory-start", "3"), "--trajectory-start needs --trajectory")):
+        proc = eval_vio("--source", "euroc", "--duration", "2", "--no-baselines", *bad, "--out", str(tmp_path / "c"))
+        assert proc.returncode != 0 and message in proc.stderr, (bad, proc.stderr[-500:])
+
+
 def test_eval_vio_on_a_recording_and_without_ground_truth(tmp_path) -> None:
     bag = tmp_path / "s.mcap"
     proc = subprocess.run([sys.executable, "-m", "genie4d_core.cli", "synth", "--preset", "euroc", "--duration", "4",

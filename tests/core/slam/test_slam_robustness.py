@@ -59,16 +59,30 @@ def test_imu_running_ahead_of_the_images_gives_the_same_trajectory():
             assert np.linalg.norm(a.T_world_body[:3, 3] - b.T_world_body[:3, 3]) < 1e-3, a.t_ns
 
 
-def test_camera_gap_of_two_seconds_starts_a_new_segment():
+def test_camera_pause_of_two_seconds_is_bridged_by_the_imu():
+    """Images stop for 2 s (the IMU goes on): one segment, the tracks start again and the trajectory stays close."""
     world = _world(12.0)
     frames = [f for f in world.tracks() if not (5.0e9 <= f[0] < 7.0e9)]
+    vio, outs = run_tracks(world, frames=frames)
+    assert vio.counts["camera_gaps_bridged"] == 1
+    assert vio.counts["lost_segments"] == 0 and vio.counts["camera_gaps"] == 0
+    assert_finite(outs)
+    after = [o for o in outs if o.t_ns > 7.5e9]
+    assert after and all(o.status == Status.TRACKING for o in after)
+    assert ate(outputs_to_pose_samples(outs), gt_poses(world), "se3").rmse_m < 0.2
+
+
+def test_camera_gap_longer_than_the_imu_bridges_starts_a_new_segment():
+    world = _world(16.0)
+    assert VioConfig().max_camera_gap_s < 5.0
+    frames = [f for f in world.tracks() if not (5.0e9 <= f[0] < 10.0e9)]
     vio, outs = run_tracks(world, frames=frames)
     assert vio.counts["camera_gaps"] == 1
     assert vio.counts["lost_segments"] == 1
     assert_finite(outs)
     segments = vio.report()["segments"]
     assert len(segments) == 2 and segments[0]["end_reason"].startswith("camera gap")
-    after = [o for o in outs if o.t_ns > 7.0e9]
+    after = [o for o in outs if o.t_ns > 10.0e9]
     assert after[0].status == Status.LOST and after[0].T_world_body is None  # no pose until re-initialised
     assert after[-1].status == Status.TRACKING  # re-initialised (moving start) and tracking again
     # The new segment continues from the last pose: no jump beyond what the gap's motion explains.
