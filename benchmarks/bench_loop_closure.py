@@ -28,7 +28,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_vio_matrix as matrix
 
 TARGETS = {"ate_ratio_median": 0.6, "false_loops": 0}
-MOTIONS = {"V1_02": ("euroc",), "fr2_desk": ("tum-dynamic", "phone")}
+MOTIONS = {"V1_02": ("euroc",), "fr2_desk": ("tum-dynamic", "phone"), "circuit": ("euroc",)}
+"""``circuit``: the synthetic 5-minute run of three laps around the street (``--motions circuit --placement raw``;
+not in the default list: about 5 minutes of rendering per run)."""
+DEFAULT_MOTIONS = ("V1_02", "fr2_desk")
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -79,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--dev-seeds", default="0-4")
     ap.add_argument("--heldout-seeds", default="100-109")
     ap.add_argument("--placement", choices=("both", "raw", "placed"), default="both")
-    ap.add_argument("--motions", default=",".join(MOTIONS))
+    ap.add_argument("--motions", default=",".join(DEFAULT_MOTIONS))
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--max-duration", type=float, help="cap every run at this many seconds (smoke tests)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/loop_closure"))

@@ -51,6 +51,9 @@ MOTIONS = (
     Motion("fr1_xyz", "freiburg1_xyz-groundtruth.txt", ("tum-dynamic", "phone"), 30.0),
     Motion("fr2_desk", "fr2_desk_groundtruth.txt", ("tum-dynamic", "phone"), 60.0, slow=True),
 )
+EXTRA_MOTIONS = (Motion("circuit", "circuit", ("euroc",), 300.0),)
+"""Replayed only when named (``--motions circuit``): the synthetic 5-minute circuit of three laps around the street
+(``genie4d_core.synth.circuit``; already in the street, so raw only)."""
 DEV_SEEDS = tuple(range(10))
 HELDOUT_SEEDS = tuple(range(100, 110))
 TARGETS = {"lost_segments": 0, "optimiser_failures": 0, "ate_rmse_se3_m_max": 0.05, "ate_rmse_se3_m_median": 0.02,
@@ -81,11 +84,12 @@ def one_run(run: Run) -> dict:
     """Render one sequence along the motion and score the VIO on it."""
     from genie4d_core.slam.evaluate import evaluate_odometry
     from genie4d_core.synth.inputs import synthetic_odometry_inputs
-    from genie4d_core.synth.recorded import recorded_trajectory
+    from genie4d_core.synth.recorded import named_or_recorded_trajectory
 
-    motion = next(m for m in MOTIONS if m.name == run.motion)
+    motion = next(m for m in MOTIONS + EXTRA_MOTIONS if m.name == run.motion)
     t0 = time.perf_counter()
-    traj = recorded_trajectory(TESTDATA / motion.file, run.preset if run.placed else None, camera_of=run.preset)
+    path = motion.file if motion in EXTRA_MOTIONS else TESTDATA / motion.file
+    traj = named_or_recorded_trajectory(path, run.preset, run.placed)
     duration = min(motion.duration_s, float(traj.duration_s), run.max_duration_s or np.inf)
     inp = synthetic_odometry_inputs(run.preset, run.seed, duration, traj)
     render_s = time.perf_counter() - t0
@@ -232,7 +236,7 @@ def figure(rows: list[dict], path: Path) -> None:
 def plan(motions: Sequence[str], presets: Sequence[str] | None, placements: Sequence[bool], dev: Sequence[int],
          heldout: Sequence[int], max_duration_s: float | None = None) -> list[Run]:
     runs = []
-    for m in MOTIONS:
+    for m in MOTIONS + EXTRA_MOTIONS:
         if m.name not in motions:
             continue
         for preset in m.presets:
@@ -270,7 +274,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     placements = {"both": (False, True), "raw": (False,), "placed": (True,)}[args.placement]
     runs = plan(args.motions.split(","), [p for p in args.presets.split(",") if p], placements,
                 _seeds(args.dev_seeds), _seeds(args.heldout_seeds), args.max_duration)
-    unknown = set(args.motions.split(",")) - {m.name for m in MOTIONS}
+    unknown = set(args.motions.split(",")) - {m.name for m in MOTIONS + EXTRA_MOTIONS}
     if unknown or not runs:
         print(f"bench_vio_matrix: nothing to run (unknown motions: {sorted(unknown)}; known: "
               f"{[m.name for m in MOTIONS]})", file=sys.stderr)

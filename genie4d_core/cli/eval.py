@@ -81,10 +81,9 @@ def eval_vio(args: argparse.Namespace) -> int:
         if args.trajectory_start and not args.trajectory:
             raise ConfigError("--trajectory-start needs --trajectory")
         if args.trajectory:
-            from genie4d_core.synth.recorded import recorded_trajectory
+            from genie4d_core.synth.recorded import named_or_recorded_trajectory
 
-            trajectory = recorded_trajectory(args.trajectory, place_in_preset=args.source, camera_of=args.source,
-                                             start_s=args.trajectory_start)
+            trajectory = named_or_recorded_trajectory(args.trajectory, args.source, True, args.trajectory_start)
         print(f"rendering {args.source} seed {args.seed}, {args.duration:.0f} s ...", file=sys.stderr)
         inp = synthetic_odometry_inputs(args.source, args.seed, args.duration, trajectory, args.sensor_seed)
         camera, noise, gt, duration = inp.camera, inp.imu_noise, inp.gt, inp.duration_s
@@ -202,7 +201,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                           "seen again with other sensor noise")
     vio.add_argument("--duration", type=float, default=60.0, help="length of a generated preset [s]")
     vio.add_argument("--trajectory", help="with a preset: follow this recorded EuRoC CSV / TUM trajectory, placed in "
-                                          "the street (rigid yaw + translation)")
+                                          "the street (rigid yaw + translation), or 'circuit' (three laps around "
+                                          "the street, about 5 min)")
     vio.add_argument("--json", help="where to write the JSON (default: OUT/vio.json)")
     vio.add_argument("--out", default="out/eval_vio", help="folder for the JSON and the PNG")
     vio.add_argument("--no-baselines", action="store_true", help="skip IMU-only and mono VO")

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from genie4d_core.errors import ConfigError
 from genie4d_core.io import FORMATS, open_writer
-from genie4d_core.synth.recorded import recorded_trajectory
+from genie4d_core.synth.recorded import named_or_recorded_trajectory
 from genie4d_core.types import ImageFrame, PoseSample
 
 OVERRIDABLE = ("distort", "motion_blur", "exposure_variation", "noise_sigma_dn", "resolution_scale")
@@ -42,8 +42,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     overrides = {k: v for k, v in ((k, getattr(args, k)) for k in OVERRIDABLE) if v is not None}
-    trajectory = (recorded_trajectory(args.trajectory, args.preset if args.place_in_scene else None,
-                                      camera_of=args.preset)
+    trajectory = (named_or_recorded_trajectory(args.trajectory, args.preset, args.place_in_scene)
                   if args.trajectory else None)
     seq = generate(args.preset, args.seed, args.duration, trajectory, **overrides)
     gt_root = ground_truth_dir(out, args.format)
@@ -90,7 +89,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", required=True, choices=("euroc", "tum-dynamic", "phone"))
     parser.add_argument("--seed", type=int, default=0, help="same seed -> byte-identical output")
     parser.add_argument("--duration", type=float, default=10.0, help="sequence length [s]")
-    parser.add_argument("--trajectory", help="EuRoC state CSV or TUM trajectory to follow (smooth spline)")
+    parser.add_argument("--trajectory", help="EuRoC state CSV or TUM trajectory to follow (smooth spline), or "
+                                             "'circuit' (laps around the street, the camera looking outward)")
     parser.add_argument("--place-in-scene", action="store_true",
                         help="move the --trajectory into the street (rigid yaw + translation; the motion is unchanged)")
     parser.add_argument("--format", required=True, choices=FORMATS)

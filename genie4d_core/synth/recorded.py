@@ -67,3 +67,17 @@ def camera_to_body_poses(p_world_cam: np.ndarray, q_world_cam_xyzw: np.ndarray, 
     p_wb = p_world_cam + np.einsum("nij,j->ni", R_wc, t_cb)
     q_wb = np.stack([matrix_to_quat_xyzw(R @ R_cb) for R in R_wc])
     return p_wb, q_wb
+
+
+def named_or_recorded_trajectory(spec: str | Path, preset: str, place_in_scene: bool, start_s: float = 0.0
+                                 ) -> SplineTrajectory:
+    """``--trajectory``'s value: ``circuit`` (:mod:`genie4d_core.synth.circuit`, laps around the preset's street, the
+    camera mounted as the preset's) unless a file of that name exists, else a recorded file (TUM poses taken as the
+    preset's camera's; with ``place_in_scene`` moved into its street; from ``start_s``)."""
+    from genie4d_core.synth.circuit import CIRCUIT_NAME, circuit_trajectory
+
+    if str(spec) == CIRCUIT_NAME and not Path(spec).exists():
+        if start_s:
+            raise ConfigError("--trajectory-start applies to a recorded file, not to the circuit")
+        return circuit_trajectory(get_preset(preset).T_body_cam)
+    return recorded_trajectory(spec, preset if place_in_scene else None, camera_of=preset, start_s=start_s)

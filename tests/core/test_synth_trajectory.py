@@ -196,3 +196,36 @@ def test_recorded_trajectory_from_a_later_start_is_the_same_motion_placed_the_sa
     np.testing.assert_allclose(later.T_world_body(tq)[:, :3, 3], whole.T_world_body(tq + 8.0)[:, :3, 3], atol=1e-4)
     with pytest.raises(ConfigError, match="outside the file"):
         recorded_trajectory(path, start_s=25.0)
+
+
+def test_circuit_laps_the_street_from_rest_to_rest() -> None:
+    """The circuit: still at the start, laps of the stadium path at the cruise speed, back at rest where it began;
+    the camera (mounted as the preset's) looks outward and level-ish; accelerations a hand or a robot makes; the
+    ``circuit`` name reaches it through --trajectory's parser, a start offset is refused."""
+    from genie4d_core.errors import ConfigError
+    from genie4d_core.synth.circuit import CircuitConfig, circuit_trajectory
+    from genie4d_core.synth.presets import get_preset
+    from genie4d_core.synth.recorded import named_or_recorded_trajectory
+
+    cfg = CircuitConfig(laps=2)
+    T_bc = get_preset("euroc").T_body_cam
+    traj = circuit_trajectory(T_bc, cfg)
+    t = np.arange(0.0, traj.duration_s, 0.05)
+    st = traj.evaluate(t)
+    speed = np.linalg.norm(st.v_world_mps, axis=1)
+    assert speed[t < cfg.still_s - 0.5].max() < 1e-3 and speed[-5:].max() < 1e-2  # at rest at both ends
+    assert abs(np.median(speed[speed > 0.5]) - cfg.speed_mps) < 0.05
+    path = np.sum(np.linalg.norm(np.diff(st.p_world_m, axis=0), axis=1))
+    assert abs(path - cfg.laps * cfg.perimeter_m) < 0.01 * cfg.laps * cfg.perimeter_m
+    assert np.linalg.norm(st.p_world_m[-1] - st.p_world_m[0]) < 0.05
+    assert np.abs(st.p_world_m[:, 1]).max() < cfg.radius_m + 0.1 and np.abs(st.p_world_m[:, 0]).max() < 27.0
+    look = (st.T_world_body @ T_bc)[:, :3, 2]  # the camera's optical axis in the world
+    radial = st.p_world_m[:, :2] - np.column_stack([np.clip(st.p_world_m[:, 0], -cfg.half_length_m,
+                                                            cfg.half_length_m), np.zeros(len(t))])
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    assert np.min(np.sum(look[:, :2] * radial, axis=1) / np.linalg.norm(look[:, :2], axis=1)) > 0.95  # outward
+    assert np.all(np.abs(look[:, 2] + np.sin(np.radians(cfg.pitch_down_deg))) < 0.02)  # 10 deg down
+    assert np.abs(st.a_world_mps2).max() < 2.0 and np.abs(st.omega_body_radps).max() < 1.0
+    assert named_or_recorded_trajectory("circuit", "euroc", False).duration_s > 280.0  # three laps: ~5 min
+    with pytest.raises(ConfigError, match="not to the circuit"):
+        named_or_recorded_trajectory("circuit", "euroc", False, start_s=5.0)
