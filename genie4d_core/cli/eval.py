@@ -44,12 +44,15 @@ def print_odometry(result: dict) -> None:
               f"{_fmt(v['loop_ms_per_keyframe'], '.1f')} ms per keyframe")
     if "blackout" in v:
         b = v["blackout"]
-        e = b["error_after_m"] or {}
-        print(f"blackout {b['length_s']:.1f} s at {b['start_s']:.1f} s ({b['images_dropped']} images): "
-              + ("the odometry bridged it" if not b["segments_after"] else
-                 f"re-joined {b['rejoined_after_s']:.2f} s after the images returned" if b["rejoined"] else
-                 "lost track and never re-joined") + f", {b['frames']} frame(s) at the end, live error after it median "
-              f"{_fmt(e.get('median'))} m, max {_fmt(e.get('max'))} m")
+        line = (f"blackout {b['length_s']:.1f} s at {b['start_s']:.1f} s ({b['images_dropped']} images): "
+                + ("the odometry bridged it" if not b["segments_after"] else "the odometry lost track"))
+        if "frames" in b:  # with loop closure
+            e = b["error_after_m"] or {}
+            line += ("" if not b["segments_after"] else f", re-joined {b['rejoined_after_s']:.2f} s after the "
+                     "images returned" if b["rejoined"] else ", never re-joined") + \
+                f", {b['frames']} frame(s) at the end, live error after it median {_fmt(e.get('median'))} m, max " \
+                f"{_fmt(e.get('max'))} m"
+        print(line)
     if "localisation" in v:
         lo = v["localisation"]
         e = lo["error_m"] or {}

@@ -134,9 +134,8 @@ def _blackout_report(closer: LoopCloser, live: list[PoseSample], gt: list[PoseSa
             err = _stats(_errors_under(after, gt, np.asarray(a.R_ref_est), np.asarray(a.t_ref_est_m)))
         except EvalError:
             err = None
-    lost = sum(1 for kf_seg in {kf.segment for kf in closer.keyframes} if kf_seg > 0)
     return {"start_s": blackout_s[0], "length_s": blackout_s[1], "images_dropped": dropped,
-            "segments_after": lost, "rejoined": bool(joins),
+            "segments_after": closer.segments - 1, "rejoined": bool(joins),
             "rejoined_after_s": (joins[0].t_ns - end_ns) * 1e-9 if joins else None,
             "frames": closer.frames, "error_after_m": err,
             "error_after_from": "the re-join" if joins else "the images' return"}
@@ -179,11 +178,13 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
     real-time factor counts the odometry alone.
 
     ``blackout_s`` (start, length) after the first sample: the camera's images in that window are dropped (the IMU
-    goes on), so the VIO loses track; ``vio.blackout`` then says when the segment after it re-joined the map
-    (``rejoined_after_s``, from the images' return), ``frames`` at the end (1: one frame) and the error of the poses
-    published live after the blackout (``error_after_m``: each pose moved by the ``T_map_odom`` known at that time,
-    under the alignment of the poses before the blackout). ``save_map`` (a folder, with loop closure): the place map
-    of the run, with the SE(3) alignment of its map frame to the ground truth's world (``groundtruth_alignment``).
+    goes on; the VIO bridges a short pause, a longer one ends its segment). ``vio.blackout`` gives the images dropped
+    and the segments after the first (``segments_after``); with loop closure also when a lost segment re-joined
+    the map (``rejoined_after_s``, from the images' return), ``frames`` at the end (1: one frame) and the error of
+    the poses published live after the blackout (``error_after_m``: each pose moved by the ``T_map_odom`` known at
+    that time, under the alignment of the poses before the blackout). ``save_map`` (a folder, with loop closure):
+    the place map of the run, with the SE(3) alignment of its map frame to the ground truth's world
+    (``groundtruth_alignment``).
     ``load_map``: localise in such a map; ``vio.localisation`` says when (``localised_after_s``) and how well: the
     live poses under the map's stored alignment, no new alignment (``error_m``)."""
     if len(gt) < 3:
@@ -255,12 +256,18 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
         if load_map is not None:
             loop["localisation"] = _localisation_report(closer, live, gt, outs[0].t_ns if outs else 0, map_meta,
                                                         load_map)
-        if save_map is not None and "_ate" in m:
-            a = m["_ate"]
-            n = closer.save_map(save_map, {"groundtruth_alignment": {
-                "R_gt_map": np.asarray(a.R_ref_est).tolist(), "t_gt_map_m": np.asarray(a.t_ref_est_m).tolist(),
-                "ate_rmse_se3_m": a.rmse_m, "source": title}})
-            loop["saved_map"] = {"folder": str(save_map), "keyframes": n}
+        if save_map is not None:  # with the map frame's alignment to the ground truth when the run could be scored
+            a = m.get("_ate")
+            meta = {"source": title}
+            if a is not None:
+                meta["groundtruth_alignment"] = {"R_gt_map": np.asarray(a.R_ref_est).tolist(),
+                                                 "t_gt_map_m": np.asarray(a.t_ref_est_m).tolist(),
+                                                 "ate_rmse_se3_m": a.rmse_m}
+            n = closer.save_map(save_map, meta)
+            loop["saved_map"] = {"folder": str(save_map), "keyframes": n, "aligned": a is not None}
+    elif blackout_s is not None:
+        loop = {"blackout": {"start_s": blackout_s[0], "length_s": blackout_s[1], "images_dropped": dropped,
+                             "segments_after": rep["counts"].get("lost_segments", 0)}}
     counts = rep["counts"]
     first = next((o for o in outs if o.T_world_body is not None), None)
     result = {"vio": {**{k: v for k, v in m.items() if not k.startswith("_")},

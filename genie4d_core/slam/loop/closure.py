@@ -532,6 +532,11 @@ class LoopCloser:
         return len({self._frame[s] for s in segments})
 
     @property
+    def segments(self) -> int:
+        """VIO segments among this run's keyframes (1 while the VIO never lost track)."""
+        return len({kf.segment for kf in self.keyframes[self._run_start:]})
+
+    @property
     def localised(self) -> bool:
         """This run's newest keyframe is in the frame of the first keyframe (of a loaded map, when one is)."""
         return len(self.keyframes) > self._run_start and self._frame[self.keyframes[-1].segment] == self._frame[
