@@ -1,25 +1,31 @@
-"""The ``vigs_slam`` node's loop closure off the odometry path: keyframes go into a bounded drop-oldest inbox and one
-worker thread runs :class:`~genie4d_core.slam.loop.LoopCloser` on them (OpenCV and NumPy release the GIL for the heavy
-parts). The node reads :attr:`LoopWorker.T_map_odom` whenever it publishes a pose and is called back with the
-corrected keyframe path and each accepted loop."""
+"""The ``vigs_slam`` node's loop closure off the odometry path: keyframes go into a bounded drop-oldest inbox; a pump
+thread hands them one at a time to a niced child process (its own interpreter, so the loop closer never holds the
+VIO's GIL) that runs :class:`~genie4d_core.slam.loop.LoopCloser`. The child sends back, per keyframe, the current
+``T_map_odom``, the closer's counts and any accepted loop with the corrected keyframes. The node reads
+:attr:`LoopWorker.T_map_odom` whenever it publishes a pose and is called back with each loop."""
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from genie4d_core.config.nodes import LoopClosureSettings
 from genie4d_core.errors import ConfigError
-from genie4d_core.slam.loop import DEFAULT_VOCABULARY, LoopCloser, LoopEvent, Vocabulary
+from genie4d_core.slam.loop import DEFAULT_VOCABULARY, LoopEvent, Vocabulary
 from genie4d_core.types import CameraModel
 from genie4d_ros.inbox import DropOldestInbox
+
+SAVE_TIMEOUT_S = 30.0
+"""Longest wait of ``~/save_map`` for the child to write the place map [s]."""
 
 
 def load_vocabulary(settings: LoopClosureSettings) -> Vocabulary:
     """The place vocabulary the settings name (empty: the shipped one); ConfigError with the parameter's name when it
-    cannot be read, so a bad path stops the node at start-up instead of its worker thread later."""
+    cannot be read, so a bad path stops the node at start-up instead of its worker later."""
     path = settings.vocabulary or DEFAULT_VOCABULARY
     try:
         return Vocabulary.load(path)
@@ -41,26 +47,79 @@ def check_place_map(settings: LoopClosureSettings, vocabulary: Vocabulary) -> No
                           f"loop_closure.vocabulary")
 
 
+def _loop_process(camera: CameraModel, settings: LoopClosureSettings, vocabulary: Vocabulary, requests,
+                  results) -> None:
+    """Child process of :class:`LoopWorker`. Sends ``("ready", report)`` once set up (``("error", message)`` when it
+    cannot start), then per request ``("keyframe", (t_ns, image, T, lm_px, lm_world, track_px, segment))`` a
+    ``("state", (T_map_odom, report, event or None, corrected keyframes or None))`` or ``("error", message)``, and
+    per ``("save", folder)`` a ``("saved", keyframes written)`` or ``("error", message)``; None stops it."""
+    import os
+
+    from genie4d_core.slam.loop import LoopCloser
+
+    parent_pid = os.getppid()
+    try:
+        os.nice(10)  # the VIO keeps priority on a busy machine
+    except OSError:
+        pass
+    try:
+        closer = LoopCloser(camera, settings, vocabulary)
+        if settings.map_path:
+            closer.load_map(settings.map_path)
+    except Exception as exc:
+        results.put(("error", f"cannot start the loop closer: {type(exc).__name__}: {exc}"))
+        return
+    results.put(("ready", closer.report()))
+    while True:
+        try:
+            request = requests.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent_pid:  # the node died (a kill -9 must not leave us behind)
+                return
+            continue
+        if request is None:
+            return
+        kind, payload = request
+        try:
+            if kind == "save":
+                results.put(("saved", closer.save_map(payload)))
+                continue
+            t_ns, image, T, lm_px, lm_world, track_px, segment = payload
+            event = closer.add_keyframe(t_ns, image, T, lm_px, lm_world, track_px=track_px, segment=segment)
+            results.put(("state", (closer.map_from_odom(), closer.report(), event,
+                                   closer.corrected_keyframes() if event is not None else None)))
+        except Exception as exc:  # a failing keyframe is counted; later keyframes go on
+            results.put(("error", f"{type(exc).__name__}: {exc}"))
+
+
 class LoopWorker:
-    """Loop closure in a thread. ``on_loop(event, path)`` runs on the worker thread after each accepted loop, with
-    the corrected keyframes ``[(t_ns, T_map_body)]``."""
+    """Loop closure in a child process. ``on_loop(event, path)`` runs on the pump thread after each accepted loop,
+    with the corrected keyframes ``[(t_ns, T_map_body)]``."""
 
     def __init__(self, camera: CameraModel, settings: LoopClosureSettings, logger,
                  on_loop: Callable[[LoopEvent, list[tuple[int, np.ndarray]]], None],
                  vocabulary: Vocabulary | None = None) -> None:
-        self.closer = LoopCloser(camera, settings, vocabulary)
-        if settings.map_path:
-            self.closer.load_map(settings.map_path)
+        import multiprocessing
+
         self.settings = settings
         self.logger = logger
         self.on_loop = on_loop
         self.inbox: DropOldestInbox = DropOldestInbox(settings.queue_depth)
         self._T_map_odom = np.eye(4)
+        self._report: dict = {}
         self._lock = threading.Lock()
-        self._closer_lock = threading.Lock()  # the closer is used by the worker and by save_map
+        self._saves: queue.Queue = queue.Queue()
         self.errors = 0
         self.last_error = ""
-        self._thread = threading.Thread(target=self._run, name="vigs-slam-loop", daemon=True)
+        self.map_loaded = bool(settings.map_path)
+        self._stop = False
+        ctx = multiprocessing.get_context("spawn")  # never fork a process with DDS threads
+        self._requests, self._results = ctx.Queue(), ctx.Queue()
+        self._proc = ctx.Process(target=_loop_process, name="vigs-slam-loop", daemon=True,
+                                 args=(camera, settings, vocabulary or load_vocabulary(settings), self._requests,
+                                       self._results))
+        self._proc.start()
+        self._thread = threading.Thread(target=self._pump, name="vigs-slam-loop", daemon=True)
         self._thread.start()
 
     @property
@@ -71,52 +130,121 @@ class LoopWorker:
     def put(self, t_ns: int, image: np.ndarray, T_odom_body: np.ndarray, lm_px: np.ndarray, lm_world: np.ndarray,
             track_px: np.ndarray | None, segment: int = 0) -> None:
         """Queue a keyframe (``segment``: the VIO's); never blocks."""
-        self.inbox.put((t_ns, image, np.array(T_odom_body, float), np.array(lm_px), np.array(lm_world),
-                        None if track_px is None else np.array(track_px), int(segment)))
+        self.inbox.put((int(t_ns), np.ascontiguousarray(image), np.array(T_odom_body, float), np.array(lm_px),
+                        np.array(lm_world), None if track_px is None else np.array(track_px), int(segment)))
 
-    def save_map(self, folder) -> int:
-        """Write the place map (:meth:`LoopCloser.save_map`) between two keyframes; returns the keyframes written."""
-        with self._closer_lock:
-            return self.closer.save_map(folder)
+    def save_map(self, folder: str | Path, timeout_s: float = SAVE_TIMEOUT_S) -> int:
+        """Write the place map (:meth:`LoopCloser.save_map`) between two keyframes; returns the keyframes written.
+        OSError when the child cannot write it or does not answer within ``timeout_s``."""
+        done: queue.Queue = queue.Queue(maxsize=1)
+        self._saves.put((str(folder), done))
+        try:
+            ok, value = done.get(timeout=timeout_s)
+        except queue.Empty:
+            raise OSError(f"the loop closer did not write {folder} within {timeout_s:.1f} s") from None
+        if not ok:
+            raise OSError(value)
+        return int(value)
 
-    def _run(self) -> None:
-        while True:
-            item = self.inbox.get(timeout_s=0.2)
+    def _reply(self) -> tuple[str, object] | None:
+        while not self._stop:
+            try:
+                return self._results.get(timeout=0.2)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    return ("error", f"loop-closure process exited (code {self._proc.exitcode})")
+        return None
+
+    def _fail(self, message: str) -> None:
+        self.errors += 1
+        self.last_error = message
+        self.logger.warning(f"loop closure: {message}", throttle_duration_sec=5.0)
+
+    def _pump(self) -> None:
+        first = self._reply()
+        if first is None or first[0] != "ready":
+            if first is not None:
+                self._fail(f"{first[1]}; loop closure disabled")
+            self._refuse_saves("loop closure is not running")
+            return
+        with self._lock:
+            self._report = first[1]
+        while not self._stop:
+            try:  # a save between two keyframes
+                folder, done = self._saves.get_nowait()
+            except queue.Empty:
+                pass
+            else:
+                self._requests.put(("save", folder))
+                reply = self._reply()
+                if reply is None:
+                    done.put((False, "stopping"))
+                    return
+                done.put((reply[0] == "saved", reply[1]))
+                continue
+            item = self.inbox.get(timeout_s=0.1)
             if item is None:
                 if self.inbox.closed:
                     return
                 continue
-            try:
-                with self._closer_lock:
-                    event = self.closer.add_keyframe(*item[:5], track_px=item[5], segment=item[6])
-                    T_map_odom = self.closer.map_from_odom()
-                    keyframes = self.closer.corrected_keyframes() if event is not None else None
+            self._requests.put(("keyframe", item))
+            reply = self._reply()
+            self.inbox.done()
+            if reply is None:
+                return
+            kind, payload = reply
+            if kind == "state":
+                T_map_odom, report, event, keyframes = payload
                 with self._lock:
-                    self._T_map_odom = T_map_odom
+                    self._T_map_odom, self._report = T_map_odom, report
                 if event is not None:
-                    self.on_loop(event, keyframes)
-            except Exception as exc:  # a failing keyframe is counted; the odometry and later keyframes go on
-                self.errors += 1
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                self.logger.warning(f"loop closure: keyframe skipped: {self.last_error}", throttle_duration_sec=5.0)
-            finally:
-                self.inbox.done()
+                    try:
+                        self.on_loop(event, keyframes)
+                    except Exception as exc:  # a publishing failure must not stop the loop closure
+                        self._fail(f"publishing a loop: {type(exc).__name__}: {exc}")
+            else:
+                self._fail(f"keyframe skipped: {payload}")
+                if not self._proc.is_alive():
+                    self._refuse_saves("the loop-closure process exited")
+                    return
+
+    def _refuse_saves(self, why: str) -> None:
+        while True:
+            try:
+                _folder, done = self._saves.get_nowait()
+            except queue.Empty:
+                return
+            done.put((False, why))
 
     def counts(self) -> dict:
-        r = self.closer.report()
+        with self._lock:
+            r = dict(self._report)
         out = {k if k.startswith("loop_") else f"loop_{k}": v for k, v in r.items()
                if k not in ("rejected", "ms_per_keyframe", "map_keyframes") or (k == "map_keyframes" and v)}
-        out.update({f"loop_rejected_{k.replace(' ', '_')}": v for k, v in r["rejected"].items()})
-        out["loop_ms_per_keyframe"] = f"{r['ms_per_keyframe']:.1f}"
+        out.update({f"loop_rejected_{k.replace(' ', '_')}": v for k, v in r.get("rejected", {}).items()})
+        out["loop_ms_per_keyframe"] = f"{r.get('ms_per_keyframe', 0.0):.1f}"
         out["loop_keyframes_dropped"] = self.inbox.dropped
-        if self.closer.loaded_map is not None:
-            out["loop_localised"] = self.closer.localised
         out["loop_errors"] = self.errors
+        if self.map_loaded:
+            out["loop_localised"] = bool(r.get("localised", False))
         return out
 
     def close(self, timeout_s: float = 0.5) -> None:
+        """Let the queued keyframes through (up to ``timeout_s``), then stop the pump and the child."""
         deadline = time.monotonic() + timeout_s
-        while self.inbox.pending and time.monotonic() < deadline:
+        while self.inbox.pending and time.monotonic() < deadline and self._proc.is_alive():
             time.sleep(0.02)
         self.inbox.close()
-        self._thread.join(timeout=max(0.0, deadline - time.monotonic()) + 0.1)
+        self._thread.join(timeout=max(0.0, deadline - time.monotonic()) + 0.3)
+        self._stop = True
+        try:
+            self._requests.put(None)
+        except (OSError, ValueError):
+            pass
+        self._proc.join(timeout=0.5)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=0.5)
+        for q in (self._requests, self._results):
+            q.cancel_join_thread()
+            q.close()

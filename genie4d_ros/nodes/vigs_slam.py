@@ -27,8 +27,9 @@ goes into a bounded queue (oldest dropped and counted: odometry never waits); a 
 process (its own interpreter: the mapping never holds the VIO's GIL) that runs the core mapping pipeline
 (:mod:`genie4d_core.slam.mapping`, depth from the landmarks or the dense BA, ``map.depth``). ``genie4d/map``
 (PointCloud2, frame ``odom_frame``, transient local) is republished every ``map.publish_period_s`` when it changed.
-Loop closure (``loop_closure.*``, off by default): every keyframe with its landmarks goes to a worker thread
-(:mod:`genie4d_ros.loop_worker`, a bounded drop-oldest queue) running :class:`genie4d_core.slam.loop.LoopCloser`; the
+Loop closure (``loop_closure.*``, off by default): every keyframe with its landmarks goes to a niced child
+process (:mod:`genie4d_ros.loop_worker`, behind a bounded drop-oldest queue) running
+:class:`genie4d_core.slam.loop.LoopCloser`; the
 correction is published as TF ``map -> odom`` beside every ``odom -> base_link`` (REP-105: the odometry, the
 keyframes, the Gaussian map and points4d stay in ``odom``, continuous), the corrected keyframes as
 ``genie4d/map_path`` (Path in ``map``, transient local) and each accepted loop on ``genie4d/loop_closures``
@@ -621,7 +622,7 @@ class VigsSlamNode(Node):
         response.success, response.message = True, "VIO reset; re-initialising"
         return response
 
-    def save(self, path: Path) -> tuple[Path, Path | None]:
+    def save(self, path: Path, places_timeout_s: float | None = None) -> tuple[Path, Path | None]:
         """Write ``<path>`` (TUM trajectory of the body), ``<path stem>_keyframes.txt`` (keyframe camera poses), with
         loop closure the place map in ``<path stem>_places/`` (what ``loop_closure.map_path`` loads) and, when a
         Gaussian map exists, ``<path stem>.ply`` (3DGS layout). Returns (trajectory, PLY or None)."""
@@ -631,7 +632,8 @@ class VigsSlamNode(Node):
         write_tum_trajectory(path, poses)
         write_tum_trajectory(path.with_name(path.stem + "_keyframes.txt"), keyframes)
         if self.loop is not None:
-            n = self.loop.save_map(path.with_name(path.stem + "_places"))
+            n = self.loop.save_map(path.with_name(path.stem + "_places"),
+                                   **({} if places_timeout_s is None else {"timeout_s": places_timeout_s}))
             self.get_logger().info(f"place map: {n} keyframes in {path.with_name(path.stem + '_places')}")
         raw = None if self.mapping is None else self.mapping.raw_snapshot
         if raw is None:
@@ -663,15 +665,15 @@ class VigsSlamNode(Node):
         if self.mapping is not None:
             self.mapping.close()
             self.get_logger().info(f"map: {self.mapping.counts}")
-        if self.loop is not None:
-            self.loop.close()
-            self.get_logger().info(f"loop closure: {self.loop.counts()}")
-        if self.trajectory_path and self.vio is not None:
+        if self.trajectory_path and self.vio is not None:  # with the loop closer still running: its place map too
             try:
-                self.save(Path(self.trajectory_path))
+                self.save(Path(self.trajectory_path), places_timeout_s=1.0)
                 self.get_logger().info(f"trajectory written to {self.trajectory_path}")
             except OSError as exc:
                 self.get_logger().error(f"cannot write {self.trajectory_path}: {exc}")
+        if self.loop is not None:
+            self.loop.close(timeout_s=0.0)  # keyframes still queued are dropped: the node stops within 2 s
+            self.get_logger().info(f"loop closure: {self.loop.counts()}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -554,7 +554,7 @@ class LoopCloser:
         s = self.stats
         return {"keyframes": s.keyframes, "queries": s.queries, "candidates": s.candidates, "verified": s.verified,
                 "loop_closures": s.accepted, "rejected": dict(s.rejected), "frames": self.frames,
-                "joins": len(self.joins), "map_keyframes": self._run_start,
+                "joins": len(self.joins), "map_keyframes": self._run_start, "localised": self.localised,
                 "ms_per_keyframe": 1e3 * s.seconds_total / max(s.keyframes, 1)}
 
 
