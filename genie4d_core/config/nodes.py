@@ -129,8 +129,9 @@ class MapSettings:
 @dataclass(frozen=True)
 class LoopClosureSettings(LoopClosureConfig):
     """``vigs_slam`` loop closure (``loop_closure.*``): the core settings
-    (:class:`~genie4d_core.config.loop_closure.LoopClosureConfig`, one definition) plus the node's own. Runs in a worker
-    thread beside the odometry; publishes ``/tf`` map -> odom, ``genie4d/map_path`` and ``genie4d/loop_closures``."""
+    (:class:`~genie4d_core.config.loop_closure.LoopClosureConfig`, one definition) plus the node's own. Runs in a niced
+    child process beside the odometry; publishes ``/tf`` map -> odom, ``genie4d/map_path`` and
+    ``genie4d/loop_closures``."""
 
     enable: bool = setting(False)
     """Close loops: place recognition over the keyframes, a 4-DoF pose graph, the correction as map -> odom."""

@@ -544,7 +544,7 @@ class VigsSlamNode(Node):
             self.counts["keyframes"] += 1
 
     def _on_loop(self, event, keyframes: list[tuple[int, np.ndarray]]) -> None:
-        """Loop worker thread, after an accepted loop: the corrected keyframe path and the loop itself."""
+        """The loop worker's pump thread, after an accepted loop: the corrected keyframe path and the loop itself."""
         path = PathMsg()
         path.header.frame_id = self.map_frame
         path.header.stamp = conv.time_from_ns(event.t_ns)
