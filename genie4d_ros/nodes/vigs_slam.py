@@ -631,16 +631,17 @@ class VigsSlamNode(Node):
             keyframes = self.keyframe_poses.pose_samples()
         write_tum_trajectory(path, poses)
         write_tum_trajectory(path.with_name(path.stem + "_keyframes.txt"), keyframes)
-        if self.loop is not None:
+        raw = None if self.mapping is None else self.mapping.raw_snapshot
+        ply = None
+        if raw is not None:
+            from genie4d_core.slam.ply import write_ply_arrays  # no torch in the odometry process
+
+            ply = write_ply_arrays(raw, path.with_suffix(".ply"))
+        if self.loop is not None:  # last: what is written above stays written if this fails (OSError)
             n = self.loop.save_map(path.with_name(path.stem + "_places"),
                                    **({} if places_timeout_s is None else {"timeout_s": places_timeout_s}))
             self.get_logger().info(f"place map: {n} keyframes in {path.with_name(path.stem + '_places')}")
-        raw = None if self.mapping is None else self.mapping.raw_snapshot
-        if raw is None:
-            return path, None
-        from genie4d_core.slam.ply import write_ply_arrays  # no torch in the odometry process
-
-        return path, write_ply_arrays(raw, path.with_suffix(".ply"))
+        return path, ply
 
     def on_save_map(self, request, response):
         target = Path(request.path or self.trajectory_path or "genie4d_map.txt")
