@@ -192,6 +192,7 @@ class VioPipeline:
                 # tracker (the estimator's max_vision_gap_s counts the time images came without landmarks).
                 self.counts["camera_gaps_bridged"] += 1
                 self.estimator.exclude_from_vision_gap(int(dt_ns - self._frame_interval_ns))
+                log.warning("camera pause of %.2f s: bridged by the IMU (the tracks start again)", dt_ns * 1e-9)
             else:
                 self._frame_interval_ns = float(dt_ns) if self._frame_interval_ns is None else \
                     0.9 * self._frame_interval_ns + 0.1 * dt_ns

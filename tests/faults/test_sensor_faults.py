@@ -1,7 +1,7 @@
 """Sensor faults injected into a replay of the bundled sample, through the whole graph (real processes, real DDS):
 an IMU gap of 0.5 s, a camera dropout of 2 s, duplicated and backwards stamps, NaN/inf IMU samples, an image of
-the wrong size and one of an unknown encoding, and (separately) a corrupted chunk. Expected: counted, logged drops
-or a clean re-initialisation — no node crashes, no non-finite value is published."""
+the wrong size and one of an unknown encoding, and (separately) a corrupted chunk. Expected: counted, logged drops,
+the dropout bridged by the IMU — no node crashes, no non-finite value is published."""
 from __future__ import annotations
 
 import json
@@ -97,7 +97,8 @@ def test_faults_are_dropped_counted_and_survived(ros_env, tmp_path) -> None:
         gt = src.ground_truth()
     assert ate(before, gt, "se3").rmse_m < 0.1, "the IMU gap, NaNs and bad stamps did not make it diverge"
     slam_log = (tmp_path / "run" / "logs" / "vigs_slam.log").read_text()
-    assert "ended" in slam_log and "re-initialising" in slam_log, "the 2 s dropout ends the segment, and says so"
+    assert "bridged by the IMU" in slam_log, "the 2 s dropout is carried by the IMU (no new segment), and said so"
+    assert ate(before + after, gt, "se3").rmse_m < 0.2, "after the dropout the odometry is on the same trajectory"
 
 
 def test_corrupted_chunk_stops_the_replay_cleanly(ros_env, tmp_path) -> None:
