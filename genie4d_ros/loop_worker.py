@@ -17,6 +17,7 @@ from genie4d_core.config.nodes import LoopClosureSettings
 from genie4d_core.errors import ConfigError
 from genie4d_core.slam.loop import DEFAULT_VOCABULARY, LoopEvent, Vocabulary
 from genie4d_core.types import CameraModel
+from genie4d_ros.child_process import ChildProcess, requests_until_stop
 from genie4d_ros.inbox import DropOldestInbox
 
 SAVE_TIMEOUT_S = 30.0
@@ -57,7 +58,7 @@ def _loop_process(camera: CameraModel, settings: LoopClosureSettings, vocabulary
 
     from genie4d_core.slam.loop import LoopCloser
 
-    parent_pid = os.getppid()
+    requests_in = requests_until_stop(requests)
     try:
         os.nice(10)  # the VIO keeps priority on a busy machine
     except OSError:
@@ -70,16 +71,7 @@ def _loop_process(camera: CameraModel, settings: LoopClosureSettings, vocabulary
         results.put(("error", f"cannot start the loop closer: {type(exc).__name__}: {exc}"))
         return
     results.put(("ready", closer.report()))
-    while True:
-        try:
-            request = requests.get(timeout=1.0)
-        except queue.Empty:
-            if os.getppid() != parent_pid:  # the node died (a kill -9 must not leave us behind)
-                return
-            continue
-        if request is None:
-            return
-        kind, payload = request
+    for kind, payload in requests_in:
         try:
             if kind == "save":
                 results.put(("saved", closer.save_map(payload)))
@@ -99,8 +91,6 @@ class LoopWorker:
     def __init__(self, camera: CameraModel, settings: LoopClosureSettings, logger,
                  on_loop: Callable[[LoopEvent, list[tuple[int, np.ndarray]]], None],
                  vocabulary: Vocabulary | None = None) -> None:
-        import multiprocessing
-
         self.settings = settings
         self.logger = logger
         self.on_loop = on_loop
@@ -112,13 +102,8 @@ class LoopWorker:
         self.errors = 0
         self.last_error = ""
         self.map_loaded = bool(settings.map_path)
-        self._stop = False
-        ctx = multiprocessing.get_context("spawn")  # never fork a process with DDS threads
-        self._requests, self._results = ctx.Queue(), ctx.Queue()
-        self._proc = ctx.Process(target=_loop_process, name="vigs-slam-loop", daemon=True,
-                                 args=(camera, settings, vocabulary or load_vocabulary(settings), self._requests,
-                                       self._results))
-        self._proc.start()
+        self._child = ChildProcess(_loop_process, (camera, settings, vocabulary or load_vocabulary(settings)),
+                                   "vigs-slam-loop")
         self._thread = threading.Thread(target=self._pump, name="vigs-slam-loop", daemon=True)
         self._thread.start()
 
@@ -146,22 +131,13 @@ class LoopWorker:
             raise OSError(value)
         return int(value)
 
-    def _reply(self) -> tuple[str, object] | None:
-        while not self._stop:
-            try:
-                return self._results.get(timeout=0.2)
-            except queue.Empty:
-                if not self._proc.is_alive():
-                    return ("error", f"loop-closure process exited (code {self._proc.exitcode})")
-        return None
-
     def _fail(self, message: str) -> None:
         self.errors += 1
         self.last_error = message
         self.logger.warning(f"loop closure: {message}", throttle_duration_sec=5.0)
 
     def _pump(self) -> None:
-        first = self._reply()
+        first = self._child.reply()
         if first is None or first[0] != "ready":
             if first is not None:
                 self._fail(f"{first[1]}; loop closure disabled")
@@ -169,14 +145,14 @@ class LoopWorker:
             return
         with self._lock:
             self._report = first[1]
-        while not self._stop:
+        while not self._child.stopping:
             try:  # a save between two keyframes
                 folder, done = self._saves.get_nowait()
             except queue.Empty:
                 pass
             else:
-                self._requests.put(("save", folder))
-                reply = self._reply()
+                self._child.put(("save", folder))
+                reply = self._child.reply()
                 if reply is None:
                     done.put((False, "stopping"))
                     return
@@ -187,8 +163,8 @@ class LoopWorker:
                 if self.inbox.closed:
                     return
                 continue
-            self._requests.put(("keyframe", item))
-            reply = self._reply()
+            self._child.put(("keyframe", item))
+            reply = self._child.reply()
             self.inbox.done()
             if reply is None:
                 return
@@ -204,7 +180,7 @@ class LoopWorker:
                         self._fail(f"publishing a loop: {type(exc).__name__}: {exc}")
             else:
                 self._fail(f"keyframe skipped: {payload}")
-                if not self._proc.is_alive():
+                if not self._child.alive:
                     self._refuse_saves("the loop-closure process exited")
                     return
 
@@ -232,19 +208,9 @@ class LoopWorker:
     def close(self, timeout_s: float = 0.5) -> None:
         """Let the queued keyframes through (up to ``timeout_s``), then stop the pump and the child."""
         deadline = time.monotonic() + timeout_s
-        while self.inbox.pending and time.monotonic() < deadline and self._proc.is_alive():
+        while self.inbox.pending and time.monotonic() < deadline and self._child.alive:
             time.sleep(0.02)
         self.inbox.close()
         self._thread.join(timeout=max(0.0, deadline - time.monotonic()) + 0.3)
-        self._stop = True
-        try:
-            self._requests.put(None)
-        except (OSError, ValueError):
-            pass
-        self._proc.join(timeout=0.5)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(timeout=0.5)
-        for q in (self._requests, self._results):
-            q.cancel_join_thread()
-            q.close()
+        self._child.stop()
+        self._child.join(0.5)

@@ -67,6 +67,7 @@ from genie4d_core.slam.covariance import OdometryCovariance
 from genie4d_core.slam.vio import TrajectoryLog, VioPipeline
 from genie4d_core.types import CameraModel, ImuNoise
 from genie4d_ros import conversions as conv
+from genie4d_ros.child_process import ChildProcess, requests_until_stop
 from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.inbox import DropOldestInbox
 from genie4d_ros.loop_worker import LoopWorker, check_place_map, load_vocabulary
@@ -90,19 +91,9 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
     ``("mapped", payload)``, ``("pending", None)``
     (waiting for a second keyframe), ``("rejected", message)`` or ``("error", message)``."""
     import os
-    import queue
     import time
 
-    parent_pid = os.getppid()
-
-    def next_request():
-        """The next request; None when asked to stop or when the node died (a kill -9 must not leave us behind)."""
-        while True:
-            try:
-                return requests.get(timeout=1.0)
-            except queue.Empty:
-                if os.getppid() != parent_pid:
-                    return None
+    requests_in = requests_until_stop(requests)
 
     try:
         os.nice(10)  # the VIO keeps priority on a busy machine (19 starves the mapper under load)
@@ -115,7 +106,7 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
         from genie4d_core.slam.mapping import KeyframeMapping, online_mapping_config
 
         torch.set_num_threads(settings.threads)
-        camera = next_request()
+        camera = next(requests_in, None)
         if camera is None:
             return
         mapping = KeyframeMapping(camera, online_mapping_config(settings.depth, settings.downscale,
@@ -124,10 +115,7 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
         results.put(("error", f"cannot start the mapper: {type(exc).__name__}: {exc}"))
         return
     results.put(("ready", None))
-    while True:
-        item = next_request()
-        if item is None:
-            return
+    for item in requests_in:
         t_ns, image, T_wc, p_cam_m = item
         t0 = time.perf_counter()
         try:
@@ -154,8 +142,6 @@ class MapWorker:
     :meth:`start` gets the VIO camera; radtan distortion is removed in the child first (as ``genie4d map`` does)."""
 
     def __init__(self, settings: MapSettings, logger) -> None:
-        import multiprocessing
-
         self.settings = settings
         self.logger = logger
         self.counts = {"queued": 0, "dropped_queue_full": 0, "skipped_few_landmarks": 0, "mapped": 0, "rejected": 0,
@@ -165,17 +151,12 @@ class MapWorker:
         self.snapshot: tuple[int, np.ndarray, int] | None = None  # (version, POINTCLOUD_DTYPE array, t_ns)
         self.raw_snapshot: dict[str, np.ndarray] | None = None  # GaussianModel parameters for save_map
         self._inbox: DropOldestInbox = DropOldestInbox(settings.queue_depth)
-        self._stop = False
-        ctx = multiprocessing.get_context("spawn")  # never fork a process with DDS threads
-        self._requests, self._results = ctx.Queue(), ctx.Queue()
-        self._proc = ctx.Process(target=_mapping_process, args=(settings, self._requests, self._results),
-                                 name="vigs-slam-mapping", daemon=True)
-        self._proc.start()
+        self._child = ChildProcess(_mapping_process, (settings,), "vigs-slam-mapping")
         self._thread: threading.Thread | None = None
 
     def start(self, camera: CameraModel) -> None:
         """Hand the camera to the mapping process and start feeding it keyframes."""
-        self._requests.put(camera)
+        self._child.put(camera)
         self._thread = threading.Thread(target=self._pump, name="vigs-slam-mapping", daemon=True)
         self._thread.start()
 
@@ -187,30 +168,19 @@ class MapWorker:
             self.counts["dropped_queue_full"] += 1
         self.counts["queued"] += 1
 
-    def _result(self) -> tuple[str, object] | None:
-        import queue
-
-        while not self._stop:
-            try:
-                return self._results.get(timeout=0.2)
-            except queue.Empty:
-                if not self._proc.is_alive():
-                    return ("error", f"mapping process exited (code {self._proc.exitcode})")
-        return None
-
     def _pump(self) -> None:
-        first = self._result()
+        first = self._child.reply()
         if first is None or first[0] != "ready":
             if first is not None:
                 self.counts["errors"] += 1
                 self.logger.error(f"map: {first[1]}; mapping disabled")
             return
-        while not self._stop:
+        while not self._child.stopping:
             item = self._inbox.get(timeout_s=0.5)
             if item is None:
                 continue
-            self._requests.put(item)
-            reply = self._result()
+            self._child.put(item)
+            reply = self._child.reply()
             self._inbox.done()
             if reply is None:
                 return
@@ -228,25 +198,15 @@ class MapWorker:
             elif kind == "error":
                 self.counts["errors"] += 1
                 self.logger.error(f"map: {payload}", throttle_duration_sec=5.0)
-                if not self._proc.is_alive():
+                if not self._child.alive:
                     return
 
     def close(self) -> None:
-        self._stop = True
+        self._child.stop()
         self._inbox.close()
-        try:
-            self._requests.put(None)
-        except (OSError, ValueError):
-            pass
         if self._thread is not None:
             self._thread.join(timeout=0.5)
-        self._proc.join(timeout=0.7)  # a keyframe being mapped may still finish (the node must stop within 2 s)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(timeout=0.5)
-        for q in (self._requests, self._results):
-            q.cancel_join_thread()
-            q.close()
+        self._child.join(0.7)  # a keyframe being mapped may still finish (the node must stop within 2 s)
 
 
 VIO_OUTPUTS_KEPT = 1000
