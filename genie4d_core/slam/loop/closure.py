@@ -36,10 +36,17 @@ import numpy as np
 
 from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.errors import ConfigError
-from genie4d_core.geometry.so3 import make_T
 from genie4d_core.slam.frontend import undistort_points
 from genie4d_core.slam.loop.database import PlaceDatabase
-from genie4d_core.slam.loop.pose_graph import UNRELATED, EdgeNoise, PoseGraph4Dof, relative_4dof, rot_z, wrap, yaw_of
+from genie4d_core.slam.loop.pose_graph import (
+    UNRELATED,
+    EdgeNoise,
+    PoseGraph4Dof,
+    relative_4dof,
+    shift_4dof,
+    wrap,
+    yaw_of,
+)
 from genie4d_core.slam.loop.vocabulary import Vocabulary, bow_score
 from genie4d_core.types import CameraModel
 
@@ -334,8 +341,7 @@ class LoopCloser:
             hyp = next((v for v in reversed(self._recent) if v.frames == frames and v.T_map_matched is not None),
                        None)
             if hyp is not None:
-                G = hyp.T_map_matched @ np.linalg.inv(hyp.T_map_query)
-                G = make_T(rot_z(yaw_of(G[:3, :3])), G[:3, 3])
+                G = shift_4dof(hyp.T_map_matched, hyp.T_map_query)
                 T_pred = np.linalg.inv(self.graph.map_from_odom(c.key)) @ G @ self.graph.map_from_odom(q.key) @ \
                     q.T_odom_body
                 project = True
@@ -461,8 +467,7 @@ class LoopCloser:
             if v.T_map_matched is not None:
                 # Across frames the two must agree on where the frames stand to each other: the older match's
                 # frame shift, applied to this query, lands where this match puts it.
-                G = old.T_map_matched @ np.linalg.inv(old.T_map_query)
-                G = make_T(rot_z(yaw_of(G[:3, :3])), G[:3, 3])
+                G = shift_4dof(old.T_map_matched, old.T_map_query)
                 d = relative_4dof(G @ v.T_map_query, v.T_map_matched)
             else:
                 d = old.correction - v.correction
@@ -499,11 +504,10 @@ class LoopCloser:
         T_map_q_matched = self.graph.corrected[c.key] @ e.T_match_query  # the query where the match puts it
         T_map_q_now = self.graph.corrected[q.key]
         if fq > fc:
-            moving, into, G = fq, fc, T_map_q_matched @ np.linalg.inv(T_map_q_now)
+            moving, into, G4 = fq, fc, shift_4dof(T_map_q_matched, T_map_q_now)
         else:
-            moving, into, G = fc, fq, T_map_q_now @ np.linalg.inv(T_map_q_matched)
-        yaw = yaw_of(G[:3, :3])
-        G4 = make_T(rot_z(yaw), G[:3, 3])
+            moving, into, G4 = fc, fq, shift_4dof(T_map_q_now, T_map_q_matched)
+        yaw = yaw_of(G4[:3, :3])
         for kf in self.keyframes:
             if self._frame[kf.segment] == moving:
                 self.graph.set_estimate(kf.key, G4 @ self.graph.corrected[kf.key])

@@ -38,6 +38,13 @@ def relative_4dof(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
     return np.array([d[0], d[1], d[2], wrap(yb - ya)])
 
 
+def shift_4dof(T_to: np.ndarray, T_from: np.ndarray) -> np.ndarray:
+    """The frame shift (4x4: a yaw about world z and a translation) that carries pose ``T_from`` onto ``T_to``
+    (their roll and pitch agree up to noise, both being gravity-aligned): G with G @ T_from ≈ T_to."""
+    G = np.asarray(T_to, float) @ np.linalg.inv(np.asarray(T_from, float))
+    return make_T(rot_z(yaw_of(G[:3, :3])), G[:3, 3])
+
+
 def _pkey(k: int) -> int:
     return gtsam.symbol("p", k)
 

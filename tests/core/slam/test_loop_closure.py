@@ -78,6 +78,17 @@ def test_yaw_and_relative_4dof() -> None:
     assert np.allclose(rot_z(yaw_of(Ta[:3, :3])) @ rel[:3], Tb[:3, 3] - Ta[:3, 3])
 
 
+def test_shift_4dof_carries_one_pose_onto_another() -> None:
+    from genie4d_core.slam.loop.pose_graph import shift_4dof
+
+    T_from = make_T(quat_xyzw_to_matrix(np.array([0.1, -0.05, 0.3, 0.95]) / np.linalg.norm([0.1, -0.05, 0.3, 0.95])),
+                    np.array([1.0, 2.0, 0.5]))
+    G_true = make_T(rot_z(np.radians(40.0)), np.array([-3.0, 0.5, 0.2]))
+    G = shift_4dof(G_true @ T_from, T_from)
+    assert np.allclose(G, G_true, atol=1e-9)
+    assert np.allclose(G @ T_from, G_true @ T_from, atol=1e-9)
+
+
 def test_pose_graph_removes_an_injected_drift() -> None:
     """A 20 m square driven twice around; the odometry drifts in yaw (0.5 deg/m) and in height; one loop edge at the
     return to the start pulls the end back."""
