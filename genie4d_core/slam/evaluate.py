@@ -16,7 +16,7 @@ import numpy as np
 from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.eval.errors import EvalError
 from genie4d_core.eval.plot import plot_trajectories
-from genie4d_core.eval.trajectory import ate, rpe
+from genie4d_core.eval.trajectory import associate, ate, rpe
 from genie4d_core.geometry import make_T, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from genie4d_core.io.groundtruth import write_tum_trajectory
 from genie4d_core.slam.baselines import MonoVo, imu_dead_reckoning
@@ -103,17 +103,14 @@ def _live_map_poses(odom: list[PoseSample], closer: LoopCloser) -> list[PoseSamp
 
 
 def _errors_under(est: list[PoseSample], gt: list[PoseSample], R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Position errors [m] of ``est`` moved by a given rigid alignment (``R @ p + t``) against the nearest ground-truth
-    pose (within 20 ms)."""
-    tg = np.array([g.t_ns for g in gt], np.int64)
-    pg = np.array([g.p_parent_m for g in gt], float)
-    errs = []
-    for p in est:
-        i = int(np.clip(np.searchsorted(tg, p.t_ns), 1, len(tg) - 1))
-        i = i - 1 if abs(tg[i - 1] - p.t_ns) < abs(tg[i] - p.t_ns) else i
-        if abs(tg[i] - p.t_ns) <= 20_000_000:
-            errs.append(float(np.linalg.norm(R @ p.p_parent_m + t - pg[i])))
-    return np.array(errs)
+    """Position errors [m] of ``est`` moved by a given rigid alignment (``R @ p + t``) against the ground-truth pose
+    associated with each (nearest stamp, within 20 ms)."""
+    if not est or not gt:
+        return np.zeros(0)
+    i, j = associate([p.t_ns for p in est], [g.t_ns for g in gt], max_diff_ns=20_000_000)
+    pe = np.array([est[k].p_parent_m for k in i], float).reshape(-1, 3)
+    pg = np.array([gt[k].p_parent_m for k in j], float).reshape(-1, 3)
+    return np.linalg.norm(pe @ np.asarray(R, float).T + np.asarray(t, float) - pg, axis=1)
 
 
 def _stats(e: np.ndarray) -> dict | None:
