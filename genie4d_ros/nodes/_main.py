@@ -30,7 +30,7 @@ def stopped_by_shutdown(node, exc: BaseException) -> bool:
 
 
 def run_node(name: str, factory: Callable[[], object], argv: list[str] | None = None,
-             spin: Callable[[object], None] | None = None) -> int:
+             spin: Callable[[object, object], None] | None = None) -> int:
     """Run the node (see :func:`serve`) and end the process with its exit code at once: once ``close()`` has closed
     the files and rclpy is shut down, the interpreter's own teardown of torch and of daemon threads still takes
     about a second on a loaded 2-core machine, which a node stopping within 2 s cannot spend."""
@@ -41,8 +41,8 @@ def run_node(name: str, factory: Callable[[], object], argv: list[str] | None = 
 
 
 def serve(name: str, factory: Callable[[], object], argv: list[str] | None = None,
-          spin: Callable[[object], None] | None = None) -> int:
-    """Create the node with ``factory()`` and spin it (or run ``spin(node)``) until shutdown.
+          spin: Callable[[object, object], None] | None = None) -> int:
+    """Create the node with ``factory()`` and spin it (or run ``spin(node, executor)``) until shutdown.
 
     Exit codes: 0 after a clean stop (also on SIGINT/SIGTERM), 2 when the node refuses its configuration (the
     Genie4DError message goes to stderr). The node's ``close()`` (if any) runs before the context goes away.
@@ -53,7 +53,7 @@ def serve(name: str, factory: Callable[[], object], argv: list[str] | None = Non
     context down, which a constructor does not notice).
     """
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
@@ -62,12 +62,16 @@ def serve(name: str, factory: Callable[[], object], argv: list[str] | None = Non
     try:
         _constructing = True
         rclpy.init(args=argv if argv is not None else sys.argv)
+        # The node's executor is built before the node reports ready: rclpy's global executor is dropped when a
+        # signal shuts the context down, and one built afterwards (between "ready" and the spin) fails half-way
+        # and prints a traceback from its __del__.
+        executor = SingleThreadedExecutor()
         node = factory()
         _constructing = False
         if spin is not None:
-            spin(node)
+            spin(node, executor)
         else:
-            rclpy.spin(node)
+            rclpy.spin(node, executor)
     except Genie4DError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2

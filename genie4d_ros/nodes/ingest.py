@@ -369,11 +369,12 @@ class IngestNode(Node):
 
 
 
-def _spin_until_done(node: IngestNode) -> None:
+def _spin_until_done(node: IngestNode, executor) -> None:
     import rclpy
 
+    executor.add_node(node)
     while rclpy.ok() and not (node.exit_when_done and node.done.is_set()):
-        rclpy.spin_once(node, timeout_sec=0.1)
+        executor.spin_once(timeout_sec=0.1)
     if getattr(node, "failure", None):
         raise Genie4DError(node.failure)
     if node.done.is_set():

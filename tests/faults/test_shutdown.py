@@ -118,3 +118,27 @@ def test_busy_graph_stops_within_target_without_escalation(ros_env, tmp_path) ->
     for name in launcher.stop_s:
         text = (tmp_path / "logs" / f"{name}.log").read_text()
         assert "Traceback" not in text, (name, text[-3000:])
+
+
+_SIGNAL_RIGHT_AFTER_READY = """
+import sys
+import rclpy
+from rclpy.node import Node
+from genie4d_ros.nodes._main import serve
+
+def factory():
+    node = Node("race_probe")
+    rclpy.shutdown()  # what rclpy's signal handler does: here, the instant the node is built and reports ready
+    return node
+
+sys.exit(serve("race_probe", factory, ["race_probe"]))
+"""
+
+
+def test_signal_between_ready_and_spin_stops_cleanly(ros_env) -> None:
+    """A SIGTERM that lands after the node reported ready but before its spin started (the context is already
+    shut down when the spin begins): exit 0, and no traceback from a half-built executor."""
+    out = subprocess.run([sys.executable, "-c", _SIGNAL_RIGHT_AFTER_READY], env=ros_env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "Traceback" not in out.stderr + out.stdout, out.stderr[-3000:]
