@@ -13,11 +13,5 @@ vigs_slam:
     accel_random_walk: 2.0e-4         # m/s^3/sqrt(Hz)
     imu_rate_hz: 200.0
     odometry_covariance: true         # Odometry covariance from the smoother marginals (false: -1 diagonal = unknown)
-    map:                              # Gaussian map on genie4d/map (background thread, never blocks odometry)
-      enable: true
-      depth: landmarks                # or dense_ba (denser, ~10x the cost per keyframe)
-      downscale: 8                    # mapping resolution = image / 8 (cost ~ linear in pixels)
-      iters_per_keyframe: 2           # optimisation steps per mapped keyframe
-      keyframe_stride: 2              # map every 2nd keyframe
-      queue_depth: 2                  # keyframes waiting; oldest dropped (counted) when full
-      publish_period_s: 2.0           # s, genie4d/map republished at most this often (transient local)
+    map:                              # Gaussian map on genie4d/map (a niced child process, never blocks odometry);
+      enable: true                    # the other map.* defaults are genie4d_core.config.MapSettings (benchmarked)

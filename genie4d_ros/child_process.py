@@ -60,6 +60,13 @@ class ChildProcess:
                     return ("error", f"{self.name} process exited (code {self.proc.exitcode})")
         return None
 
+    def poll(self) -> tuple[str, object] | None:
+        """A result the child sent unasked, if one is there (never waits)."""
+        try:
+            return self.results.get_nowait()
+        except (queue.Empty, OSError, ValueError):
+            return None
+
     def stop(self) -> None:
         """Ask the child to stop (after the request it is on); :meth:`reply` returns None from now on."""
         self.stopping = True

@@ -161,6 +161,37 @@ def apply_profile(args: argparse.Namespace) -> argparse.Namespace:
     return args
 
 
+class IdleTime:
+    """The node's idle time, replayed off-line: the mapping process runs background steps
+    (:meth:`KeyframeMapping.background`) from the end of one keyframe's work until the next keyframe arrives, so
+    before each keyframe the steps get what is left of the sensor-time interval since the previous one after that
+    one's own mapping time (the mapping process has a core of its own); after the last, one mean interval."""
+
+    def __init__(self, mapping) -> None:
+        self.mapping = mapping
+        self._t_prev_ns: int | None = None
+        self._t_first_ns: int | None = None
+        self._busy_s = 0.0
+        self._t_start = 0.0
+        self._count = 0
+
+    def before(self, t_ns: int) -> None:
+        if self._t_prev_ns is not None:
+            self.mapping.background((t_ns - self._t_prev_ns) * 1e-9 - self._busy_s)
+        self._t_start = time.perf_counter()
+
+    def after(self, t_ns: int) -> None:
+        self._busy_s = time.perf_counter() - self._t_start
+        self._t_first_ns = t_ns if self._t_first_ns is None else self._t_first_ns
+        self._t_prev_ns = t_ns
+        self._count += 1
+
+    def end(self) -> None:
+        if self._count > 1:
+            interval_s = (self._t_prev_ns - self._t_first_ns) * 1e-9 / (self._count - 1)
+            self.mapping.background(interval_s - self._busy_s)
+
+
 def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> dict:
     """Run VIO → dense BA → mapper over ``samples`` (an iterable of ImuSample / ImageFrame)."""
     import cv2
@@ -195,10 +226,14 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         from genie4d_core.slam.mapping import online_mapping_config
 
         ms = MapSettings()
-        mapping_cfg = online_mapping_config(ms.depth, ms.downscale, ms.iters_per_keyframe, ms.max_gaussians)
+        mapping_cfg = online_mapping_config(ms)
         args.depth, args.keyframe_stride, args.refine = ms.depth, ms.keyframe_stride, 0
         args.exposure, min_landmarks = mapping_cfg.mapper.exposure, ms.min_landmarks
+        import torch
+
+        torch.set_num_threads(ms.threads)  # the mapping process's threads
     mapping = KeyframeMapping(camera, mapping_cfg)
+    idle = IdleTime(mapping) if mapping_cfg.background_iters_per_keyframe else None
     pin, undistort, mapper = mapping.camera, mapping.undistort, mapping.mapper
     T_bc = np.asarray(camera.T_body_cam, float)
     depth_by_t: dict[int, np.ndarray] = {}
@@ -283,6 +318,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                 skipped_few_landmarks += 1  # as the node does (map.min_landmarks)
                 continue
             n_map_kf += 1
+            if idle is not None:  # the node's idle time before this keyframe arrives: background steps
+                idle.before(s.t_ns)
             if args.depth == "sensor":
                 d = depth_by_t.get(s.t_ns)
                 if d is None:
@@ -291,9 +328,13 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
                     mapped(mapping.add_keyframe(s.t_ns, img, T_wc, undistort(d, nearest=True)))
             else:
                 mapped(mapping.add_keyframe(s.t_ns, img, T_wc, landmarks_cam_m=p_c))
+            if idle is not None:
+                idle.after(s.t_ns)
             if args.max_keyframes and n_kf >= args.max_keyframes:
                 break
         mapped(mapping.finish())
+        if idle is not None:
+            idle.end()
     if args.depth == "sensor" and waiting_depth and not mapper.keyframes:
         raise Genie4DError("--depth sensor: the recording has no 'depth' stream at the keyframe stamps")
     if len(mapper.model) == 0:
@@ -378,6 +419,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
             "seconds_per_keyframe": (mapping.seconds_dense_ba + mapping.seconds_mapper) / max(1, n_map_kf),
             "seconds_per_keyframe_dense_ba": mapping.seconds_dense_ba / max(1, n_map_kf),
             "seconds_per_keyframe_mapper": mapping.seconds_mapper / max(1, len(mapper.keyframes)),
+            "background_steps_per_keyframe": mapping.background_steps / max(1, n_map_kf),
+            "seconds_per_keyframe_background": mapping.seconds_background / max(1, n_map_kf),
             "keyframe_interval_s": duration / max(1, n_map_kf), "refine_steps": args.refine, "refine_seconds": t_refine,
             "map_resolution": [mapper.width, mapper.height], "eval_resolution": [ev_w, ev_h],
             "depth_source": args.depth, "node_settings": bool(getattr(args, "node_settings", False)),

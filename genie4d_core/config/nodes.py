@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.config.runners import RunnerConfig
 from genie4d_core.config.schema import setting
+from genie4d_core.slam.mapping_profiles import MAPPING_PROFILES
 from genie4d_core.types import ImuNoise
 
 _NOISE = ImuNoise()
@@ -103,17 +104,23 @@ class MapSettings:
 
     enable: bool = setting(True)
     """Map keyframes into the Gaussian map and publish genie4d/map."""
-    depth: str = setting("landmarks", choices=("landmarks", "dense_ba"))
-    """Depth that seeds and supervises the map: 'landmarks' (the VIO's triangulated landmarks projected into the
-    keyframe: sparse, ~0.2 s per keyframe at 1/8 resolution) or 'dense_ba' (DROID-style dense BA depth + confidence,
-    denser and better, ~2.5 s per keyframe on 2 shared cores; keyframes without confident depth fall back to the
-    landmarks)."""
+    depth: str = setting("dense_ba", choices=("landmarks", "dense_ba"))
+    """Depth that seeds and supervises the map: 'dense_ba' (DROID-style dense BA depth + confidence with the
+    profile's dense-BA settings, ~0.2 s per mapped keyframe; keyframes without confident depth, and the first one,
+    fall back to the landmarks) or 'landmarks' (the VIO's triangulated landmarks projected into the keyframe:
+    sparse and cheap, a poorer map)."""
+    profile: str = setting("realtime", choices=tuple(MAPPING_PROFILES))
+    """Named mapping preset (``genie4d_core.slam.mapping_profiles``) whose dense-BA and mapper settings the on-line
+    map uses, under the resolution, steps and cap below."""
     min_landmarks: int = setting(10, min=0, max=100_000)
     """A keyframe is queued for mapping only with at least this many VIO landmarks in front of the camera."""
     downscale: int = setting(8, min=1, max=32)
     """Mapping resolution = image resolution / downscale (cost is about linear in rendered pixels)."""
-    iters_per_keyframe: int = setting(2, min=0, max=200)
+    iters_per_keyframe: int = setting(1, min=0, max=200)
     """Mapper optimisation steps after each mapped keyframe."""
+    background_iters_per_keyframe: int = setting(30, min=0, max=10_000)
+    """Most background steps after each mapped keyframe, on keyframes drawn from the whole map, run while no
+    keyframe waits (the fitting an off-line run leaves to its final refinement; a busy machine gets fewer)."""
     keyframe_stride: int = setting(2, min=1, max=1000)
     """Queue every N-th keyframe for mapping (dense BA + mapper run on those only)."""
     queue_depth: int = setting(2, min=1, max=100)

@@ -16,10 +16,12 @@ Images and depth given to :meth:`KeyframeMapping.add_keyframe` are already undis
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from genie4d_core.config import MapSettings
 from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.slam.dense_ba import DenseBA, DenseBAConfig
 from genie4d_core.slam.gaussians.mapper import GaussianMapper, MapperConfig
@@ -38,10 +40,17 @@ class MappingConfig:
     mapper: MapperConfig = field(default_factory=MapperConfig)
     landmark_fallback: bool = False
     """dense_ba: seed a keyframe without confident dense depth from the VIO landmarks instead of skipping it."""
+    background_iters_per_keyframe: int = 0
+    """Most background steps after each mapped keyframe (:meth:`KeyframeMapping.background`): optimisation steps on
+    keyframes drawn uniformly from the whole map, at constant learning rates and without densification, run while
+    the mapper would otherwise wait for the next keyframe. The fitting that an off-line run leaves to a final
+    refinement, spread over the run (0 = off)."""
 
     def __post_init__(self) -> None:
         if self.depth not in DEPTH_SOURCES:
             raise ConfigError(f"mapping depth must be one of {', '.join(DEPTH_SOURCES)}, got {self.depth!r}")
+        if self.background_iters_per_keyframe < 0:
+            raise ConfigError(f"background_iters_per_keyframe must be >= 0, got {self.background_iters_per_keyframe}")
 
 
 @dataclass(frozen=True)
@@ -83,6 +92,9 @@ class KeyframeMapping:
         self.seconds_dense_ba = 0.0
         self.seconds_mapper = 0.0
         self.rejected = 0
+        self.background_steps = 0
+        self.seconds_background = 0.0
+        self._background_left = 0
         self._pending: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]] = []
 
     def undistort(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
@@ -126,6 +138,25 @@ class KeyframeMapping:
         self._pending = []
         return [d for d in done if d is not None]
 
+    def background(self, budget_s: float = float("inf"), stop: Callable[[], bool] | None = None) -> int:
+        """Background steps in the mapper's idle time: up to what is left of ``background_iters_per_keyframe`` since
+        the last mapped keyframe, each on a keyframe drawn uniformly from the map, until ``budget_s`` seconds are
+        spent or ``stop()`` says that new work waits. Returns the steps run."""
+        t0 = time.perf_counter()
+        n = 0
+        while self._background_left > 0 and time.perf_counter() - t0 < budget_s and not (stop and stop()):
+            self.mapper.refine(1, final_lr_scale=1.0, densify=False)
+            self._background_left -= 1
+            n += 1
+        self.background_steps += n
+        self.seconds_background += time.perf_counter() - t0
+        return n
+
+    @property
+    def background_pending(self) -> bool:
+        """True while background steps of the last mapped keyframe are left."""
+        return self._background_left > 0
+
     def _from_result(self, res, t_k: int, im_k: np.ndarray, T_k: np.ndarray, p_k) -> MappedKeyframe | None:
         idx = int(np.searchsorted(res.t_ns, t_k))
         found = idx < len(res.t_ns) and res.t_ns[idx] == t_k
@@ -145,6 +176,7 @@ class KeyframeMapping:
         t0 = time.perf_counter()
         try:
             self.mapper.add_keyframe(t_ns, image, T_world_cam, depth_m, confidence)
+            self._background_left = self.config.background_iters_per_keyframe
             error = None
         except Genie4DError as exc:
             self.rejected += 1
@@ -168,9 +200,13 @@ def profile_config(name: str, depth: str = "dense_ba", *, dense_ba: dict | None 
                          mapper=replace(MapperConfig(), **{**p["mapper"], **(mapper or {})}))
 
 
-def online_mapping_config(depth: str, downscale: int, iters_per_keyframe: int, max_gaussians: int) -> MappingConfig:
-    """The ``vigs_slam`` node's on-line mapping (``VigsSlamSettings.map``): ``landmarks`` or ``dense_ba`` depth with
-    the landmark fallback, default dense-BA settings, a static map."""
-    return MappingConfig(depth=depth, dense_ba=DenseBAConfig(), landmark_fallback=True,
-                         mapper=MapperConfig(downscale=downscale, iters_per_keyframe=iters_per_keyframe,
-                                             max_gaussians=max_gaussians))
+def online_mapping_config(settings: MapSettings) -> MappingConfig:
+    """The ``vigs_slam`` node's on-line mapping (``VigsSlamSettings.map``, the same config that
+    ``genie4d map --node-settings`` benchmarks): the named profile's dense-BA and mapper settings with the node's
+    resolution, steps and cap on top, the landmark fallback, a static map."""
+    from dataclasses import replace
+
+    cfg = profile_config(settings.profile, settings.depth,
+                         mapper={"downscale": settings.downscale, "iters_per_keyframe": settings.iters_per_keyframe,
+                                 "max_gaussians": settings.max_gaussians})
+    return replace(cfg, landmark_fallback=True, background_iters_per_keyframe=settings.background_iters_per_keyframe)

@@ -89,7 +89,9 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
     Imports torch and the mapper first (seconds, while the node waits for its calibration), then takes the
     CameraModel as the first request. Sends back ``("ready", None)`` once set up, then per keyframe
     ``("mapped", payload)``, ``("pending", None)``
-    (waiting for a second keyframe), ``("rejected", message)`` or ``("error", message)``."""
+    (waiting for a second keyframe), ``("rejected", message)`` or ``("error", message)``. Between keyframes it runs
+    the background steps (``map.background_iters_per_keyframe``) while no request waits, and once they are all
+    done sends ``("refined", payload)`` unasked: the refined map."""
     import os
     import time
 
@@ -109,12 +111,17 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
         camera = next(requests_in, None)
         if camera is None:
             return
-        mapping = KeyframeMapping(camera, online_mapping_config(settings.depth, settings.downscale,
-                                                                settings.iters_per_keyframe, settings.max_gaussians))
+        mapping = KeyframeMapping(camera, online_mapping_config(settings))
     except Exception as exc:
         results.put(("error", f"cannot start the mapper: {type(exc).__name__}: {exc}"))
         return
     results.put(("ready", None))
+
+    def snapshot(t_ns: int, seconds: float) -> tuple:
+        static = mapping.mapper.static_model()  # what is published leaves transient Gaussians out
+        raw = {k: v.numpy().copy() for k, v in static.detached().items()}
+        return (t_ns, to_pointcloud_array(static), raw, seconds)
+
     for item in requests_in:
         t_ns, image, T_wc, p_cam_m = item
         t0 = time.perf_counter()
@@ -125,9 +132,11 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
             if not ok:
                 results.put(("rejected", f"keyframe {t_ns}: {errors[0]}") if errors else ("pending", None))
                 continue
-            static = mapping.mapper.static_model()  # what is published leaves transient Gaussians out
-            raw = {k: v.numpy().copy() for k, v in static.detached().items()}
-            results.put(("mapped", (ok[-1].t_ns, to_pointcloud_array(static), raw, time.perf_counter() - t0)))
+            results.put(("mapped", snapshot(ok[-1].t_ns, time.perf_counter() - t0)))
+            t1 = time.perf_counter()
+            mapping.background(stop=lambda: not requests.empty())  # until done or the next keyframe is there
+            if not mapping.background_pending and mapping.config.background_iters_per_keyframe:
+                results.put(("refined", snapshot(ok[-1].t_ns, time.perf_counter() - t1)))
         except Genie4DError as exc:
             results.put(("rejected", f"keyframe {t_ns}: {exc}"))
         except Exception as exc:  # keep mapping later keyframes; reported, counted
@@ -144,8 +153,8 @@ class MapWorker:
     def __init__(self, settings: MapSettings, logger) -> None:
         self.settings = settings
         self.logger = logger
-        self.counts = {"queued": 0, "dropped_queue_full": 0, "skipped_few_landmarks": 0, "mapped": 0, "rejected": 0,
-                       "errors": 0}
+        self.counts = {"queued": 0, "dropped_queue_full": 0, "skipped_few_landmarks": 0, "mapped": 0, "refined": 0,
+                       "rejected": 0, "errors": 0}
         self.seconds: list[float] = []
         self.version = 0
         self.snapshot: tuple[int, np.ndarray, int] | None = None  # (version, POINTCLOUD_DTYPE array, t_ns)
@@ -178,28 +187,40 @@ class MapWorker:
         while not self._child.stopping:
             item = self._inbox.get(timeout_s=0.5)
             if item is None:
+                self._take(self._child.poll())  # a refined map sent while idle
                 continue
             self._child.put(item)
             reply = self._child.reply()
+            while reply is not None and reply[0] == "refined":  # sent before this keyframe's own reply
+                self._take(reply)
+                reply = self._child.reply()
             self._inbox.done()
             if reply is None:
                 return
-            kind, payload = reply
+            self._take(reply)
+            if not self._child.alive:
+                return
+
+    def _take(self, reply: tuple[str, object] | None) -> None:
+        if reply is None:
+            return
+        kind, payload = reply
+        if kind in ("mapped", "refined"):
+            t_k, arr, raw, seconds = payload
             if kind == "mapped":
-                t_k, arr, raw, seconds = payload
                 self.counts["mapped"] += 1
                 self.seconds.append(seconds)
-                self.raw_snapshot = raw
-                self.version += 1
-                self.snapshot = (self.version, arr, t_k)
-            elif kind == "rejected":
-                self.counts["rejected"] += 1
-                self.logger.warning(f"map: {payload}", throttle_duration_sec=5.0)
-            elif kind == "error":
-                self.counts["errors"] += 1
-                self.logger.error(f"map: {payload}", throttle_duration_sec=5.0)
-                if not self._child.alive:
-                    return
+            else:
+                self.counts["refined"] += 1
+            self.raw_snapshot = raw
+            self.version += 1
+            self.snapshot = (self.version, arr, t_k)
+        elif kind == "rejected":
+            self.counts["rejected"] += 1
+            self.logger.warning(f"map: {payload}", throttle_duration_sec=5.0)
+        elif kind == "error":
+            self.counts["errors"] += 1
+            self.logger.error(f"map: {payload}", throttle_duration_sec=5.0)
 
     def close(self) -> None:
         self._child.stop()

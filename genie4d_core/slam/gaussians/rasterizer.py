@@ -29,14 +29,18 @@ T_MIN = 1e-4
 class RasterConfig:
     """Rasterizer settings."""
 
-    tile_px: int = 8
-    """Side of a square tile [px] (8 is fastest on CPU for Gaussians of a few pixels: less padding)."""
+    tile_px: int = 4
+    """Side of a square tile [px]. With ``max_batch_elems`` below, a render + backward of the synthetic EuRoC map
+    on one thread: 17 ms at 94x60 (2.6k Gaussians) and 78 ms at 188x120 (11k), against 43 and 162 ms with 8 px
+    tiles in 2M-element batches (tiles are padded to the largest Gaussian count of their batch: smaller tiles and
+    batches pad less)."""
     near_m: float = 0.05
     """Gaussians with camera z below this are culled [m]."""
     blur_px2: float = 0.3
     """Isotropic 2D covariance added after projection (anti-aliasing low-pass, as 3DGS) [px²]."""
-    max_batch_elems: int = 2_000_000
-    """Upper bound on tiles × pixels × Gaussians composited in one batch (bounds memory)."""
+    max_batch_elems: int = 150_000
+    """Upper bound on tiles × pixels × Gaussians composited in one batch (bounds memory; tiles are batched in order
+    of their Gaussian count, so smaller batches hold tiles of more even counts)."""
     fov_clamp: float = 1.3
     """Jacobian evaluated at x/z, y/z clamped to this multiple of the half field of view (3DGS stability guard)."""
 

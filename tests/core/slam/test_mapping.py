@@ -8,10 +8,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from genie4d_core.cli.map import IdleTime
+from genie4d_core.config import MapSettings
 from genie4d_core.errors import ConfigError
 from genie4d_core.slam.dense_ba import DenseBAConfig
 from genie4d_core.slam.gaussians.mapper import MapperConfig
 from genie4d_core.slam.mapping import KeyframeMapping, MappingConfig, landmark_depth, online_mapping_config
+from genie4d_core.slam.mapping_profiles import MAPPING_PROFILES
 from genie4d_core.synth import generate
 from genie4d_core.types import CameraModel
 
@@ -66,8 +69,11 @@ def test_dense_ba_maps_one_behind_the_newest_and_the_rest_at_finish(keyframes) -
 
 def test_online_config_starts_the_map_from_the_landmarks(keyframes) -> None:
     camera, frames = keyframes
-    cfg = online_mapping_config("dense_ba", downscale=2, iters_per_keyframe=0, max_gaussians=5000)
-    assert cfg.landmark_fallback and cfg.mapper.max_gaussians == 5000
+    settings = replace(MapSettings(), depth="dense_ba", downscale=2, iters_per_keyframe=0, max_gaussians=5000)
+    cfg = online_mapping_config(settings)
+    assert cfg.landmark_fallback and cfg.mapper.max_gaussians == 5000 and cfg.mapper.downscale == 2
+    # the named profile's dense-BA and mapper settings under the node's own resolution, steps and cap
+    assert cfg.dense_ba.iterations == MAPPING_PROFILES[settings.profile]["dense_ba"]["iterations"]
     m = KeyframeMapping(camera, cfg)
     f0 = frames[0]
     first = m.add_keyframe(f0.t_ns, f0.image, f0.T_world_cam, landmarks_cam_m=_landmarks(camera, f0))
@@ -106,3 +112,54 @@ def test_profile_config_is_the_preset_with_overrides() -> None:
     assert q.mapper.seed_visibility == PROFILES["quality"]["seed_visibility"]
     with pytest.raises(ConfigError, match="unknown mapping profile 'fastest'"):
         profile_config("fastest")
+
+
+def test_background_steps_fit_the_map_in_idle_time(keyframes) -> None:
+    """Background steps: at most ``background_iters_per_keyframe`` after each mapped keyframe, never densifying,
+    stopped by the budget or by new work; with them the map fits its keyframes better than without."""
+    camera, frames = keyframes
+    losses = {}
+    for n_bg in (0, 12):
+        cfg = MappingConfig(depth="sensor", background_iters_per_keyframe=n_bg,
+                            mapper=MapperConfig(downscale=4, iters_per_keyframe=1))
+        m = KeyframeMapping(camera, cfg)
+        for f in frames:
+            m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+            assert m.background_pending == (n_bg > 0)
+            n_gauss = len(m.mapper.model)
+            assert m.background(stop=lambda: False) == n_bg  # the cap, not more
+            assert not m.background_pending and m.background() == 0
+            assert len(m.mapper.model) == n_gauss  # no densification in the background
+        assert m.background_steps == n_bg * len(frames)
+        losses[n_bg] = np.mean([m.mapper.step(kf, densify=False)["photo"] for kf in m.mapper.keyframes])
+    assert losses[12] < 0.9 * losses[0], losses
+    m = KeyframeMapping(camera, MappingConfig(depth="sensor", background_iters_per_keyframe=50,
+                                              mapper=MapperConfig(downscale=4, iters_per_keyframe=0)))
+    f = frames[0]
+    m.add_keyframe(f.t_ns, f.image, f.T_world_cam, f.depth_m)
+    assert m.background(budget_s=0.0) == 0 and m.background(stop=lambda: True) == 0  # no time, or work waiting
+    assert m.background_pending
+    with pytest.raises(ConfigError, match="background_iters_per_keyframe"):
+        MappingConfig(background_iters_per_keyframe=-1)
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.budgets: list[float] = []
+
+    def background(self, budget_s: float) -> int:
+        self.budgets.append(budget_s)
+        return 0
+
+
+def test_idle_time_gives_the_background_what_the_interval_leaves() -> None:
+    """Replayed off-line, the node's idle time before a keyframe is the sensor-time interval since the previous
+    keyframe less that keyframe's own mapping time; after the last one, one mean interval less its time."""
+    rec = _Recorder()
+    idle = IdleTime(rec)
+    for t_s in (0.0, 0.5, 1.5):
+        idle.before(int(t_s * 1e9))
+        idle.after(int(t_s * 1e9))
+    idle.end()
+    assert len(rec.budgets) == 3
+    assert 0.49 < rec.budgets[0] <= 0.5 and 0.99 < rec.budgets[1] <= 1.0 and 0.74 < rec.budgets[2] <= 0.75
