@@ -34,6 +34,10 @@ TARGETS = {"idle_points4d_ratio": 0.9, "idle_rollouts_per_token": 1.0, "loaded_p
 tokens, ATE <= 1.5 x the idle figure; every node stops within 2 s; no escalation past SIGINT; never an empty output."""
 
 
+HOG = "import os\nparent = os.getppid()\nwhile os.getppid() == parent:\n    pass"
+"""A CPU-bound process that ends with the benchmark (also when the benchmark is killed)."""
+
+
 def image_to_odometry_latency_ms(recording: Path) -> list[float]:
     """Receive time of genie4d/odometry minus that of the camera image with the same stamp [ms], per pose."""
     from rosbags.highlevel import AnyReader
@@ -72,7 +76,7 @@ def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
            "ROS_LOG_DIR": str(work / "ros_log")}
     out = work / f"run_n{n_load}_r{repeat}"
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG], start_new_session=True)
             for _ in range(n_load)]
     t0 = time.monotonic()
     try:

@@ -32,6 +32,10 @@ FIELDS = ("psnr_db", "depth_abs_rel", "seconds_per_keyframe", "keyframe_interval
           "seconds_per_keyframe_background", "num_gaussians", "keyframes_mapped")
 
 
+HOG = "import os\nparent = os.getppid()\nwhile os.getppid() == parent:\n    pass"
+"""A CPU-bound process that ends with the benchmark (also when the benchmark is killed)."""
+
+
 def parse_seeds(text: str) -> list[int]:
     """'0-2' -> [0, 1, 2]; '0,5,7' -> [0, 5, 7]; '' -> []."""
     out: list[int] = []
@@ -44,7 +48,7 @@ def parse_seeds(text: str) -> list[int]:
 def one_run(seed: int, n_load: int, work: Path) -> dict:
     """One ``genie4d map --node-settings`` run (with ``n_load`` busy processes beside it): its map.json fields."""
     out = work / f"seed{seed}_load{n_load}"
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG], start_new_session=True)
             for _ in range(n_load)]
     try:
         cmd = [sys.executable, "-m", "genie4d_core.cli", "map", "--source", "euroc", "--seed", str(seed),

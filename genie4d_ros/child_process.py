@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import queue
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 
 def requests_until_stop(requests, poll_s: float = 1.0) -> Iterator[object]:
@@ -26,6 +27,28 @@ def requests_until_stop(requests, poll_s: float = 1.0) -> Iterator[object]:
         if item is None:
             return
         yield item
+
+
+@contextmanager
+def idle_priority():
+    """Run the block under SCHED_IDLE (Linux): the thread gets a core only when nothing else wants it, so that
+    optional work (the map's background steps) never delays the odometry, even beside niceness-0 load. Falls back to
+    the plain priority where the policy is missing or may not be changed back."""
+    policy = getattr(os, "SCHED_IDLE", None)
+    try:
+        if policy is None:
+            raise OSError("no SCHED_IDLE")
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+    except OSError:
+        yield
+        return
+    try:
+        yield
+    finally:
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
 
 
 class ChildProcess:

@@ -231,7 +231,8 @@ def build_map(samples, camera, imu_noise, args, image_sensor: str = "cam0") -> d
         args.exposure, min_landmarks = mapping_cfg.mapper.exposure, ms.min_landmarks
         import torch
 
-        torch.set_num_threads(ms.threads)  # the mapping process's threads
+        torch.set_num_threads(ms.threads)  # the mapping process's threads (torch and the dense BA's OpenCV)
+        cv2.setNumThreads(ms.threads)
     mapping = KeyframeMapping(camera, mapping_cfg)
     idle = IdleTime(mapping) if mapping_cfg.background_iters_per_keyframe else None
     pin, undistort, mapper = mapping.camera, mapping.undistort, mapping.mapper

@@ -10,7 +10,12 @@ so that ``--help`` stays fast; :func:`genie4d_core.slam.mapping.profile_config` 
   flow from a cheaper DIS call (no variational refinement, 12 gradient-descent iterations per patch), the older →
   newer flow of the co-visibility pairs at half resolution, one Gauss–Newton iteration, no on-line optimisation step
   (the final refinement fits the map) and a z-buffer of the Gaussian centres for seeding: 25.95 dB, AbsRel 0.0491 at
-  0.21 s against a 0.258 s keyframe interval. How they were chosen: ``docs/experiments/mapping_trials.md``.
+  0.21 s against a 0.258 s keyframe interval.
+- ``online``: the ``vigs_slam`` node's map (``map.profile``): ``realtime`` with the flow at half resolution, so
+  that the dense BA takes ~0.17 s of a mapped keyframe on one thread and leaves the rest of the interval to the
+  background steps, and one on-line step per keyframe. Scored by ``benchmarks/bench_map_node.py``.
+
+How they were chosen: ``docs/experiments/mapping_trials.md``.
 """
 from __future__ import annotations
 
@@ -21,5 +26,8 @@ MAPPING_PROFILES: dict[str, dict[str, dict[str, object]]] = {
     "realtime": {"dense_ba": {"flow_downscale": 1, "iterations": 1, "dis_refine_iters": 0, "dis_grad_iters": 12,
                               "covis_flow_downscale": 2},
                  "mapper": {"iters_per_keyframe": 0, "seed_visibility": "points"}},
+    "online": {"dense_ba": {"flow_downscale": 2, "iterations": 1, "dis_refine_iters": 0, "dis_grad_iters": 12,
+                            "covis_flow_downscale": 2},
+               "mapper": {"iters_per_keyframe": 1, "seed_visibility": "points"}},
 }
 """Profile name -> {"dense_ba": DenseBAConfig field overrides, "mapper": MapperConfig field overrides}."""

@@ -25,7 +25,8 @@ rot_x rot_y rot_z in ``odom_frame``, twist in ``base_frame``). Unknown -> -1 on 
 Gaussian map (``map.*``): every ``map.keyframe_stride``-th keyframe with ``map.min_landmarks`` VIO landmarks in view
 goes into a bounded queue (oldest dropped and counted: odometry never waits); a thread feeds it to a niced child
 process (its own interpreter: the mapping never holds the VIO's GIL) that runs the core mapping pipeline
-(:mod:`genie4d_core.slam.mapping`, depth from the landmarks or the dense BA, ``map.depth``). ``genie4d/map``
+(:mod:`genie4d_core.slam.mapping`, depth from the dense BA or the landmarks, ``map.depth``), then refines the map
+in its idle time under SCHED_IDLE (``map.background_iters_per_keyframe``). ``genie4d/map``
 (PointCloud2, frame ``odom_frame``, transient local) is republished every ``map.publish_period_s`` when it changed.
 Loop closure (``loop_closure.*``, off by default): every keyframe with its landmarks goes to a niced child
 process (:mod:`genie4d_ros.loop_worker`, behind a bounded drop-oldest queue) running
@@ -67,7 +68,7 @@ from genie4d_core.slam.covariance import OdometryCovariance
 from genie4d_core.slam.vio import TrajectoryLog, VioPipeline
 from genie4d_core.types import CameraModel, ImuNoise
 from genie4d_ros import conversions as conv
-from genie4d_ros.child_process import ChildProcess, requests_until_stop
+from genie4d_ros.child_process import ChildProcess, idle_priority, requests_until_stop
 from genie4d_ros.health import HealthCounts, NodeHealth
 from genie4d_ros.inbox import DropOldestInbox
 from genie4d_ros.loop_worker import LoopWorker, check_place_map, load_vocabulary
@@ -102,12 +103,14 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
     except OSError:
         pass
     try:
+        import cv2
         import torch
 
         from genie4d_core.slam.gaussians import to_pointcloud_array
         from genie4d_core.slam.mapping import KeyframeMapping, online_mapping_config
 
         torch.set_num_threads(settings.threads)
+        cv2.setNumThreads(settings.threads)  # the dense BA's optical flow: as many threads, not every core
         camera = next(requests_in, None)
         if camera is None:
             return
@@ -134,7 +137,8 @@ def _mapping_process(settings: MapSettings, requests, results) -> None:
                 continue
             results.put(("mapped", snapshot(ok[-1].t_ns, time.perf_counter() - t0)))
             t1 = time.perf_counter()
-            mapping.background(stop=lambda: not requests.empty())  # until done or the next keyframe is there
+            with idle_priority():  # what no other process wants of the CPU, nothing more
+                mapping.background(stop=lambda: not requests.empty())  # until done or the next keyframe is there
             if not mapping.background_pending and mapping.config.background_iters_per_keyframe:
                 results.put(("refined", snapshot(ok[-1].t_ns, time.perf_counter() - t1)))
         except Genie4DError as exc:
