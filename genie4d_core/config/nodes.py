@@ -106,9 +106,9 @@ class MapSettings:
     """Map keyframes into the Gaussian map and publish genie4d/map."""
     depth: str = setting("dense_ba", choices=("landmarks", "dense_ba"))
     """Depth that seeds and supervises the map: 'dense_ba' (DROID-style dense BA depth + confidence with the
-    profile's dense-BA settings, ~0.17 s per mapped keyframe on one thread; keyframes without confident depth, and the first one,
-    fall back to the landmarks) or 'landmarks' (the VIO's triangulated landmarks projected into the keyframe:
-    sparse and cheap, a poorer map)."""
+    profile's dense-BA settings, ~0.17 s per mapped keyframe on one thread; keyframes without confident depth, and
+    the first one, fall back to the landmarks) or 'landmarks' (the VIO's triangulated landmarks projected into the
+    keyframe: sparse and cheap, a poorer map)."""
     profile: str = setting("online", choices=tuple(MAPPING_PROFILES))
     """Named mapping preset (``genie4d_core.config.mapping_profiles``) whose dense-BA and mapper settings the on-line
     map uses, under the resolution, steps and cap below."""
