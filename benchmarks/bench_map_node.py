@@ -6,10 +6,10 @@ AbsRel at the mapping resolution on the synthetic EuRoC preset, 30 s per seed:
     .venv/bin/python benchmarks/bench_map_node.py --out benchmarks/results/map_node
 
 Runs are sequential: the background steps take the wall-clock idle time, which parallel runs would share.
-``--load N`` runs N busy processes beside each run (the mapper then gets less idle time, as on a busy robot).
+``--loads N`` runs N busy processes beside each run (the mapper then gets less idle time, as on a busy robot).
 Targets: held-out PSNR >= 22 dB (mean over the held-out seeds) and keeping up (the per-keyframe work below the
-keyframe interval on every seed). The settings were chosen on dev seeds 0-2; held-out seeds 100-104 are reported
-apart. Writes ``map_node.json`` and ``map_node.md``.
+keyframe interval on every seed). The settings were chosen on dev seeds 0-2 (seeds 100-104 were also looked at);
+held-out seeds 105-109 are reported apart. Writes ``map_node.json`` and ``map_node.md``.
 """
 from __future__ import annotations
 
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dev-seeds", default="0-2")
-    p.add_argument("--heldout-seeds", default="100-104")
+    p.add_argument("--heldout-seeds", default="105-109")
     p.add_argument("--loads", default="0", help="comma-separated busy-process counts beside each run (e.g. 0,1)")
     p.add_argument("--out", default="benchmarks/results/map_node")
     args = p.parse_args(argv)
