@@ -34,8 +34,9 @@ TARGETS = {"idle_points4d_ratio": 0.9, "idle_rollouts_per_token": 1.0, "loaded_p
 tokens, ATE <= 1.5 x the idle figure; every node stops within 2 s; no escalation past SIGINT; never an empty output."""
 
 
-HOG = "import os\nparent = os.getppid()\nwhile os.getppid() == parent:\n    pass"
-"""A CPU-bound process that ends with the benchmark (also when the benchmark is killed)."""
+HOG = "import os, sys\nparent = int(sys.argv[1])\nwhile os.getppid() == parent:\n    pass"
+"""A CPU-bound process that ends with the benchmark, also when the benchmark is killed (run it with the
+benchmark's pid as its argument: a parent that exits before the process starts is caught too)."""
 
 
 def image_to_odometry_latency_ms(recording: Path) -> list[float]:
@@ -76,7 +77,7 @@ def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
            "ROS_LOG_DIR": str(work / "ros_log")}
     out = work / f"run_n{n_load}_r{repeat}"
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG], start_new_session=True)
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG, str(os.getpid())], start_new_session=True)
             for _ in range(n_load)]
     t0 = time.monotonic()
     try:

@@ -32,8 +32,9 @@ FIELDS = ("psnr_db", "depth_abs_rel", "seconds_per_keyframe", "keyframe_interval
           "seconds_per_keyframe_background", "num_gaussians", "keyframes_mapped")
 
 
-HOG = "import os\nparent = os.getppid()\nwhile os.getppid() == parent:\n    pass"
-"""A CPU-bound process that ends with the benchmark (also when the benchmark is killed)."""
+HOG = "import os, sys\nparent = int(sys.argv[1])\nwhile os.getppid() == parent:\n    pass"
+"""A CPU-bound process that ends with the benchmark, also when the benchmark is killed (run it with the
+benchmark's pid as its argument: a parent that exits before the process starts is caught too)."""
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -48,7 +49,7 @@ def parse_seeds(text: str) -> list[int]:
 def one_run(seed: int, n_load: int, work: Path) -> dict:
     """One ``genie4d map --node-settings`` run (with ``n_load`` busy processes beside it): its map.json fields."""
     out = work / f"seed{seed}_load{n_load}"
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG], start_new_session=True)
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG, str(os.getpid())], start_new_session=True)
             for _ in range(n_load)]
     try:
         cmd = [sys.executable, "-m", "genie4d_core.cli", "map", "--source", "euroc", "--seed", str(seed),

@@ -126,7 +126,10 @@ class RecorderNode(Node):
     def _write(self, topic: str, data: bytes, info) -> None:
         if self._closed or self.write_error:
             return
-        log_time = self.get_clock().now().nanoseconds
+        # log_time: when DDS received the message (what latencies are measured on; the callback may run later,
+        # and out of order across topics, on a busy machine), else the node's clock at the callback
+        received = int(info.get("received_timestamp", 0)) if isinstance(info, dict) else 0
+        log_time = received if received > 0 else self.get_clock().now().nanoseconds
         publish_time = int(info.get("source_timestamp", log_time)) if isinstance(info, dict) else log_time
         try:
             with self._lock:

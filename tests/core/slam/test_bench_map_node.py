@@ -48,8 +48,8 @@ def test_the_load_process_ends_with_its_parent() -> None:
     import time
 
     b = load_benchmark("bench_map_node")
-    parent = subprocess.run([sys.executable, "-c", "import subprocess, sys; "
-                             f"print(subprocess.Popen([sys.executable, '-c', {b.HOG!r}]).pid)"],
+    parent = subprocess.run([sys.executable, "-c", "import os, subprocess, sys; print(subprocess.Popen("
+                             f"[sys.executable, '-c', {b.HOG!r}, str(os.getpid())], stdout=subprocess.DEVNULL).pid)"],
                             capture_output=True, text=True, timeout=30)
     pid = int(parent.stdout.strip())  # the parent has exited: the hog must follow within moments
     deadline = time.monotonic() + 10
