@@ -32,8 +32,8 @@ def requests_until_stop(requests, poll_s: float = 1.0) -> Iterator[object]:
 @contextmanager
 def idle_priority():
     """Run the block under SCHED_IDLE (Linux): the thread gets a core only when nothing else wants it, so that
-    optional work (the map's background steps) never delays the odometry, even beside niceness-0 load. Falls back to
-    the plain priority where the policy is missing or may not be changed back."""
+    optional work (the map's background steps) never delays the odometry, even beside niceness-0 load. Where the
+    policy is missing or refused, the block runs at the thread's own priority."""
     policy = getattr(os, "SCHED_IDLE", None)
     try:
         if policy is None:
