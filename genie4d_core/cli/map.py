@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from genie4d_core.slam.mapping_profiles import MAPPING_PROFILES
+from genie4d_core.config.mapping_profiles import MAPPING_PROFILES
 
 PRESETS = ("euroc", "tum-dynamic", "phone")
 SEED_VISIBILITY = ("render", "points")

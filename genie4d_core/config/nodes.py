@@ -9,9 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from genie4d_core.config.loop_closure import LoopClosureConfig
+from genie4d_core.config.mapping_profiles import MAPPING_PROFILES
 from genie4d_core.config.runners import RunnerConfig
 from genie4d_core.config.schema import setting
-from genie4d_core.slam.mapping_profiles import MAPPING_PROFILES
 from genie4d_core.types import ImuNoise
 
 _NOISE = ImuNoise()
@@ -110,7 +110,7 @@ class MapSettings:
     the first one, fall back to the landmarks) or 'landmarks' (the VIO's triangulated landmarks projected into the
     keyframe: sparse and cheap, a poorer map)."""
     profile: str = setting("online", choices=tuple(MAPPING_PROFILES))
-    """Named mapping preset (``genie4d_core.slam.mapping_profiles``) whose dense-BA and mapper settings the on-line
+    """Named mapping preset (``genie4d_core.config.mapping_profiles``) whose dense-BA and mapper settings the on-line
     map uses, under the resolution, steps and cap below."""
     min_landmarks: int = setting(10, min=0, max=100_000)
     """A keyframe is queued for mapping only with at least this many VIO landmarks in front of the camera."""

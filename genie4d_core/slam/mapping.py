@@ -187,11 +187,11 @@ class KeyframeMapping:
 
 def profile_config(name: str, depth: str = "dense_ba", *, dense_ba: dict | None = None,
                    mapper: dict | None = None) -> MappingConfig:
-    """The mapping config of a named preset (:data:`~genie4d_core.slam.mapping_profiles.MAPPING_PROFILES`), with
+    """The mapping config of a named preset (:data:`~genie4d_core.config.mapping_profiles.MAPPING_PROFILES`), with
     further ``dense_ba`` / ``mapper`` field overrides on top."""
     from dataclasses import replace
 
-    from genie4d_core.slam.mapping_profiles import MAPPING_PROFILES
+    from genie4d_core.config.mapping_profiles import MAPPING_PROFILES
 
     if name not in MAPPING_PROFILES:
         raise ConfigError(f"unknown mapping profile {name!r} (profiles: {', '.join(MAPPING_PROFILES)})")

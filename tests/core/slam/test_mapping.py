@@ -10,11 +10,11 @@ import pytest
 
 from genie4d_core.cli.map import IdleTime
 from genie4d_core.config import MapSettings
+from genie4d_core.config.mapping_profiles import MAPPING_PROFILES
 from genie4d_core.errors import ConfigError
 from genie4d_core.slam.dense_ba import DenseBAConfig
 from genie4d_core.slam.gaussians.mapper import MapperConfig
 from genie4d_core.slam.mapping import KeyframeMapping, MappingConfig, landmark_depth, online_mapping_config
-from genie4d_core.slam.mapping_profiles import MAPPING_PROFILES
 from genie4d_core.synth import generate
 from genie4d_core.types import CameraModel
 
