@@ -30,9 +30,25 @@ def _params(node: str, tmp_path: Path) -> list[str]:
     return []
 
 
-def _stop_in_state(node: str, state: str, sig: signal.Signals, env: dict, context, tmp_path: Path) -> tuple[float, str]:
+def _stop_in_state(node: str, state: str, sig: signal.Signals, env: dict, context, tmp_path: Path,
+                   tries: int = 3) -> tuple[float, str]:
     """Start ``node``, wait until genie4d/node_state reports ``state``, send ``sig``; returns (seconds to exit, log).
-    Asserts the exit status is 0 (a clean stop, files closed)."""
+    Asserts the exit status is 0 (a clean stop, files closed).
+
+    The loading state lasts about 2 s; on a busy machine DDS discovery can take longer, and the first state this
+    listener then receives is ``ready`` (the topic keeps only the newest). Such a start did not reach the state under
+    test: it is stopped and the node started again, up to ``tries`` times."""
+    for attempt in range(tries):
+        (tmp_path / f"try{attempt}").mkdir()
+        result = _start_and_stop(node, state, sig, env, context, tmp_path / f"try{attempt}")
+        if result is not None:
+            return result
+    pytest.fail(f"{node} was ready before its {state!r} state reached the listener in {tries} starts")
+
+
+def _start_and_stop(node: str, state: str, sig: signal.Signals, env: dict, context,
+                    tmp_path: Path) -> tuple[float, str] | None:
+    """One start of :func:`_stop_in_state`; None when ``state`` was passed before the listener saw it."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
     from rclpy.executors import SingleThreadedExecutor
@@ -51,11 +67,11 @@ def _stop_in_state(node: str, state: str, sig: signal.Signals, env: dict, contex
                                  *_params(node, tmp_path)], env=env, stdout=out, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 60
-        while state not in seen and proc.poll() is None and time.monotonic() < deadline:
+        while state not in seen and "ready" not in seen and proc.poll() is None and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.01)
+        if state == "loading" and "ready" in seen:
+            return None  # missed: the finally below kills this start
         assert state in seen, (f"{node} never reported {state!r} (seen {seen})", log.read_text()[-2000:])
-        if state == "loading":
-            assert "ready" not in seen, f"{node} was ready before the signal: not a loading-state test"
         t0 = time.monotonic()
         proc.send_signal(sig)
         try:
@@ -68,6 +84,7 @@ def _stop_in_state(node: str, state: str, sig: signal.Signals, env: dict, contex
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
         executor.shutdown()
         listener.destroy_node()
     text = log.read_text()
