@@ -287,7 +287,8 @@ class SlidingWindowEstimator:
         return self.propagator.predict(t_ns)
 
     def add_keyframe(self, t_ns: int, ids: np.ndarray, norm: np.ndarray,
-                     stationary: bool = False, no_translation: bool = False) -> KeyframeState | None:
+                     stationary: bool = False, no_translation: bool = False,
+                     guess: tuple[np.ndarray, np.ndarray] | None = None) -> KeyframeState | None:
         """Add a keyframe with its tracks (ids (N,), undistorted normalised coordinates (N, 2)) and optimise.
 
         stationary: the caller saw no image motion and a still IMU since the previous keyframe; the keyframe then
@@ -295,6 +296,9 @@ class SlidingWindowEstimator:
         no_translation: the caller saw no rotation-compensated image motion while the IMU turned (rotation in
         place): a zero-velocity prior and a no-translation constraint, rotation left to the gyro. Either counts as a
         visual constraint for the visual-gap limit (no landmark can be triangulated without parallax).
+        guess: (T_world_body (4, 4), v_world_mps (3,)) known from elsewhere (the moving start's visual solution):
+        the keyframe starts there and is gated and triangulated against it instead of the IMU's prediction, which
+        an accelerometer bias not yet estimated moves by centimetres over an initialisation window.
 
         Returns the optimised state, or None when not initialised or after a failure (status LOST, reason set)."""
         if not self.initialised or self._smoother is None or self._integrator is None:
@@ -340,19 +344,22 @@ class SlidingWindowEstimator:
             graph.add(gtsam.BetweenFactorPose3(X(k_prev), X(k), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
                 np.array([1e3] * 3 + [cfg.zupt_pose_sigma] * 3))))  # (rotation: free, translation: none)
             self.counts["zero_translation"] = self.counts.get("zero_translation", 0) + 1
+        ids = np.asarray(ids, dtype=np.int64)
+        norm = np.asarray(norm, dtype=float).reshape(-1, 2)
+        T_world_body0, v0 = pred.pose().matrix(), pred.velocity()
+        if guess is not None:
+            T_world_body0, v0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
         values = gtsam.Values()
-        values.insert(X(k), pred.pose())
-        values.insert(V(k), pred.velocity())
+        values.insert(X(k), gtsam.Pose3(T_world_body0))
+        values.insert(V(k), np.asarray(v0, float))
         values.insert(B(k), prev_bias)
         ts = self._t_s(t_ns)
         stamps = {X(k): ts, V(k): ts, B(k): ts}
-        T_world_cam_pred = pred.pose().matrix() @ self.T_body_cam
+        T_world_cam_pred = T_world_body0 @ self.T_body_cam
         self._kf_pose[k] = T_world_cam_pred
         self._kf.append((k, t_ns))
         active = {i for i, _ in self._kf}
 
-        ids = np.asarray(ids, dtype=np.int64)
-        norm = np.asarray(norm, dtype=float).reshape(-1, 2)
         observed = 0
         seen = set()
         for tid, n in zip(ids.tolist(), norm, strict=True):

@@ -353,8 +353,8 @@ class VioPipeline:
         frames = self._init_frames
         est.initialise(frames[0][0], Ts[0], R_fix @ res.v_world_mps[0], np.zeros(3), res.gyro_bias_radps,
                        vel_sigma_mps=0.3, rot_sigma_rad=0.02, gyro_bias_sigma_radps=0.005)
-        for t_k, ids_k, norm_k in frames[1:]:
-            if est.add_keyframe(t_k, ids_k, norm_k) is None:
+        for i, (t_k, ids_k, norm_k) in enumerate(frames[1:], start=1):
+            if est.add_keyframe(t_k, ids_k, norm_k, guess=(Ts[i], R_fix @ res.v_world_mps[i])) is None:
                 self.counts["init_window_failed"] += 1
                 est.reset()
                 return False
