@@ -51,6 +51,9 @@ class MovingInitConfig:
     """Inlier threshold for SfM (pair translation, per-frame position) [px]."""
     gyro_rotation_sigma_rad: float = 0.05
     """Prior on the window's gyro-integrated rotations in the SfM bundle adjustment [rad]."""
+    accel_bias_prior_sigma_mps2: float = 0.1
+    """Prior standard deviation of the accelerometer bias the alignment estimates [m/s²] (0: the bias is left out
+    of the alignment, as a zero)."""
     max_scale_rel_std: float = 0.5
     """The scale's standard deviation from the alignment's own residuals, relative to the scale, above which the
     window is refused (a noise-dominated fit, typically far scenes with little translation)."""
@@ -65,6 +68,7 @@ class MovingInit:
     T_world_body: np.ndarray  # (K, 4, 4)
     v_world_mps: np.ndarray  # (K, 3)
     gyro_bias_radps: np.ndarray  # (3,)
+    accel_bias_mps2: np.ndarray  # (3,) body frame
     scale: float  # metric metres per SfM unit
     gravity_c0: np.ndarray  # (3,) gravity in the c0 frame [m/s²]
     points_world: dict[int, np.ndarray]  # track id -> (3,) metric landmark
@@ -76,13 +80,26 @@ class _Preint:
     dR: np.ndarray  # noqa: N815 - maths name (ΔR)
     dv: np.ndarray
     dp: np.ndarray
+    J_v_ba: np.ndarray  # (3, 3) ∂Δv/∂b_a: Δv(b_a) ≈ Δv + J_v_ba b_a
+    J_p_ba: np.ndarray  # (3, 3) ∂Δp/∂b_a
 
 
 def _preintegrate(samples: Sequence[ImuSample], t0_ns: int, t1_ns: int, bg: np.ndarray) -> _Preint:
-    """Zero-order-hold preintegration in numpy over [t0, t1] (accel bias neglected, as the init does)."""
+    """Zero-order-hold preintegration in numpy over [t0, t1] at accelerometer bias zero, with the Jacobians of Δv and
+    Δp with respect to that bias (first order: the bias does not change the gyro's rotations)."""
     dR, dv, dp = np.eye(3), np.zeros(3), np.zeros(3)
+    Jv, Jp = np.zeros((3, 3)), np.zeros((3, 3))
     held = None
     t = t0_ns
+
+    def step(a: np.ndarray, w: np.ndarray, dt: float) -> None:
+        nonlocal dR, dv, dp, Jv, Jp
+        dp = dp + dv * dt + 0.5 * dR @ a * dt * dt
+        Jp = Jp + Jv * dt - 0.5 * dR * dt * dt
+        dv = dv + dR @ a * dt
+        Jv = Jv - dR * dt
+        dR = dR @ so3_exp((w - bg) * dt)
+
     for s in samples:
         if s.t_ns <= t0_ns:
             held = s
@@ -90,21 +107,14 @@ def _preintegrate(samples: Sequence[ImuSample], t0_ns: int, t1_ns: int, bg: np.n
         if held is not None:
             dt = (min(s.t_ns, t1_ns) - t) * 1e-9
             if dt > 0:
-                a = held.accel_mps2
-                dp = dp + dv * dt + 0.5 * dR @ a * dt * dt
-                dv = dv + dR @ a * dt
-                dR = dR @ so3_exp((held.gyro_radps - bg) * dt)
+                step(held.accel_mps2, held.gyro_radps, dt)
         t = min(s.t_ns, t1_ns)
         held = s
         if s.t_ns >= t1_ns:
             break
     if held is not None and t < t1_ns:
-        dt = (t1_ns - t) * 1e-9
-        a = held.accel_mps2
-        dp = dp + dv * dt + 0.5 * dR @ a * dt * dt
-        dv = dv + dR @ a * dt
-        dR = dR @ so3_exp((held.gyro_radps - bg) * dt)
-    return _Preint((t1_ns - t0_ns) * 1e-9, dR, dv, dp)
+        step(held.accel_mps2, held.gyro_radps, (t1_ns - t) * 1e-9)
+    return _Preint((t1_ns - t0_ns) * 1e-9, dR, dv, dp, Jv, Jp)
 
 
 def _translation_known_rotation(a: np.ndarray, b: np.ndarray, R_ba: np.ndarray, thr: float,
@@ -284,10 +294,18 @@ def _tangent_basis(g: np.ndarray) -> np.ndarray:
 
 
 def _align(R_c0_b: list[np.ndarray], p_c0_c: list[np.ndarray], p_body_cam: np.ndarray, pre0: list[_Preint],
-           gravity_mps2: float) -> tuple[float, np.ndarray, np.ndarray, float, float]:
+           gravity_mps2: float, accel_bias_prior_sigma_mps2: float = 0.0
+           ) -> tuple[float, np.ndarray, np.ndarray, float, float, np.ndarray]:
     """Linear alignment anchored at the first frame: for every frame j > 0,
-    ``p_bj - p_b0 = v_0 Δt_0j + ½ g Δt_0j² + R_b0 α_0j`` with ``p_b = s p_c - R_b p_bc`` (``pre0[j-1]``: the
-    preintegration from frame 0 to frame j). Unknowns x = [v_0 (c0 frame), g_c0, s].
+    ``p_bj - p_b0 = v_0 Δt_0j + ½ g Δt_0j² + R_b0 α_0j(b_a)`` with ``p_b = s p_c - R_b p_bc`` (``pre0[j-1]``: the
+    preintegration from frame 0 to frame j, ``α(b_a) = α + J_p b_a``). Unknowns x = [v_0 (c0 frame), g_c0, s, b_a
+    (body)].
+
+    The accelerometer bias: on slow motion (hand-held, accelerations of a few tenths of m/s²) a bias of a few
+    hundredths is a tenth of the signal, and leaving it out puts that error into the scale and the velocities
+    (10-20 % at 0.05 m/s² on a slow hand-held window). It is estimated under a zero-mean prior of
+    ``accel_bias_prior_sigma_mps2`` (0: left out), weighted against the residual level of the fit without it; the
+    rotation over the window separates it from gravity, the prior holds it where the window does not.
 
     Anchoring at frame 0 instead of chaining consecutive frames is what keeps the scale unbiased: s multiplies the SfM
     displacement, which is noisy; between frames a tenth of a second apart that noise is of the displacement's own
@@ -295,48 +313,66 @@ def _align(R_c0_b: list[np.ndarray], p_c0_c: list[np.ndarray], p_body_cam: np.nd
     scale on hand-held motion), while the displacements from frame 0 grow with time and the noise does not.
 
     Returns (s, g, v (K, 3) from v_0 and the preintegrated velocity changes, |g_free|, standard deviation of s from
-    the fit's residuals)."""
+    the fit's residuals, b_a (3,))."""
     K = len(R_c0_b)
     R0 = R_c0_b[0]
 
-    def build(g_fixed: np.ndarray | None, basis: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def build(g_fixed: np.ndarray | None, basis: np.ndarray | None,
+              bias_weight: float) -> tuple[np.ndarray, np.ndarray]:
         ng = 3 if g_fixed is None else 2
-        A = np.zeros((3 * (K - 1), 3 + ng + 1))
-        r = np.zeros(3 * (K - 1))
+        nb = 3 if bias_weight > 0 else 0
+        i_s = 3 + ng
+        A = np.zeros((3 * (K - 1) + nb, 3 + ng + 1 + nb))
+        r = np.zeros(3 * (K - 1) + nb)
         for j in range(1, K):
             dt = pre0[j - 1].dt_s
             rows = slice(3 * (j - 1), 3 * j)
             A[rows, 0:3] = np.eye(3) * dt
-            A[rows, -1] = -(p_c0_c[j] - p_c0_c[0])
+            A[rows, i_s] = -(p_c0_c[j] - p_c0_c[0])
             r[rows] = -R0 @ pre0[j - 1].dp - R_c0_b[j] @ p_body_cam + R0 @ p_body_cam
             if g_fixed is None:
                 A[rows, 3:6] = 0.5 * dt * dt * np.eye(3)
             else:
                 A[rows, 3:5] = 0.5 * dt * dt * basis
                 r[rows] -= 0.5 * dt * dt * g_fixed
+            if nb:
+                A[rows, i_s + 1:] = R0 @ pre0[j - 1].J_p_ba
+        if nb:  # the prior b_a ~ N(0, sigma²), in the residuals' units
+            A[-3:, i_s + 1:] = np.eye(3) * bias_weight
         return A, r
 
-    Am, bm = build(None, None)
-    x = np.linalg.lstsq(Am, bm, rcond=None)[0]
-    g = x[3:6]
-    g_free_norm = float(np.linalg.norm(g))
-    g = g / max(g_free_norm, 1e-9) * gravity_mps2
-    for _ in range(4):  # refine on the sphere |g| = 9.81
-        basis = _tangent_basis(g)
-        Am, bm = build(g, basis)
+    def solve(bias_weight: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
+        Am, bm = build(None, None, bias_weight)
         x = np.linalg.lstsq(Am, bm, rcond=None)[0]
-        g = g + basis @ x[3:5]
-        g = g / np.linalg.norm(g) * gravity_mps2
-    Am, bm = build(g, _tangent_basis(g))
-    x, *_ = np.linalg.lstsq(Am, bm, rcond=None)
+        g = x[3:6]
+        g_free_norm = float(np.linalg.norm(g))
+        g = g / max(g_free_norm, 1e-9) * gravity_mps2
+        for _ in range(4):  # refine on the sphere |g| = 9.81
+            basis = _tangent_basis(g)
+            Am, bm = build(g, basis, bias_weight)
+            x = np.linalg.lstsq(Am, bm, rcond=None)[0]
+            g = g + basis @ x[3:5]
+            g = g / np.linalg.norm(g) * gravity_mps2
+        Am, bm = build(g, _tangent_basis(g), bias_weight)
+        x, *_ = np.linalg.lstsq(Am, bm, rcond=None)
+        return x, g, g_free_norm, Am, bm
+
+    x, g, g_free_norm, Am, bm = solve(0.0)
+    n_fit = 3 * (K - 1)
+    dof = max(n_fit - Am.shape[1], 1)
+    sigma_fit = float(np.sqrt(np.sum((Am @ x - bm) ** 2) / dof))
+    ba = np.zeros(3)
+    if accel_bias_prior_sigma_mps2 > 0:
+        x, g, g_free_norm, Am, bm = solve(max(sigma_fit, 1e-6) / accel_bias_prior_sigma_mps2)
+        ba = x[6:9]
     v0 = x[0:3]
-    v = np.array([v0] + [v0 + g * pre0[j - 1].dt_s + R0 @ pre0[j - 1].dv for j in range(1, K)])
+    v = np.array([v0] + [v0 + g * pre0[j - 1].dt_s + R0 @ (pre0[j - 1].dv + pre0[j - 1].J_v_ba @ ba)
+                         for j in range(1, K)])
     # Standard deviation of the scale from the fit itself: residual variance times (AᵀA)⁻¹.
-    dof = max(Am.shape[0] - Am.shape[1], 1)
-    sigma2 = float(np.sum((Am @ x - bm) ** 2)) / dof
+    sigma2 = float(np.sum((Am[:n_fit] @ x - bm[:n_fit]) ** 2)) / dof
     cov = np.linalg.pinv(Am.T @ Am)
-    s_std = float(np.sqrt(max(sigma2 * cov[-1, -1], 0.0)))
-    return float(x[-1]), g, v, g_free_norm, s_std
+    s_std = float(np.sqrt(max(sigma2 * cov[5, 5], 0.0)))
+    return float(x[5]), g, v, g_free_norm, s_std, ba
 
 
 def acceleration_excitation(samples: Sequence[ImuSample]) -> float:
@@ -393,7 +429,8 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
             return None, f"implausible gyro bias {np.round(bg, 3)}"
     p_c0_c = [T[:3, 3] for T in T_c0_c]
     pre0 = [_preintegrate(imu, int(t_ns[0]), int(t_ns[j]), bg) for j in range(1, len(t_ns))]
-    s, g_c0, v_c0, g_free, s_std = _align(R_c0_b, p_c0_c, p_bc, pre0, gravity_mps2)
+    s, g_c0, v_c0, g_free, s_std, ba = _align(R_c0_b, p_c0_c, p_bc, pre0, gravity_mps2,
+                                              cfg.accel_bias_prior_sigma_mps2)
     if not np.isfinite(s) or s <= 0:
         return None, f"non-positive scale {s:.3g}"
     if abs(g_free / gravity_mps2 - 1.0) > cfg.max_gravity_norm_error:
@@ -419,4 +456,4 @@ def align_visual_inertial(frames: Sequence[tuple[int, np.ndarray, np.ndarray]], 
         Ts[i, :3, 3] = R_w_c0 @ (p_b[i] - origin)
     v_w = v_c0 @ R_w_c0.T
     pts = {k: R_w_c0 @ (s * p - origin) for k, p in points.items()}
-    return MovingInit(t_ns, Ts, v_w, bg, s, g_c0, pts), "ok"
+    return MovingInit(t_ns, Ts, v_w, bg, ba, s, g_c0, pts), "ok"

@@ -351,7 +351,7 @@ class VioPipeline:
         Ts = self._anchored_window(res.T_world_body)
         R_fix = Ts[0][:3, :3] @ res.T_world_body[0][:3, :3].T  # yaw change of the anchoring
         frames = self._init_frames
-        est.initialise(frames[0][0], Ts[0], R_fix @ res.v_world_mps[0], np.zeros(3), res.gyro_bias_radps,
+        est.initialise(frames[0][0], Ts[0], R_fix @ res.v_world_mps[0], res.accel_bias_mps2, res.gyro_bias_radps,
                        vel_sigma_mps=0.3, rot_sigma_rad=0.02, gyro_bias_sigma_radps=0.005)
         for i, (t_k, ids_k, norm_k) in enumerate(frames[1:], start=1):
             if est.add_keyframe(t_k, ids_k, norm_k, guess=(Ts[i], R_fix @ res.v_world_mps[i])) is None:

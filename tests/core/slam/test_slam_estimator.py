@@ -141,3 +141,22 @@ def test_marginal_covariances_match_gtsam_per_key_marginals_and_batch_has_none()
         vio.estimator.marginal_covariances(k + 1000)  # not in the window
     batch, _ = run_tracks(world, VioConfig(estimator=EstimatorConfig(smoother="batch")))
     assert batch.estimator.marginal_covariances(batch.estimator.last_state.index) is None
+
+
+def test_moving_start_estimates_the_accelerometer_bias_on_slow_motion():
+    """Slow motion near the scene (accelerations of a few tenths of m/s²) with an accelerometer bias of 0.2 m/s²:
+    the alignment estimates the bias with the scale (partly: over 1.2 s some of it stays confounded with gravity),
+    and the window's keyframes go into the smoother at the alignment's poses and velocities. Leaving the bias out
+    put it into the scale and the speed (1.7x the true speed at the first metric pose here, ATE 6 cm)."""
+    world = LandmarkWorld(LandmarkWorldConfig(duration_s=4.0, still_s=0.0, amplitude_m=(0.4, 0.25, 0.1),
+                                              shell_radius_m=(1.0, 2.5), accel_bias_mps2=(0.15, -0.1, 0.1),
+                                              seed=1))
+    vio, outs = run_tracks(world, VioConfig(init_mode="moving"))
+    tracked = [o for o in outs if o.T_world_body is not None]
+    assert tracked and vio.counts["lost_segments"] == 0, vio.report()
+    first = tracked[0]
+    v_true = world.velocity(np.array(first.t_ns * 1e-9))
+    assert np.linalg.norm(first.v_world_mps) == pytest.approx(np.linalg.norm(v_true), rel=0.15)
+    bias_error = np.linalg.norm(first.accel_bias_mps2 - np.array(world.config.accel_bias_mps2))
+    assert bias_error < 0.75 * np.linalg.norm(world.config.accel_bias_mps2), first.accel_bias_mps2  # nearer than 0
+    assert ate(outputs_to_pose_samples(outs), gt_poses(world), "se3").rmse_m < 0.02
