@@ -346,7 +346,9 @@ class VioPipeline:
 
     def _start_from_window(self, res: MovingInit) -> bool:
         """Start the smoother at the window's first keyframe with the aligned state (loose velocity prior, so the
-        smoother re-estimates scale) and replay the window's keyframes through it (the estimator holds the IMU)."""
+        smoother re-estimates scale; the alignment's accelerometer bias) and replay the window's keyframes through it
+        (the estimator holds the IMU), each started at the alignment's pose and velocity: their landmarks are
+        triangulated and gated against poses that agree with the images."""
         est = self.estimator
         Ts = self._anchored_window(res.T_world_body)
         R_fix = Ts[0][:3, :3] @ res.T_world_body[0][:3, :3].T  # yaw change of the anchoring
