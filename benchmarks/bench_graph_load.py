@@ -17,7 +17,6 @@ import json
 import os
 import platform
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -27,16 +26,14 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from cpu_load import busy_processes  # noqa: E402
+
 DEFAULT_BAG = ROOT / "bags" / "euroc_synth_10s.mcap"
 TARGETS = {"idle_points4d_ratio": 0.9, "idle_rollouts_per_token": 1.0, "loaded_points4d_ratio": 0.5,
            "loaded_rollouts_per_token": 1 / 3, "loaded_ate_vs_idle": 1.5, "stop_s": 2.0, "escalations": 0}
 """N = 0: >= 90 % of keyframes give points4d and every token gets a rollout; N = 2: >= 50 %, >= 1 rollout per 3
 tokens, ATE <= 1.5 x the idle figure; every node stops within 2 s; no escalation past SIGINT; never an empty output."""
-
-
-HOG = "import os, sys\nparent = int(sys.argv[1])\nwhile os.getppid() == parent:\n    pass"
-"""A CPU-bound process that ends with the benchmark, also when the benchmark is killed (run it with the
-benchmark's pid as its argument: a parent that exits before the process starts is caught too)."""
 
 
 def image_to_odometry_latency_ms(recording: Path) -> list[float]:
@@ -77,18 +74,12 @@ def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
            "ROS_LOG_DIR": str(work / "ros_log")}
     out = work / f"run_n{n_load}_r{repeat}"
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG, str(os.getpid())], start_new_session=True)
-            for _ in range(n_load)]
     t0 = time.monotonic()
-    try:
+    with busy_processes(n_load):
         code, output, planner = run_beside([sys.executable, "-m", "genie4d_ros.cli", "run", "--bag", str(bag),
                                             "--out", str(out), "--rate", str(rate), "--quiet",
                                             *(("--config", str(config)) if config else ())], env,
                                            work / f"planner_n{n_load}_r{repeat}", timeout_s=900)
-    finally:
-        for h in hogs:
-            h.kill()
-            h.wait()
     wall_s = time.monotonic() - t0
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     topics = summary.get("topics", {})

@@ -26,15 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from cpu_load import busy_processes
+
 TARGETS = {"psnr_db_heldout_mean": 22.0}
 DURATION_S = 30.0
 FIELDS = ("psnr_db", "depth_abs_rel", "seconds_per_keyframe", "keyframe_interval_s", "background_steps_per_keyframe",
           "seconds_per_keyframe_background", "num_gaussians", "keyframes_mapped")
-
-
-HOG = "import os, sys\nparent = int(sys.argv[1])\nwhile os.getppid() == parent:\n    pass"
-"""A CPU-bound process that ends with the benchmark, also when the benchmark is killed (run it with the
-benchmark's pid as its argument: a parent that exits before the process starts is caught too)."""
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -49,16 +47,10 @@ def parse_seeds(text: str) -> list[int]:
 def one_run(seed: int, n_load: int, work: Path) -> dict:
     """One ``genie4d map --node-settings`` run (with ``n_load`` busy processes beside it): its map.json fields."""
     out = work / f"seed{seed}_load{n_load}"
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG, str(os.getpid())], start_new_session=True)
-            for _ in range(n_load)]
-    try:
+    with busy_processes(n_load):
         cmd = [sys.executable, "-m", "genie4d_core.cli", "map", "--source", "euroc", "--seed", str(seed),
                "--duration", str(DURATION_S), "--node-settings", "--out", str(out)]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
-    finally:
-        for h in hogs:
-            h.kill()
-            h.wait()
     if proc.returncode != 0:
         return {"seed": seed, "load_processes": n_load, "error": proc.stderr[-1000:]}
     res = json.loads((out / "map.json").read_text())

@@ -47,7 +47,7 @@ def test_the_load_process_ends_with_its_parent() -> None:
     import sys
     import time
 
-    b = load_benchmark("bench_map_node")
+    b = load_benchmark("cpu_load")
     parent = subprocess.run([sys.executable, "-c", "import os, subprocess, sys; print(subprocess.Popen("
                              f"[sys.executable, '-c', {b.HOG!r}, str(os.getpid())], stdout=subprocess.DEVNULL).pid)"],
                             capture_output=True, text=True, timeout=30)
@@ -63,3 +63,29 @@ def test_the_load_process_ends_with_its_parent() -> None:
         time.sleep(0.05)
     else:
         raise AssertionError(f"the load process {pid} outlived its parent")
+
+
+def test_busy_processes_run_for_the_block_only() -> None:
+    """``cpu_load.busy_processes(n)``: n live child processes inside the block, none left after it."""
+    import os
+
+    b = load_benchmark("cpu_load")
+
+    def children() -> set[int]:
+        out = set()
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    with open(f"/proc/{d}/stat") as f:
+                        fields = f.read().rpartition(")")[2].split()
+                except OSError:
+                    continue
+                if int(fields[1]) == os.getpid() and fields[0] != "Z":
+                    out.add(int(d))
+        return out
+
+    before = children()
+    with b.busy_processes(2):
+        inside = children() - before
+        assert len(inside) == 2
+    assert not (children() & inside)
