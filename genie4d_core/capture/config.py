@@ -56,6 +56,10 @@ class CaptureConfig:
     """largest accepted message payload (a 1180x2556 JPEG is ~0.5-1.5 MB; raw RGB of it is 9 MB)"""
     frame_queue_depth: int = 4
     """frames buffered per session before the oldest is dropped (counted); IMU is never dropped"""
+    lossless_recording: bool = True
+    """a recorded session never drops a frame for load: when its frame queue is full the server stops reading the
+    socket (TCP backpressure, as for IMU), so the live topics lag instead of skipping and the MCAP keeps every
+    frame; False = drop the oldest, as a session without a recording does"""
     imu_queue_samples: int = 8192
     """IMU samples buffered per session; when full the server stops reading the socket (TCP backpressure)"""
     hello_timeout_s: float = 10.0

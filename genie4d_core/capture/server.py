@@ -252,6 +252,7 @@ class CaptureServer:
             session = await asyncio.to_thread(
                 CaptureSession, session_id, hello, self.sink, peer=_peer(ws),
                 frame_queue_depth=self.config.frame_queue_depth, imu_queue_samples=self.config.imu_queue_samples,
+                lossless_frames=self.config.lossless_recording,
                 stamp_mode=self.stamp_mode, imu_frame=self.imu_frame, camera_frame=self.camera_frame,
                 blur=self._blur, recorder=recorder, received_ns=received_ns)
         except Exception as exc:
@@ -296,7 +297,8 @@ class CaptureServer:
 
         soft_errors = 0
         while True:
-            while session.imu_backlogged():  # never drop IMU: stop reading, TCP pushes back on the client
+            # never drop IMU (nor a recorded session's frames): stop reading, TCP pushes back on the client
+            while session.imu_backlogged() or session.frames_backlogged():
                 await asyncio.sleep(0.002)
             try:
                 raw = await asyncio.wait_for(ws.recv(), self.config.idle_timeout_s)

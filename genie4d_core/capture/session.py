@@ -3,8 +3,10 @@
 The event-loop side (:meth:`CaptureSession.accept_frame`, :meth:`accept_imu`) is non-blocking: frames enter a
 queue of ``frame_queue_depth`` whose oldest entry is dropped (counted) when the host falls behind; IMU samples
 enter their own queue and are never dropped for load — when it is full the reader stops reading the socket
-(:meth:`imu_backlogged`), which is TCP backpressure on the client. A delivery thread drains all pending IMU, then
-one frame (decode, optional face blur, sink, recorder), and repeats, so IMU is never held behind images.
+(:meth:`imu_backlogged`), which is TCP backpressure on the client. A recorded session with ``lossless_frames``
+treats frames the same way (:meth:`frames_backlogged`), so its MCAP keeps every frame. A delivery thread drains
+all pending IMU, then one frame (decode, optional face blur, sink, recorder), and repeats,
+so IMU is never held behind images.
 """
 from __future__ import annotations
 
@@ -103,7 +105,8 @@ def decode_frame(frame: Frame) -> tuple[np.ndarray, str]:
 
 class CaptureSession:
     def __init__(self, session_id: str, hello: Hello, sink: CaptureSink, *, peer: str = "",
-                 frame_queue_depth: int = 4, imu_queue_samples: int = 8192, stamp_mode: str = "host",
+                 frame_queue_depth: int = 4, imu_queue_samples: int = 8192, lossless_frames: bool = False,
+                 stamp_mode: str = "host",
                  imu_frame: str = "imu_link", camera_frame: str = "camera_optical_frame",
                  blur: Callable[[np.ndarray], tuple[np.ndarray, int]] | None = None, recorder=None,
                  host_clock_ns: Callable[[], int] = time.time_ns, received_ns: int | None = None):
@@ -118,6 +121,7 @@ class CaptureSession:
         self._frames: deque[tuple[Frame, int]] = deque()
         self._imu: deque[ImuSample] = deque()
         self._depth, self._imu_cap = frame_queue_depth, imu_queue_samples
+        self._lossless_frames = bool(lossless_frames) and recorder is not None
         self._cond = threading.Condition()
         self._closed = False
         self._last_frame_t: int | None = None
@@ -187,7 +191,12 @@ class CaptureSession:
                 self._cond.notify()
 
     def imu_backlogged(self) -> bool:
-        return len(self._imu) >= self._imu_cap
+        """True while the IMU queue is full and the delivery thread can still drain it: stop reading."""
+        return len(self._imu) >= self._imu_cap and self._thread.is_alive()
+
+    def frames_backlogged(self) -> bool:
+        """True while a lossless recorded session's frame queue is full (and being drained): stop reading."""
+        return self._lossless_frames and len(self._frames) >= self._depth and self._thread.is_alive()
 
     def _drop(self, counter: str, detail: str, n: int = 1) -> None:
         self.counters[counter] += n

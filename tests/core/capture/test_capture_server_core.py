@@ -261,3 +261,33 @@ def test_recording_clock_and_first_stamp() -> None:
     a = clk()
     time.sleep(0.05)
     assert a >= t0 and 0.08e9 < clk() - a < 0.3e9
+
+
+def test_a_recorded_session_pushes_back_instead_of_dropping_frames(tmp_path) -> None:
+    """With a recording, a slow host makes the server stop reading (TCP backpressure) rather than drop the
+    oldest frame, so the live sink and the MCAP both get every frame; without lossless recording it drops."""
+    from genie4d_core.io import open_source
+    from genie4d_core.types import ImageFrame
+
+    class SlowSink(CollectingSink):
+        def frame(self, info, frame):
+            time.sleep(0.02)
+            super().frame(info, frame)
+
+    summaries = {}
+    for lossless in (True, False):
+        rec = RecordingConfig(tmp_path / f"rec_{lossless}", RetentionPolicy(None, None))
+        cfg = CaptureConfig(port=0, token=TOKEN, frame_queue_depth=2, recording=rec, lossless_recording=lossless)
+        with CaptureServer(cfg, SlowSink(), stamp_mode="device") as srv:
+            c = client(srv)
+            c.connect()
+            for k in range(60):
+                c.send_imu([_imu(10 * k + 1), _imu(10 * k + 2)])
+                c.send_frame(*mono(10 * k + 3), CAM.width, CAM.height)
+            summaries[lossless] = c.close().summary
+    s = summaries[True]
+    assert s["frames_published"] == 60 and s.get("frames_dropped_backpressure", 0) == 0 and s["imu_published"] == 120, s
+    (mcap,) = sorted((tmp_path / "rec_True").rglob("*.mcap"))
+    with open_source(mcap, require_calibration=False) as src:
+        assert sum(isinstance(x, ImageFrame) for x in src) == 60
+    assert summaries[False]["frames_dropped_backpressure"] > 0, summaries[False]
