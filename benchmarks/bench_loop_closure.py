@@ -32,6 +32,9 @@ MOTIONS = {"V1_02": ("euroc",), "fr2_desk": ("tum-dynamic", "phone"), "circuit":
 """``circuit``: the synthetic 5-minute run of three laps around the street (``--motions circuit --placement raw``;
 not in the default list: about 5 minutes of rendering per run)."""
 DEFAULT_MOTIONS = ("V1_02", "fr2_desk")
+DURATION_S = {"fr2_desk": float("inf")}
+"""Motions replayed longer than in the VIO matrix: fr2_desk's first 60 s never come back within 0.5 m and 20 deg of
+a pose held 10 s before; the whole file (99 s) returns to its start after about 85 s."""
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -67,14 +70,23 @@ def markdown(rows: list[dict], summary: list[dict], meta: dict) -> str:
         lines.append(f"| {s['configuration']} | {s['split']} | {s['runs']} | {f(s['odometry_ate_median_m'], '.4f')} | "
                      f"{f(s['optimised_ate_median_m'], '.4f')} | {f(s['ate_ratio_median'], '.2f')} | {s['loops']} | "
                      f"{s['runs_with_loops']} | {s['false_loops']} | {f(s['loop_ms_per_keyframe_median'], '.0f')} |")
-    lines += ["\n## Per run\n", "| configuration | split | seed | odometry ATE [m] | optimised ATE [m] | loops | "
-              "false loops | lost |", "|---|---|---|---|---|---|---|---|"]
+    lines += ["\n## Per run\n", "| configuration | split | seed | replayed [s] | odometry ATE [m] | "
+              "optimised ATE [m] | loops | false loops | lost |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {matrix.config_key(r)} | {r['split']} | {r['seed']} | "
+        lines.append(f"| {matrix.config_key(r)} | {r['split']} | {r['seed']} | {f(r.get('duration_s'), '.0f')} | "
                      f"{f(r.get('ate_rmse_se3_m_odometry'), '.4f')} | {f(r.get('ate_rmse_se3_m'), '.4f')} | "
                      f"{r.get('loop_closures', '-')} | {r.get('false_loops', '-')} | {r.get('lost_segments', '-')} |"
                      + (f" {r['error']}" if "error" in r else ""))
     return "\n".join(lines) + "\n"
+
+
+def plan(motions: Sequence[str], placements: Sequence[bool], dev: Sequence[int], heldout: Sequence[int],
+         max_duration_s: float | None = None) -> list[matrix.Run]:
+    """The runs: the VIO matrix's for each motion and its presets, with loop closure, at :data:`DURATION_S`."""
+    runs = []
+    for motion in motions:
+        runs += matrix.plan([motion], list(MOTIONS.get(motion, ())), placements, dev, heldout, max_duration_s)
+    return [replace(r, loop_closure=True, duration_s=DURATION_S.get(r.motion)) for r in runs]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -91,11 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"bench_loop_closure: {matrix.TESTDATA} is missing; run `make setup`", file=sys.stderr)
         return 2
     placements = {"both": (False, True), "raw": (False,), "placed": (True,)}[args.placement]
-    runs = []
-    for motion in args.motions.split(","):
-        runs += matrix.plan([motion], list(MOTIONS.get(motion, ())), placements, matrix._seeds(args.dev_seeds),
-                            matrix._seeds(args.heldout_seeds), args.max_duration)
-    runs = [replace(r, loop_closure=True) for r in runs]
+    runs = plan(args.motions.split(","), placements, matrix._seeds(args.dev_seeds), matrix._seeds(args.heldout_seeds),
+                args.max_duration)
     if not runs:
         print(f"bench_loop_closure: nothing to run (motions: {list(MOTIONS)})", file=sys.stderr)
         return 2

@@ -72,6 +72,8 @@ class Run:
     max_duration_s: float | None = None
     loop_closure: bool = False
     """Also close loops (``benchmarks/bench_loop_closure.py``): the row gets the loop-closure figures."""
+    duration_s: float | None = None
+    """Replay this long instead of the motion's matrix length (capped at the file's length)."""
 
 
 
@@ -90,7 +92,7 @@ def one_run(run: Run) -> dict:
     t0 = time.perf_counter()
     path = motion.file if motion in EXTRA_MOTIONS else TESTDATA / motion.file
     traj = named_or_recorded_trajectory(path, run.preset, run.placed)
-    duration = min(motion.duration_s, float(traj.duration_s), run.max_duration_s or np.inf)
+    duration = min(run.duration_s or motion.duration_s, float(traj.duration_s), run.max_duration_s or np.inf)
     inp = synthetic_odometry_inputs(run.preset, run.seed, duration, traj)
     render_s = time.perf_counter() - t0
     try:

@@ -15,6 +15,7 @@ import numpy as np
 
 from genie4d_core.config.nodes import LoopClosureSettings
 from genie4d_core.errors import ConfigError
+from genie4d_core.slam.estimator import WindowEstimate
 from genie4d_core.slam.loop import DEFAULT_VOCABULARY, LoopEvent, Vocabulary
 from genie4d_core.types import CameraModel
 from genie4d_ros.child_process import ChildProcess, requests_until_stop
@@ -51,9 +52,10 @@ def check_place_map(settings: LoopClosureSettings, vocabulary: Vocabulary) -> No
 def _loop_process(camera: CameraModel, settings: LoopClosureSettings, vocabulary: Vocabulary, requests,
                   results) -> None:
     """Child process of :class:`LoopWorker`. Sends ``("ready", report)`` once set up (``("error", message)`` when it
-    cannot start), then per request ``("keyframe", (t_ns, image, T, lm_px, lm_world, track_px, segment))`` a
-    ``("state", (T_map_odom, report, event or None, corrected keyframes or None))`` or ``("error", message)``, and
-    per ``("save", folder)`` a ``("saved", keyframes written)`` or ``("error", message)``; None stops it."""
+    cannot start), then per request ``("keyframe", (t_ns, image, T, lm_px, lm_world, track_px, segment, lm_ids,
+    window))`` a ``("state", (T_map_odom, report, event or None, corrected keyframes or None))`` or
+    ``("error", message)``, and per ``("save", folder)`` a ``("saved", keyframes written)`` or
+    ``("error", message)``; None stops it."""
     import os
 
     from genie4d_core.slam.loop import LoopCloser
@@ -76,8 +78,9 @@ def _loop_process(camera: CameraModel, settings: LoopClosureSettings, vocabulary
             if kind == "save":
                 results.put(("saved", closer.save_map(payload)))
                 continue
-            t_ns, image, T, lm_px, lm_world, track_px, segment = payload
-            event = closer.add_keyframe(t_ns, image, T, lm_px, lm_world, track_px=track_px, segment=segment)
+            t_ns, image, T, lm_px, lm_world, track_px, segment, lm_ids, window = payload
+            event = closer.add_keyframe(t_ns, image, T, lm_px, lm_world, track_px=track_px, segment=segment,
+                                        lm_ids=lm_ids, window=window)
             results.put(("state", (closer.map_from_odom(), closer.report(), event,
                                    closer.corrected_keyframes() if event is not None else None)))
         except Exception as exc:  # a failing keyframe is counted; later keyframes go on
@@ -113,10 +116,13 @@ class LoopWorker:
             return self._T_map_odom.copy()
 
     def put(self, t_ns: int, image: np.ndarray, T_odom_body: np.ndarray, lm_px: np.ndarray, lm_world: np.ndarray,
-            track_px: np.ndarray | None, segment: int = 0) -> None:
-        """Queue a keyframe (``segment``: the VIO's); never blocks."""
+            track_px: np.ndarray | None, segment: int = 0, lm_ids: np.ndarray | None = None,
+            window: WindowEstimate | None = None) -> None:
+        """Queue a keyframe (``segment``: the VIO's; ``lm_ids``, ``window``: as :meth:`LoopCloser.add_keyframe`
+        takes them); never blocks."""
         self.inbox.put((int(t_ns), np.ascontiguousarray(image), np.array(T_odom_body, float), np.array(lm_px),
-                        np.array(lm_world), None if track_px is None else np.array(track_px), int(segment)))
+                        np.array(lm_world), None if track_px is None else np.array(track_px), int(segment),
+                        None if lm_ids is None else np.array(lm_ids, np.int64), window))
 
     def save_map(self, folder: str | Path, timeout_s: float = SAVE_TIMEOUT_S) -> int:
         """Write the place map (:meth:`LoopCloser.save_map`) between two keyframes; returns the keyframes written.

@@ -77,6 +77,10 @@ class LoopClosureConfig:
     unguided_min_inliers: int = setting(30, min=6, max=1_000_000)
     """A match across frames with no known relation (after a lost segment, or against a loaded map), found without
     the VIO pose's guidance and with no drift bound, needs this many PnP inliers."""
+    refine_from_window: bool = setting(True)
+    """Keep each keyframe's landmarks, its pose for loop edges, and the odometry edges as the VIO's smoother leaves
+    them when they leave its window (refined by every later observation), not as they were when the keyframe was
+    new."""
     max_landmarks_per_keyframe: int = setting(400, min=0, max=1_000_000)
     """Landmarks kept per keyframe for later verification (memory per keyframe)."""
 

@@ -118,6 +118,17 @@ class EstimatorConfig:
 
 
 @dataclass(frozen=True)
+class WindowEstimate:
+    """The smoother's current estimates of everything still in its window (world = odom frame): what a keyframe and
+    its landmarks settle to once later observations have refined them."""
+
+    keyframe_t_ns: np.ndarray  # (K,) int64
+    T_world_body: np.ndarray  # (K, 4, 4)
+    landmark_ids: np.ndarray  # (M,) int64, sorted
+    landmarks_world_m: np.ndarray  # (M, 3)
+
+
+@dataclass(frozen=True)
 class KeyframeState:
     """Optimised state of one keyframe."""
 
@@ -578,6 +589,15 @@ class SlidingWindowEstimator:
         mask = np.array([int(t) in self._landmarks for t in ids], bool)
         pts = np.array([self._landmarks[int(t)] for t in ids[mask]]).reshape(-1, 3)
         return mask, pts
+
+    def window_estimate(self) -> WindowEstimate:
+        """The window's keyframe poses and landmarks as the last optimisation left them."""
+        T_cam_body = np.linalg.inv(self.T_body_cam)
+        t = np.array([t for i, t in self._kf if i in self._kf_pose], np.int64)
+        T = np.array([self._kf_pose[i] @ T_cam_body for i, _ in self._kf if i in self._kf_pose]).reshape(-1, 4, 4)
+        ids = np.array(sorted(self._landmarks), np.int64)
+        pts = np.array([self._landmarks[int(i)] for i in ids], float).reshape(-1, 3)
+        return WindowEstimate(t, T, ids, pts)
 
     @property
     def landmarks_world(self) -> np.ndarray:

@@ -217,9 +217,10 @@ def evaluate_odometry(samples: Callable[[], Iterable[ImuSample | ImageFrame]], c
             if out is not None:
                 outs.append(out)
                 if closer is not None and out.is_keyframe and out.T_world_body is not None:
-                    closer.add_keyframe(out.t_ns, s.image, out.T_world_body, *vio.keyframe_landmarks(),
+                    lm_px, lm_world, lm_ids = vio.keyframe_landmarks()
+                    closer.add_keyframe(out.t_ns, s.image, out.T_world_body, lm_px, lm_world,
                                         track_px=vio.last_features.px if vio.last_features is not None else None,
-                                        segment=out.segment)
+                                        segment=out.segment, lm_ids=lm_ids, window=vio.window_estimate())
     # The odometry's own time (loop closure runs beside it, off the odometry path, in the node).
     wall = time.perf_counter() - t0 - (closer.stats.seconds_total if closer is not None else 0.0)
     est = express(outputs_to_pose_samples(outs))

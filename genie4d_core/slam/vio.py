@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from genie4d_core.geometry.so3 import make_T, matrix_to_quat_xyzw, quat_xyzw_to_wxyz, so3_exp
-from genie4d_core.slam.estimator import EstimatorConfig, SlidingWindowEstimator, Status
+from genie4d_core.slam.estimator import EstimatorConfig, SlidingWindowEstimator, Status, WindowEstimate
 from genie4d_core.slam.frontend import FeatureTracker, FrameFeatures, FrontendConfig, KeyframeSelector
 from genie4d_core.slam.imu import StaticInitConfig, is_still, static_initialise
 from genie4d_core.slam.initialization import SFM_FAILED, MovingInit, MovingInitConfig, align_visual_inertial
@@ -282,14 +282,18 @@ class VioPipeline:
                          st.accel_bias_mps2.copy(), st.gyro_bias_radps.copy(), None, n_tracks,
                          st.landmarks_in_window)
 
-    def keyframe_landmarks(self) -> tuple[np.ndarray, np.ndarray]:
+    def keyframe_landmarks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The last image's tracks that are landmarks now: (pixels (M, 2) in that image, positions (M, 3) in the
-        world/odom frame). Call right after ``add_image`` returned a keyframe."""
+        world/odom frame, track ids (M,)). Call right after ``add_image`` returned a keyframe."""
         f = self.last_features
         if f is None or not self.estimator.initialised:
-            return np.zeros((0, 2)), np.zeros((0, 3))
+            return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64)
         mask, pts = self.estimator.landmark_positions(f.ids)
-        return f.px[mask], pts
+        return f.px[mask], pts, np.asarray(f.ids, np.int64)[mask]
+
+    def window_estimate(self) -> WindowEstimate | None:
+        """The smoother's window (keyframe poses, landmarks) after the last keyframe; None before initialisation."""
+        return self.estimator.window_estimate() if self.estimator.initialised else None
 
     # --- initialisation and segments -----------------------------------------------------------------------------
     def _anchored(self, T_world_body: np.ndarray) -> np.ndarray:

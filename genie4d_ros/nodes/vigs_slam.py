@@ -524,8 +524,9 @@ class VigsSlamNode(Node):
                     self.mapping.counts["skipped_few_landmarks"] += 1
             if self.loop is not None:
                 feats = self.vio.last_features
-                self.loop.put(out.t_ns, frame.image, T, *self.vio.keyframe_landmarks(),
-                              track_px=None if feats is None else feats.px, segment=out.segment)
+                lm_px, lm_world, lm_ids = self.vio.keyframe_landmarks()
+                self.loop.put(out.t_ns, frame.image, T, lm_px, lm_world, track_px=None if feats is None else feats.px,
+                              segment=out.segment, lm_ids=lm_ids, window=self.vio.window_estimate())
             self.counts["keyframes"] += 1
 
     def _on_loop(self, event, keyframes: list[tuple[int, np.ndarray]]) -> None:

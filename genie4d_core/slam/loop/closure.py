@@ -36,6 +36,7 @@ import numpy as np
 
 from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.errors import ConfigError
+from genie4d_core.slam.estimator import WindowEstimate
 from genie4d_core.slam.frontend import undistort_points
 from genie4d_core.slam.loop.database import PlaceDatabase
 from genie4d_core.slam.loop.pose_graph import (
@@ -87,6 +88,13 @@ class _Keyframe:
     lm_world: np.ndarray  # (M, 3) landmarks in the odom frame (as the VIO had them)
     segment: int = 0  # the VIO segment (offset past a loaded map's)
     bow: tuple[np.ndarray, np.ndarray] | None = None
+    lm_ids: np.ndarray | None = None  # (M,) the landmarks' VIO track ids (None: not refined)
+    T_refined: np.ndarray | None = None  # the smoother's later estimate of T_odom_body (None: as first given)
+
+    @property
+    def T_measured(self) -> np.ndarray:
+        """The pose the landmarks are consistent with: the smoother's refined one where known."""
+        return self.T_odom_body if self.T_refined is None else self.T_refined
 
 
 @dataclass
@@ -193,7 +201,7 @@ class LoopCloser:
         for kf in self.keyframes:
             if self._frame[kf.segment] != frame0:
                 continue
-            M = self.graph.map_from_odom(kf.key)
+            M = self.graph.corrected[kf.key] @ np.linalg.inv(kf.T_measured)  # the landmarks' own pose's correction
             out.append(SavedKeyframe(kf.t_ns, kf.segment, kf.path_m, self.graph.corrected[kf.key], kf.bow,
                                      kf.lm_desc, kf.lm_world @ M[:3, :3].T + M[:3, 3]))
         write_place_map(folder, out, self.vocabulary,
@@ -205,11 +213,14 @@ class LoopCloser:
 
     # --- input ---------------------------------------------------------------------------------------------------
     def add_keyframe(self, t_ns: int, image: np.ndarray, T_odom_body: np.ndarray, lm_px: np.ndarray,
-                     lm_world: np.ndarray, track_px: np.ndarray | None = None, segment: int = 0) -> LoopEvent | None:
+                     lm_world: np.ndarray, track_px: np.ndarray | None = None, segment: int = 0,
+                     lm_ids: np.ndarray | None = None, window: WindowEstimate | None = None) -> LoopEvent | None:
         """One keyframe: its image (gray or colour, distorted), the VIO pose, and its landmarks: (M, 2) distorted
         pixels in this image and (M, 3) positions in the odom frame; ``track_px`` (K, 2): the front-end's tracked
         corners in this image (query corners beside the dense ones); ``segment``: the VIO's segment (a change means
-        the VIO lost track in between). Returns the loop accepted here, if any."""
+        the VIO lost track in between); ``lm_ids`` (M,): the landmarks' track ids and ``window``: the smoother's
+        window after this keyframe, with which the keyframes still in it are refined (``refine_from_window``).
+        Returns the loop accepted here, if any."""
         t0 = time.perf_counter()
         cfg = self.config
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
@@ -220,8 +231,9 @@ class LoopCloser:
         bow = self.vocabulary.bow(desc)
         angle = self._gravity_angle_deg(T)
         lm_px = np.asarray(lm_px, float).reshape(-1, 2)[:cfg.max_landmarks_per_keyframe]
-        lm_desc, kept = self._describe(gray, lm_px, angle)
+        lm_desc, kept = self._describe(gray, lm_px, angle)  # kept: indices into lm_px
         lm_world_kept = np.asarray(lm_world, float).reshape(-1, 3)[kept]
+        ids_kept = None if lm_ids is None else np.asarray(lm_ids, np.int64).ravel()[kept]
         # Query corners: the same detector as the front-end's (Shi–Tomasi), denser, so the corners an older
         # keyframe's landmarks sit on are found again; with the front-end's own tracks.
         dense = cv2.goodFeaturesToTrack(gray, cfg.query_corners, 0.001, cfg.query_min_distance_px)
@@ -242,7 +254,7 @@ class LoopCloser:
             self._segment_start_key = key
         path = 0.0 if prev is None else prev.path_m + (
             0.0 if key == self._run_start else float(np.linalg.norm(T[:3, 3] - prev.T_odom_body[:3, 3])))
-        kf = _Keyframe(key, int(t_ns), T, path, lm_desc, lm_world_kept, segment, bow)
+        kf = _Keyframe(key, int(t_ns), T, path, lm_desc, lm_world_kept, segment, bow, ids_kept)
         self.graph.add_node(key, T)
         if prev is not None:
             d = float(np.linalg.norm(T[:3, 3] - prev.T_odom_body[:3, 3]))
@@ -251,12 +263,40 @@ class LoopCloser:
                 cfg.odom_yaw_sigma_rad + cfg.odom_yaw_sigma_rad_per_m * d) if same_segment else UNRELATED)
         self.keyframes.append(kf)
         self.stats.keyframes += 1
+        if window is not None and cfg.refine_from_window:
+            self._refine(window, segment)
         event = self._detect(kf, q_px, q_desc, bow)
         self.db.add(key, bow)
         self._prev_bow = bow
         self.causal.append((int(t_ns), self.map_from_odom()))
         self.stats.seconds_total += time.perf_counter() - t0
         return event
+
+    def _refine(self, window: WindowEstimate, segment: int) -> None:
+        """Take the smoother's current estimates for this segment's keyframes still in its window: their poses
+        (the odometry edges between two refined keyframes are re-measured) and their landmarks by track id. What a
+        keyframe holds when it leaves the window is the best estimate the VIO ever had of it."""
+        if not len(window.keyframe_t_ns):
+            return
+        t_oldest = int(window.keyframe_t_ns.min())
+        pose_at = {int(t): T for t, T in zip(window.keyframe_t_ns, window.T_world_body, strict=True)}
+        ids = window.landmark_ids
+        for kf in reversed(self.keyframes[self._run_start:]):
+            if kf.t_ns < t_oldest or kf.segment != segment:
+                break
+            T = pose_at.get(kf.t_ns)
+            if T is not None:
+                kf.T_refined = np.asarray(T, float)
+                prev = self.keyframes[kf.key - 1] if kf.key > self._run_start else None
+                if prev is not None and prev.segment == segment and prev.T_refined is not None:
+                    self.graph.refine_odometry(prev.key, kf.key, prev.T_refined, kf.T_refined)
+                nxt = self.keyframes[kf.key + 1] if kf.key + 1 < len(self.keyframes) else None
+                if nxt is not None and nxt.segment == segment and nxt.T_refined is not None:
+                    self.graph.refine_odometry(kf.key, nxt.key, kf.T_refined, nxt.T_refined)
+            if kf.lm_ids is not None and len(kf.lm_ids) and len(ids):
+                j = np.clip(np.searchsorted(ids, kf.lm_ids), 0, len(ids) - 1)
+                hit = ids[j] == kf.lm_ids
+                kf.lm_world[hit] = window.landmarks_world_m[j[hit]]
 
     # --- detection -----------------------------------------------------------------------------------------------
     def _gravity_angle_deg(self, T_odom_body: np.ndarray) -> float:
@@ -417,7 +457,7 @@ class LoopCloser:
                        abs(np.degrees(corr[3])) > cfg.drift_yaw_deg + cfg.drift_yaw_deg_per_m * path):
             self.stats.reject("drift bound")
             return None
-        T_c_q = np.linalg.inv(c.T_odom_body) @ T_match
+        T_c_q = np.linalg.inv(c.T_measured) @ T_match
         ev = LoopEvent(q.t_ns, q.key, c.key, c.t_ns, T_c_q, len(inl), float(score),
                        float(np.linalg.norm(corr[:3])), float(abs(np.degrees(corr[3]))), sigma_m, sigma_yaw)
         if guided:
@@ -486,7 +526,8 @@ class LoopCloser:
                 # The match's own uncertainty and a floor for the landmarks' (they were estimated by the VIO).
                 s_m = float(np.hypot(cfg.loop_sigma_m, v.event.sigma_m))
                 s_yaw = float(np.hypot(cfg.loop_yaw_sigma_rad, v.event.sigma_yaw_rad))
-                self.graph.add_loop(v.event.match, v.event.query, v.event.T_match_query, EdgeNoise(s_m, s_m, s_yaw))
+                self.graph.add_loop(v.event.match, v.event.query, v.event.T_match_query, EdgeNoise(s_m, s_m, s_yaw),
+                                    self.keyframes[v.event.match].T_measured)
         self.graph.optimise()
         self.events.append(second.event)
         self.stats.accepted += 1

@@ -79,6 +79,7 @@ class PoseGraph4Dof:
         self.T_odom: dict[int, np.ndarray] = {}  # key -> T_odom_body (4, 4) as the VIO gave it
         self.corrected: dict[int, np.ndarray] = {}  # key -> T_map_body after the last optimisation
         self.loops: list[tuple[int, int, np.ndarray]] = []
+        self._odometry: dict[tuple[int, int], tuple[int, EdgeNoise]] = {}  # (a, b) -> (first factor index, noise)
 
     def __len__(self) -> int:
         return len(self.T_odom)
@@ -124,25 +125,47 @@ class PoseGraph4Dof:
         self.values.update(_zkey(key), np.array([p[2]]))
         self.corrected[key] = make_T(rot_z(yaw - yaw_of(self.T_odom[key][:3, :3])) @ self.T_odom[key][:3, :3], p)
 
-    def _between(self, a: int, b: int, rel: np.ndarray, noise: EdgeNoise, robust: bool) -> None:
+    def _between_factors(self, a: int, b: int, rel: np.ndarray, noise: EdgeNoise, robust: bool) -> tuple:
         m2 = gtsam.noiseModel.Diagonal.Sigmas(np.array([noise.xy_m, noise.xy_m, noise.yaw_rad]))
         m1 = gtsam.noiseModel.Isotropic.Sigma(1, noise.z_m)
         if robust:
             m2 = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.loop_huber_k), m2)
             m1 = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.loop_huber_k), m1)
-        self.graph.add(gtsam.BetweenFactorPose2(_pkey(a), _pkey(b), gtsam.Pose2(rel[0], rel[1], rel[3]), m2))
-        self.graph.add(gtsam.BetweenFactorVector(_zkey(a), _zkey(b), np.array([rel[2]]), m1))
+        return (gtsam.BetweenFactorPose2(_pkey(a), _pkey(b), gtsam.Pose2(rel[0], rel[1], rel[3]), m2),
+                gtsam.BetweenFactorVector(_zkey(a), _zkey(b), np.array([rel[2]]), m1))
+
+    def _between(self, a: int, b: int, rel: np.ndarray, noise: EdgeNoise, robust: bool) -> int:
+        """Add the edge's two factors; returns the first one's index."""
+        first = self.graph.size()
+        for f in self._between_factors(a, b, rel, noise, robust):
+            self.graph.add(f)
+        return first
 
     def add_odometry(self, a: int, b: int, noise: EdgeNoise) -> None:
         """An edge from the VIO's relative pose between keyframes a and b (across a lost segment, with
         :data:`UNRELATED` noise: it only keeps the graph connected until a loop relates the two)."""
-        self._between(a, b, relative_4dof(self.T_odom[a], self.T_odom[b]), noise, robust=False)
+        self._odometry[(a, b)] = (self._between(a, b, relative_4dof(self.T_odom[a], self.T_odom[b]), noise,
+                                                robust=False), noise)
 
-    def add_loop(self, a: int, b: int, T_a_b: np.ndarray, noise: EdgeNoise) -> None:
-        """A loop edge: keyframe b's pose in keyframe a's frame (4x4, as a place match measured it)."""
+    def refine_odometry(self, a: int, b: int, T_odom_a: np.ndarray, T_odom_b: np.ndarray) -> bool:
+        """Re-measure the odometry edge a -> b from better estimates of both poses (the smoother's, after later
+        observations), same noise. The nodes' ``T_odom`` (what corrections apply to) stay as the VIO first gave
+        them. Returns False when there is no such edge."""
+        edge = self._odometry.get((a, b))
+        if edge is None:
+            return False
+        first, noise = edge
+        for i, f in enumerate(self._between_factors(a, b, relative_4dof(T_odom_a, T_odom_b), noise, robust=False)):
+            self.graph.replace(first + i, f)
+        return True
+
+    def add_loop(self, a: int, b: int, T_a_b: np.ndarray, noise: EdgeNoise, T_odom_a: np.ndarray | None = None
+                 ) -> None:
+        """A loop edge: keyframe b's pose in keyframe a's frame (4x4, as a place match measured it); ``T_odom_a``:
+        the pose of a that the match was measured against (default: a's node pose)."""
         # p_b - p_a in a's yaw frame is R_z(yaw_a)^T R_a t_ab = R_tilt_a t_ab (a's roll and pitch from the VIO).
         T_a_b = np.asarray(T_a_b, float)
-        Ta = self.T_odom[a]
+        Ta = self.T_odom[a] if T_odom_a is None else np.asarray(T_odom_a, float)
         R_tilt = rot_z(yaw_of(Ta[:3, :3])).T @ Ta[:3, :3]
         d = R_tilt @ T_a_b[:3, 3]
         yaw_b = yaw_of(Ta[:3, :3] @ T_a_b[:3, :3])

@@ -29,3 +29,14 @@ def test_one_short_run_per_split(tmp_path):
     assert {s["split"] for s in out["summary"]} == {"dev", "held-out"} and out["overall"]["false_loops"] == 0
     assert "V1_02/euroc/raw | held-out | 100 |" in (tmp_path / "loop_closure.md").read_text()
     assert b.main(["--motions", "KITTI_00", "--out", str(tmp_path)]) == 2
+
+
+def test_plan_replays_fr2_desk_whole_and_v1_02_as_the_matrix_does():
+    b = _bench()
+    runs = b.plan(["V1_02", "fr2_desk"], (False,), [0], [100])
+    assert all(r.loop_closure for r in runs)
+    assert {(r.motion, r.preset, r.split) for r in runs} == {
+        ("V1_02", "euroc", "dev"), ("V1_02", "euroc", "held-out"), ("fr2_desk", "tum-dynamic", "dev"),
+        ("fr2_desk", "tum-dynamic", "held-out"), ("fr2_desk", "phone", "dev"), ("fr2_desk", "phone", "held-out")}
+    assert {r.duration_s for r in runs if r.motion == "V1_02"} == {None}
+    assert {r.duration_s for r in runs if r.motion == "fr2_desk"} == {float("inf")}

@@ -296,3 +296,58 @@ def test_place_map_round_trip_and_localisation(revisit_keyframes, tmp_path) -> N
                              n_words=16, iterations=2)
     with pytest.raises(ConfigError, match="another place vocabulary"):
         LoopCloser(camera, cfg, other).load_map(tmp_path / "map2")
+
+
+def test_pose_graph_refined_odometry_edge_changes_the_solution_not_the_node_pose() -> None:
+    g = PoseGraph4Dof()
+    T = [make_T(np.eye(3), np.array([float(k), 0.0, 0.0])) for k in range(3)]
+    for k, Tk in enumerate(T):
+        g.add_node(k, Tk)
+        if k:
+            g.add_odometry(k - 1, k, EdgeNoise(0.01, 0.01, 0.001))
+    assert not g.refine_odometry(0, 2, T[0], T[2])  # no such edge
+    assert g.refine_odometry(1, 2, T[1], make_T(np.eye(3), np.array([3.0, 0.0, 0.5])))
+    g.optimise()
+    np.testing.assert_allclose(g.corrected[2][:3, 3], [3.0, 0.0, 0.5], atol=1e-6)
+    np.testing.assert_allclose(g.T_odom[2], T[2])  # corrections still apply to the pose the VIO first gave
+    np.testing.assert_allclose(g.map_from_odom(2)[:3, 3], [1.0, 0.0, 0.5], atol=1e-6)
+
+
+def test_refined_landmarks_make_loops_measure_the_revisit_better(revisit_keyframes) -> None:
+    """Each keyframe's landmarks arrive as young estimates (2 % of their depth off along the ray, as after a few
+    observations) and the smoother's window later holds them exact. With ``refine_from_window`` the closer keeps
+    the refined ones, so its loops measure the true relative pose more precisely than from the young ones."""
+    from genie4d_core.slam.estimator import WindowEstimate
+    from genie4d_core.slam.loop.pose_graph import relative_4dof
+
+    camera, frames = revisit_keyframes
+    rng = np.random.default_rng(5)
+    young, truth_T = [], {}
+    for k, (t, img, T, px, pw) in enumerate(frames):
+        ray = pw - (T @ camera.T_body_cam)[:3, 3]
+        noisy = pw + ray * rng.normal(0.0, 0.02, (len(pw), 1))
+        ids = np.arange(len(pw), dtype=np.int64) + 1000 * k
+        young.append((t, img, T, px, noisy, ids, pw))
+        truth_T[k] = T
+
+    def window_after(k: int) -> WindowEstimate:
+        ks = range(max(0, k - 4), k + 1)
+        ids = np.concatenate([young[j][5] for j in ks])
+        pts = np.concatenate([young[j][6] for j in ks])
+        return WindowEstimate(np.array([young[j][0] for j in ks], np.int64), np.array([young[j][2] for j in ks]),
+                              ids, pts)
+
+    errors = {}
+    for refine in (False, True):
+        closer = LoopCloser(camera, LoopClosureConfig(min_age_s=5.0, refine_from_window=refine))
+        for k, (t, img, T, px, noisy, ids, _) in enumerate(young):
+            closer.add_keyframe(t, img, T, px, noisy, lm_ids=ids, window=window_after(k))
+        if refine:  # the stored landmarks are the window's, by track id
+            kf = closer.keyframes[3]
+            np.testing.assert_allclose(kf.lm_world, young[3][6][np.searchsorted(young[3][5], kf.lm_ids)])
+        assert closer.events, closer.report()
+        errors[refine] = [np.linalg.norm(relative_4dof(np.eye(4), e.T_match_query)[:3]
+                                         - relative_4dof(np.eye(4), np.linalg.inv(truth_T[e.match])
+                                                         @ truth_T[e.query])[:3]) for e in closer.events]
+    # (the fixture's own landmarks carry depth read at the corner's pixel, a few cm off at edges: the floor of both)
+    assert np.median(errors[True]) < 0.85 * np.median(errors[False]), errors
