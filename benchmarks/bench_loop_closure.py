@@ -1,6 +1,6 @@
 """Loop closure along the recorded motions that revisit places (EuRoC V1_02 crosses one room again and again, TUM
 fr2_desk circles one desk), replayed as the VIO matrix replays them (``bench_vio_matrix.py``: same rendering, same
-seeds), with ``genie4d eval vio --loop-closure``'s scoring:
+seeds; fr2_desk over the whole file, :data:`DURATION_S`), with ``genie4d eval vio --loop-closure``'s scoring:
 
     .venv/bin/python benchmarks/bench_loop_closure.py --jobs 2 --out benchmarks/results/loop_closure
 

@@ -85,7 +85,7 @@ class _Keyframe:
     T_odom_body: np.ndarray
     path_m: float  # path length from the first keyframe
     lm_desc: np.ndarray  # (M, 32) descriptors at the landmarks' pixels
-    lm_world: np.ndarray  # (M, 3) landmarks in the odom frame (as the VIO had them)
+    lm_world: np.ndarray  # (M, 3) landmarks in the odom frame (the VIO's; refined while in its window)
     segment: int = 0  # the VIO segment (offset past a loaded map's)
     bow: tuple[np.ndarray, np.ndarray] | None = None
     lm_ids: np.ndarray | None = None  # (M,) the landmarks' VIO track ids (None: not refined)

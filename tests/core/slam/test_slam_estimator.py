@@ -121,6 +121,17 @@ def test_image_pipeline_on_rendered_synthetic_sequence():
     res = ate(est, gt, "se3")
     assert res.rmse_m < 0.1, res.summary()
     assert vio.counts["lost_segments"] == 0
+    # The smoother's window: its keyframes (the newest at the last keyframe's pose) and landmarks by sorted id,
+    # the last keyframe's landmarks among them at the same positions.
+    win = vio.window_estimate()
+    last_kf = [o for o in outs if o.is_keyframe][-1]
+    assert len(win.keyframe_t_ns) >= 2 and win.T_world_body.shape == (len(win.keyframe_t_ns), 4, 4)
+    assert int(win.keyframe_t_ns.max()) == last_kf.t_ns
+    np.testing.assert_allclose(win.T_world_body[np.argmax(win.keyframe_t_ns)], last_kf.T_world_body, atol=1e-9)
+    assert len(win.landmark_ids) > 20 and np.all(np.diff(win.landmark_ids) > 0)
+    px, p_world, ids = vio.keyframe_landmarks()
+    assert len(px) == len(p_world) == len(ids) > 0
+    np.testing.assert_allclose(win.landmarks_world_m[np.searchsorted(win.landmark_ids, ids)], p_world)
 
 
 def test_marginal_covariances_match_gtsam_per_key_marginals_and_batch_has_none():
