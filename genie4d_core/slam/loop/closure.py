@@ -281,22 +281,22 @@ class LoopCloser:
         t_oldest = int(window.keyframe_t_ns.min())
         pose_at = {int(t): T for t, T in zip(window.keyframe_t_ns, window.T_world_body, strict=True)}
         ids = window.landmark_ids
+        refined = []
         for kf in reversed(self.keyframes[self._run_start:]):
             if kf.t_ns < t_oldest or kf.segment != segment:
                 break
             T = pose_at.get(kf.t_ns)
             if T is not None:
                 kf.T_refined = np.asarray(T, float)
-                prev = self.keyframes[kf.key - 1] if kf.key > self._run_start else None
-                if prev is not None and prev.segment == segment and prev.T_refined is not None:
-                    self.graph.refine_odometry(prev.key, kf.key, prev.T_refined, kf.T_refined)
-                nxt = self.keyframes[kf.key + 1] if kf.key + 1 < len(self.keyframes) else None
-                if nxt is not None and nxt.segment == segment and nxt.T_refined is not None:
-                    self.graph.refine_odometry(kf.key, nxt.key, kf.T_refined, nxt.T_refined)
+                refined.append(kf)
             if kf.lm_ids is not None and len(kf.lm_ids) and len(ids):
                 j = np.clip(np.searchsorted(ids, kf.lm_ids), 0, len(ids) - 1)
                 hit = ids[j] == kf.lm_ids
                 kf.lm_world[hit] = window.landmarks_world_m[j[hit]]
+        for kf in refined:  # each refined keyframe's edge from its predecessor, both poses now current
+            prev = self.keyframes[kf.key - 1] if kf.key > self._run_start else None
+            if prev is not None and prev.segment == segment and prev.T_refined is not None:
+                self.graph.refine_odometry(prev.key, kf.key, prev.T_refined, kf.T_refined)
 
     # --- detection -----------------------------------------------------------------------------------------------
     def _gravity_angle_deg(self, T_odom_body: np.ndarray) -> float:
