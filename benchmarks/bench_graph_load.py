@@ -4,7 +4,8 @@ parsed by field names, an ActionToken every second while odometry flows).
 
     .venv/bin/python benchmarks/bench_graph_load.py --loads 0,1,2 --repeats 2 --out benchmarks/results/graph_load
 
-Per run: keyframes -> points4d ratio, rollouts per planner token (and the token -> rollout delay the planner saw),
+Per run: keyframes -> points4d ratio, the Gaussian map's keyframes (queued, mapped, dropped; from the node's
+``/diagnostics``), rollouts per planner token (and the token -> rollout delay the planner saw),
 odometry ATE (SE(3), against the bag's ground truth), image -> odometry latency p50/p99 (receive times of the
 recorder: the image and the odometry with the same stamp), the slowest node's ready and stop times, escalations past
 SIGINT, and the run's exit status (3 = an expected output stayed empty). Writes ``graph_load.json`` (every run, the
@@ -30,10 +31,13 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from cpu_load import busy_processes  # noqa: E402
 
 DEFAULT_BAG = ROOT / "bags" / "euroc_synth_10s.mcap"
-TARGETS = {"idle_points4d_ratio": 0.9, "idle_rollouts_per_token": 1.0, "loaded_points4d_ratio": 0.5,
-           "loaded_rollouts_per_token": 1 / 3, "loaded_ate_vs_idle": 1.5, "stop_s": 2.0, "escalations": 0}
-"""N = 0: >= 90 % of keyframes give points4d and every token gets a rollout; N = 2: >= 50 %, >= 1 rollout per 3
-tokens, ATE <= 1.5 x the idle figure; every node stops within 2 s; no escalation past SIGINT; never an empty output."""
+TARGETS = {"idle_points4d_ratio": 0.9, "idle_rollouts_per_token": 1.0, "idle_map_ratio": 0.8,
+           "loaded_points4d_ratio": 0.5, "loaded_rollouts_per_token": 1 / 3, "loaded_map_ratio": 0.5,
+           "loaded_ate_vs_idle": 1.5, "stop_s": 2.0, "escalations": 0}
+"""N = 0: >= 90 % of keyframes give points4d, every token gets a rollout, >= 80 % of the keyframes queued for the
+Gaussian map are mapped (the dense BA maps one behind: the last waits for the end); N = 2: >= 50 % points4d, >= 1
+rollout per 3 tokens, >= 50 % mapped, ATE <= 1.5 x the idle figure; every node stops within 2 s; no escalation past
+SIGINT; never an empty output."""
 
 
 def image_to_odometry_latency_ms(recording: Path) -> list[float]:
@@ -50,6 +54,27 @@ def image_to_odometry_latency_ms(recording: Path) -> list[float]:
             stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             (images if conn.topic == "/camera/image_raw" else odom)[stamp] = log_ns
     return [(t - images[s]) * 1e-6 for s, t in odom.items() if s in images]
+
+
+def map_counts(recording: Path) -> dict[str, int]:
+    """The ``vigs_slam`` Gaussian map's keyframe counts (``map_keyframes_*`` of its last ``/diagnostics`` entry:
+    queued, mapped, refined, dropped_queue_full, ...) and ``messages``: how many ``genie4d/map`` clouds went out."""
+    from rosbags.highlevel import AnyReader
+
+    from genie4d_core.io.typestore import ros2_typestore
+
+    counts: dict[str, int] = {"messages": 0}
+    with AnyReader([recording], default_typestore=ros2_typestore()) as reader:
+        conns = [c for c in reader.connections if c.topic in ("/diagnostics", "/genie4d/map")]
+        for conn, _, raw in reader.messages(connections=conns):
+            if conn.topic == "/genie4d/map":
+                counts["messages"] += 1
+                continue
+            for status in reader.deserialize(raw, conn.msgtype).status:
+                if status.name == "genie4d/vigs_slam":
+                    counts.update({kv.key.removeprefix("map_keyframes_"): int(kv.value) for kv in status.values
+                                   if kv.key.startswith("map_keyframes_")})
+    return counts
 
 
 def _round(x, digits: int):
@@ -85,6 +110,7 @@ def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain
     topics = summary.get("topics", {})
     count = lambda t: topics.get(t, {}).get("messages", 0)  # noqa: E731
     lat = image_to_odometry_latency_ms(out / "recording.mcap") if (out / "recording.mcap").exists() else []
+    maps = map_counts(out / "recording.mcap") if (out / "recording.mcap").exists() else {}
     health = summary.get("nodes_health", [])
     events = summary.get("launcher_events", [])
     delays = planner.get("token_to_rollout_s", [])
@@ -98,6 +124,9 @@ def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain
         "rollouts_per_token": round(planner.get("rollout", 0) / max(1, planner.get("tokens_sent", 0)), 3),
         "token_to_rollout_s_p50": round(float(np.median(delays)), 3) if delays else None,
         "token_to_rollout_s_max": round(float(np.max(delays)), 3) if delays else None,
+        "map_queued": maps.get("queued", 0), "map_mapped": maps.get("mapped", 0),
+        "map_dropped": maps.get("dropped_queue_full", 0), "map_messages": maps.get("messages", 0),
+        "map_ratio": round(maps.get("mapped", 0) / max(1, maps.get("queued", 0)), 3),
         "latent_actions": count("/genie4d/latent_action"), "odometry": count("/genie4d/odometry"),
         "ate_rmse_se3_m": _round((summary.get("odometry") or {}).get("ate_rmse_se3_m"), 4),
         "image_to_odometry_ms_p50": round(float(np.percentile(lat, 50)), 1) if lat else None,
@@ -109,7 +138,8 @@ def one_run(n_load: int, repeat: int, bag: Path, rate: float, work: Path, domain
         "dropped": {h["node"]: h["dropped"] for h in health},
     }
     print(f"N={n_load} r{repeat}: exit {code}, points4d {row['points4d']}/{row['keyframes']}, rollouts "
-          f"{row['rollouts']}/{row['tokens']}, ATE {row['ate_rmse_se3_m']}, image->odometry p99 "
+          f"{row['rollouts']}/{row['tokens']}, map keyframes {row['map_mapped']}/{row['map_queued']}, ATE "
+          f"{row['ate_rmse_se3_m']}, image->odometry p99 "
           f"{row['image_to_odometry_ms_p99']} ms, stop max {row['stop_s_max']} s, {wall_s:.0f} s", flush=True)
     return row
 
@@ -122,6 +152,7 @@ def summarise(rows: list[dict]) -> dict:
     for n, rs in sorted(by_n.items()):
         ate = [r["ate_rmse_se3_m"] for r in rs if r["ate_rmse_se3_m"] is not None]
         out[n] = {"runs": len(rs), "points4d_ratio_min": min(r["points4d_ratio"] for r in rs),
+                  "map_ratio_min": min(r["map_ratio"] for r in rs),
                   "rollouts_per_token_min": min(r["rollouts_per_token"] for r in rs),
                   "ate_rmse_se3_m_max": max(ate) if ate else None,
                   "ate_rmse_se3_m_median": float(np.median(ate)) if ate else None,
@@ -139,12 +170,14 @@ def check_targets(summary: dict) -> dict:
         idle = summary[0]
         checks["idle_points4d_ratio"] = (idle["points4d_ratio_min"], TARGETS["idle_points4d_ratio"], ">=")
         checks["idle_rollouts_per_token"] = (idle["rollouts_per_token_min"], TARGETS["idle_rollouts_per_token"], ">=")
+        checks["idle_map_ratio"] = (idle["map_ratio_min"], TARGETS["idle_map_ratio"], ">=")
     loaded_n = max(summary)
     if loaded_n > 0:
         loaded = summary[loaded_n]
         checks["loaded_points4d_ratio"] = (loaded["points4d_ratio_min"], TARGETS["loaded_points4d_ratio"], ">=")
         checks["loaded_rollouts_per_token"] = (loaded["rollouts_per_token_min"],
                                                TARGETS["loaded_rollouts_per_token"], ">=")
+        checks["loaded_map_ratio"] = (loaded["map_ratio_min"], TARGETS["loaded_map_ratio"], ">=")
         if 0 in summary and summary[0]["ate_rmse_se3_m_median"] and loaded["ate_rmse_se3_m_max"] is not None:
             checks["loaded_ate_vs_idle"] = (round(loaded["ate_rmse_se3_m_max"] / summary[0]["ate_rmse_se3_m_median"],
                                                   3), TARGETS["loaded_ate_vs_idle"], "<=")
@@ -158,8 +191,9 @@ def check_targets(summary: dict) -> dict:
 def write_outputs(out: Path, doc: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "graph_load.json").write_text(json.dumps(doc, indent=2))
-    cols = ("load_processes", "repeat", "exit_code", "points4d", "keyframes", "points4d_ratio", "rollouts", "tokens",
-            "rollouts_per_token", "token_to_rollout_s_max", "ate_rmse_se3_m", "image_to_odometry_ms_p50",
+    cols = ("load_processes", "repeat", "exit_code", "points4d", "keyframes", "points4d_ratio", "map_mapped",
+            "map_queued", "map_dropped", "rollouts", "tokens", "rollouts_per_token", "token_to_rollout_s_max",
+            "ate_rmse_se3_m", "image_to_odometry_ms_p50",
             "image_to_odometry_ms_p99", "ready_s_max", "stop_s_max", "escalations")
     lines = [f"# genie4d run under CPU load ({doc['machine']})", "",
              f"Command: `{doc['command']}`. N = CPU-bound processes beside the graph, each in its own session.", "",
@@ -178,11 +212,11 @@ def write_outputs(out: Path, doc: dict) -> None:
     except ImportError:
         return
     runs = doc["runs"]
-    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
-    for ax, key, label in zip(axes, ("points4d_ratio", "rollouts_per_token", "ate_rmse_se3_m",
+    fig, axes = plt.subplots(1, 5, figsize=(18, 3.6))
+    for ax, key, label in zip(axes, ("points4d_ratio", "map_ratio", "rollouts_per_token", "ate_rmse_se3_m",
                                      "image_to_odometry_ms_p99"),
-                              ("points4d / keyframes", "rollouts / planner token", "odometry ATE SE(3) [m]",
-                               "image -> odometry p99 [ms]"), strict=True):
+                              ("points4d / keyframes", "map keyframes mapped / queued", "rollouts / planner token",
+                               "odometry ATE SE(3) [m]", "image -> odometry p99 [ms]"), strict=True):
         xs = [r["load_processes"] + 0.08 * r["repeat"] for r in runs]
         ax.scatter(xs, [r[key] if r[key] is not None else np.nan for r in runs])
         ax.set_xlabel("CPU-bound processes beside the graph")

@@ -124,8 +124,11 @@ def test_run_on_the_bundled_sample_tracks_the_ground_truth(ros_env, tmp_path) ->
         assert row["state"] == "ready" and row["ready_after_s"] > 0 and row["messages_in"] > 0, row
         assert row["restarts"] == 0, row
     assert health["semantic4d"]["messages_out"] == summary["points4d"]["points4d_messages"]
-    latency = _bench_graph_load().image_to_odometry_latency_ms(out / "recording.mcap")
+    bench = _bench_graph_load()
+    latency = bench.image_to_odometry_latency_ms(out / "recording.mcap")
     assert len(latency) > 100 and min(latency) >= 0, "each pose is received after its image"
+    maps = bench.map_counts(out / "recording.mcap")  # the Gaussian map went out, its counts are on /diagnostics
+    assert maps["messages"] > 0 and 0 < maps["mapped"] <= maps["queued"], maps
     odo, topics = summary["odometry"], summary["topics"]
     assert topics["/imu/data_raw"]["messages"] == 2001 and topics["/camera/image_raw"]["messages"] == 201
     assert topics["/ground_truth/transform"]["messages"] > 900
