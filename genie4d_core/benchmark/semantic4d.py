@@ -40,7 +40,9 @@ def _table(ctx, key: str, title: str, columns: list[str], fields: list[str], for
             f"{b['query_step']} px")
     return Table(key, title, columns, rows, formats=formats,
                  meta={"machine": ctx.machine, "data": data, "alignment": b["alignment"], "command": ctx.command,
-                       "notes": "APD in percent. " + b["classical"] + ". Checkpoints: "
+                       "notes": "APD in percent. " + b["classical"]
+                                + (f"; classical_slam: {b['classical_slam']}" if "classical_slam" in res["variants"]
+                                   else "") + ". Checkpoints: "
                                 + ", ".join(str(p.name) for p in shipped_checkpoints().values())
                                 + _refiner_note(res)})
 

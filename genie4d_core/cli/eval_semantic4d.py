@@ -5,6 +5,13 @@
     genie4d eval semantic4d --no-refiner                 # without the diffusion refiner (no "full" variant)
     genie4d eval semantic4d --refiner runs/refiner/checkpoint.pt --refiner-steps 1 2 5 10 --png out/refiner.png
     genie4d eval semantic4d --depth-png out/apd_by_depth.png  # static-track APD@0.3 per reference-depth bin
+    genie4d eval semantic4d --seed 1000 ... --seed 1009 --slam-cache build/slam_cache  # scenes, mean +- std
+
+Rows: the model variants, ``classical`` (KLT tracks lifted with ground-truth depth and poses), ``classical_slam``
+(the same tracks lifted with the SLAM's own poses and dense-BA depth: the VIO and the dense BA run on each sequence
+first, cached with ``--slam-cache``) and ``classical_model_depth``. With several seeds it prints APD@0.3 per scene
+and the mean +- standard deviation over the scenes; the JSON keeps ``per_scene`` and ``variants_std`` beside the
+means (``variants``).
 
 It also prints where the static tracks' error is: bias over the clip vs pair-to-pair spread, along vs across the
 viewing ray, and the APD@0.3 with every frame held at the reference pair (0, 0) (equal = no use of parallax).
@@ -35,7 +42,8 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
     if args.checkpoint and args.only_given:
         ckpts = {k: v for k, v in ckpts.items() if any(c.startswith(k + "=") for c in args.checkpoint)}
     seeds = tuple(args.seed) if args.seed else EvalConfig().seeds
-    res = evaluate_semantic4d(ckpts, EvalConfig(preset=args.source, seeds=seeds), with_classical=not args.no_classical,
+    cfg = EvalConfig(preset=args.source, seeds=seeds, slam_cache_dir=args.slam_cache)
+    res = evaluate_semantic4d(ckpts, cfg, with_classical=not args.no_classical,
                               no_refiner=args.no_refiner, refiner=args.refiner,
                               refiner_steps=tuple(args.refiner_steps), device=args.device)
     if args.json:  # first: a figure that can not be written must not lose the evaluation
@@ -44,6 +52,15 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
     print(f"{'variant':<23}" + "".join(f"{c:>17}" for c in cols))
     for name, m in res["variants"].items():
         print(f"{name:<23}" + "".join(f"{m.get(c, float('nan')):>17.3f}" for c in cols))
+    if len(seeds) > 1:
+        print("APD@0.3 % per scene (seed), mean +- std over the scenes")
+        print(f"{'variant':<23}" + "".join(f"{sd:>7}" for sd in seeds) + f"{'mean':>9}{'std':>7}")
+        for name, sc in res["per_scene"].items():
+            print(f"{name:<23}" + "".join(f"{sc[str(sd)]['apd_0.3']:>7.1f}" for sd in seeds)
+                  + f"{res['variants'][name]['apd_0.3']:>9.1f}{res['variants_std'][name]['apd_0.3']:>7.1f}")
+    if "classical_slam" in res["variants"]:
+        print(f"classical_slam: {res['variants']['classical_slam']['coverage']:.0f} % of the points lifted from depth "
+              "measured at their pixel")
     info = res["refiner"]
     if info["used"]:
         print(f"diffusion refiner on {info['base_variant']} ({info['checkpoint']}); backbone "
@@ -100,7 +117,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, action="append", help="held-out seed (repeatable; default 1000 1001)")
     parser.add_argument("--checkpoint", action="append", help="VARIANT=PATH (repeatable); default: shipped ones")
     parser.add_argument("--only-given", action="store_true", help="evaluate only the --checkpoint variants")
-    parser.add_argument("--no-classical", action="store_true", help="skip the KLT baseline")
+    parser.add_argument("--no-classical", action="store_true", help="skip the KLT baselines")
+    parser.add_argument("--slam-cache", metavar="DIR",
+                        help="cache the SLAM geometry (VIO poses, dense-BA depth) of each sequence here")
     parser.add_argument("--json", help="write the result JSON here")
     parser.add_argument("--no-refiner", action="store_true",
                         help="evaluate without the diffusion refiner (no 'full' variant)")

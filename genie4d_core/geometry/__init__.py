@@ -1,6 +1,7 @@
 """Rotations and rigid transforms (numpy). Quaternion order is named in every function: ``xyzw`` or ``wxyz``."""
 from genie4d_core.geometry.so3 import (
     T_inverse,
+    interpolate_T,
     make_T,
     matrix_to_quat_xyzw,
     quat_wxyz_to_xyzw,
@@ -12,6 +13,7 @@ from genie4d_core.geometry.so3 import (
 
 __all__ = [
     "T_inverse",
+    "interpolate_T",
     "make_T",
     "matrix_to_quat_xyzw",
     "quat_wxyz_to_xyzw",

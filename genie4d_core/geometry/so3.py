@@ -60,3 +60,10 @@ def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def T_inverse(T: np.ndarray) -> np.ndarray:
     R, t = T[:3, :3], T[:3, 3]
     return make_T(R.T, -R.T @ t)
+
+
+def interpolate_T(T_a: np.ndarray, T_b: np.ndarray, alpha: float) -> np.ndarray:
+    """The rigid transform ``alpha`` of the way from ``T_a`` (0) to ``T_b`` (1): rotation along the geodesic,
+    translation linearly (each (4, 4))."""
+    R = T_a[:3, :3] @ so3_exp(alpha * so3_log(T_a[:3, :3].T @ T_b[:3, :3]))
+    return make_T(R, (1.0 - alpha) * T_a[:3, 3] + alpha * T_b[:3, 3])

@@ -5,12 +5,20 @@ with the GROUND-TRUTH depth and GROUND-TRUTH poses (an upper-bound-ish classical
 last 3D position) — row ``classical`` — or, row ``classical_model_depth``, the same 2D tracks lifted with the full
 model's reconstruction head (the same depth and camera motion the model's own tracks have: what the tracking head
 adds over 2D tracking).
+
+:func:`klt_tracks_slam`: the same 2D tracks lifted with what the graph's SLAM knows
+(:class:`~genie4d_core.semantic4d.slam_inputs.SlamGeometry`: the VIO's poses and the dense BA's depth, landmark
+depth where nothing denser exists) — row ``classical_slam``, the classical baseline a robot can deploy.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from genie4d_core.semantic4d.data import SequenceFrames
+
+LANDMARK_RADIUS = 0.04
+"""``classical_slam``: a pixel without dense depth takes a landmark's depth within this fraction of the image
+width."""
 
 
 def klt_pixel_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,3 +82,42 @@ def klt_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray, recon: 
         out[t] = X
         last = X
     return out
+
+
+def klt_tracks_slam(frames: SequenceFrames, clip: list[int], uv0: np.ndarray, geometry,
+                    pixel_tracks: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, float]:
+    """((T, N, 3) KLT tracks of the query pixels uv0 (N, 2) in the reference camera frame lifted with the SLAM's
+    geometry (a :class:`~genie4d_core.semantic4d.slam_inputs.SlamGeometry` of the same sequence), coverage): each
+    frame's pixel lifted with the depth the SLAM has there (:meth:`SlamGeometry.depth_into`: dense BA, landmarks
+    within :data:`LANDMARK_RADIUS`, else the nearest known pixel's depth) and moved by the SLAM's poses of that
+    frame and of the reference. A lost track, or one in a frame without a pose in the reference's segment, holds its
+    last 3D position (a reference without any depth: 1 m along the ray). ``coverage``: the fraction of (frame,
+    track) points lifted from depth measured at their pixel (not filled from a neighbour) with the SLAM's poses."""
+    from genie4d_core.geometry import T_inverse
+
+    uvs, oks = pixel_tracks if pixel_tracks is not None else klt_pixel_tracks(frames, clip, uv0)
+    K = frames.K
+    radius = LANDMARK_RADIUS * frames.W
+    ref = geometry.pose_at(int(frames.t_ns[clip[0]]))
+    out = np.zeros((len(clip), len(uv0), 3))
+    lifted = np.zeros((len(clip), len(uv0)), bool)
+    last = None
+    for t, k in enumerate(clip):
+        uv = uvs[t]
+        ui = np.clip(np.round(uv[:, 0]).astype(int), 0, frames.W - 1)
+        vi = np.clip(np.round(uv[:, 1]).astype(int), 0, frames.H - 1)
+        rays = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], 1)
+        pose = geometry.pose_at(int(frames.t_ns[k]))
+        if ref is not None and pose is not None and pose[1] == ref[1]:
+            d = geometry.depth_into(int(frames.t_ns[k]), K, frames.W, frames.H, radius, fill=True)[vi, ui]
+            z = np.abs(d).astype(np.float64)
+            T = T_inverse(ref[0]) @ pose[0]
+            ok = oks[t] & (z > 0)
+        else:
+            d, z, T, ok = np.zeros(len(uv)), np.zeros(len(uv)), np.eye(4), np.zeros(len(uv), bool)
+        X = (rays * z[:, None]) @ T[:3, :3].T + T[:3, 3]
+        if last is None:
+            last = np.where((z > 0)[:, None], X, rays)
+        X = np.where(ok[:, None], X, last)
+        out[t], lifted[t], last = X, ok & (d > 0), X
+    return out, float(lifted.mean()) if lifted.size else 0.0

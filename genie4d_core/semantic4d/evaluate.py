@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from genie4d_core.errors import ConfigError
-from genie4d_core.semantic4d.baselines import klt_pixel_tracks, klt_tracks
+from genie4d_core.semantic4d.baselines import klt_pixel_tracks, klt_tracks, klt_tracks_slam
 from genie4d_core.semantic4d.data import SequenceFrames, clip_frames, collate
 from genie4d_core.semantic4d.metrics import (
     apd_metrics,
@@ -163,6 +163,21 @@ class EvalConfig:
     """(start frame, stride) of each evaluated clip per sequence."""
     query_step: int = 4
     """Query pixels on a grid with this step (valid in the reference frame)."""
+    classical_slam: bool = True
+    """With the classical rows: also ``classical_slam``, the KLT tracks lifted with the SLAM's own poses and depth
+    (:mod:`~genie4d_core.semantic4d.slam_inputs`: the VIO and the dense BA run on each sequence first)."""
+    slam_cache_dir: str | None = None
+    """Where the SLAM geometry of each sequence is cached (None: computed every time)."""
+
+
+def _std(ms: list[dict[str, float]]) -> dict[str, float]:
+    """Sample standard deviation over scenes of every key, ignoring NaN (NaN with fewer than two values)."""
+    out = {}
+    for k in ms[0]:
+        v = np.array([m[k] for m in ms], float)
+        v = v[~np.isnan(v)]
+        out[k] = float(v.std(ddof=1)) if v.size > 1 else float("nan")
+    return out
 
 
 def _merge(ms: list[dict[str, float]]) -> dict[str, float]:
@@ -187,10 +202,13 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
                         refiner: str | Path | None = None, refiner_steps: tuple[int, ...] = REFINER_STEPS,
                         full_base: str = FULL_BASE, device: str = "cpu") -> dict:
     """Evaluate every variant checkpoint (``{"baseline": path, "adapter": path, "adapter_semloss": path}``, any
-    subset) and the classical KLT baseline on the held-out clips. Returns the issue's JSON layout:
-    ``{"variants": {name: M}, "runtime": {...}, "benchmark": {...}, "refiner": {...}}`` with M holding apd_0.1,
-    apd_0.3, apd_0.5, apd_1, apd_mean, epe_m, apd_0.3_dynamic, epe_m_dynamic, chamfer_cm (model variants), averaged
-    over clips. ``device``: where the networks run (``cpu`` / ``cuda`` / ``auto``).
+    subset) and the classical KLT baselines on the held-out clips. Returns
+    ``{"variants": {name: M}, "per_scene": {name: {seed: M}}, "variants_std": {name: S}, "runtime": {...},
+    "benchmark": {...}, "refiner": {...}}`` with M holding apd_0.1, apd_0.3, apd_0.5, apd_1, apd_mean, epe_m,
+    apd_0.3_dynamic, epe_m_dynamic, chamfer_cm (model variants), ``coverage`` (``classical_slam``: the share of
+    points the SLAM could lift), averaged over clips (``variants``: over every clip of every scene; ``per_scene``:
+    over one scene's clips) and S the standard deviation of the per-scene values over the scenes.
+    ``device``: where the networks run (``cpu`` / ``cuda`` / ``auto``).
 
     Diffusion refiner (issue #8): unless ``no_refiner``, the refiner (``refiner`` path, None = the shipped one if it
     fits the ``full_base`` backbone) refines the ``full_base`` variant's backbone outputs (the same forward pass,
@@ -211,8 +229,15 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
         ref, note = resolve_refiner(runners[full_base].model, refiner)
         runners[full_base].refiner = ref
     ks = sorted({check_steps(k) for k in refiner_steps} | ({ref.cfg.sample_steps} if ref is not None else set()))
-    classical = ["classical", *(["classical_model_depth"] if full_base in runners else [])] if with_classical else []
+    classical = (["classical", *(["classical_slam"] if cfg.classical_slam else []),
+                  *(["classical_model_depth"] if full_base in runners else [])] if with_classical else [])
     per: dict[str, list[dict]] = {n: [] for n in [*classical, *runners]}
+    scene_of: dict[str, list[int]] = {}  # the seed of every entry of per[name]
+
+    def add(name: str, m: dict[str, float]) -> None:
+        per[name].append(m)
+        scene_of.setdefault(name, []).append(seed)
+
     lat: dict[str, list[float]] = {n: [] for n in runners}
     curve: dict[int, list[dict]] = {k: [] for k in ks} if ref is not None else {}
     curve_lat: dict[int, list[float]] = {k: [] for k in curve}
@@ -230,6 +255,11 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
 
     for seed in cfg.seeds:
         frames = SequenceFrames(cfg.preset, seed, cfg.duration_s, cfg.resolution_scale)
+        geometry = None
+        if with_classical and cfg.classical_slam:
+            from genie4d_core.semantic4d.slam_inputs import slam_geometry
+
+            geometry = slam_geometry(cfg.preset, seed, cfg.duration_s, cfg.slam_cache_dir)
         for start, stride in cfg.clips:
             clip = clip_frames(frames.n_frames, start, stride, cfg.clip_len)
             gt = ground_truth_clip(frames, clip)
@@ -237,13 +267,15 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
             g = sample_at(gt["track"], uv)
             px = klt_pixel_tracks(frames, clip, uv) if with_classical else None
             if with_classical:
-                per["classical"].append(apd_metrics(klt_tracks(frames, clip, uv, pixel_tracks=px), g,
-                                                    depth_m=g[0, :, 2]))
+                add("classical", apd_metrics(klt_tracks(frames, clip, uv, pixel_tracks=px), g, depth_m=g[0, :, 2]))
+            if geometry is not None:
+                tracks, coverage = klt_tracks_slam(frames, clip, uv, geometry, pixel_tracks=px)
+                add("classical_slam", {**apd_metrics(tracks, g, depth_m=g[0, :, 2]), "coverage": 100.0 * coverage})
             model_recon = None  # the full model's reconstruction head (refined when the refiner is used)
             for name, r in runners.items():
                 outs, busy = r.coarse(frames, clip)
                 pr = to_clip_prediction(outs, busy)
-                per[name].append(metrics(pr, gt, uv, g))
+                add(name, metrics(pr, gt, uv, g))
                 lat[name].append(busy)
                 if name == full_base:
                     model_recon = pr.recon
@@ -257,14 +289,16 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
                     curve[k].append(m)
                     curve_lat[k].append(ref_s)
                     if k == ref.cfg.sample_steps:
-                        per["full"].append(m)
+                        add("full", m)
                         lat["full"].append(busy + ref_s)
                         model_recon = pr.recon
             if with_classical and model_recon is not None:
-                per["classical_model_depth"].append(
-                    apd_metrics(klt_tracks(frames, clip, uv, recon=model_recon, pixel_tracks=px), g,
-                                depth_m=g[0, :, 2]))
+                add("classical_model_depth", apd_metrics(klt_tracks(frames, clip, uv, recon=model_recon,
+                                                                    pixel_tracks=px), g, depth_m=g[0, :, 2]))
     variants = {n: _merge(ms) for n, ms in per.items() if ms}
+    per_scene = {n: {str(sd): _merge([m for m, s_ in zip(ms, scene_of[n], strict=True) if s_ == sd])
+                     for sd in cfg.seeds} for n, ms in per.items() if ms}
+    variants_std = {n: _std(list(sc.values())) for n, sc in per_scene.items()}
     runtime = {n: {"ms_per_frame": 1000.0 * float(np.mean(v)), "parameters": params[n]} for n, v in lat.items() if v}
     refiner_info: dict = {"used": ref is not None, "note": note}
     if ref is not None:
@@ -292,11 +326,15 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
              "clip_len": cfg.clip_len, "query_step": cfg.query_step, "resolution_scale": cfg.resolution_scale,
              "alignment": "Sim(3) Umeyama over all T*N", "apd_unit": "percent",
              "classical": "KLT (OpenCV pyramidal LK, chained) lifted with ground-truth depth and poses",
+             "classical_slam": "the same KLT tracks lifted with the SLAM's own geometry: the VIO's keyframe poses "
+                               "and the dense BA's depth (the node's mapping profile), landmark depth where nothing "
+                               "denser exists; coverage = percent of points lifted",
              "classical_model_depth": f"the same KLT tracks lifted with the reconstruction head of "
                                       f"{'full' if ref is not None else full_base} (the model's depth and camera "
                                       f"motion)",
              "depth_breakdown": "static query tracks binned by their ground-truth depth in the reference frame"}
-    result = {"variants": variants, "runtime": runtime, "refiner": refiner_info, "benchmark": bench}
+    result = {"variants": variants, "per_scene": per_scene, "variants_std": variants_std, "runtime": runtime,
+              "refiner": refiner_info, "benchmark": bench}
     result["depth_breakdown"] = depth_breakdown(result)
     return result
 
@@ -312,6 +350,7 @@ CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 
 
 VARIANT_ROWS = (("classical", "classical: KLT + ground-truth depth and poses"),
+                ("classical_slam", "classical: KLT + the SLAM's poses and dense-BA depth"),
                 ("classical_model_depth", "classical: KLT + the model's depth (reconstruction head)"),
                 ("baseline", "baseline (St4RTrack-style pairwise, no adapter)"),
                 ("adapter", "+ Semantic Injection Adapter (EfficientNet-Lite0 features)"),

@@ -7,6 +7,7 @@ import pytest
 
 from genie4d_core.geometry import (
     T_inverse,
+    interpolate_T,
     make_T,
     matrix_to_quat_xyzw,
     quat_wxyz_to_xyzw,
@@ -45,3 +46,14 @@ def test_quaternion_order_conversions_and_batches() -> None:
 def test_transforms() -> None:
     T = make_T(so3_exp(np.array([0.1, 0.2, 0.3])), np.array([1.0, -2.0, 0.5]))
     assert np.allclose(T @ T_inverse(T), np.eye(4), atol=1e-12)
+
+
+
+def test_interpolate_T_against_gtsam_geodesic() -> None:
+    Ta = make_T(so3_exp(np.array([0.1, -0.2, 0.3])), np.array([1.0, 0.0, 0.0]))
+    Tb = make_T(so3_exp(np.array([0.5, 0.4, -0.1])), np.array([3.0, 2.0, -1.0]))
+    assert np.allclose(interpolate_T(Ta, Tb, 0.0), Ta) and np.allclose(interpolate_T(Ta, Tb, 1.0), Tb)
+    mid = interpolate_T(Ta, Tb, 0.25)
+    ref = gtsam.Rot3(Ta[:3, :3]).slerp(0.25, gtsam.Rot3(Tb[:3, :3])).matrix()
+    assert np.allclose(mid[:3, :3], ref, atol=1e-9)
+    assert np.allclose(mid[:3, 3], [1.5, 0.5, -0.25])

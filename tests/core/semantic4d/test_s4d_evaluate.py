@@ -156,11 +156,20 @@ def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
 
     ck = {v: train(preset_config("tiny", v, steps=1), tmp_path / v, progress=False).checkpoint
           for v in ("baseline", "adapter_semloss")}
-    cfg = EvalConfig(seeds=(1000,), duration_s=1.0, resolution_scale=0.1, clip_len=4, clips=((0, 2),), query_step=8)
+    cfg = EvalConfig(seeds=(1000, 1001), duration_s=1.0, resolution_scale=0.1, clip_len=4, clips=((0, 2),),
+                     query_step=8)
     res = evaluate_semantic4d(ck, cfg)
-    # absent variants are absent; the KLT tracks lifted with the full model's geometry are there
-    assert set(res["variants"]) == {"classical", "classical_model_depth", "baseline", "adapter_semloss"}
-    assert "classical_model_depth" in res["benchmark"]
+    # absent variants are absent; the KLT tracks lifted with the full model's geometry and with the SLAM's are there
+    assert set(res["variants"]) == {"classical", "classical_slam", "classical_model_depth", "baseline",
+                                    "adapter_semloss"}
+    assert "classical_model_depth" in res["benchmark"] and "classical_slam" in res["benchmark"]
+    # per scene: one clip each here, so the means are the means of the scenes, the spread their sample std
+    assert set(res["per_scene"]) == set(res["variants"]) and list(res["per_scene"]["baseline"]) == ["1000", "1001"]
+    scenes = [res["per_scene"]["classical"][s]["apd_0.3"] for s in ("1000", "1001")]
+    assert res["variants"]["classical"]["apd_0.3"] == pytest.approx(np.mean(scenes))
+    assert res["variants_std"]["classical"]["apd_0.3"] == pytest.approx(np.std(scenes, ddof=1))
+    # 1 s is too short for the VIO to give a pose: the SLAM row lifts nothing itself, and says so
+    assert res["variants"]["classical_slam"]["coverage"] == 0.0
     for m in res["variants"].values():
         for k in ("apd_0.1", "apd_0.3", "apd_0.5", "apd_mean", "epe_m", "apd_0.3_dynamic"):
             assert k in m
@@ -180,8 +189,8 @@ def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
     p = argparse.ArgumentParser()
     register(p)
     a = p.parse_args(["--seed", "1000", "--checkpoint", f"baseline={ck['baseline']}", "--json", "x.json",
-                      "--depth-png", "d.png"])
-    assert a.seed == [1000] and a.func and a.depth_png == "d.png"
+                      "--depth-png", "d.png", "--slam-cache", "cache"])
+    assert a.seed == [1000] and a.func and a.depth_png == "d.png" and a.slam_cache == "cache"
     s = measure_scaling(lengths=(2, 4), global_lengths=(2,), hw=(48, 64))
     assert set(s["pairwise_ms_per_frame"]) == {"2", "4"} and "2" in s["global_ms_per_frame"]
 
@@ -221,13 +230,15 @@ def test_eval_semantic4d_command_end_to_end(tmp_path, capsys):
 
     p = argparse.ArgumentParser()
     register(p)
-    a = p.parse_args(["--seed", "1000", "--only-given", "--no-classical", "--no-refiner",
+    a = p.parse_args(["--seed", "1000", "--seed", "1001", "--only-given", "--no-classical", "--no-refiner",
                       "--checkpoint", f"baseline={shipped_checkpoints()['baseline']}",
                       "--json", str(tmp_path / "r.json"), "--depth-png", str(tmp_path / "d.png")])
     assert a.func(a) == 0
     out = capsys.readouterr().out
     assert "static tracks by reference depth" in out and "bias" in out and "held" in out
+    assert "APD@0.3 % per scene" in out  # two scenes: a row per variant with both and their mean +- std
     res = json.loads((tmp_path / "r.json").read_text())
+    assert set(res["per_scene"]["baseline"]) == {"1000", "1001"} and res["variants_std"]["baseline"]["apd_0.3"] >= 0
     m = res["variants"]["baseline"]
     assert set(res["variants"]) == {"baseline"}
     assert 0.0 < m["static_bias_m"] <= m["static_error_m"] and m["static_spread_m"] > 0.0
@@ -241,4 +252,5 @@ def test_eval_semantic4d_command_end_to_end(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"--depth-png .* can not write the figure"):
         a.func(a)
     again = json.loads((tmp_path / "r.json").read_text())["variants"]["baseline"]
-    assert again["apd_0.3"] == m["apd_0.3"] and again["static_bias_m"] == m["static_bias_m"]
+    first = res["per_scene"]["baseline"]["1000"]  # the same scene as before
+    assert again["apd_0.3"] == first["apd_0.3"] and again["static_bias_m"] == first["static_bias_m"]
