@@ -58,6 +58,11 @@ def cmd_eval_semantic4d(args: argparse.Namespace) -> int:
         for name, sc in res["per_scene"].items():
             print(f"{name:<23}" + "".join(f"{sc[str(sd)]['apd_0.3']:>7.1f}" for sd in seeds)
                   + f"{res['variants'][name]['apd_0.3']:>9.1f}{res['variants_std'][name]['apd_0.3']:>7.1f}")
+    if res["steps"]:
+        print("module steps paired per scene: with - without, mean +- std (scenes where it helps / scenes)")
+        for name, st in res["steps"].items():
+            print(f"  {name:<28}" + "  ".join(f"{k} {v['mean']:+.2f} +- {v['std']:.2f} ({v['better']}/{v['scenes']})"
+                                           for k, v in st.items()))
     if "classical_slam" in res["variants"]:
         print(f"classical_slam: {res['variants']['classical_slam']['coverage']:.0f} % of the points lifted from depth "
               "measured at their pixel")

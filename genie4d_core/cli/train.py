@@ -71,12 +71,18 @@ def cmd_train_semantic4d(args: argparse.Namespace) -> int:
         over["lr_final_scale"] = args.lr_final_scale
     cfg = preset_config(args.config, args.variant, **over)
     if args.lambda_sem is not None:
-        if args.variant != "adapter_semloss" or args.lambda_sem <= 0:
-            raise ConfigError(f"--lambda-sem {args.lambda_sem}: only for --variant adapter_semloss, and > 0 (the other "
-                              "variants are defined by having no semantic loss)")
+        if args.variant not in ("adapter_semloss", "slam") or args.lambda_sem <= 0:
+            raise ConfigError(f"--lambda-sem {args.lambda_sem}: only for --variant adapter_semloss or slam, and > 0 "
+                              "(the other variants are defined by having no semantic loss)")
         cfg = replace(cfg, loss=replace(cfg.loss, lambda_sem=args.lambda_sem))
     if args.data_seeds is not None:
         cfg = replace(cfg, data=replace(cfg.data, seeds=parse_seeds(args.data_seeds)))
+    if (args.slam_cache or args.slam_geometry) and args.variant != "slam":
+        raise ConfigError(f"{'--slam-cache' if args.slam_cache else '--slam-geometry'}: only for --variant slam")
+    if args.slam_cache:
+        cfg = replace(cfg, data=replace(cfg.data, slam_cache_dir=args.slam_cache))
+    if args.slam_geometry:
+        cfg = replace(cfg, model=replace(cfg.model, slam_geometry=True))
     if args.lambda_track_plain is not None:
         if not args.lambda_track_plain >= 0:  # also NaN
             raise ConfigError(f"--lambda-track-plain {args.lambda_track_plain}: must be >= 0")
@@ -171,8 +177,15 @@ def register(parser: argparse.ArgumentParser) -> None:
                        description="train the pairwise semantic-4D model on synthetic tum-dynamic sequences")
     p.add_argument("--config", choices=("tiny", "default", "large"), default="default",  # train.PRESETS
                    help="model/data size preset (large: the one-GPU recipe of docs/training.md)")
-    p.add_argument("--variant", choices=("baseline", "adapter", "adapter_semloss"), default="adapter_semloss",
-                   help="ablation variant: no adapter / + adapter / + adapter and semantic loss")
+    p.add_argument("--variant", choices=("baseline", "adapter", "adapter_semloss", "slam"), default="adapter_semloss",
+                   help="ablation variant: no adapter / + adapter / + adapter and semantic loss / + the SLAM's depth "
+                        "priors and relative poses as inputs (the VIO and the dense BA run on each training sequence "
+                        "first)")
+    p.add_argument("--slam-cache", metavar="DIR",
+                   help="--variant slam: cache the SLAM inputs of each training sequence here")
+    p.add_argument("--slam-geometry", action="store_true",
+                   help="--variant slam: also blend the SLAM's own 3D points into both heads through a learned "
+                        "per-pixel gate (ModelConfig.slam_geometry)")
     p.add_argument("--steps", type=int, help="optimiser steps (default: the config's)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 5e-5)")
     p.add_argument("--lr-schedule", choices=SCHEDULES,

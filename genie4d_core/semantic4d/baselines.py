@@ -15,10 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from genie4d_core.semantic4d.data import SequenceFrames
-
-LANDMARK_RADIUS = 0.04
-"""``classical_slam``: a pixel without dense depth takes a landmark's depth within this fraction of the image
-width."""
+from genie4d_core.semantic4d.slam_inputs import LANDMARK_RADIUS
 
 
 def klt_pixel_tracks(frames: SequenceFrames, clip: list[int], uv0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -45,16 +45,25 @@ class DataConfig:
     """Pixels deeper than this (and sky, depth 0) are invalid."""
     multiple: int = 8
     """Crop images to a multiple of this (the model's patch size)."""
+    slam_prior: bool = False
+    """Give every pair the SLAM's depth priors and relative pose (``prior_i``, ``prior_j``, ``pose_j_i``): the VIO
+    and the dense BA run on each sequence first (:mod:`~genie4d_core.semantic4d.slam_inputs`), as the graph makes
+    them, not from the ground truth."""
+    slam_cache_dir: str | None = None
+    """Where those SLAM inputs are cached per sequence (None: computed at every start)."""
 
 
 class SequenceFrames:
     """One synthetic sequence with cached per-frame renders and the dense ground truth of any frame pair."""
 
     def __init__(self, preset: str, seed: int, duration_s: float, resolution_scale: float = 0.25,
-                 max_depth_m: float = 20.0, multiple: int = 8) -> None:
+                 max_depth_m: float = 20.0, multiple: int = 8, geometry=None) -> None:
         from genie4d_core.synth import generate
 
         self.seed = int(seed)
+        self.geometry = geometry
+        """The SLAM's :class:`~genie4d_core.semantic4d.slam_inputs.SlamGeometry` of this sequence, or None; with it
+        :meth:`pair` adds the SLAM inputs."""
         self.seq = generate(preset, seed, duration_s, resolution_scale=resolution_scale, distort=False)
         cam = self.seq.camera
         self.H = cam.height - cam.height % multiple
@@ -66,6 +75,7 @@ class SequenceFrames:
         self.t_ns = self.seq.frame_times_ns()
         self.n_frames = len(self.t_ns)
         self._cache: dict[int, dict] = {}
+        self._priors: dict[int, np.ndarray] = {}
         scene = self.seq.scene
         self._n_static = len(scene.static)
         self._offsets = scene.object_quad_offsets()
@@ -133,11 +143,45 @@ class SequenceFrames:
         def t(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
 
-        return {"img_i": torch.from_numpy(fi["image"]), "img_j": torch.from_numpy(fj["image"]),
-                "X_track": t(X_track.transpose(2, 0, 1)), "X_recon": t(X_recon.transpose(2, 0, 1)),
-                "valid_i": torch.from_numpy(self.valid(i)), "valid_j": torch.from_numpy(self.valid(j)),
-                "dynamic_i": torch.from_numpy(fi["instances"] > 0), "K": t(self.K),
-                "T_j_i": t(T_inverse(T_i_j)), "i": torch.tensor(i), "j": torch.tensor(j)}
+        out = {"img_i": torch.from_numpy(fi["image"]), "img_j": torch.from_numpy(fj["image"]),
+               "X_track": t(X_track.transpose(2, 0, 1)), "X_recon": t(X_recon.transpose(2, 0, 1)),
+               "valid_i": torch.from_numpy(self.valid(i)), "valid_j": torch.from_numpy(self.valid(j)),
+               "dynamic_i": torch.from_numpy(fi["instances"] > 0), "K": t(self.K),
+               "T_j_i": t(T_inverse(T_i_j)), "i": torch.tensor(i), "j": torch.tensor(j)}
+        if self.geometry is not None:
+            out.update({k: torch.from_numpy(v) for k, v in self.slam_inputs(i, j).items()})
+        return out
+
+    def slam_inputs(self, i: int, j: int) -> dict[str, np.ndarray]:
+        """The SLAM's inputs of the pair (reference i, target j): ``prior_i``, ``prior_j`` (2, H, W) float32 (inverse
+        depth where measured, its mask: :meth:`SlamGeometry.prior`), ``pose_j_i`` (13,) float32: the first three
+        rows of the SLAM's T_j_i (camera i -> camera j [m]), row-major, and 1 (0 and zeros when it has no such
+        pose); ``geo_track`` and ``geo_recon`` (4, H, W): frame i's measured points in camera i, and frame j's moved
+        into camera i with that pose (x y z [m], then the 0/1 mask; all 0 without a pose)."""
+        g = self.geometry
+        if g is None:
+            raise ConfigError(f"sequence seed {self.seed} has no SLAM geometry")
+        T = g.relative_pose(int(self.t_ns[i]), int(self.t_ns[j]))
+        pose = np.zeros(13, np.float32) if T is None else np.r_[T[:3].ravel(), 1.0].astype(np.float32)
+        for k in (i, j):
+            if k not in self._priors:
+                self._priors[k] = g.prior(int(self.t_ns[k]), self.K, self.W, self.H)
+        pi, pj = self._priors[i], self._priors[j]
+        geo_recon = np.zeros((4, self.H, self.W), np.float32)
+        if T is not None:  # frame j's measured points moved into camera i
+            P = self._lift(pj)
+            T_i_j = T_inverse(T)
+            geo_recon[:3] = np.einsum("ab,bhw->ahw", T_i_j[:3, :3], P) + T_i_j[:3, 3, None, None]
+            geo_recon[3] = pj[1]
+        return {"prior_i": pi, "prior_j": pj, "pose_j_i": pose,
+                "geo_track": np.concatenate([self._lift(pi), pi[1:2]]).astype(np.float32), "geo_recon": geo_recon}
+
+    def _lift(self, prior: np.ndarray) -> np.ndarray:
+        """(3, H, W) camera-frame points of a (2, H, W) prior's measured pixels [m] (0 elsewhere)."""
+        z = np.zeros(prior.shape[1:])
+        known = prior[1] > 0.5
+        z[known] = 1.0 / prior[0][known]
+        return (self._rays * z[..., None]).transpose(2, 0, 1)
 
 
 def collate(pairs: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -154,13 +198,22 @@ def clip_frames(n_frames: int, start: int, stride: int, clip_len: int) -> list[i
     return [start + k * stride for k in range(clip_len)]
 
 
+def _geometry(cfg: DataConfig, seed: int):
+    """The SLAM geometry of a training sequence when ``cfg.slam_prior`` (else None)."""
+    if not cfg.slam_prior:
+        return None
+    from genie4d_core.semantic4d.slam_inputs import slam_geometry
+
+    return slam_geometry(cfg.preset, seed, cfg.duration_s, cfg.slam_cache_dir)
+
+
 class PairSampler:
     """Deterministic random (reference, target) pairs from clips of the configured sequences."""
 
     def __init__(self, cfg: DataConfig, seed: int = 0) -> None:
         self.cfg = cfg
         self.sequences = [SequenceFrames(cfg.preset, s, cfg.duration_s, cfg.resolution_scale, cfg.max_depth_m,
-                                         cfg.multiple) for s in cfg.seeds]
+                                         cfg.multiple, _geometry(cfg, s)) for s in cfg.seeds]
         need = (cfg.clip_len - 1) * max(cfg.strides) + 1
         for s in self.sequences:
             if s.n_frames < need:

@@ -80,19 +80,26 @@ class ModelRunner:
 
     @torch.no_grad()
     def coarse(self, frames: SequenceFrames, clip: list[int]) -> tuple[list, float]:
-        """(backbone PairOutputs of every (reference, j) pair of the clip, mean backbone seconds per frame)."""
+        """(backbone PairOutputs of every (reference, j) pair of the clip, mean backbone seconds per frame); a
+        SLAM-conditioned model reads the SLAM's inputs of the sequence (``frames.geometry``)."""
+        from genie4d_core.semantic4d.train import SLAM_KEYS, slam_inputs
+
         ref = clip[0]
         outs = []
         busy = 0.0
+        slam = self.cfg.model.slam_prior
+        if slam and frames.geometry is None:
+            raise ConfigError(f"a SLAM-conditioned model needs the SLAM geometry of sequence seed {frames.seed}")
+        keys = ("img_i", "img_j", *(SLAM_KEYS if slam else ()))
         for j in clip:
             b = collate([frames.pair(ref, j)])
-            b = {k: b[k].to(self.device) for k in ("img_i", "img_j")}
+            b = {k: b[k].to(self.device) for k in keys}
             t0 = time.perf_counter()
             si = sj = None
             if self.feats is not None:
                 si = self.feats.get((frames.seed, ref), b["img_i"][0])[None]
                 sj = self.feats.get((frames.seed, j), b["img_j"][0])[None]
-            outs.append(self.model(b["img_i"], b["img_j"], si, sj))
+            outs.append(self.model(b["img_i"], b["img_j"], si, sj, **slam_inputs(b, self.cfg.model)))
             busy += time.perf_counter() - t0
         return outs, busy / len(clip)
 
@@ -253,13 +260,14 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
         m["chamfer_completion_cm"] = 100.0 * ch["completion_m"]
         return m
 
+    needs_slam = (with_classical and cfg.classical_slam) or any(r.cfg.model.slam_prior for r in runners.values())
     for seed in cfg.seeds:
-        frames = SequenceFrames(cfg.preset, seed, cfg.duration_s, cfg.resolution_scale)
         geometry = None
-        if with_classical and cfg.classical_slam:
+        if needs_slam:
             from genie4d_core.semantic4d.slam_inputs import slam_geometry
 
             geometry = slam_geometry(cfg.preset, seed, cfg.duration_s, cfg.slam_cache_dir)
+        frames = SequenceFrames(cfg.preset, seed, cfg.duration_s, cfg.resolution_scale, geometry=geometry)
         for start, stride in cfg.clips:
             clip = clip_frames(frames.n_frames, start, stride, cfg.clip_len)
             gt = ground_truth_clip(frames, clip)
@@ -268,7 +276,7 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
             px = klt_pixel_tracks(frames, clip, uv) if with_classical else None
             if with_classical:
                 add("classical", apd_metrics(klt_tracks(frames, clip, uv, pixel_tracks=px), g, depth_m=g[0, :, 2]))
-            if geometry is not None:
+            if with_classical and cfg.classical_slam:
                 tracks, coverage = klt_tracks_slam(frames, clip, uv, geometry, pixel_tracks=px)
                 add("classical_slam", {**apd_metrics(tracks, g, depth_m=g[0, :, 2]), "coverage": 100.0 * coverage})
             model_recon = None  # the full model's reconstruction head (refined when the refiner is used)
@@ -299,6 +307,7 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
     per_scene = {n: {str(sd): _merge([m for m, s_ in zip(ms, scene_of[n], strict=True) if s_ == sd])
                      for sd in cfg.seeds} for n, ms in per.items() if ms}
     variants_std = {n: _std(list(sc.values())) for n, sc in per_scene.items()}
+    steps = module_steps(per_scene)
     runtime = {n: {"ms_per_frame": 1000.0 * float(np.mean(v)), "parameters": params[n]} for n, v in lat.items() if v}
     refiner_info: dict = {"used": ref is not None, "note": note}
     if ref is not None:
@@ -333,10 +342,38 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
                                       f"{'full' if ref is not None else full_base} (the model's depth and camera "
                                       f"motion)",
              "depth_breakdown": "static query tracks binned by their ground-truth depth in the reference frame"}
-    result = {"variants": variants, "per_scene": per_scene, "variants_std": variants_std, "runtime": runtime,
-              "refiner": refiner_info, "benchmark": bench}
+    result = {"variants": variants, "per_scene": per_scene, "variants_std": variants_std, "steps": steps,
+              "runtime": runtime, "refiner": refiner_info, "benchmark": bench}
     result["depth_breakdown"] = depth_breakdown(result)
     return result
+
+
+MODULE_STEPS = (("baseline", "adapter"), ("adapter", "adapter_semloss"), ("adapter_semloss", "full"),
+                ("adapter_semloss", "slam"))
+"""(without, with) pairs of the ablation: the adapter, the semantic loss, the refiner, the SLAM conditioning."""
+STEP_METRICS = ("apd_0.1", "apd_0.3", "apd_0.3_dynamic", "chamfer_cm")
+
+
+def module_steps(per_scene: dict[str, dict[str, dict[str, float]]]) -> dict[str, dict]:
+    """Each module's step paired per scene (:data:`MODULE_STEPS` whose two variants were evaluated):
+    ``{"<without>-><with>": {metric: {"per_scene": {seed: with - without}, "mean": m, "std": s, "better": n}}}``,
+    ``better`` the number of scenes where the step helps (lower Chamfer, higher APD); NaN-free scenes only."""
+    out: dict[str, dict] = {}
+    for a, b in MODULE_STEPS:
+        if a not in per_scene or b not in per_scene:
+            continue
+        entry = {}
+        for k in STEP_METRICS:
+            d = {sd: per_scene[b][sd][k] - per_scene[a][sd][k] for sd in per_scene[a]
+                 if k in per_scene[a][sd] and k in per_scene[b][sd]}
+            v = np.array([x for x in d.values() if np.isfinite(x)])
+            if not v.size:
+                continue
+            entry[k] = {"per_scene": d, "mean": float(v.mean()),
+                        "std": float(v.std(ddof=1)) if v.size > 1 else float("nan"),
+                        "better": int(np.sum(v < 0 if k == "chamfer_cm" else v > 0)), "scenes": int(v.size)}
+        out[f"{a}->{b}"] = entry
+    return out
 
 
 def write_json(result: dict, path: str | Path) -> Path:
@@ -355,8 +392,9 @@ VARIANT_ROWS = (("classical", "classical: KLT + ground-truth depth and poses"),
                 ("baseline", "baseline (St4RTrack-style pairwise, no adapter)"),
                 ("adapter", "+ Semantic Injection Adapter (EfficientNet-Lite0 features)"),
                 ("adapter_semloss", "+ semantic-consistency loss"),
-                ("full", "+ Diffusion refine (Full)"))
-CHECKPOINT_VARIANTS = ("baseline", "adapter", "adapter_semloss")
+                ("full", "+ Diffusion refine (Full)"),
+                ("slam", "+ SLAM depth priors and poses as inputs"))
+CHECKPOINT_VARIANTS = ("baseline", "adapter", "adapter_semloss", "slam")
 """Variants with their own backbone checkpoint (``full`` = adapter_semloss + ``checkpoints/refiner.pt``)."""
 
 

@@ -282,6 +282,10 @@ class Semantic4DRunner:
         self.device = resolve_device(self.cfg.device)
         self.checkpoint = str(self.cfg.checkpoint or DEFAULT_CHECKPOINT)
         self.model, self.train_cfg, _ = load_checkpoint(self.checkpoint)
+        if self.model.cfg.slam_prior:
+            raise ConfigError(f"{self.checkpoint}: a SLAM-conditioned model (variant slam); the keyframe runner does "
+                              "not feed it the SLAM's depth priors yet, so it can be evaluated "
+                              "(genie4d eval semantic4d) but not run on keyframes")
         self.patch = self.model.cfg.patch_size
         needs_sem = self.model.cfg.use_adapter
         self.probe = None

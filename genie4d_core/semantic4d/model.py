@@ -53,6 +53,26 @@ class ModelConfig:
     residual to the head's points and confidence logit; its last layer is zero-initialised, so a model starts (or
     is initialised from a checkpoint without it) exactly as the linear head. Motivation: an 8-px patch is as wide
     as a walker at 160 x 120, and the linear unpatchify cannot draw the object's edge inside its patch."""
+    slam_prior: bool = False
+    """Condition on the SLAM (:meth:`PairwiseModel.forward`'s ``prior_i``/``prior_j``/``pose_j_i``): each frame's
+    depth prior (inverse depth where the SLAM measured it, and its mask) patch-embedded and added to the frame's
+    tokens, and the SLAM's relative pose embedded and added to the target frame's tokens before the decoders. Both
+    embeddings start at zero, so a model initialised from one without them starts exactly as that model."""
+    slam_geometry: bool = False
+    """With ``slam_prior``: each head also gets the SLAM's own 3D points (``geo_track``: the reference frame's depth
+    prior lifted in its camera; ``geo_recon``: the target frame's, moved into the reference camera with the SLAM's
+    pose) and blends them in where it trusts them, X = X_net + g (s X_slam - X_net), with a per-pixel gate g (a
+    linear head per token, sigmoid, starting near 0: bias -4) and s matching the SLAM's metric scale to the
+    network's (the ratio of their median norms over the measured pixels, not differentiated). Where the SLAM
+    measured nothing, g = 0."""
+
+
+PRIOR_CHANNELS = 2
+"""Channels of a SLAM depth prior: inverse depth [1/m] where measured, and its 0/1 mask."""
+GATE_BIAS = -4.0
+"""Initial logit of the SLAM-geometry gate (``ModelConfig.slam_geometry``): g = 0.018, the network's own points."""
+POSE_FEATURES = 13
+"""The SLAM's relative pose as features: T_j_i's first three rows (row-major) and 1 (zeros when unknown)."""
 
 
 def sincos_2d(h: int, w: int, dim: int, device: torch.device | None = None) -> torch.Tensor:
@@ -218,15 +238,35 @@ class PairwiseModel(nn.Module):
         self.head_track = PointHead(d, p, cfg.pixel_head_channels)
         self.head_recon = PointHead(d, p, cfg.pixel_head_channels)
         nn.init.normal_(self.frame_embed, std=0.02)
+        self.prior_embed = self.pose_embed = self.gate_track = self.gate_recon = None
+        if cfg.slam_geometry and not cfg.slam_prior:
+            raise ConfigError("model: slam_geometry needs slam_prior")
+        if cfg.slam_geometry:
+            self.gate_track, self.gate_recon = nn.Linear(d, p * p), nn.Linear(d, p * p)
+            for layer in (self.gate_track, self.gate_recon):
+                nn.init.zeros_(layer.weight)
+                nn.init.constant_(layer.bias, GATE_BIAS)
+        if cfg.slam_prior:
+            self.prior_embed = nn.Conv2d(PRIOR_CHANNELS, d, p, stride=p)
+            self.pose_embed = nn.Sequential(nn.Linear(POSE_FEATURES, d), nn.GELU(), nn.Linear(d, d))
+            for layer in (self.prior_embed, self.pose_embed[2]):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
-    def encode_frame(self, image: torch.Tensor) -> tuple[torch.Tensor, int, int]:
-        """image [B, 3, H, W] in 0..1 -> tokens [B, h*w, D], h, w (shared encoder, no frame embedding)."""
+    def encode_frame(self, image: torch.Tensor, prior: torch.Tensor | None = None) -> tuple[torch.Tensor, int, int]:
+        """image [B, 3, H, W] in 0..1 -> tokens [B, h*w, D], h, w (shared encoder, no frame embedding); ``prior``
+        [B, 2, H, W] the frame's SLAM depth prior (a model with ``slam_prior`` only)."""
         _, C, H, W = image.shape
         p = self.cfg.patch_size
         if C != 3 or H % p or W % p:
             raise ConfigError(f"model: images must be [B, 3, H, W] with H, W multiples of {p}, "
                               f"got {tuple(image.shape)}")
         x = self.patch_embed(image * 2.0 - 1.0)
+        if self.prior_embed is not None:
+            if prior is None or tuple(prior.shape[1:]) != (PRIOR_CHANNELS, H, W):
+                raise ConfigError(f"model: this model is conditioned on the SLAM; pass each frame's depth prior "
+                                  f"[B, {PRIOR_CHANNELS}, {H}, {W}]")
+            x = x + self.prior_embed(prior)
         h, w = x.shape[-2:]
         x = x.flatten(2).transpose(1, 2) + sincos_2d(h, w, self.cfg.dim, image.device)
         for blk in self.encoder:
@@ -245,22 +285,55 @@ class PairwiseModel(nn.Module):
         return self.adapter(tokens, sem)
 
     def decode(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int, img_i: torch.Tensor | None = None,
-               img_j: torch.Tensor | None = None) -> PairOutput:
-        """Decoders and heads; img_i / img_j [B,3,H,W] are needed only by a model with a pixel head."""
+               img_j: torch.Tensor | None = None, geo_track: torch.Tensor | None = None,
+               geo_recon: torch.Tensor | None = None) -> PairOutput:
+        """Decoders and heads; img_i / img_j [B,3,H,W] are needed only by a model with a pixel head, geo_track /
+        geo_recon [B,4,H,W] only by one with ``slam_geometry``."""
         xi, xj = ti + self.frame_embed[0], tj + self.frame_embed[1]
         for bi, bj in zip(self.dec_i, self.dec_j, strict=True):
             xi, xj = bi(xi, xj), bj(xj, xi)
-        X_t, c_t = self.head_track(self.norm_i(xi), h, w, img_i)
-        X_r, c_r = self.head_recon(self.norm_j(xj), h, w, img_j)
+        xi, xj = self.norm_i(xi), self.norm_j(xj)
+        X_t, c_t = self.head_track(xi, h, w, img_i)
+        X_r, c_r = self.head_recon(xj, h, w, img_j)
+        if self.gate_track is not None:
+            if geo_track is None or geo_recon is None or geo_track.shape[1] != 4 or geo_recon.shape[1] != 4:
+                raise ConfigError("model: this model blends in the SLAM's points; pass geo_track and geo_recon "
+                                  "[B, 4, H, W]")
+            X_t = self._blend(X_t, geo_track, self.gate_track(xi), h, w)
+            X_r = self._blend(X_r, geo_recon, self.gate_recon(xj), h, w)
         return PairOutput(X_t, c_t, X_r, c_r)
 
+    def _blend(self, X: torch.Tensor, geo: torch.Tensor, gate_tokens: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        """X + g (s X_slam - X) (``ModelConfig.slam_geometry``)."""
+        B, p = X.shape[0], self.cfg.patch_size
+        g = torch.sigmoid(gate_tokens.view(B, h, w, p, p).permute(0, 1, 3, 2, 4).reshape(B, 1, h * p, w * p))
+        known = geo[:, 3:4] > 0.5
+        g = g * known
+        with torch.no_grad():
+            s = torch.ones(B, 1, 1, 1, device=X.device, dtype=X.dtype)
+            for b in range(B):
+                k = known[b, 0]
+                if k.any():
+                    s[b] = X[b].norm(dim=0)[k].median() / geo[b, :3].norm(dim=0)[k].median().clamp_min(1e-6)
+        return X + g * (s * geo[:, :3] - X)
+
     def forward(self, img_i: torch.Tensor, img_j: torch.Tensor, sem_i: torch.Tensor | None = None,
-                sem_j: torch.Tensor | None = None) -> PairOutput:
-        """img_i, img_j: [B, 3, H, W] in 0..1; sem_i, sem_j: [B, C, h', w'] frozen features (adapter only)."""
-        ti, h, w = self.encode_frame(img_i)
-        tj, _, _ = self.encode_frame(img_j)
+                sem_j: torch.Tensor | None = None, prior_i: torch.Tensor | None = None,
+                prior_j: torch.Tensor | None = None, pose_j_i: torch.Tensor | None = None,
+                geo_track: torch.Tensor | None = None, geo_recon: torch.Tensor | None = None) -> PairOutput:
+        """img_i, img_j: [B, 3, H, W] in 0..1; sem_i, sem_j: [B, C, h', w'] frozen features (adapter only);
+        prior_i, prior_j: [B, 2, H, W] SLAM depth priors and pose_j_i [B, 13] the SLAM's relative pose; geo_track,
+        geo_recon [B, 4, H, W] the SLAM's points (x y z [m], measured 0/1) for each head
+        (:meth:`~genie4d_core.semantic4d.data.SequenceFrames.slam_inputs`; SLAM-conditioned models only)."""
+        ti, h, w = self.encode_frame(img_i, prior_i)
+        tj, _, _ = self.encode_frame(img_j, prior_j)
         fi, fj = self.inject(ti, sem_i), self.inject(tj, sem_j)
-        out = self.decode(fi, fj, h, w, img_i, img_j)
+        dec_j = fj
+        if self.pose_embed is not None:
+            if pose_j_i is None or tuple(pose_j_i.shape[1:]) != (POSE_FEATURES,):
+                raise ConfigError(f"model: this model is conditioned on the SLAM; pass pose_j_i [B, {POSE_FEATURES}]")
+            dec_j = fj + self.pose_embed(pose_j_i)[:, None, :]
+        out = self.decode(fi, dec_j, h, w, img_i, img_j, geo_track, geo_recon)
         out.F_fused_i, out.F_fused_j = fi, fj
         return out
 
@@ -274,17 +347,19 @@ class PairwiseModel(nn.Module):
                 total += m.numel() if isinstance(m, nn.Parameter) else sum(p.numel() for p in m.parameters())
             return total
 
-        counts = {"encoder": n(self.patch_embed, self.encoder, self.enc_norm),
+        counts = {"encoder": n(self.patch_embed, self.encoder, self.enc_norm, self.prior_embed, self.pose_embed),
                   "adapter": n(self.adapter),
                   "decoders": n(self.frame_embed, self.dec_i, self.dec_j, self.norm_i, self.norm_j),
-                  "heads": n(self.head_track, self.head_recon)}
+                  "heads": n(self.head_track, self.head_recon, self.gate_track, self.gate_recon)}
         counts["total"] = sum(counts.values())
         return counts
 
 
-ZERO_INIT_MODULES = ("adapter.", "head_track.pixel.", "head_recon.pixel.")
-"""State-dict prefixes of the modules that start as identities (zero-initialised outputs): a source state without
-them loads into a model that has them, and the model then starts exactly as the source."""
+ZERO_INIT_MODULES = ("adapter.", "head_track.pixel.", "head_recon.pixel.", "prior_embed.", "pose_embed.",
+                     "gate_track.", "gate_recon.")
+"""State-dict prefixes of the modules that start as identities (zero-initialised outputs; the SLAM-geometry gates
+nearly so, at :data:`GATE_BIAS`): a source state without them loads into a model that has them, and the model then
+starts as the source (exactly, except for the gates' 1.8 % blend)."""
 
 
 def load_state_with_new_modules(model: PairwiseModel, state: dict, what: str = "source state") -> None:

@@ -29,6 +29,10 @@ from genie4d_core.geometry import T_inverse, interpolate_T
 
 log = logging.getLogger(__name__)
 
+LANDMARK_RADIUS = 0.04
+"""A pixel without dense depth takes a landmark's depth within this fraction of the image width (the
+``classical_slam`` baseline and :meth:`SlamGeometry.prior`)."""
+
 MAPPING_PROFILE = "online"
 """The dense-BA settings used: those of the ``vigs_slam`` node's on-line map (``map.profile``)."""
 
@@ -163,6 +167,24 @@ class SlamGeometry:
         ok = np.isfinite(dist)
         out[vv[ok], uu[ok]] = X[idx[ok], 2]
 
+    def prior(self, t_ns: int, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """(2, height, width) float32 depth prior of a frame, the input of a SLAM-conditioned model: inverse depth
+        [1/m] where the SLAM measured depth at the pixel (dense BA, or a landmark within :data:`LANDMARK_RADIUS` of
+        the width), and a 0/1 mask of those pixels; zeros where nothing is known."""
+        d = self.depth_into(t_ns, K, width, height, LANDMARK_RADIUS * width)
+        known = d > 0
+        inv = np.zeros_like(d)
+        inv[known] = 1.0 / d[known]
+        return np.stack([inv, known.astype(np.float32)])
+
+    def relative_pose(self, t_i_ns: int, t_j_ns: int) -> np.ndarray | None:
+        """(4, 4) T_j_i (camera i -> camera j [m]) from the SLAM's poses, None unless both frames have a pose in one
+        segment."""
+        a, b = self.pose_at(t_i_ns), self.pose_at(t_j_ns)
+        if a is None or b is None or a[1] != b[1]:
+            return None
+        return T_inverse(b[0]) @ a[0]
+
     def save(self, path: str | Path) -> Path:
         """Write the geometry as ``.npz`` (what :meth:`load` reads)."""
         p = Path(path)
@@ -204,23 +226,25 @@ def _splat(out: np.ndarray, X_cam: np.ndarray, K: np.ndarray, r: int) -> None:
             out[vi[ok], ui[ok]] = X[ok, 2]
 
 
-def slam_geometry(preset: str, seed: int, duration_s: float, cache_dir: str | Path | None = None) -> SlamGeometry:
-    """The SLAM geometry of the synthetic ``preset`` / ``seed`` / ``duration_s`` sequence (module docstring); read
-    from / written to ``cache_dir`` (``<preset>_<seed>_<duration>s.npz``) when given; a cache file that can not be
+def slam_geometry(preset: str, seed: int, duration_s: float, cache_dir: str | Path | None = None,
+                  profile: str = MAPPING_PROFILE) -> SlamGeometry:
+    """The SLAM geometry of the synthetic ``preset`` / ``seed`` / ``duration_s`` sequence (module docstring), the
+    dense BA with the settings of the mapping ``profile``; read from / written to ``cache_dir``
+    (``<preset>_<seed>_<duration>s_<profile>.npz``) when given; a cache file that can not be
     read is computed again (logged) and rewritten."""
-    cache = Path(cache_dir) / f"{preset}_{seed}_{duration_s:g}s.npz" if cache_dir is not None else None
+    cache = Path(cache_dir) / f"{preset}_{seed}_{duration_s:g}s_{profile}.npz" if cache_dir is not None else None
     if cache is not None and cache.is_file():
         try:
             return SlamGeometry.load(cache)
         except ConfigError as exc:
             log.warning("%s; computing it again", exc)
-    geo = _compute(preset, seed, duration_s)
+    geo = _compute(preset, seed, duration_s, profile)
     if cache is not None:
         geo.save(cache)
     return geo
 
 
-def _compute(preset: str, seed: int, duration_s: float) -> SlamGeometry:
+def _compute(preset: str, seed: int, duration_s: float, profile: str) -> SlamGeometry:
     from genie4d_core.slam.dense_ba import DenseBA
     from genie4d_core.slam.mapping import profile_config
     from genie4d_core.slam.vio import VioConfig, VioPipeline
@@ -265,7 +289,7 @@ def _compute(preset: str, seed: int, duration_s: float) -> SlamGeometry:
                 landmarks.setdefault((int(out.segment), int(i)), np.asarray(p, float))
     stamps = sorted(poses)
     pinhole, undistort = camera.undistorter()
-    ba_cfg = profile_config(MAPPING_PROFILE).dense_ba
+    ba_cfg = profile_config(profile).dense_ba
     depth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     T_cam = {t: poses[t][0] @ T_body_cam for t in stamps}
     ba, seg, pending, K_depth = None, None, [], None

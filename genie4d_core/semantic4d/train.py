@@ -30,7 +30,8 @@ from genie4d_core.semantic4d.encoders import EncoderConfig, FeatureCache, build_
 from genie4d_core.semantic4d.losses import LossConfig, pair_loss
 from genie4d_core.semantic4d.model import ModelConfig, PairwiseModel, load_state_with_new_modules
 
-VARIANTS = ("baseline", "adapter", "adapter_semloss")
+VARIANTS = ("baseline", "adapter", "adapter_semloss", "slam")
+"""Ablation variants: no adapter / + adapter / + semantic loss / + the SLAM's depth priors and poses as inputs."""
 PRESETS = ("tiny", "default", "large")
 """Size presets: ``tiny`` (tests), ``default`` (the shipped models, one CPU), ``large`` (the one-GPU recipe)."""
 SEM_CHANNELS = {"efficientnet-lite0": {8: 40, 16: 112}}
@@ -105,8 +106,10 @@ def preset_config(name: str = "default", variant: str = "adapter_semloss", **ove
                           ckpt_every=1000)
     else:
         raise ConfigError(f"unknown config {name!r}; expected {', '.join(PRESETS)}")
-    cfg = replace(cfg, model=replace(cfg.model, use_adapter=variant != "baseline"),
-                  loss=replace(cfg.loss, lambda_sem=LAMBDA_SEM if variant == "adapter_semloss" else 0.0))
+    slam = variant == "slam"
+    cfg = replace(cfg, model=replace(cfg.model, use_adapter=variant != "baseline", slam_prior=slam),
+                  loss=replace(cfg.loss, lambda_sem=LAMBDA_SEM if variant in ("adapter_semloss", "slam") else 0.0),
+                  data=replace(cfg.data, slam_prior=slam))
     return replace(cfg, **overrides) if overrides else cfg
 
 
@@ -134,7 +137,23 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+SLAM_KEYS = ("prior_i", "prior_j", "pose_j_i", "geo_track", "geo_recon")
+"""The SLAM's inputs of a pair (:meth:`~genie4d_core.semantic4d.data.SequenceFrames.slam_inputs`)."""
+
+
+def slam_inputs(batch: dict[str, torch.Tensor], model_cfg: ModelConfig) -> dict[str, torch.Tensor]:
+    """The model's SLAM keyword arguments from a batch: those it reads (``prior_*``, ``pose_j_i``; ``geo_*`` with
+    ``slam_geometry``), none for a model without ``slam_prior``."""
+    if not model_cfg.slam_prior:
+        return {}
+    if "prior_i" not in batch:
+        raise ConfigError("a SLAM-conditioned model needs pairs with the SLAM's inputs (DataConfig.slam_prior)")
+    return {k: batch[k] for k in SLAM_KEYS[:3] + (SLAM_KEYS[3:] if model_cfg.slam_geometry else ())}
+
+
 def variant_of(cfg: TrainConfig) -> str:
+    if cfg.model.slam_prior:
+        return "slam"
     if not cfg.model.use_adapter:
         return "baseline"
     return "adapter_semloss" if cfg.loss.lambda_sem > 0 else "adapter"
@@ -291,7 +310,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: str | Path | None = 
             last = k == len(local) - 1
             with contextlib.nullcontext() if last or not ctx.distributed else model.no_sync():
                 with autocast(dev, cfg.bf16):
-                    o = model(batch["img_i"], batch["img_j"], F_i if adapter else None, F_j if adapter else None)
+                    o = model(batch["img_i"], batch["img_j"], F_i if adapter else None, F_j if adapter else None,
+                              **slam_inputs(batch, cfg.model))
                 o.X_track, o.X_recon = o.X_track.float(), o.X_recon.float()
                 o.conf_track, o.conf_recon = o.conf_track.float(), o.conf_recon.float()
                 terms = pair_loss(o, batch, cfg.loss, F_i, F_j)

@@ -168,6 +168,7 @@ def test_evaluate_semantic4d_json_layout_and_command(tmp_path):
     scenes = [res["per_scene"]["classical"][s]["apd_0.3"] for s in ("1000", "1001")]
     assert res["variants"]["classical"]["apd_0.3"] == pytest.approx(np.mean(scenes))
     assert res["variants_std"]["classical"]["apd_0.3"] == pytest.approx(np.std(scenes, ddof=1))
+    assert res["steps"] == {}  # baseline and adapter_semloss only: no module step between two evaluated rows
     # 1 s is too short for the VIO to give a pose: the SLAM row lifts nothing itself, and says so
     assert res["variants"]["classical_slam"]["coverage"] == 0.0
     for m in res["variants"].values():
@@ -254,3 +255,18 @@ def test_eval_semantic4d_command_end_to_end(tmp_path, capsys):
     again = json.loads((tmp_path / "r.json").read_text())["variants"]["baseline"]
     first = res["per_scene"]["baseline"]["1000"]  # the same scene as before
     assert again["apd_0.3"] == first["apd_0.3"] and again["static_bias_m"] == first["static_bias_m"]
+
+
+def test_module_steps_are_paired_per_scene():
+    from genie4d_core.semantic4d.evaluate import module_steps
+
+    per_scene = {"baseline": {"1": {"apd_0.3": 50.0, "chamfer_cm": 10.0}, "2": {"apd_0.3": 70.0, "chamfer_cm": 8.0}},
+                 "adapter": {"1": {"apd_0.3": 51.0, "chamfer_cm": 9.0}, "2": {"apd_0.3": 69.0, "chamfer_cm": 8.5}},
+                 "classical": {"1": {"apd_0.3": 80.0}, "2": {"apd_0.3": 80.0}}}
+    steps = module_steps(per_scene)
+    assert list(steps) == ["baseline->adapter"]  # only pairs whose two variants were evaluated
+    a = steps["baseline->adapter"]["apd_0.3"]
+    assert a["per_scene"] == {"1": 1.0, "2": -1.0} and a["mean"] == 0.0 and a["better"] == 1 and a["scenes"] == 2
+    assert a["std"] == pytest.approx(np.std([1.0, -1.0], ddof=1))
+    c = steps["baseline->adapter"]["chamfer_cm"]
+    assert c["mean"] == pytest.approx(-0.25) and c["better"] == 1  # lower Chamfer is better

@@ -95,3 +95,64 @@ def test_pixel_head_starts_exactly_as_the_linear_head_and_then_learns():
         pix.head_track(torch.rand(1, 24, 32), 4, 6)
     with pytest.raises(ConfigError, match="pixel_head_channels"):
         PairwiseModel(ModelConfig(**{**CFG.__dict__, "pixel_head_channels": -1}))
+
+
+def test_slam_prior_starts_exactly_as_the_model_without_it_and_then_reads_the_prior():
+    from genie4d_core.semantic4d.model import POSE_FEATURES, PRIOR_CHANNELS, load_state_with_new_modules
+
+    torch.manual_seed(0)
+    plain = PairwiseModel(CFG).eval()
+    slam = PairwiseModel(ModelConfig(**{**CFG.__dict__, "slam_prior": True})).eval()
+    load_state_with_new_modules(slam, plain.state_dict())
+    xi, xj = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
+    si, sj = torch.randn(1, 12, 4, 6), torch.randn(1, 12, 4, 6)
+    pi, pj = torch.rand(1, PRIOR_CHANNELS, 32, 48), torch.rand(1, PRIOR_CHANNELS, 32, 48)
+    pose = torch.randn(1, POSE_FEATURES)
+    with torch.no_grad():
+        a, b = plain(xi, xj, si, sj), slam(xi, xj, si, sj, pi, pj, pose)
+    for f in ("X_track", "conf_track", "X_recon", "conf_recon"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    with pytest.raises(ConfigError, match="depth prior"):
+        slam(xi, xj, si, sj)
+    with pytest.raises(ConfigError, match="pose_j_i"):
+        slam(xi, xj, si, sj, pi, pj)
+    # the zero-init embeddings get gradients, and once they move the prior and the pose change the output
+    slam.train()
+    out = slam(xi, xj, si, sj, pi, pj, pose)
+    (out.X_track.square().mean() + out.X_recon.square().mean()).backward()
+    assert slam.prior_embed.weight.grad.abs().sum() > 0 and slam.pose_embed[2].weight.grad.abs().sum() > 0
+    slam.eval()
+    with torch.no_grad():
+        slam.prior_embed.weight.normal_()
+        slam.pose_embed[2].weight.normal_()
+        c = slam(xi, xj, si, sj, pi * 2, pj, pose)
+        d = slam(xi, xj, si, sj, pi, pj, pose * 2)
+        e = slam(xi, xj, si, sj, pi, pj, pose)
+    assert not torch.allclose(c.X_track, e.X_track) and not torch.allclose(d.X_recon, e.X_recon)
+    assert slam.parameter_counts()["encoder"] > plain.parameter_counts()["encoder"]
+
+
+def test_slam_geometry_gate_blends_the_slams_points_only_where_measured():
+    from genie4d_core.semantic4d.model import POSE_FEATURES, PRIOR_CHANNELS
+
+    with pytest.raises(ConfigError, match="slam_geometry needs slam_prior"):
+        PairwiseModel(ModelConfig(**{**CFG.__dict__, "slam_geometry": True}))
+    torch.manual_seed(0)
+    m = PairwiseModel(ModelConfig(**{**CFG.__dict__, "slam_prior": True, "slam_geometry": True})).eval()
+    xi, xj = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
+    si, sj = torch.randn(1, 12, 4, 6), torch.randn(1, 12, 4, 6)
+    pri = torch.rand(1, PRIOR_CHANNELS, 32, 48)
+    pose = torch.randn(1, POSE_FEATURES)
+    geo = torch.cat([torch.randn(1, 3, 32, 48) + torch.tensor([0, 0, 5.0])[None, :, None, None],
+                     torch.ones(1, 1, 32, 48)], 1)
+    unknown = geo.clone()
+    unknown[:, 3] = 0.0
+    with torch.no_grad():
+        net = m(xi, xj, si, sj, pri, pri, pose, unknown, unknown)  # nothing measured: the network's points
+        with pytest.raises(ConfigError, match="geo_track"):
+            m(xi, xj, si, sj, pri, pri, pose)
+        m.gate_track.bias.fill_(30.0)  # a gate that trusts the SLAM fully: its points, at the network's scale
+        full = m(xi, xj, si, sj, pri, pri, pose, geo, unknown)
+    s = net.X_track[0].norm(dim=0).median() / geo[0, :3].norm(dim=0).median()
+    torch.testing.assert_close(full.X_track, s * geo[:, :3])
+    torch.testing.assert_close(full.X_recon, net.X_recon)  # its own gate saw no measured point

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from genie4d_core.cli.train import register
-from genie4d_core.semantic4d.train import load_checkpoint, preset_config, train
+from genie4d_core.semantic4d.train import load_checkpoint, preset_config, train, variant_of
 
 
 def test_tiny_training_reduces_loss_and_checkpoints(tmp_path):
@@ -176,3 +176,31 @@ def test_dataloader_workers_give_the_same_run(tmp_path):
     assert [r["loss"] for r in rows] == [r["loss"] for r in plain]
     with pytest.raises(Exception, match="workers must be >= 0"):
         train(cfg, tmp_path / "x", progress=False, workers=-1)
+
+
+def test_slam_variant_trains_on_the_slams_inputs_and_is_refused_by_the_keyframe_runner(tmp_path):
+    """--variant slam: pairs carry the SLAM's priors and poses (the VIO + dense BA run on the training sequence),
+    the model is conditioned on them, the checkpoint names its variant; the keyframe runner refuses it clearly."""
+    from genie4d_core.config.runners import RunnerConfig
+    from genie4d_core.errors import ConfigError
+    from genie4d_core.semantic4d.data import PairSampler
+    from genie4d_core.semantic4d.infer import Semantic4DRunner
+
+    cfg = preset_config("tiny", "slam", steps=2)
+    assert cfg.model.slam_prior and cfg.data.slam_prior and cfg.model.use_adapter and cfg.loss.lambda_sem > 0
+    p = argparse.ArgumentParser()
+    register(p)
+    a = p.parse_args(["semantic4d", "--config", "tiny", "--steps", "2", "--quiet", "--variant", "slam",
+                      "--slam-cache", str(tmp_path / "cache"), "--out", str(tmp_path / "slam")])
+    assert a.func(a) == 0
+    assert list((tmp_path / "cache").glob("*.npz"))  # the SLAM inputs of the training sequence, cached
+    model, tcfg, _ = load_checkpoint(tmp_path / "slam" / "checkpoint.pt")
+    assert model.cfg.slam_prior and variant_of(tcfg) == "slam"
+    _, pair = PairSampler(tcfg.data).sample()
+    H, W = pair["img_i"].shape[1:]
+    assert pair["prior_i"].shape == (2, H, W) and pair["pose_j_i"].shape == (13,)
+    with pytest.raises(ConfigError, match="SLAM-conditioned"):
+        Semantic4DRunner(RunnerConfig(checkpoint=str(tmp_path / "slam" / "checkpoint.pt")))
+    a = p.parse_args(["semantic4d", "--config", "tiny", "--slam-cache", "x", "--out", str(tmp_path / "no")])
+    with pytest.raises(ConfigError, match="only for --variant slam"):
+        a.func(a)

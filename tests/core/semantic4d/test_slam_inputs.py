@@ -56,6 +56,13 @@ def test_depth_into_moves_the_keyframe_depth_and_fills_holes() -> None:
     d = geo.depth_into(100, K, 80, 60, landmark_radius_px=3.0, fill=True)
     assert d[30, 13] > 0 and d[30, 25] < 0 and np.all(d != 0)
     assert np.all(geo.depth_into(1000, K, 80, 60) == 0.0)  # no pose there: nothing
+    # the model's prior: inverse depth where measured (dense or landmark), a mask; filled pixels are not in it
+    prior = geo.prior(100, K, 80, 60)
+    assert prior.shape == (2, 60, 80) and prior.dtype == np.float32
+    assert prior[0, 30, 60] == pytest.approx(1 / 6.0) and prior[1, 30, 60] == 1.0
+    assert prior[0, 30, 25] == 0.0 and prior[1, 30, 25] == 0.0
+    np.testing.assert_allclose(geo.relative_pose(0, 100), T_inverse(back))  # camera 0 -> camera 1
+    assert geo.relative_pose(0, 1000) is None
 
 
 def test_save_load_round_trip_and_a_bad_cache(tmp_path) -> None:
@@ -68,6 +75,38 @@ def test_save_load_round_trip_and_a_bad_cache(tmp_path) -> None:
         SlamGeometry.load(tmp_path / "bad.npz")
 
 
+class _OneKeyframe(SlamGeometry):
+    FUSED_KEYFRAMES = 1  # each frame's own depth (fusing neighbours moves the movers wrongly)
+
+
+def _ground_truth_geometry(frames: SequenceFrames) -> SlamGeometry:
+    """A SlamGeometry holding the ground truth: every frame a keyframe with its true pose and depth."""
+    return _OneKeyframe(frames.t_ns.astype(np.int64), np.zeros(frames.n_frames, np.int64),
+                        np.array([frames.frame(k)["T_world_cam"] for k in range(frames.n_frames)]),
+                        np.array([frames.frame(k)["depth"] for k in range(frames.n_frames)], np.float32),
+                        np.ones((frames.n_frames, frames.H, frames.W), np.float32), frames.K,
+                        np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 4, 4)),
+                        np.zeros(0, np.int64), first_pose_s=0.0)
+
+
+def test_pairs_carry_the_slams_points_for_each_head() -> None:
+    """With the ground truth as the SLAM's geometry, a pair's geo_track is frame i's true points and geo_recon
+    frame j's moved into camera i: the ground-truth reconstruction target, on the measured pixels."""
+    frames = SequenceFrames("tum-dynamic", 1000, 1.0, resolution_scale=0.25)
+    frames.geometry = _ground_truth_geometry(frames)
+    pair = frames.pair(3, 20)
+    H, W = frames.H, frames.W
+    for k in ("prior_i", "prior_j"):
+        assert pair[k].shape == (2, H, W)
+    assert pair["pose_j_i"].shape == (13,) and pair["pose_j_i"][12] == 1.0
+    np.testing.assert_allclose(pair["pose_j_i"][:12].numpy().reshape(3, 4), pair["T_j_i"][:3].numpy(), atol=1e-5)
+    gt, gr = pair["geo_track"].numpy(), pair["geo_recon"].numpy()
+    mi, mj = gt[3] > 0.5, gr[3] > 0.5
+    assert mi.mean() > 0.5 and mj.mean() > 0.5
+    np.testing.assert_allclose(gt[:3][:, mi], frames.points_cam(3).transpose(2, 0, 1)[:, mi], atol=1e-3)
+    np.testing.assert_allclose(gr[:3][:, mj], pair["X_recon"].numpy()[:, mj], atol=1e-3)
+
+
 def test_klt_lifted_with_ground_truth_geometry_matches_the_ground_truth_row() -> None:
     """The lifting itself: a SlamGeometry holding the ground truth (every frame a keyframe) gives the same tracks as
     the ground-truth KLT row; shifted depth gives worse ones."""
@@ -77,27 +116,17 @@ def test_klt_lifted_with_ground_truth_geometry_matches_the_ground_truth_row() ->
     uv = query_pixels(gt["valid_ref"], 8)
     g = sample_at(gt["track"], uv)
     px = klt_pixel_tracks(frames, clip, uv)
-    K_eval = frames.K
-
-    class OneKeyframe(SlamGeometry):
-        FUSED_KEYFRAMES = 1  # each frame's own depth (fusing neighbours moves the movers wrongly)
-
-    geo = OneKeyframe(frames.t_ns.astype(np.int64), np.zeros(frames.n_frames, np.int64),
-                       np.array([frames.frame(k)["T_world_cam"] for k in range(frames.n_frames)]),
-                       np.array([frames.frame(k)["depth"] for k in range(frames.n_frames)], np.float32),
-                       np.ones((frames.n_frames, frames.H, frames.W), np.float32), K_eval,
-                       np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 4, 4)),
-                       np.zeros(0, np.int64), first_pose_s=0.0)
+    geo = _ground_truth_geometry(frames)
     tracks, coverage = klt_tracks_slam(frames, clip, uv, geo, pixel_tracks=px)
     ref = apd_metrics(klt_tracks(frames, clip, uv, pixel_tracks=px), g)["apd_0.3"]
     assert coverage > 0.8
     assert apd_metrics(tracks, g)["apd_0.3"] == pytest.approx(ref, abs=5.0)
     np.testing.assert_allclose(tracks[0], g[0], atol=0.05)
-    noisy = OneKeyframe(geo.keyframe_t_ns, geo.segment, geo.T_world_cam, geo.depth_m * 1.3, geo.confidence,
+    noisy = _OneKeyframe(geo.keyframe_t_ns, geo.segment, geo.T_world_cam, geo.depth_m * 1.3, geo.confidence,
                          geo.K_depth, geo.landmark_keyframe, geo.landmarks_world_m, geo.frame_t_ns,
                          geo.T_world_cam_frames, geo.frame_segment, 0.0)
     shifted = np.array([T_inverse(geo.T_world_cam[0]) @ T for T in geo.T_world_cam])  # another world frame
-    moved = OneKeyframe(geo.keyframe_t_ns, geo.segment, shifted, geo.depth_m, geo.confidence, geo.K_depth,
+    moved = _OneKeyframe(geo.keyframe_t_ns, geo.segment, shifted, geo.depth_m, geo.confidence, geo.K_depth,
                          geo.landmark_keyframe, geo.landmarks_world_m, geo.frame_t_ns, geo.T_world_cam_frames,
                          geo.frame_segment, 0.0)
     np.testing.assert_allclose(klt_tracks_slam(frames, clip, uv, moved, pixel_tracks=px)[0], tracks, atol=1e-6)
