@@ -28,11 +28,13 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from genie4d_core.config.loop_closure import LoopClosureConfig
 from genie4d_core.errors import ConfigError
@@ -234,18 +236,23 @@ class LoopCloser:
         lm_desc, kept = self._describe(gray, lm_px, angle)  # kept: indices into lm_px
         lm_world_kept = np.asarray(lm_world, float).reshape(-1, 3)[kept]
         ids_kept = None if lm_ids is None else np.asarray(lm_ids, np.int64).ravel()[kept]
-        # Query corners: the same detector as the front-end's (Shi–Tomasi), denser, so the corners an older
-        # keyframe's landmarks sit on are found again; with the front-end's own tracks.
-        dense = cv2.goodFeaturesToTrack(gray, cfg.query_corners, 0.001, cfg.query_min_distance_px)
-        query_px = np.zeros((0, 2)) if dense is None else dense.reshape(-1, 2).astype(float)
-        if track_px is not None and len(track_px):
-            track_px = np.asarray(track_px, float).reshape(-1, 2)
-            if len(query_px):  # a corner on a tracked corner would fail the ratio test against itself
-                d2 = ((query_px[:, None, :] - track_px[None, :, :]) ** 2).sum(-1).min(axis=1)
-                query_px = query_px[d2 > 4.0]
-            query_px = np.concatenate([track_px, query_px])
-        q_desc, kept = self._describe(gray, query_px, angle)
-        q_px = query_px[kept]
+
+        def query_corners() -> tuple[np.ndarray, np.ndarray]:
+            """(pixels (K, 2), descriptors (K, 32)) of the query: the same detector as the front-end's
+            (Shi–Tomasi), denser, so the corners an older keyframe's landmarks sit on are found again, with the
+            front-end's own tracks. Computed only when a candidate passes the place score (most keyframes have
+            none)."""
+            dense = cv2.goodFeaturesToTrack(gray, cfg.query_corners, 0.001, cfg.query_min_distance_px)
+            query_px = np.zeros((0, 2)) if dense is None else dense.reshape(-1, 2).astype(float)
+            tracks = None if track_px is None else np.asarray(track_px, float).reshape(-1, 2)
+            if tracks is not None and len(tracks):
+                if len(query_px):  # a corner on a tracked corner would fail the ratio test against itself
+                    d = cKDTree(tracks).query(query_px)[0]
+                    query_px = query_px[d * d > 4.0]
+                query_px = np.concatenate([tracks, query_px])
+            q_desc, kept = self._describe(gray, query_px, angle)
+            return query_px[kept], q_desc
+
         segment = int(segment) + self._segment_offset
         prev = self.keyframes[-1] if self.keyframes else None
         same_segment = prev is not None and len(self.keyframes) > self._run_start and prev.segment == segment
@@ -265,7 +272,7 @@ class LoopCloser:
         self.stats.keyframes += 1
         if window is not None and cfg.refine_from_window:
             self._refine(window, segment)
-        event = self._detect(kf, q_px, q_desc, bow)
+        event = self._detect(kf, query_corners, bow)
         self.db.add(key, bow)
         self._prev_bow = bow
         self.causal.append((int(t_ns), self.map_from_odom()))
@@ -317,7 +324,8 @@ class LoopCloser:
             return np.zeros((0, 32), np.uint8), np.zeros(0, np.int64)
         return desc, np.array([k.class_id for k in kps], np.int64)
 
-    def _detect(self, kf: _Keyframe, q_px: np.ndarray, desc: np.ndarray, bow) -> LoopEvent | None:
+    def _detect(self, kf: _Keyframe, query_corners: Callable[[], tuple[np.ndarray, np.ndarray]],
+                bow) -> LoopEvent | None:
         cfg = self.config
         # Candidates: this segment's keyframes older than min_age_s, and every keyframe of the earlier segments
         # (and of a loaded map): across a lost segment even the last view before it is a revisit to find.
@@ -327,18 +335,24 @@ class LoopCloser:
             if old.t_ns <= newest_ok:
                 max_key = old.key
                 break
-        if max_key is None or len(desc) < cfg.min_inliers:
+        if max_key is None:
             return None
         self.stats.queries += 1
         ref = bow_score(bow, self._prev_bow) if self._prev_bow is not None else 0.0
         threshold = max(cfg.min_score, cfg.min_score_ratio * ref)
-        norm = undistort_points(self.camera, q_px)
         index = len(self.keyframes) - 1
         self._recent = [v for v in self._recent if index - v.query_index <= cfg.consistency_keyframes]
+        desc = norm = None
         for cand_key, score in self.db.query(bow, max_key=max_key, top=cfg.candidates):
             if score < threshold:
                 self.stats.reject("score")
                 continue
+            if desc is None:  # the first candidate worth verifying: the query's own corners
+                q_px, desc = query_corners()
+                if len(desc) < cfg.min_inliers:
+                    self.stats.reject("few query corners")
+                    return None
+                norm = undistort_points(self.camera, q_px)
             self.stats.candidates += 1
             verified = self._verify(kf, self.keyframes[cand_key], desc, norm, score, index)
             if verified is None:
@@ -400,7 +414,7 @@ class LoopCloser:
                 return None
             pred = pc[front, :2] / pc[front, 2:3]
             lm_idx = np.flatnonzero(front)
-            near = ((pred[:, None, :] - norm[None, :, :]) ** 2).sum(-1) < (cfg.guided_radius_px / self.focal_px) ** 2
+            near = _within(pred, norm, cfg.guided_radius_px / self.focal_px)
             ham = ham[lm_idx]
             ham[~near] = np.inf
             order = np.argsort(ham, axis=1)[:, :2]
@@ -413,7 +427,7 @@ class LoopCloser:
             rows = np.arange(len(lm_idx))
             j1 = np.argmin(ham, axis=1)
             d1 = ham[rows, j1]
-            apart = ((norm[j1][:, None, :] - norm[None, :, :]) ** 2).sum(-1) > (8.0 / self.focal_px) ** 2
+            apart = ~_within(norm[j1], norm, 8.0 / self.focal_px, inclusive=True)
             d2 = np.where(apart, ham, np.inf).min(axis=1)
             order = j1[:, None]
         ok = (d1 <= cfg.max_hamming) & (d1 < cfg.match_ratio * d2)
@@ -601,6 +615,22 @@ class LoopCloser:
                 "loop_closures": s.accepted, "rejected": dict(s.rejected), "frames": self.frames,
                 "joins": len(self.joins), "map_keyframes": self._run_start, "localised": self.localised,
                 "ms_per_keyframe": 1e3 * s.seconds_total / max(s.keyframes, 1)}
+
+
+def _within(a: np.ndarray, b: np.ndarray, radius: float, inclusive: bool = False) -> np.ndarray:
+    """(M, K) bool: point a[m] (M, 2) lies within ``radius`` of b[k] (K, 2): squared distance < radius² (<= with
+    ``inclusive``), found through a k-d tree of b (the pairs near each other are few)."""
+    out = np.zeros((len(a), len(b)), bool)
+    if not len(a) or not len(b):
+        return out
+    hits = cKDTree(b).query_ball_point(a, radius * (1.0 + 1e-9))
+    rows = np.repeat(np.arange(len(a)), [len(h) for h in hits])
+    cols = np.fromiter((j for h in hits for j in h), np.int64, count=len(rows))
+    if len(rows):
+        d2 = ((a[rows] - b[cols]) ** 2).sum(-1)
+        keep = d2 <= radius * radius if inclusive else d2 < radius * radius
+        out[rows[keep], cols[keep]] = True
+    return out
 
 
 def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
