@@ -161,7 +161,7 @@ class EvalConfig:
     seeds: tuple[int, ...] = (1000, 1001)
     """Held-out generator seeds (>= 1000, disjoint from training)."""
     duration_s: float = 5.0
-    """Sequence length [s]."""
+    """Sequence length [s]; longer where the preset's frame rate needs it for the clips (:meth:`sequence_s`)."""
     resolution_scale: float = 0.25
     """Image scale (must match the checkpoints' training resolution)."""
     clip_len: int = 24
@@ -175,6 +175,14 @@ class EvalConfig:
     (:mod:`~genie4d_core.semantic4d.slam_inputs`: the VIO and the dense BA run on each sequence first)."""
     slam_cache_dir: str | None = None
     """Where the SLAM geometry of each sequence is cached (None: computed every time)."""
+
+    def sequence_s(self) -> float:
+        """The evaluated sequences' length [s]: ``duration_s``, or as long as the last clip frame needs at the
+        preset's frame rate (a 20 Hz preset needs 6.65 s for the default clips)."""
+        from genie4d_core.synth.presets import get_preset
+
+        last = max(start + (self.clip_len - 1) * stride for start, stride in self.clips)
+        return max(self.duration_s, (last + 1) / get_preset(self.preset).frame_rate_hz)
 
 
 def _std(ms: list[dict[str, float]]) -> dict[str, float]:
@@ -266,8 +274,8 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
         if needs_slam:
             from genie4d_core.semantic4d.slam_inputs import slam_geometry
 
-            geometry = slam_geometry(cfg.preset, seed, cfg.duration_s, cfg.slam_cache_dir)
-        frames = SequenceFrames(cfg.preset, seed, cfg.duration_s, cfg.resolution_scale, geometry=geometry)
+            geometry = slam_geometry(cfg.preset, seed, cfg.sequence_s(), cfg.slam_cache_dir)
+        frames = SequenceFrames(cfg.preset, seed, cfg.sequence_s(), cfg.resolution_scale, geometry=geometry)
         for start, stride in cfg.clips:
             clip = clip_frames(frames.n_frames, start, stride, cfg.clip_len)
             gt = ground_truth_clip(frames, clip)
@@ -331,7 +339,8 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
                            "change_percent": 100.0 * (f["chamfer_cm"] / w["chamfer_cm"] - 1.0)},
             "apd_0.3": {"w/o Diffusion": w["apd_0.3"], "Full": f["apd_0.3"]},
             "apd_mean": {"w/o Diffusion": w["apd_mean"], "Full": f["apd_mean"]}})
-    bench = {"preset": cfg.preset, "seeds": list(cfg.seeds), "clips": [list(c) for c in cfg.clips],
+    bench = {"preset": cfg.preset, "seeds": list(cfg.seeds), "duration_s": cfg.sequence_s(),
+             "clips": [list(c) for c in cfg.clips],
              "clip_len": cfg.clip_len, "query_step": cfg.query_step, "resolution_scale": cfg.resolution_scale,
              "alignment": "Sim(3) Umeyama over all T*N", "apd_unit": "percent",
              "classical": "KLT (OpenCV pyramidal LK, chained) lifted with ground-truth depth and poses",

@@ -10,9 +10,9 @@ profile then runs over the keyframes in order (one window per odometry segment),
 the solve after its successor arrived (seen from both sides, as the node's map does).
 
 :class:`SlamGeometry` answers a camera pose at any frame stamp (interpolated between the keyframes of one
-segment; ``None`` outside them) and a depth image at any frame (the nearest keyframe's dense depth moved into it with
-the poses: static geometry, holes where nothing was seen). Cached as ``.npz`` (:meth:`SlamGeometry.save`,
-:meth:`SlamGeometry.load`).
+segment; ``None`` outside them) and a depth image at any frame (the dense depth of the nearest keyframes moved into
+it with the poses, their per-pixel median: static geometry, holes where nothing was seen; landmark depth nearby).
+Cached as ``.npz`` (:meth:`SlamGeometry.save`, :meth:`SlamGeometry.load`).
 """
 from __future__ import annotations
 
@@ -95,22 +95,16 @@ class SlamGeometry:
             return self.T_world_cam_frames[j], int(self.frame_segment[j])
         return None
 
-    def nearest_keyframe(self, t_ns: int, segment: int) -> int | None:
-        """Index of the keyframe of ``segment`` nearest in time to ``t_ns`` (None if the segment has none)."""
-        idx = np.flatnonzero(self.segment == segment)
-        if not len(idx):
-            return None
-        return int(idx[np.argmin(np.abs(self.keyframe_t_ns[idx] - t_ns))])
-
     def depth_into(self, t_ns: int, K: np.ndarray, width: int, height: int,
                    landmark_radius_px: float = 0.0, fill: bool = False) -> np.ndarray:
         """(height, width) depth [m] at frame ``t_ns`` for a camera of intrinsics ``K`` (the same pinhole at another
-        resolution): the nearest keyframe's dense depth, moved into the frame's pose (:meth:`pose_at`) and splatted
-        (each BA cell covers the pixels it spans; the nearest surface wins). With ``landmark_radius_px`` > 0, a pixel
-        still without depth takes the depth of the nearest landmark projected within that radius (the landmarks of
-        the nearest keyframe that has any: where nothing denser exists). ``fill``: every pixel still unknown then
-        takes the depth of the nearest known pixel, stored negated (so a caller tells measured depth, > 0, from
-        filled, < 0). 0 where unknown, and everywhere when the frame has no pose or nothing is known."""
+        resolution): the dense depth of the :attr:`FUSED_KEYFRAMES` keyframes of its segment nearest in time, each
+        moved into the frame's pose (:meth:`pose_at`) and splatted (each BA cell covers the pixels it spans; the
+        nearest surface wins), and their per-pixel median over those that see the pixel. With ``landmark_radius_px``
+        > 0, a pixel still without depth takes the depth of the nearest landmark projected within that radius (the
+        landmarks of the nearest keyframe that has any: where nothing denser exists). ``fill``: every pixel still
+        unknown then takes the depth of the nearest known pixel, stored negated (so a caller tells measured depth,
+        > 0, from filled, < 0). 0 where unknown, and everywhere when the frame has no pose or nothing is known."""
         out = np.zeros((height, width), np.float32)
         pose = self.pose_at(t_ns)
         if pose is None:

@@ -270,3 +270,10 @@ def test_module_steps_are_paired_per_scene():
     assert a["std"] == pytest.approx(np.std([1.0, -1.0], ddof=1))
     c = steps["baseline->adapter"]["chamfer_cm"]
     assert c["mean"] == pytest.approx(-0.25) and c["better"] == 1  # lower Chamfer is better
+
+
+def test_sequences_are_long_enough_for_the_clips_at_the_presets_frame_rate():
+    from genie4d_core.semantic4d.evaluate import EvalConfig
+
+    assert EvalConfig().sequence_s() == 5.0  # 30 Hz: the default clips end at frame 132, within 5 s
+    assert EvalConfig(preset="euroc").sequence_s() == pytest.approx(133 / 20.0)  # 20 Hz: longer
