@@ -46,9 +46,9 @@ class DataConfig:
     multiple: int = 8
     """Crop images to a multiple of this (the model's patch size)."""
     slam_prior: bool = False
-    """Give every pair the SLAM's depth priors and relative pose (``prior_i``, ``prior_j``, ``pose_j_i``): the VIO
-    and the dense BA run on each sequence first (:mod:`~genie4d_core.semantic4d.slam_inputs`), as the graph makes
-    them, not from the ground truth."""
+    """Give every pair the SLAM's inputs (:meth:`SequenceFrames.slam_inputs`: depth priors, relative pose and the
+    SLAM's points for each head): the VIO and the dense BA run on each sequence first
+    (:mod:`~genie4d_core.semantic4d.slam_inputs`), as the graph makes them, not from the ground truth."""
     slam_cache_dir: str | None = None
     """Where those SLAM inputs are cached per sequence (None: computed at every start)."""
 

@@ -222,8 +222,9 @@ def evaluate_semantic4d(checkpoints: dict[str, str | Path], cfg: EvalConfig | No
     "benchmark": {...}, "refiner": {...}}`` with M holding apd_0.1, apd_0.3, apd_0.5, apd_1, apd_mean, epe_m,
     apd_0.3_dynamic, epe_m_dynamic, chamfer_cm (model variants), ``coverage`` (``classical_slam``: the share of
     points the SLAM could lift), averaged over clips (``variants``: over every clip of every scene; ``per_scene``:
-    over one scene's clips) and S the standard deviation of the per-scene values over the scenes.
-    ``device``: where the networks run (``cpu`` / ``cuda`` / ``auto``).
+    over one scene's clips) and S the standard deviation of the per-scene values over the scenes; ``"steps"``
+    holds each module's step paired per scene (:func:`module_steps`). ``device``: where the networks run (``cpu`` /
+    ``cuda`` / ``auto``).
 
     Diffusion refiner (issue #8): unless ``no_refiner``, the refiner (``refiner`` path, None = the shipped one if it
     fits the ``full_base`` backbone) refines the ``full_base`` variant's backbone outputs (the same forward pass,
