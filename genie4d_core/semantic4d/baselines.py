@@ -90,12 +90,10 @@ def klt_tracks_slam(frames: SequenceFrames, clip: list[int], uv0: np.ndarray, ge
     frame and of the reference. A lost track, or one in a frame without a pose in the reference's segment, holds its
     last 3D position (a reference without any depth: 1 m along the ray). ``coverage``: the fraction of (frame,
     track) points lifted from depth measured at their pixel (not filled from a neighbour) with the SLAM's poses."""
-    from genie4d_core.geometry import T_inverse
-
     uvs, oks = pixel_tracks if pixel_tracks is not None else klt_pixel_tracks(frames, clip, uv0)
     K = frames.K
     radius = LANDMARK_RADIUS * frames.W
-    ref = geometry.pose_at(int(frames.t_ns[clip[0]]))
+    t_ref = int(frames.t_ns[clip[0]])
     out = np.zeros((len(clip), len(uv0), 3))
     lifted = np.zeros((len(clip), len(uv0)), bool)
     last = None
@@ -104,11 +102,10 @@ def klt_tracks_slam(frames: SequenceFrames, clip: list[int], uv0: np.ndarray, ge
         ui = np.clip(np.round(uv[:, 0]).astype(int), 0, frames.W - 1)
         vi = np.clip(np.round(uv[:, 1]).astype(int), 0, frames.H - 1)
         rays = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], 1)
-        pose = geometry.pose_at(int(frames.t_ns[k]))
-        if ref is not None and pose is not None and pose[1] == ref[1]:
+        T = geometry.relative_pose(int(frames.t_ns[k]), t_ref)  # camera k -> the reference camera
+        if T is not None:
             d = geometry.depth_into(int(frames.t_ns[k]), K, frames.W, frames.H, radius, fill=True)[vi, ui]
             z = np.abs(d).astype(np.float64)
-            T = T_inverse(ref[0]) @ pose[0]
             ok = oks[t] & (z > 0)
         else:
             d, z, T, ok = np.zeros(len(uv)), np.zeros(len(uv)), np.eye(4), np.zeros(len(uv), bool)
