@@ -240,8 +240,8 @@ class LoopCloser:
         def query_corners() -> tuple[np.ndarray, np.ndarray]:
             """(pixels (K, 2), descriptors (K, 32)) of the query: the same detector as the front-end's
             (Shi–Tomasi), denser, so the corners an older keyframe's landmarks sit on are found again, with the
-            front-end's own tracks. Computed only when a candidate passes the place score (most keyframes have
-            none)."""
+            front-end's own tracks. Computed only once a candidate passes the place score (on V1_02, 230 of 278
+            keyframes have one)."""
             dense = cv2.goodFeaturesToTrack(gray, cfg.query_corners, 0.001, cfg.query_min_distance_px)
             query_px = np.zeros((0, 2)) if dense is None else dense.reshape(-1, 2).astype(float)
             tracks = None if track_px is None else np.asarray(track_px, float).reshape(-1, 2)
