@@ -140,9 +140,10 @@ def test_replay_waits_for_ready_nodes_and_names_the_one_that_never_is(ros_env, r
             args += ["-p", p]
         return run_node_collecting(executor, node, args, ros_env)
 
-    code, out = replay_beside_a_ready_peer("ready_timeout_s:=2.0", "wait_for_ready_nodes:=ready_peer,ghost")
+    # 6 s: on a loaded CI machine DDS discovery of the ready peer's latched state has taken more than 2 s
+    code, out = replay_beside_a_ready_peer("ready_timeout_s:=6.0", "wait_for_ready_nodes:=ready_peer,ghost")
     assert code == 2, out
-    assert "not ready after 2 s: ghost (never seen)" in out and "ready_peer" not in out.split("not ready")[1], out
+    assert "not ready after 6 s: ghost (never seen)" in out and "ready_peer" not in out.split("not ready")[1], out
     assert not got, "nothing replayed"
 
     code, out = replay_beside_a_ready_peer("wait_for_ready_nodes:=ready_peer", "wait_for_subscribers:=1")
