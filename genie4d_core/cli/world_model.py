@@ -4,6 +4,7 @@
     genie4d train world-model --out runs/wm --max-minutes 25 --ship   # + copy to genie4d_core/worldmodel/checkpoints
     genie4d eval world-model --source tum-dynamic --seed 1000 --seed 1001 --json out/wm.json
     genie4d eval world-model --source /path/to/synth_export      # a `genie4d synth` folder (gt/tracks.npz)
+    genie4d eval world-model --perception --seed 1000 --json out/wm_perception.json   # on the semantic-4D output
 
 The evaluation prints a table, writes the JSON (exactly the issue's keys) and beside it ``<stem>_details.json``
 (confusion, controllability, per-horizon decoded errors) and ``<stem>.png`` (codes vs true actions + rollouts).
@@ -52,11 +53,39 @@ def print_table(res: dict) -> None:
     print(f"data: {res['details']['data']}")
 
 
+def cmd_eval_perception(args: argparse.Namespace) -> int:
+    """The world model on the semantic-4D runner's output (``worldmodel.perception_eval``)."""
+    import json
+
+    from genie4d_core.errors import ConfigError
+    from genie4d_core.worldmodel.perception_eval import PerceptionEvalConfig, evaluate_on_perception
+
+    if args.source != "tum-dynamic":
+        raise ConfigError(f"--perception renders synthetic tum-dynamic scenes; --source {args.source!r} is not one")
+    seeds = tuple(args.seed) if args.seed else (1000, 1001, 1002, 1003)
+    if min(seeds) < 1000:
+        raise ConfigError(f"held-out seeds are >= 1000, got {min(seeds)}")
+    cfg = PerceptionEvalConfig(seeds=seeds, duration_s=args.duration_s, max_points=args.max_points)
+    res = evaluate_on_perception(args.checkpoint, cfg, progress=True)
+    for name in ("ground_truth_points", "perception"):
+        m = res[name]
+        print(f"{name:>20}: purity {m['purity']}, NMI {m['nmi']}, codes used {m['codes_used']}, scored pairs "
+              f"{m['scored_pairs']} (coverage {m['coverage']:.3f}), inferred {m['inferred_pairs']}, matched "
+              f"{m['matched_pairs']}, median match distance {m['median_match_distance_m']} m")
+    js = Path(args.json) if args.json else Path("out") / "world_model_perception.json"
+    js.parent.mkdir(parents=True, exist_ok=True)
+    js.write_text(json.dumps(res, indent=1))
+    print(f"wrote {js}")
+    return 0
+
+
 def cmd_eval_world_model(args: argparse.Namespace) -> int:
     import json
 
     from genie4d_core.worldmodel.evaluate import EvalConfig, evaluate_world_model_source, write_json
 
+    if args.perception:
+        return cmd_eval_perception(args)
     js = Path(args.json) if args.json else Path("out") / "world_model.json"
     png = js.with_suffix(".png")
     cfg = EvalConfig(duration_s=args.duration_s, stride=args.stride)
@@ -100,5 +129,11 @@ def register_eval(sub) -> None:
     p.add_argument("--checkpoint", help="checkpoint (default: the shipped one)")
     p.add_argument("--duration-s", type=float, default=60.0, help="length of each held-out scene [s]")
     p.add_argument("--stride", type=int, default=2, help="steps between evaluation windows")
-    p.add_argument("--json", help="result JSON (default out/world_model.json); PNG and details beside it")
+    p.add_argument("--json", help="result JSON (default out/world_model.json, with --perception "
+                                  "out/world_model_perception.json); PNG and details beside it")
+    p.add_argument("--perception", action="store_true",
+                   help="on the semantic-4D runner's output of rendered scenes (labelled surfaces grouped into "
+                        "objects, as the world_model node gets them) beside the true objects' points")
+    p.add_argument("--max-points", type=int, default=76800,
+                   help="--perception: points the semantic-4D runner samples per keyframe")
     p.set_defaults(func=cmd_eval_world_model)

@@ -29,6 +29,11 @@ class RunnerConfig:
     """Rows of the model input (the model was trained at 160 x 120)."""
     max_width: int = setting(224, unit="px", min=16, max=4096)
     """At most this many columns after resizing (centre crop)."""
+    surface: bool = setting(True)
+    """Each output also carries the newest keyframe's own surface: its pixels at its time (from its depth when the
+    keyframe has one, else the reconstruction head), labelled on that keyframe, ``t`` 0 and ``track_id`` 0 (no track).
+    The tracking head follows the reference's pixels and barely moves with movers; the world model reads objects
+    from this surface."""
     min_track_confidence: float = setting(0.0, min=0.0, max=0.99)
     """Drop points whose track confidence (0..1) is below this."""
     min_baseline_m: float = setting(0.05, unit="m", min=0.001, max=100.0)

@@ -9,7 +9,10 @@ Per keyframe the runner returns :class:`Points4D`: the reference pixels' tracked
 (the tracking head ^iX^i_j), moved into the ODOM frame with the reference keyframe's pose ``T_odom_camera``, plus
 the results of the previous ``clip_window - 1`` keyframes (so one output holds a short 4D clip; ``t_s`` <= 0 is the
 point's time relative to the newest keyframe). ``track_id`` is stable per reference pixel (unique across
-re-anchoring), so a consumer can follow a track across messages.
+re-anchoring, never 0), so a consumer can follow a track across messages. With ``surface`` (the default) each output
+also holds the newest keyframe's own pixels at its time (``track_id`` 0): the surface the camera sees now, labelled
+on that keyframe, back-projected from its depth when it carries one. That is what the world model reads objects
+from: the tracking head hardly moves with the movers.
 
 Images are resized (area) to ``target_height`` rows (the model was trained at 160 x 120) and centre-cropped to
 multiples of the patch size (width at most ``max_width``); intrinsics follow the same scale and crop (lens distortion
@@ -108,7 +111,8 @@ class Points4D:
     t_s: np.ndarray
     """(N,) float32 time of each point relative to t_ns [s] (<= 0)."""
     track_id: np.ndarray
-    """(N,) uint32 stable id of the reference pixel the point belongs to."""
+    """(N,) uint32 stable id of the reference pixel the point belongs to; 0 = the newest keyframe's own surface (no
+    track, ``RunnerConfig.surface``)."""
     label: np.ndarray
     """(N,) uint8 class id (``label_names``)."""
     confidence: np.ndarray
@@ -410,7 +414,7 @@ class Semantic4DRunner:
     def _anchor(self, kf: KeyframeInput, prep: PreparedImage) -> _Reference:
         tok, sem, gh, gw = self._tokens(prep)
         h, w = prep.rgb.shape[:2]
-        per_slice = max(1, self.cfg.max_points // self.cfg.clip_window)
+        per_slice = max(1, self.cfg.max_points // (self.cfg.clip_window + int(self.cfg.surface)))
         stride = max(1, int(np.ceil(np.sqrt(h * w / per_slice))))
         vv, uu = np.mgrid[stride // 2:h:stride, stride // 2:w:stride]
         sample = (vv * w + uu).ravel()[:per_slice]
@@ -461,6 +465,35 @@ class Semantic4DRunner:
         self.counts["scale_estimates"] += 1
         ref.scale, ref.scale_source = float(np.median(ref.scale_estimates)), "vio_baseline"
 
+    def _surface(self, kf: KeyframeInput, prep: PreparedImage, ref: _Reference, out: PairOutput,
+                 sem_new: torch.Tensor | None) -> _Slice:
+        """The new keyframe's own pixels (the reference's sampling grid) at its time, in odom, labelled on the new
+        keyframe: back-projected from the keyframe's depth where it has one, else the reconstruction head's points
+        (frame j's pixels in the reference camera) at the reference's scale. track_id 0: no track."""
+        h, w = prep.rgb.shape[:2]
+        sample = ref.sample
+        if sem_new is None:  # the reference itself
+            label, conf = ref.label, ref.label_conf
+        elif self.probe is not None:
+            lab, cf = self._labels(sem_new, prep)
+            label = lab[0].numpy().ravel()[sample].astype(np.uint8)
+            conf = cf[0].numpy().ravel()[sample].astype(np.float32)
+        else:
+            label, conf = np.zeros(len(sample), np.uint8), np.zeros(len(sample), np.float32)
+        T = np.asarray(kf.T_odom_camera, float)
+        if prep.depth_m is not None:
+            d = prep.depth_m.ravel()[sample].astype(np.float64)
+            ray = np.linalg.inv(prep.K) @ np.stack([sample % w, sample // w, np.ones(len(sample))]).astype(float)
+            xyz = (ray * d).T @ T[:3, :3].T + T[:3, 3]
+            keep = (d > 0) & np.isfinite(d)
+        else:
+            X = out.X_recon[0].numpy().reshape(3, -1).T[sample].astype(np.float64) * ref.scale
+            xyz = X @ ref.T_odom_camera[:3, :3].T + ref.T_odom_camera[:3, 3]
+            keep = np.isfinite(xyz).all(1)
+        ct = 1.0 - 1.0 / out.conf_recon[0].numpy().ravel()[sample]
+        return _Slice(kf.t_ns, xyz[keep].astype(np.float32), np.zeros(int(keep.sum()), np.uint32), label[keep],
+                      conf[keep], ct[keep].astype(np.float32), prep.rgb.reshape(-1, 3)[sample][keep])
+
     # --- public --------------------------------------------------------------------------------------------------
     def process(self, kf: KeyframeInput) -> Points4D:
         """Run one keyframe; raises KeyframeError for an unusable keyframe (the runner state is unchanged)."""
@@ -478,10 +511,12 @@ class Semantic4DRunner:
             ref = self.reference = self._anchor(kf, prep)
             self.since_anchor = 0
         self.since_anchor += 1
+        sem_new = None
         if kf.keyframe_id == ref.keyframe_id and kf.t_ns == ref.t_ns and ref.self_pair is not None:
             out = ref.self_pair
         else:
-            out = self._pair(ref.tokens, self._tokens(prep)[0], ref.grid_h, ref.grid_w, ref.prep.image, prep.image)
+            tok_new, sem_new, _, _ = self._tokens(prep)
+            out = self._pair(ref.tokens, tok_new, ref.grid_h, ref.grid_w, ref.prep.image, prep.image)
             if ref.scale_source != "depth":
                 self._vio_scale(ref, kf, prep, out)
         X = out.X_track[0].numpy().reshape(3, -1).T[ref.sample].astype(np.float64) * ref.scale
@@ -489,12 +524,14 @@ class Semantic4DRunner:
         ct = 1.0 - 1.0 / out.conf_track[0].numpy().ravel()[ref.sample]
         keep = np.isfinite(xyz).all(1) & (ct >= self.cfg.min_track_confidence)
         n_px = ref.prep.rgb.shape[0] * ref.prep.rgb.shape[1]
-        track = ((ref.epoch * n_px + ref.sample) % 2**32).astype(np.uint32)
+        track = ((ref.epoch * n_px + ref.sample) % (2**32 - 1) + 1).astype(np.uint32)  # 0: the surface
         self.window.append(_Slice(kf.t_ns, xyz[keep].astype(np.float32), track[keep], ref.label[keep],
                                   ref.label_conf[keep], ct[keep].astype(np.float32),
                                   ref.prep.rgb.reshape(-1, 3)[ref.sample][keep]))
         self.counts["keyframes"] += 1
         sl = list(self.window)
+        if self.cfg.surface:
+            sl.append(self._surface(kf, prep, ref, out, sem_new))
         res = Points4D(
             kf.t_ns, kf.keyframe_id, ref.keyframe_id, np.concatenate([s.xyz for s in sl]),
             np.concatenate([np.full(len(s.xyz), (s.t_ns - kf.t_ns) * 1e-9, np.float32) for s in sl]),

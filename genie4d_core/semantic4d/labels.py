@@ -1,8 +1,10 @@
 """Per-pixel semantic labels for the 4D points: a small probe on the frozen EfficientNet-Lite0 features.
 
-The pairwise model has no label head. :class:`LabelProbe` is a two-layer 1x1-conv head (``hidden`` = 0 makes it a
-plain linear probe) over the stride-8 EfficientNet-Lite0 features upsampled (bilinear) to the image grid and
-concatenated with the pixel's own RGB, predicting the synthetic class table (``genie4d_core.synth.CLASS_TABLE``:
+The pairwise model has no label head. :class:`LabelProbe` is a small conv head over the stride-8 EfficientNet-Lite0
+features upsampled (bilinear) to the image grid and concatenated with the pixel's own RGB: two 1x1 layers
+(``kernel_size`` 1; ``hidden`` = 0 makes it a plain linear probe) or three layers that read each pixel's
+neighbourhood (``kernel_size`` 3: 3x3, 3x3 dilated by 2, 1x1; trained on whole frames, the dynamic classes weighted
+by ``dynamic_weight``), predicting the synthetic class table (``genie4d_core.synth.CLASS_TABLE``:
 sky, road, crosswalk, sidewalk, building, vegetation, plain_wall, cyclist, pedestrian). The encoder stays frozen; the
 features are the ones the Semantic Injection Adapter already consumes, so labelling a keyframe costs only the probe.
 
@@ -50,6 +52,10 @@ class ProbeConfig:
     """Concatenate the pixel's RGB (0..1) to the upsampled features."""
     n_classes: int = 9
     """Classes predicted (the synthetic class table)."""
+    kernel_size: int = 1
+    """Spatial extent of the head's convolutions: 1 = per pixel (two 1x1 layers), 3 = each layer also reads its 3 x 3
+    neighbourhood (a second hidden layer, dilated by 2), so a label can follow an object's outline rather than the
+    stride-8 feature grid."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,9 @@ class ProbeTrainConfig:
     """Seed of torch / numpy."""
     threads: int = 1
     """torch intra-op threads."""
+    dynamic_weight: float = 1.0
+    """Cross-entropy weight of the dynamic classes' pixels (cyclist, pedestrian: a few % of the pixels, but the ones
+    the world model groups into objects)."""
 
 
 class LabelProbe(nn.Module):
@@ -84,7 +93,15 @@ class LabelProbe(nn.Module):
         super().__init__()
         self.cfg = cfg
         c_in = cfg.feature_channels + (3 if cfg.use_rgb else 0)
-        if cfg.hidden > 0:
+        if cfg.kernel_size not in (1, 3):
+            raise ConfigError(f"label probe: kernel_size {cfg.kernel_size} must be 1 or 3")
+        if cfg.kernel_size == 3:
+            if cfg.hidden <= 0:
+                raise ConfigError("label probe: kernel_size 3 needs hidden > 0")
+            self.head = nn.Sequential(nn.Conv2d(c_in, cfg.hidden, 3, padding=1), nn.ReLU(),
+                                      nn.Conv2d(cfg.hidden, cfg.hidden, 3, padding=2, dilation=2), nn.ReLU(),
+                                      nn.Conv2d(cfg.hidden, cfg.n_classes, 1))
+        elif cfg.hidden > 0:
             self.head = nn.Sequential(nn.Conv2d(c_in, cfg.hidden, 1), nn.ReLU(),
                                       nn.Conv2d(cfg.hidden, cfg.n_classes, 1))
         else:
@@ -112,6 +129,13 @@ def labels_from_logits(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     p = torch.softmax(logits.float(), dim=1)
     conf, label = p.max(dim=1)
     return label, conf
+
+
+def dynamic_class_ids() -> tuple[int, ...]:
+    """Class ids of the dynamic classes (objects that move: cyclist, pedestrian)."""
+    from genie4d_core.synth import CLASS_TABLE
+
+    return tuple(c.class_id for c in CLASS_TABLE if c.dynamic)
 
 
 def to_grey_rgb(image: torch.Tensor) -> torch.Tensor:
@@ -199,17 +223,22 @@ def train_probe(cfg: ProbeTrainConfig, data: LabelledFrames | None = None,
     N, _, H, W = data.images.shape
     frames_per_step = min(N, 8)
     losses = []
+    weight = torch.ones(cfg.probe.n_classes)
+    weight[[c for c in dynamic_class_ids() if c < cfg.probe.n_classes]] = cfg.dynamic_weight
     probe.train()
     for step in range(1, cfg.steps + 1):
         idx = torch.from_numpy(rng.choice(N, frames_per_step, replace=False))
         grey = rng.random() < 0.5
         imgs = (data.images_grey if grey else data.images)[idx]
         feats = (data.feats_grey if grey else data.feats)[idx]
-        x = probe.inputs(feats, imgs).permute(0, 2, 3, 1).reshape(-1, probe.head[0].in_channels)
-        y = data.labels[idx].reshape(-1)
-        sel = torch.from_numpy(rng.choice(len(y), min(cfg.pixels_per_step, len(y)), replace=False))
-        logits = probe.head(x[sel][:, :, None, None]).flatten(1)
-        loss = nn.functional.cross_entropy(logits, y[sel])
+        if cfg.probe.kernel_size > 1:  # a spatial head: whole frames, every pixel
+            loss = nn.functional.cross_entropy(probe(feats, imgs), data.labels[idx], weight=weight)
+        else:
+            x = probe.inputs(feats, imgs).permute(0, 2, 3, 1).reshape(-1, probe.head[0].in_channels)
+            y = data.labels[idx].reshape(-1)
+            sel = torch.from_numpy(rng.choice(len(y), min(cfg.pixels_per_step, len(y)), replace=False))
+            logits = probe.head(x[sel][:, :, None, None]).flatten(1)
+            loss = nn.functional.cross_entropy(logits, y[sel], weight=weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -43,6 +43,9 @@ class DataConfig:
     """World-model time step [s] (action spans are 0.8–2.5 s, i.e. 4–12 steps)."""
     n_points: int = 64
     """Surface points per object and step."""
+    visibility: bool = False
+    """Also render each scene's camera (geometry only) and record which points it sees at each step
+    (``ObjectTrajectory.visible``, for ``AugmentConfig.visible_prob``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,6 +67,8 @@ class ObjectTrajectory:
     """(S−1,) int true action of step interval [t_k, t_k+1) (the action at its midpoint)."""
     pure: np.ndarray
     """(S−1,) bool: the interval lies inside one action span (no action change within the step)."""
+    visible: np.ndarray | None = None
+    """(S, N) bool: the point is seen by the sequence's camera at that step (``DataConfig.visibility``), or None."""
 
 
 def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
@@ -78,6 +83,12 @@ def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
     n_steps = int(np.floor(cfg.duration_s / cfg.step_s + 1e-9)) + 1
     t = np.arange(n_steps) * cfg.step_s
     pts = np.stack([anchor_positions(scene, anchors, float(tk)) for tk in t]).astype(np.float32)  # (S, K·N, 3)
+    vis = None
+    if cfg.visibility:
+        from genie4d_core.worldmodel.visibility import sequence_visibility
+
+        vis = sequence_visibility(cfg.preset, int(seed), cfg.duration_s, t,
+                                  [pts[:, anchors.object_index == k] for k in range(len(scene.objects))])
     out = []
     for k, obj in enumerate(scene.objects):
         sel = anchors.object_index == k
@@ -88,7 +99,8 @@ def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
         seg_b = np.clip(np.searchsorted(plan.t0_s, t[1:] - 1e-9, side="right") - 1, 0, len(plan.t0_s) - 1)
         heading = np.array([plan.evaluate(float(tk))[3] for tk in t])
         out.append(ObjectTrajectory(int(seed), obj.instance_id, obj.class_id, obj.kind, t, pts[:, sel],
-                                    heading, plan.action[seg_mid].astype(np.int64), seg_a == seg_b))
+                                    heading, plan.action[seg_mid].astype(np.int64), seg_a == seg_b,
+                                    None if vis is None else vis[k]))
     return out
 
 
@@ -108,13 +120,21 @@ class AugmentConfig:
     subset (the same points at every step of the window)."""
     noise_m: float = 0.005
     """Gaussian point noise σ [m] (independent per step)."""
+    visible_prob: float = 0.0
+    """Probability that a window keeps the points the camera saw at its current step (trajectories with
+    ``visible``, at least ``min_visible`` of them seen; the same points at every step, as the runner's registered
+    history holds them) instead of a random subset or side."""
+    min_visible: int = 8
+    """Fewest seen points for a visible-view window."""
 
 
 def subsample_points(points: np.ndarray, n_keep: int, rng: np.random.Generator, partial_prob: float = 0.0,
-                     noise_m: float = 0.0, ref_step: int = 1) -> np.ndarray:
+                     noise_m: float = 0.0, ref_step: int = 1, visible: np.ndarray | None = None) -> np.ndarray:
     """Windows (B, L, N, 3) -> (B, L, n_keep, 3): the SAME points of a window are kept at every step (an object
     tracked over time), chosen on step ``ref_step``: a random subset or (with ``partial_prob``) the n_keep points
-    farthest along a random horizontal direction (a one-sided view); plus independent Gaussian noise."""
+    farthest along a random horizontal direction (a one-sided view); plus independent Gaussian noise. visible
+    (B, N) bool or None: windows with a True row keep only those points (random ones of them, repeated where fewer
+    than n_keep are seen: the view the camera had)."""
     B, L, n, _ = points.shape
     ref = points[:, ref_step]  # (B, N, 3)
     score = rng.random((B, n))
@@ -124,6 +144,11 @@ def subsample_points(points: np.ndarray, n_keep: int, rng: np.random.Generator, 
     side = rng.random(B) < partial_prob
     score = np.where(side[:, None], view + 0.05 * score, score)
     idx = np.argsort(-score, axis=-1)[:, :n_keep]  # (B, n_keep)
+    if visible is not None:
+        for b in np.flatnonzero(visible.any(axis=1)):
+            seen = np.flatnonzero(visible[b])
+            idx[b] = rng.permutation(seen)[:n_keep] if len(seen) >= n_keep else \
+                np.r_[seen, rng.choice(seen, n_keep - len(seen))]
     out = np.take_along_axis(points, np.broadcast_to(idx[:, None, :, None], (B, L, n_keep, 3)), axis=2)
     if noise_m > 0:
         out = out + rng.normal(0.0, noise_m, out.shape).astype(out.dtype)
@@ -239,7 +264,14 @@ class WindowSampler:
         if self.augment is not None:
             a = self.augment
             n_keep = int(self.rng.integers(a.min_points, pts.shape[2] + 1))
-            pts = subsample_points(pts, n_keep, self.rng, a.partial_prob, a.noise_m)
+            vis = None
+            if a.visible_prob > 0:
+                vis = np.zeros(pts.shape[:1] + pts.shape[2:3], bool)
+                for b, (i, s) in enumerate(picks):
+                    v = self.trajs[i].visible
+                    if v is not None and v[s + 1].sum() >= a.min_visible and self.rng.random() < a.visible_prob:
+                        vis[b] = v[s + 1]
+            pts = subsample_points(pts, n_keep, self.rng, a.partial_prob, a.noise_m, visible=vis)
         anchor = pts[:, 1].mean(axis=1)  # (B, 3)
         rel = (pts - anchor[:, None, None]).astype(np.float32)
         cls = np.array([self.trajs[i].class_id for i, _ in picks])

@@ -6,15 +6,17 @@ associated with. The same runner fed the objects' ground-truth points over the s
 Per step k (every ``step_s`` of scene time; the nearest camera frame):
 
 * perception: ``Semantic4DRunner.process`` on the frame (image, ground-truth camera pose standing in for the VIO,
-  ground-truth depth for the metric scale when ``use_depth``); its newest slice (``t_s`` = 0: the reference
-  pixels' tracked positions at this frame) with labels is the observation, exactly what the node graph passes on;
+  ground-truth depth standing in for an RGB-D camera when ``use_depth``); the observation is what
+  ``observation.observed_state`` takes from its output, exactly what the node graph passes on: the frame's own
+  surface (``track_id`` 0; its depth back-projected, or the reconstruction head without depth) with the labels the
+  probe gives this frame;
 * association: every object the world-model runner infers an action for is matched to the true object (same scene,
   ``data.object_trajectories``) whose point centroid at step k is nearest to the perceived centroid, if it is closer
   than ``match_m``; the action of the true object's interval k−1 -> k (inside one action span) is the label;
 * reference: a second runner observes the true objects' 64 surface points (label = class, ``instance`` = object id).
 
-Result: purity / NMI over the matched pairs of each path, how many of the true objects' pairs got a matched code
-(``coverage``), the distance of matched centroids and the perceived against the true centroid step (does the
+Result: purity / NMI over the matched pairs of each path, the codes they use, the share of the true objects' pairs
+that got at least one matched code (``coverage``), the distance of matched centroids and the perceived against the true centroid step (does the
 perceived object move as the true one does?).
 """
 from __future__ import annotations
@@ -76,6 +78,7 @@ class _Scorer:
         self.matched = 0
         self.dist_m: list[float] = []
         self.step_ratio: list[float] = []
+        self.covered: set[tuple[int, int, int]] = set()
 
     def add(self, runner: WorldModelRunner, acts: list, trajs: list, k: int, match_m: float) -> None:
         cen_gt = np.stack([o.points_m[k].mean(axis=0) for o in trajs])
@@ -97,20 +100,21 @@ class _Scorer:
             if o.pure[k - 1]:
                 self.codes.append(int(a.action))
                 self.actions.append(int(o.action[k - 1]))
+                self.covered.add((o.seed, o.instance_id, k))
 
     def metrics(self, n_true_pairs: int, n_codes: int) -> dict:
         m: dict = {"inferred_pairs": self.inferred, "matched_pairs": self.matched,
                    "scored_pairs": len(self.codes),
-                   "coverage": len(self.codes) / max(n_true_pairs, 1),
+                   "coverage": len(self.covered) / max(n_true_pairs, 1),
                    "median_match_distance_m": float(np.median(self.dist_m)) if self.dist_m else None,
                    "median_step_ratio": float(np.median(self.step_ratio)) if self.step_ratio else None}
         if self.codes:
             pur, nmi = purity_nmi(np.array(self.codes), np.array(self.actions))
-            m.update(purity=pur, nmi=nmi,
+            m.update(purity=pur, nmi=nmi, codes_used=int(len(set(self.codes))),
                      confusion_codes_x_actions=confusion(np.array(self.codes), np.array(self.actions),
                                                          n_codes).tolist())
         else:
-            m.update(purity=None, nmi=None, confusion_codes_x_actions=None)
+            m.update(purity=None, nmi=None, codes_used=0, confusion_codes_x_actions=None)
         return m
 
 

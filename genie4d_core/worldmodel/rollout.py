@@ -3,10 +3,15 @@ observed 4D points, infer the latent action between consecutive observations, an
 user-chosen action (codebook index).
 
 Objects: points whose ``label`` is a dynamic class (``CLASS_TABLE`` ``dynamic``) are grouped by ``track_id`` or
-``instance`` when the array has such a field (non-zero), else by label and 3D proximity (single-linkage clusters,
-1 m); groups are associated with the objects of the previous observation by nearest centroid (< 1.5 m) when no ids
-are given. Each object keeps its last two observed point sets; they are re-expressed relative to the newest
-centroid (the translation anchor) and encoded, so the latents of one object always share one frame. For models
+``instance`` when the array has such a field (non-zero), else by label and 3D proximity (single-linkage clusters:
+links of ``cluster_link_m``, or 3 x the points' median nearest-neighbour spacing where they are sparser); groups are
+associated with the objects of the previous observation by nearest centroid (< 1.5 m) when no ids are given. Each
+object keeps its last two observed point sets; they are re-expressed relative to the newest centroid (the
+translation anchor) and encoded, so the latents of one object always share one frame. With ``register_motion``
+(the default) the older set is the newest one moved back by the object's motion between the two observations
+(:func:`registration.register_yaw`): a perception stage sees different points of an object at each step (the
+visible side changes), and without correspondences the centroid and axis of the two sets move by that change of
+view, not by the object's motion. For models
 with ``heading_tracking`` each object also keeps its tracked heading (``data.heading_step``, updated on every
 observation; an object that leaves the view and comes back starts a new track and a new heading), and the frame is
 rotated into it.
@@ -26,11 +31,13 @@ from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.synth.scene import CLASS_TABLE
 from genie4d_core.worldmodel.data import canonical_yaw, heading_step, motion_aligned_yaw, rotate_yaw
 from genie4d_core.worldmodel.model import pair_motion
+from genie4d_core.worldmodel.registration import register_yaw
 
 DYNAMIC_CLASS_IDS = frozenset(c.class_id for c in CLASS_TABLE if c.dynamic)
 ROLLOUT_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("t", np.float32),
                           ("label", np.uint32)])
-CLUSTER_LINK_M = 1.0
+CLUSTER_LINK_M = 0.3
+SPACING_LINKS = 3.0
 ASSOCIATE_M = 1.5
 MIN_OBJECT_POINTS = 8
 
@@ -57,11 +64,16 @@ class _Object:
 
 
 def _cluster(points: np.ndarray, link_m: float) -> np.ndarray:
-    """(N, 3) -> (N,) cluster index (single linkage at link_m, via a KD-tree)."""
+    """(N, 3) -> (N,) cluster index (single linkage at link_m, or at ``SPACING_LINKS`` x the median
+    nearest-neighbour distance where that is larger; via a KD-tree)."""
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
+    tree = cKDTree(points)
+    if len(points) > 1:
+        nn = tree.query(points, k=2)[0][:, 1]
+        link_m = max(link_m, SPACING_LINKS * float(np.median(nn)))
+    pairs = tree.query_pairs(link_m, output_type="ndarray")
     from scipy.sparse import coo_matrix
 
     n = len(points)
@@ -73,8 +85,13 @@ def _cluster(points: np.ndarray, link_m: float) -> np.ndarray:
 class WorldModelRunner:
     """Stateful inference around a trained :class:`~genie4d_core.worldmodel.model.WorldModel`."""
 
-    def __init__(self, model, step_s: float, n_points: int) -> None:
+    def __init__(self, model, step_s: float, n_points: int, register_motion: bool = True,
+                 cluster_link_m: float = CLUSTER_LINK_M) -> None:
+        if cluster_link_m <= 0:
+            raise ConfigError(f"cluster_link_m must be > 0, got {cluster_link_m}")
         self.model = model.eval()
+        self.register_motion = bool(register_motion)
+        self.cluster_link_m = float(cluster_link_m)
         self.codebook_size: int = model.cfg.n_codes
         self.step_s: float = float(step_s)
         self.n_points = int(n_points)
@@ -149,11 +166,14 @@ class WorldModelRunner:
                 lab = int(np.bincount(label[sel]).argmax())
                 out.append((int(i), lab, xyz[sel]))
             return out
-        for lab in np.unique(label[dyn]):
-            sel = np.flatnonzero(dyn & (label == lab))
-            cl = _cluster(xyz[sel], CLUSTER_LINK_M)
+        # one cluster set over all dynamic labels: a rider whose pixels are part cyclist, part pedestrian is one
+        # object (labelled by its majority), not two at the same place
+        sel = np.flatnonzero(dyn)
+        if len(sel):
+            cl = _cluster(xyz[sel], self.cluster_link_m)
             for c in np.unique(cl):
-                out.append((None, int(lab), xyz[sel[cl == c]]))
+                members = sel[cl == c]
+                out.append((None, int(np.bincount(label[members]).argmax()), xyz[members]))
         return out
 
     def _associate(self, groups: list[tuple[int | None, int, np.ndarray]]) -> dict[int, tuple[int, np.ndarray]]:
@@ -169,7 +189,7 @@ class WorldModelRunner:
                 c = pts.mean(axis=0)
                 best, best_d = None, ASSOCIATE_M
                 for k, o in free.items():
-                    if o.label == lab and k not in result:
+                    if k not in result:  # any dynamic label: a flickering majority label is still one object
                         d = float(np.linalg.norm(o.history[-1].mean(axis=0) - c))
                         if d < best_d:
                             best, best_d = k, d
@@ -181,13 +201,20 @@ class WorldModelRunner:
             result[oid] = (lab, pts)
         return result
 
-    def _fixed_size(self, pts: np.ndarray) -> np.ndarray:
+    def _fixed_size(self, history: list[np.ndarray]) -> np.ndarray:
+        """(C, n_points, 3): each set drawn down (or up, with repeats) to n_points; sets of one size (the registered
+        history: the same points at every step) keep the same points."""
         n = self.n_points
-        if len(pts) == n:
-            return pts
-        idx = self._rng.choice(len(pts), n, replace=len(pts) < n) if len(pts) < n else \
-            np.sort(self._rng.choice(len(pts), n, replace=False))
-        return pts[idx]
+        out = []
+        for pts in history:
+            if len(pts) == n:
+                out.append(pts)
+                continue
+            if not out or len(pts) != len(history[0]):
+                idx = self._rng.choice(len(pts), n, replace=True) if len(pts) < n else \
+                    np.sort(self._rng.choice(len(pts), n, replace=False))
+            out.append(pts[idx])
+        return np.stack(out)
 
     @torch.no_grad()
     def _encode(self, obj: _Object) -> tuple[torch.Tensor, np.ndarray, float, torch.Tensor]:
@@ -195,7 +222,7 @@ class WorldModelRunner:
         or the newest step's canonical frame, when the model uses one), anchor (3,), yaw [rad], the history's points
         (C, n, 3) in that frame)."""
         anchor = obj.history[-1].mean(axis=0)
-        hist = np.stack([self._fixed_size(h) - anchor for h in obj.history])
+        hist = self._fixed_size(obj.history) - anchor
         if len(hist) == 1:
             hist = np.concatenate([hist, hist])  # no motion seen yet: the context repeats the only state
         c = self.model.cfg
@@ -234,7 +261,11 @@ class WorldModelRunner:
             obj = self.objects.get(oid) or _Object(oid, lab)
             obj.label = lab
             had_history = bool(obj.history)
-            obj.history = [*obj.history, pts][-2:]
+            if had_history and self.register_motion:
+                back = register_yaw(pts, obj.history[-1]).apply(pts)  # the newest points at the previous step
+                obj.history = [back, pts]
+            else:
+                obj.history = [*obj.history, pts][-2:]
             if self.model.cfg.canonical_yaw and self.model.cfg.heading_tracking:
                 c = self.model.cfg
                 step = obj.history[-1].mean(axis=0) - obj.history[-2].mean(axis=0) if had_history else None

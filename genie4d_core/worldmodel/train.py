@@ -66,6 +66,13 @@ class TrainConfig:
     """The pair motion is measured on the windows' un-augmented point sets: the principal axis of a partial or
     subsampled set is too noisy for the yaw change (its spread under augmentation is as large as a turn's), and
     evaluation and the runner measure it on the observed sets as they come."""
+    motion_noise_m: float = 0.0
+    """σ of Gaussian noise added to the training pairs' measured step [m] (and, scaled by ``motion_noise_yaw_per_m``,
+    to their yaw change) before the latent-action model sees it; the motion head's target stays the clean motion. A
+    perception stage measures an object's step with a few cm of error (registration of changing partial views);
+    without this the codebook only ever sees exact steps and takes that error for motion."""
+    motion_noise_yaw_per_m: float = 1.0
+    """Yaw noise σ [rad] per metre of ``motion_noise_m``."""
     lambda_motion: float = 1.0
     """Weight of the action motion head's loss (models with ``action_motion_head``): squared error of the decoded
     pair motion (``model.motion_features``); z_t enters the head detached."""
@@ -127,7 +134,12 @@ def window_losses(model: WorldModel, points: torch.Tensor, cfg: TrainConfig,
     need_motion = model.cfg.lam_motion or model.cfg.action_motion_head
     mp = points if motion_points is None else motion_points
     motion = pair_motion(mp[:, 1:-1].flatten(0, 1), mp[:, 2:].flatten(0, 1)) if need_motion else None
-    vq = model.lam(zt, zn, motion if model.cfg.lam_motion else None)
+    seen = motion
+    if motion is not None and model.training and cfg.motion_noise_m > 0:
+        sigma = torch.tensor([cfg.motion_noise_m] * 3 + [cfg.motion_noise_m * cfg.motion_noise_yaw_per_m],
+                             dtype=motion.dtype, device=motion.device)
+        seen = motion + sigma * torch.randn(motion.shape, generator=generator).to(motion.device)
+    vq = model.lam(zt, zn, seen if model.cfg.lam_motion else None)
     ctx = torch.stack([z[:, j - 1:j + 1] for j in range(1, L - 1)], dim=1).flatten(0, 1)  # (B(L-2), 2, T, d)
     if model.training and cfg.context_dropout > 0:
         drop = (torch.rand(len(ctx), generator=generator) < cfg.context_dropout).to(ctx.device)

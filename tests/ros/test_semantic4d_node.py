@@ -123,11 +123,14 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
         assert (c["t"] <= 0).all() and (c["label"] < 9).all()
         assert ((c["confidence"] >= 0) & (c["confidence"] <= 1)).all()
         assert np.abs(np.stack([c["x"], c["y"], c["z"]])).max() < 200.0
-    # the second message holds the newest slice (t = 0) and the previous keyframe's (t < 0), same tracks
-    newest, older = clouds[1][clouds[1]["t"] == 0], clouds[1][clouds[1]["t"] < 0]
-    assert len(older) and set(older["track_id"]) == set(newest["track_id"]) == set(clouds[0]["track_id"])
+    # the second message holds the newest slice (t = 0) and the previous keyframe's (t < 0), same tracks, and the
+    # newest keyframe's own surface (t = 0, track_id 0)
+    tracks = [c[c["track_id"] != 0] for c in clouds]
+    assert all(((c["track_id"] == 0) & (c["t"] == 0)).sum() == (c["track_id"] == 0).sum() > 0 for c in clouds)
+    newest, older = tracks[1][tracks[1]["t"] == 0], tracks[1][tracks[1]["t"] < 0]
+    assert len(older) and set(older["track_id"]) == set(newest["track_id"]) == set(tracks[0]["track_id"])
     # re-anchored after 4 keyframes: new track ids
-    assert not set(clouds[4]["track_id"][clouds[4]["t"] == 0]) & set(clouds[0]["track_id"])
+    assert not set(tracks[4]["track_id"][tracks[4]["t"] == 0]) & set(tracks[0]["track_id"])
     last = [d for d in got["diag"] if d.values][-1]
     assert _value(last, "bad_keyframes") == "1" and _value(last, "published") == str(n - 1)
     assert _value(last, "niceness") == "5"  # the inference process yields the CPU to the odometry

@@ -34,7 +34,7 @@ def points4d_cloud(k: int, person: bool = True):
     a = np.zeros(len(xyz), POINTS4D_DTYPE)
     a["x"], a["y"], a["z"] = xyz.T
     a["label"] = np.r_[np.full(300, 4), np.full(80, 8)][:len(xyz)]
-    a["track_id"] = np.arange(len(xyz))
+    a["track_id"] = 0  # the newest keyframe's own surface (no track), as the semantic4d runner publishes it
     a["confidence"] = 0.9
     return conv.structured_to_cloud(a, "odom", T0_NS + k * 200_000_000)
 

@@ -78,8 +78,10 @@ def test_runner_with_depth(seq, runner_depth) -> None:
     r = runner_depth
     outs = [r.process(kf_input(seq, 4 * k, depth=True)) for k in range(5)]
     first = outs[0]
+    tr0 = first.track_id != 0  # tracked reference pixels; track_id 0 = the keyframe's own surface
     assert first.scale_source == "depth" and 1.0 < first.scale < 50.0
-    assert 0 < len(first) <= 500 and (first.t_s == 0).all()  # max_points / clip_window per keyframe
+    assert 0 < tr0.sum() <= 333 and 0 < (~tr0).sum() <= 333  # max_points / (clip_window + surface) per slice
+    assert (first.t_s == 0).all()
     # the reference's own points, in odom (= the synthetic world), near the ground-truth surface points
     f0 = seq.render_frame(0)
     p = prepare_image(f0.image, seq.camera.K, f0.depth_m, 120, 224, 8)
@@ -88,13 +90,18 @@ def test_runner_with_depth(seq, runner_depth) -> None:
     rays = np.stack([(u - p.K[0, 2]) / p.K[0, 0], (v - p.K[1, 2]) / p.K[1, 1], np.ones_like(u, float)], -1)
     gt_cam = (rays * p.depth_m[..., None]).reshape(-1, 3)
     gt = gt_cam @ f0.T_world_cam[:3, :3].T + f0.T_world_cam[:3, 3]
-    near = np.linalg.norm(first.xyz_odom_m[:, None, :] - gt[None, ::7], axis=2).min(1)
+    near = np.linalg.norm(first.xyz_odom_m[tr0][:, None, :] - gt[None, ::7], axis=2).min(1)
     assert np.median(near) < 0.5, np.median(near)  # measured 0.16 m
+    # the surface of a keyframe with depth is that depth back-projected: on the ground-truth surface
+    near_s = np.linalg.norm(first.xyz_odom_m[~tr0][:, None, :] - gt[None], axis=2).min(1)
+    assert np.median(near_s) < 1e-3, np.median(near_s)
     second = outs[1]
-    assert len(second) == 2 * len(first) and set(np.unique(second.t_s)) == {0.0, np.float32(-4 / 30)}
-    assert set(second.track_id) == set(first.track_id)  # the same reference pixels, tracked
+    tr1 = second.track_id != 0
+    assert tr1.sum() == 2 * tr0.sum() and set(np.unique(second.t_s)) == {0.0, np.float32(-4 / 30)}
+    assert set(second.track_id[tr1]) == set(first.track_id[tr0])  # the same reference pixels, tracked
+    assert (second.t_s[~tr1] == 0).all() and (~tr1).sum() > 0  # the surface is the newest keyframe's
     assert second.reference_id == 0 and outs[3].reference_id == 12  # re-anchored after 3 keyframes
-    assert not set(outs[3].track_id[outs[3].t_s == 0]) & set(first.track_id)
+    assert not set(outs[3].track_id[(outs[3].t_s == 0) & (outs[3].track_id != 0)]) & set(first.track_id[tr0])
     s = outs[4].to_structured()
     assert s.dtype == POINTS4D_DTYPE and s.dtype.itemsize == 32 and len(s) == len(outs[4])
     for f in ("x", "y", "z", "t", "confidence"):

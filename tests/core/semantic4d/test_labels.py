@@ -67,6 +67,27 @@ def test_probe_trains_on_tiny_data_and_round_trips(tmp_path) -> None:
     assert ((x[1] > 0) & (x[1] <= 1)).all()
 
 
+def test_spatial_probe_trains_on_whole_frames_and_weighs_the_dynamic_classes(tmp_path) -> None:
+    torch.manual_seed(0)
+    enc_cfg = EncoderConfig(name="random-conv", random_conv_channels=16)
+    cfg = ProbeTrainConfig(probe=ProbeConfig(encoder=enc_cfg, feature_channels=16, hidden=8, kernel_size=3),
+                           seeds=(0,), duration_s=0.5, resolution_scale=0.1, frame_step=3, steps=25, lr=1e-2,
+                           dynamic_weight=3.0)
+    data = labelled_frames(cfg.seeds, cfg.duration_s, cfg.resolution_scale, cfg.frame_step, build_encoder(enc_cfg))
+    untrained = evaluate_probe(LabelProbe(cfg.probe), data)["rgb"]["pixel_accuracy"]
+    probe, _ = train_probe(cfg, data)
+    assert evaluate_probe(probe, data)["rgb"]["pixel_accuracy"] > untrained
+    assert isinstance(probe.head[2], torch.nn.Conv2d) and probe.head[2].dilation == (2, 2)
+    logits = probe(data.feats[:1], data.images[:1])
+    assert logits.shape[-2:] == data.images.shape[-2:]  # every pixel labelled, same grid
+    again, _, _ = load_probe(save_probe(tmp_path / "k3.pt", probe, cfg, {}))
+    assert again.cfg.kernel_size == 3
+    with pytest.raises(ConfigError, match="kernel_size"):
+        LabelProbe(ProbeConfig(encoder=enc_cfg, feature_channels=16, kernel_size=5))
+    with pytest.raises(ConfigError, match="hidden > 0"):
+        LabelProbe(ProbeConfig(encoder=enc_cfg, feature_channels=16, hidden=0, kernel_size=3))
+
+
 def test_shipped_probe_on_held_out_frames() -> None:
     probe, names, blob = load_probe()
     assert names == class_names() and blob["info"]["heldout_seeds"] == [1000, 1001]

@@ -51,3 +51,39 @@ def test_observed_state_keeps_the_newest_finite_slice():
     assert obs["x"].tolist() == [2.0, 4.0] and obs["label"].tolist() == [4, 6] and obs.dtype["label"] == np.uint32
     with pytest.raises(ValueError, match="lacks field"):
         observed_state(cloud[["x", "y", "t"]])
+
+
+def test_observed_state_prefers_the_newest_keyframes_surface():
+    from genie4d_core.semantic4d.infer import POINTS4D_DTYPE
+    from genie4d_core.worldmodel.observation import observed_state
+
+    cloud = np.zeros(5, POINTS4D_DTYPE)
+    cloud["x"] = [1.0, 2.0, 3.0, 4.0, 5.0]
+    cloud["t"] = [-0.2, 0.0, 0.0, 0.0, -0.2]
+    cloud["track_id"] = [7, 7, 0, 0, 0]  # 0: the surface; an older slice's surface is not the newest
+    assert observed_state(cloud)["x"].tolist() == [3.0, 4.0]
+    cloud["track_id"] = [7, 7, 8, 9, 9]  # no surface: the newest tracked slice
+    assert observed_state(cloud)["x"].tolist() == [2.0, 3.0, 4.0]
+
+
+def test_eval_cli_on_perception_writes_its_json(tiny_ckpt, tmp_path, capsys):
+    import argparse
+    import json
+
+    from genie4d_core.cli.world_model import register_eval
+
+    parser = argparse.ArgumentParser()
+    register_eval(parser.add_subparsers(dest="stage"))
+    js = tmp_path / "p.json"
+    args = parser.parse_args(["world-model", "--perception", "--seed", "1000", "--duration-s", "1.2", "--checkpoint",
+                              str(tiny_ckpt), "--max-points", "1000", "--json", str(js)])
+    assert args.func(args) == 0
+    res = json.loads(js.read_text())
+    for path in ("perception", "ground_truth_points"):
+        assert {"purity", "nmi", "codes_used", "coverage", "scored_pairs"} <= set(res[path])
+    assert res["ground_truth_points"]["coverage"] == 1.0 and res["steps"] == 7
+    assert "codes used" in capsys.readouterr().out
+    for bad, msg in ((["--seed", "5"], ">= 1000"), (["--source", "euroc"], "tum-dynamic")):
+        a = parser.parse_args(["world-model", "--perception", "--checkpoint", str(tiny_ckpt), *bad])
+        with pytest.raises(ConfigError, match=msg):
+            a.func(a)

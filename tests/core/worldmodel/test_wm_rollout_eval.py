@@ -85,7 +85,8 @@ def test_runner_tracks_the_heading_of_each_object_with_a_tracking_model():
     model = WorldModel(replace(cfg.model, heading_tracking=True, front_from_speed_classes=(ped,), lam_motion=True,
                                lam_latents="current", action_motion_head=True, motion_sqrt=True,
                                motion_head_sees_state=False))
-    run = WorldModelRunner(model, cfg.data.step_s, cfg.data.n_points)
+    # the same points at every step (as in training): no registration, so the runner sees the training data's steps
+    run = WorldModelRunner(model, cfg.data.step_s, cfg.data.n_points, register_motion=False)
     trajs = object_trajectories(4, DataConfig(seeds=(4,), duration_s=6.0, n_points=32))
     for k in range(12):
         run.observe(_cloud(trajs, k, True), 0.2 * k)
