@@ -470,7 +470,7 @@ class Semantic4DRunner:
         """The new keyframe's own pixels (the reference's sampling grid) at its time, in odom, labelled on the new
         keyframe: back-projected from the keyframe's depth where it has one, else the reconstruction head's points
         (frame j's pixels in the reference camera) at the reference's scale. track_id 0: no track."""
-        h, w = prep.rgb.shape[:2]
+        w = prep.rgb.shape[1]
         sample = ref.sample
         if sem_new is None:  # the reference itself
             label, conf = ref.label, ref.label_conf

@@ -52,7 +52,7 @@ class ProbeConfig:
     """Concatenate the pixel's RGB (0..1) to the upsampled features."""
     n_classes: int = 9
     """Classes predicted (the synthetic class table)."""
-    kernel_size: int = 1
+    kernel_size: int = 3
     """Spatial extent of the head's convolutions: 1 = per pixel (two 1x1 layers), 3 = each layer also reads its 3 x 3
     neighbourhood (a second hidden layer, dilated by 2), so a label can follow an object's outline rather than the
     stride-8 feature grid."""
@@ -63,7 +63,7 @@ class ProbeTrainConfig:
     """One training run of the probe (stored in the checkpoint)."""
 
     probe: ProbeConfig = field(default_factory=ProbeConfig)
-    seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7)
+    seeds: tuple[int, ...] = tuple(range(16))
     """Training sequences (tum-dynamic generator seeds, below the held-out base 1000)."""
     duration_s: float = 5.0
     """Length of each sequence [s]."""
@@ -270,6 +270,7 @@ def load_probe(path: str | Path | None = None) -> tuple[LabelProbe, tuple[str, .
         raise ConfigError(f"{p} is not a genie4d label-probe checkpoint")
     pc = dict(blob["probe"])
     pc["encoder"] = EncoderConfig(**pc["encoder"])
+    pc.setdefault("kernel_size", 1)  # checkpoints from before the spatial head
     probe = LabelProbe(ProbeConfig(**pc))
     probe.load_state_dict({k: v.float() for k, v in blob["model"].items()})
     return probe.eval(), tuple(blob["class_names"]), blob
@@ -284,9 +285,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("--steps", type=int, default=ProbeTrainConfig.steps)
     ap.add_argument("--hidden", type=int, default=ProbeConfig.hidden)
+    ap.add_argument("--kernel-size", type=int, default=ProbeConfig.kernel_size, choices=(1, 3))
+    ap.add_argument("--dynamic-weight", type=float, default=ProbeTrainConfig.dynamic_weight)
     ap.add_argument("--out", default=str(DEFAULT_CHECKPOINT))
     a = ap.parse_args(argv)
-    cfg = ProbeTrainConfig(probe=ProbeConfig(hidden=a.hidden), steps=a.steps)
+    cfg = ProbeTrainConfig(probe=ProbeConfig(hidden=a.hidden, kernel_size=a.kernel_size), steps=a.steps,
+                           dynamic_weight=a.dynamic_weight)
     torch.set_num_threads(1)
     encoder = build_encoder(cfg.probe.encoder)
     t0 = time.perf_counter()

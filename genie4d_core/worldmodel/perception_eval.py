@@ -16,8 +16,8 @@ Per step k (every ``step_s`` of scene time; the nearest camera frame):
 * reference: a second runner observes the true objects' 64 surface points (label = class, ``instance`` = object id).
 
 Result: purity / NMI over the matched pairs of each path, the codes they use, the share of the true objects' pairs
-that got at least one matched code (``coverage``), the distance of matched centroids and the perceived against the true centroid step (does the
-perceived object move as the true one does?).
+that got at least one matched code (``coverage``), the distance of matched centroids and the perceived against the
+true centroid step (does the perceived object move as the true one does?).
 """
 from __future__ import annotations
 
@@ -110,7 +110,7 @@ class _Scorer:
                    "median_step_ratio": float(np.median(self.step_ratio)) if self.step_ratio else None}
         if self.codes:
             pur, nmi = purity_nmi(np.array(self.codes), np.array(self.actions))
-            m.update(purity=pur, nmi=nmi, codes_used=int(len(set(self.codes))),
+            m.update(purity=pur, nmi=nmi, codes_used=len(set(self.codes)),
                      confusion_codes_x_actions=confusion(np.array(self.codes), np.array(self.actions),
                                                          n_codes).tolist())
         else:

@@ -48,7 +48,7 @@ def test_grey_replicates_luma() -> None:
 def test_probe_trains_on_tiny_data_and_round_trips(tmp_path) -> None:
     torch.manual_seed(0)  # the random-conv encoder and the probe draw from torch's global generator
     enc_cfg = EncoderConfig(name="random-conv", random_conv_channels=16)
-    cfg = ProbeTrainConfig(probe=ProbeConfig(encoder=enc_cfg, feature_channels=16, hidden=8), seeds=(0,),
+    cfg = ProbeTrainConfig(probe=ProbeConfig(encoder=enc_cfg, feature_channels=16, hidden=8, kernel_size=1), seeds=(0,),
                            duration_s=0.5, resolution_scale=0.1, frame_step=3, steps=25, pixels_per_step=1024,
                            lr=1e-2)
     data = labelled_frames(cfg.seeds, cfg.duration_s, cfg.resolution_scale, cfg.frame_step, build_encoder(enc_cfg))
@@ -65,6 +65,9 @@ def test_probe_trains_on_tiny_data_and_round_trips(tmp_path) -> None:
     y = again.predict(data.feats[:2], data.images[:2])
     assert (x[0] == y[0]).float().mean() > 0.99  # float16 storage
     assert ((x[1] > 0) & (x[1] <= 1)).all()
+    del blob["probe"]["kernel_size"]  # a checkpoint from before the spatial head: per-pixel
+    torch.save(blob, tmp_path / "old.pt")
+    assert load_probe(tmp_path / "old.pt")[0].cfg.kernel_size == 1
 
 
 def test_spatial_probe_trains_on_whole_frames_and_weighs_the_dynamic_classes(tmp_path) -> None:

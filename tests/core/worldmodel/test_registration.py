@@ -47,7 +47,7 @@ def test_register_yaw_refuses_bad_input():
 def test_register_yaw_keeps_the_centroid_shift_when_the_fit_turns_too_far():
     rng = np.random.default_rng(1)
     p = _box(rng, 300)
-    q = rotate_z(p, 0.4) + [0.1, 0.0, 0.0]
+    q = rotate_z(p, 0.4) + np.array([0.1, 0.0, 0.0])
     assert register_yaw(p, q).yaw_rad == pytest.approx(0.4, abs=0.02)
     m = register_yaw(p, q, max_yaw_rad=0.2)  # more than one step may turn: taken for a bad fit
     assert m.yaw_rad == 0.0 and np.allclose(m.t_m, q.mean(0) - p.mean(0))
@@ -64,7 +64,7 @@ def test_runner_history_holds_the_newest_points_moved_back():
     torch.manual_seed(0)
     cfg = preset_config("tiny")
     rng = np.random.default_rng(2)
-    body = _box(rng) + [2.0, 3.0, 0.0]
+    body = _box(rng) + np.array([2.0, 3.0, 0.0])
     step = np.array([0.3, 0.0, 0.0])
 
     def obs(points: np.ndarray) -> np.ndarray:
@@ -73,7 +73,7 @@ def test_runner_history_holds_the_newest_points_moved_back():
         o["label"] = 8
         return o
 
-    local = body - [2.0, 3.0, 0.0]
+    local = body - np.array([2.0, 3.0, 0.0])
     views = [body[local[:, 0] + 0.3 * local[:, 1] < 0.1], (body + step)[local[:, 0] + 0.2 * local[:, 1] < 0.15]]
     for registered in (True, False):
         run = WorldModelRunner(WorldModel(cfg.model), 0.2, 32, register_motion=registered)
