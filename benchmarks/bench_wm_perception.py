@@ -1,12 +1,12 @@
 """The world model on the semantic-4D runner's output vs on ground-truth object points (held-out synthetic worlds).
 
 Renders each held-out tum-dynamic sequence, runs the shipped semantic-4D runner on a frame every world-model step
-(ground-truth camera poses and depth stand in for the VIO and an RGB-D camera), feeds its newest labelled 4D points
-to the shipped world model exactly as the ``world_model`` node does, and scores the inferred codes against the true
+(ground-truth camera poses and depth stand in for the VIO and an RGB-D camera), feeds the labelled surface of each
+keyframe to the shipped world model exactly as the ``world_model`` node does, and scores the inferred codes against the true
 actions of the associated objects (``genie4d_core.worldmodel.perception_eval``).
 
     .venv/bin/python benchmarks/bench_wm_perception.py [--seeds 1000 1001 1002 1003] [--duration-s 60]
-        [--max-points 76800] [--no-depth] [--out out/bench_wm_perception]
+        [--max-points 76800] [--no-depth] [--out benchmarks/results/world_model_perception]
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def main() -> int:
                     help="points the semantic-4D runner samples per reference (76800: every pixel of 4 slices)")
     ap.add_argument("--no-depth", action="store_true", help="no ground-truth depth: the runner's VIO-baseline scale")
     ap.add_argument("--checkpoint", help="world-model checkpoint (default: the shipped one)")
-    ap.add_argument("--out", default="out/bench_wm_perception")
+    ap.add_argument("--out", default="benchmarks/results/world_model_perception")
     a = ap.parse_args()
     from genie4d_core.worldmodel.perception_eval import PerceptionEvalConfig, evaluate_on_perception
 
