@@ -2,8 +2,8 @@
 
 Renders each held-out tum-dynamic sequence, runs the shipped semantic-4D runner on a frame every world-model step
 (ground-truth camera poses and depth stand in for the VIO and an RGB-D camera), feeds the labelled surface of each
-keyframe to the shipped world model exactly as the ``world_model`` node does, and scores the inferred codes against the true
-actions of the associated objects (``genie4d_core.worldmodel.perception_eval``).
+keyframe to the shipped world model exactly as the ``world_model`` node does, and scores the inferred codes against
+the true actions of the associated objects (``genie4d_core.worldmodel.perception_eval``).
 
     .venv/bin/python benchmarks/bench_wm_perception.py [--seeds 1000 1001 1002 1003] [--duration-s 60]
         [--max-points 76800] [--no-depth] [--out benchmarks/results/world_model_perception]
