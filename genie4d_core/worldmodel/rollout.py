@@ -3,18 +3,18 @@ observed 4D points, infer the latent action between consecutive observations, an
 user-chosen action (codebook index).
 
 Objects: points whose ``label`` is a dynamic class (``CLASS_TABLE`` ``dynamic``) are grouped by ``track_id`` or
-``instance`` when the array has such a field (non-zero), else by label and 3D proximity (single-linkage clusters:
-links of ``cluster_link_m``, or 3 x the points' median nearest-neighbour spacing where they are sparser); groups are
-associated with the objects of the previous observation by nearest centroid (< 1.5 m) when no ids are given. Each
-object keeps its last two observed point sets; they are re-expressed relative to the newest centroid (the
-translation anchor) and encoded, so the latents of one object always share one frame. With ``register_motion``
-(the default) the older set is the newest one moved back by the object's motion between the two observations
-(:func:`registration.register_yaw`): a perception stage sees different points of an object at each step (the
-visible side changes), and without correspondences the centroid and axis of the two sets move by that change of
-view, not by the object's motion. For models
-with ``heading_tracking`` each object also keeps its tracked heading (``data.heading_step``, updated on every
-observation; an object that leaves the view and comes back starts a new track and a new heading), and the frame is
-rotated into it.
+``instance`` when the array has such a field (non-zero), else by 3D proximity over all dynamic labels together
+(single-linkage clusters: links of ``cluster_link_m``, or 3 x the points' median nearest-neighbour spacing where
+they are sparser; each cluster takes its majority label, so a rider whose pixels are part cyclist, part pedestrian
+is one object). Groups without ids are associated with the objects of the previous observation by nearest centroid
+(< 1.5 m, whatever their label). Each object keeps its last two observed point sets; they are re-expressed
+relative to the newest centroid (the translation anchor) and encoded, so the latents of one object always share
+one frame. With ``register_motion`` (the default) the older set is the newest one moved back by the object's motion
+between the two observations (:func:`registration.register_yaw`): a perception stage sees different points of an
+object at each step (the visible side changes), and without correspondences the centroid and axis of the two sets
+move with that change of view, not with the object. For models with ``heading_tracking`` each object also keeps its
+tracked heading (``data.heading_step``, updated on every observation; an object that leaves the view and comes back
+starts a new track and a new heading), and the frame is rotated into it.
 
 Observations are expected about ``step_s`` apart (the model's time step); gaps that deviate by more than 50 % are
 accepted and counted in ``irregular_steps``.
@@ -166,8 +166,7 @@ class WorldModelRunner:
                 lab = int(np.bincount(label[sel]).argmax())
                 out.append((int(i), lab, xyz[sel]))
             return out
-        # one cluster set over all dynamic labels: a rider whose pixels are part cyclist, part pedestrian is one
-        # object (labelled by its majority), not two at the same place
+        # one cluster set over all dynamic labels (see the module docstring)
         sel = np.flatnonzero(dyn)
         if len(sel):
             cl = _cluster(xyz[sel], self.cluster_link_m)

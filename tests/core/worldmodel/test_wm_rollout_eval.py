@@ -128,6 +128,28 @@ def test_runner_without_ids_clusters_and_associates(trajs):
     assert {a.object_id for a in acts} <= first | set(r.objects)
 
 
+def test_runner_clusters_across_dynamic_labels_and_keeps_the_object_when_its_label_flips():
+    from genie4d_core.synth.scene import CLASS_IDS
+    from genie4d_core.worldmodel.observation import OBS_DTYPE
+
+    cfg = preset_config("tiny")
+    rng = np.random.default_rng(3)
+    r = WorldModelRunner(WorldModel(cfg.model), 0.2, 32)
+
+    def rider(x0: float, n_ped: int) -> np.ndarray:  # 120 points of one body, n_ped of them labelled pedestrian
+        o = np.zeros(120, OBS_DTYPE)
+        o["x"], o["y"], o["z"] = rng.normal(x0, 0.15, 120), rng.normal(2.0, 0.3, 120), rng.uniform(0, 1.7, 120)
+        o["label"] = CLASS_IDS["cyclist"]
+        o["label"][:n_ped] = CLASS_IDS["pedestrian"]
+        return o
+
+    r.observe(rider(0.0, 40), 0.0)
+    (oid,) = r.objects
+    assert r.objects[oid].label == CLASS_IDS["cyclist"]  # one object, its majority label
+    acts = r.observe(rider(0.3, 80), 0.2)  # the majority flips to pedestrian: still the same object
+    assert [a.object_id for a in acts] == [oid] and r.objects[oid].label == CLASS_IDS["pedestrian"]
+
+
 def test_purity_nmi_known_values():
     a = np.array([0, 0, 1, 1, 2, 2])
     assert purity_nmi(a, a) == pytest.approx((1.0, 1.0))
