@@ -395,6 +395,14 @@ class Semantic4DRunner:
         lab, conf = self.probe.predict(sem, image)
         return lab.cpu(), conf.cpu()
 
+    def _sampled_labels(self, sem: torch.Tensor | None, prep: PreparedImage,
+                        sample: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(label uint8, probability float32) of the flat pixel indices ``sample``; zeros without a probe."""
+        if self.probe is None:
+            return np.zeros(len(sample), np.uint8), np.zeros(len(sample), np.float32)
+        lab, conf = self._labels(sem, prep)
+        return lab[0].numpy().ravel()[sample].astype(np.uint8), conf[0].numpy().ravel()[sample].astype(np.float32)
+
     @torch.no_grad()
     def _pair(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int, img_i: torch.Tensor,
               img_j: torch.Tensor) -> PairOutput:
@@ -418,12 +426,7 @@ class Semantic4DRunner:
         stride = max(1, int(np.ceil(np.sqrt(h * w / per_slice))))
         vv, uu = np.mgrid[stride // 2:h:stride, stride // 2:w:stride]
         sample = (vv * w + uu).ravel()[:per_slice]
-        if self.probe is not None:
-            lab, conf = self._labels(sem, prep)
-            label = lab[0].numpy().ravel()[sample].astype(np.uint8)
-            label_conf = conf[0].numpy().ravel()[sample].astype(np.float32)
-        else:
-            label, label_conf = np.zeros(len(sample), np.uint8), np.zeros(len(sample), np.float32)
+        label, label_conf = self._sampled_labels(sem, prep, sample)
         self.epoch += 1
         self.counts["references"] += 1
         ref = _Reference(kf.keyframe_id, kf.t_ns, self.epoch, prep, np.asarray(kf.T_odom_camera, float), sem, tok,
@@ -474,12 +477,8 @@ class Semantic4DRunner:
         sample = ref.sample
         if sem_new is None:  # the reference itself
             label, conf = ref.label, ref.label_conf
-        elif self.probe is not None:
-            lab, cf = self._labels(sem_new, prep)
-            label = lab[0].numpy().ravel()[sample].astype(np.uint8)
-            conf = cf[0].numpy().ravel()[sample].astype(np.float32)
         else:
-            label, conf = np.zeros(len(sample), np.uint8), np.zeros(len(sample), np.float32)
+            label, conf = self._sampled_labels(sem_new, prep, sample)
         T = np.asarray(kf.T_odom_camera, float)
         if prep.depth_m is not None:
             d = prep.depth_m.ravel()[sample].astype(np.float64)
