@@ -24,14 +24,16 @@ class RunnerConfig:
     clip_window: int = setting(4, min=1, max=64)
     """Keyframe results in one output (the newest and up to clip_window - 1 before it)."""
     max_points: int = setting(4000, min=1, max=1_000_000)
-    """At most this many points per output (reference pixels are subsampled on a regular grid)."""
+    """At most this many points per output (reference pixels are subsampled on a regular grid), plus, with
+    ``surface``, the newest keyframe's pixels labelled a dynamic class (all of them)."""
     target_height: int = setting(120, unit="px", min=16, max=1024)
     """Rows of the model input (the model was trained at 160 x 120)."""
     max_width: int = setting(224, unit="px", min=16, max=4096)
     """At most this many columns after resizing (centre crop)."""
     surface: bool = setting(True)
-    """Each output also carries the newest keyframe's own surface: its pixels at its time (from its depth when the
-    keyframe has one, else the reconstruction head), labelled on that keyframe, ``t`` 0 and ``track_id`` 0 (no track).
+    """Each output also carries the newest keyframe's own surface: its pixels at its time (the sampling grid and every
+    pixel labelled a dynamic class; from its depth when the keyframe has one, else the reconstruction head),
+    labelled on that keyframe, ``t`` 0 and ``track_id`` 0 (no track).
     The tracking head follows the reference's pixels and barely moves with movers; the world model reads objects
     from this surface."""
     min_track_confidence: float = setting(0.0, min=0.0, max=0.99)

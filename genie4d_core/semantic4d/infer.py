@@ -61,8 +61,11 @@ from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.geometry import T_inverse
 from genie4d_core.geometry.resample import resize_nearest
 from genie4d_core.semantic4d.model import PairOutput
+from genie4d_core.synth.scene import CLASS_TABLE
 
 log = logging.getLogger("genie4d.semantic4d")
+DYNAMIC_LABELS = np.array([c.class_id for c in CLASS_TABLE if c.dynamic], np.uint8)
+"""Class ids of the dynamic classes: every pixel with one of them goes into the keyframe surface."""
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "adapter_semloss.pt"
@@ -254,6 +257,8 @@ class _Reference:
     sample: np.ndarray  # (M,) flat pixel indices emitted for this reference
     label: np.ndarray  # (M,) uint8
     label_conf: np.ndarray  # (M,) float32
+    label_map: np.ndarray  # (h·w,) uint8 label of every pixel
+    conf_map: np.ndarray  # (h·w,) float32 its probability
     self_pair: PairOutput | None = None  # the pair (reference, reference)
     scale: float = 1.0
     scale_source: str = "prior"
@@ -395,13 +400,13 @@ class Semantic4DRunner:
         lab, conf = self.probe.predict(sem, image)
         return lab.cpu(), conf.cpu()
 
-    def _sampled_labels(self, sem: torch.Tensor | None, prep: PreparedImage,
-                        sample: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(label uint8, probability float32) of the flat pixel indices ``sample``; zeros without a probe."""
+    def _label_maps(self, sem: torch.Tensor | None, prep: PreparedImage) -> tuple[np.ndarray, np.ndarray]:
+        """(label uint8, probability float32) of every pixel, flat (h·w,); zeros without a probe."""
+        n = prep.rgb.shape[0] * prep.rgb.shape[1]
         if self.probe is None:
-            return np.zeros(len(sample), np.uint8), np.zeros(len(sample), np.float32)
+            return np.zeros(n, np.uint8), np.zeros(n, np.float32)
         lab, conf = self._labels(sem, prep)
-        return lab[0].numpy().ravel()[sample].astype(np.uint8), conf[0].numpy().ravel()[sample].astype(np.float32)
+        return lab[0].numpy().ravel().astype(np.uint8), conf[0].numpy().ravel().astype(np.float32)
 
     @torch.no_grad()
     def _pair(self, ti: torch.Tensor, tj: torch.Tensor, h: int, w: int, img_i: torch.Tensor,
@@ -426,11 +431,11 @@ class Semantic4DRunner:
         stride = max(1, int(np.ceil(np.sqrt(h * w / per_slice))))
         vv, uu = np.mgrid[stride // 2:h:stride, stride // 2:w:stride]
         sample = (vv * w + uu).ravel()[:per_slice]
-        label, label_conf = self._sampled_labels(sem, prep, sample)
+        label_map, conf_map = self._label_maps(sem, prep)
         self.epoch += 1
         self.counts["references"] += 1
         ref = _Reference(kf.keyframe_id, kf.t_ns, self.epoch, prep, np.asarray(kf.T_odom_camera, float), sem, tok,
-                         gh, gw, sample, label, label_conf)
+                         gh, gw, sample, label_map[sample], conf_map[sample], label_map, conf_map)
         ref.self_pair = out = self._pair(tok, tok, gh, gw, prep.image, prep.image)
         z = out.X_track[0, 2].numpy().ravel()
         zpos = z[z > 1e-3]
@@ -470,15 +475,17 @@ class Semantic4DRunner:
 
     def _surface(self, kf: KeyframeInput, prep: PreparedImage, ref: _Reference, out: PairOutput,
                  sem_new: torch.Tensor | None) -> _Slice:
-        """The new keyframe's own pixels (the reference's sampling grid) at its time, in odom, labelled on the new
-        keyframe: back-projected from the keyframe's depth where it has one, else the reconstruction head's points
-        (frame j's pixels in the reference camera) at the reference's scale. track_id 0: no track."""
+        """The new keyframe's own pixels at its time, in odom, labelled on the new keyframe: the reference's sampling
+        grid plus every pixel labelled a dynamic class (the objects the world model and planners look for, at full
+        resolution). Back-projected from the keyframe's depth where it has one, else the reconstruction head's
+        points (frame j's pixels in the reference camera) at the reference's scale. track_id 0: no track."""
         w = prep.rgb.shape[1]
-        sample = ref.sample
         if sem_new is None:  # the reference itself
-            label, conf = ref.label, ref.label_conf
+            label_map, conf_map = ref.label_map, ref.conf_map
         else:
-            label, conf = self._sampled_labels(sem_new, prep, sample)
+            label_map, conf_map = self._label_maps(sem_new, prep)
+        sample = np.union1d(ref.sample, np.flatnonzero(np.isin(label_map, DYNAMIC_LABELS)))
+        label, conf = label_map[sample], conf_map[sample]
         T = np.asarray(kf.T_odom_camera, float)
         if prep.depth_m is not None:
             d = prep.depth_m.ravel()[sample].astype(np.float64)

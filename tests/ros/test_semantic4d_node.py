@@ -70,6 +70,7 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import String
 
+    from genie4d_core.semantic4d.infer import DYNAMIC_LABELS
     from genie4d_ros import conversions as conv
     from genie4d_ros.health import STATE_TOPIC, WATCH_QOS, state_values
 
@@ -117,7 +118,8 @@ def test_semantic4d_node(ros_env, rclpy_context) -> None:
     assert [p.header.stamp for p in got["points"]] == [m.header.stamp for m in good]
     clouds = [conv.cloud_to_structured(p) for p in got["points"]]
     for c in clouds:
-        assert 0 < len(c) <= 2000
+        surface_dynamic = (c["track_id"] == 0) & np.isin(c["label"], DYNAMIC_LABELS)
+        assert 0 < len(c) - surface_dynamic.sum() <= 2000  # max_points, plus the surface's dynamic pixels
         for f in ("x", "y", "z", "t", "confidence"):
             assert np.isfinite(c[f]).all(), f
         assert (c["t"] <= 0).all() and (c["label"] < 9).all()

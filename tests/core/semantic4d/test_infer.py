@@ -8,6 +8,7 @@ import pytest
 
 from genie4d_core.errors import ConfigError
 from genie4d_core.semantic4d.infer import (
+    DYNAMIC_LABELS,
     POINTS4D_DTYPE,
     KeyframeError,
     KeyframeInput,
@@ -80,7 +81,9 @@ def test_runner_with_depth(seq, runner_depth) -> None:
     first = outs[0]
     tr0 = first.track_id != 0  # tracked reference pixels; track_id 0 = the keyframe's own surface
     assert first.scale_source == "depth" and 1.0 < first.scale < 50.0
-    assert 0 < tr0.sum() <= 333 and 0 < (~tr0).sum() <= 333  # max_points / (clip_window + surface) per slice
+    # max_points / (clip_window + surface) per slice; the surface adds every pixel labelled a dynamic class
+    dyn0 = np.isin(first.label, DYNAMIC_LABELS) & ~tr0
+    assert 0 < tr0.sum() <= 333 and 0 < (~tr0 & ~dyn0).sum() <= 333 and dyn0.sum() > 0
     assert (first.t_s == 0).all()
     # the reference's own points, in odom (= the synthetic world), near the ground-truth surface points
     f0 = seq.render_frame(0)
@@ -116,7 +119,8 @@ def test_runner_scale_from_vio_baseline_on_grey_frames(seq) -> None:
     assert outs[0].scale_source == "prior"
     assert outs[-1].scale_source == "vio_baseline" and r.counts["scale_estimates"] >= 1, r.counts
     assert 0.5 < outs[-1].scale < 100.0
-    assert all(len(o) <= 300 for o in outs) and r.counts["keyframes"] == 5
+    budget = [len(o) - (np.isin(o.label, DYNAMIC_LABELS) & (o.track_id == 0)).sum() for o in outs]
+    assert all(b <= 300 for b in budget) and r.counts["keyframes"] == 5  # max_points + the dynamic pixels
 
 
 def test_runner_refuses_a_bad_pose_and_keeps_its_state(seq, runner_depth) -> None:
