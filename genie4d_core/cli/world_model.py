@@ -60,6 +60,8 @@ def cmd_eval_perception(args: argparse.Namespace) -> int:
     from genie4d_core.errors import ConfigError
     from genie4d_core.worldmodel.perception_eval import PerceptionEvalConfig, evaluate_on_perception
 
+    if args.stride is not None:
+        raise ConfigError("--stride does not apply to --perception (every step is scored)")
     if args.source != "tum-dynamic":
         raise ConfigError(f"--perception renders synthetic tum-dynamic scenes; --source {args.source!r} is not one")
     seeds = tuple(args.seed) if args.seed else (1000, 1001, 1002, 1003)
@@ -88,7 +90,7 @@ def cmd_eval_world_model(args: argparse.Namespace) -> int:
         return cmd_eval_perception(args)
     js = Path(args.json) if args.json else Path("out") / "world_model.json"
     png = js.with_suffix(".png")
-    cfg = EvalConfig(duration_s=args.duration_s, stride=args.stride)
+    cfg = EvalConfig(duration_s=args.duration_s, stride=2 if args.stride is None else args.stride)
     res = evaluate_world_model_source(args.source, tuple(args.seed) if args.seed else None, args.checkpoint,
                                       out_png=png, cfg=cfg)
     print_table(res)
@@ -128,9 +130,10 @@ def register_eval(sub) -> None:
                                                              "1000-1003)")
     p.add_argument("--checkpoint", help="checkpoint (default: the shipped one)")
     p.add_argument("--duration-s", type=float, default=60.0, help="length of each held-out scene [s]")
-    p.add_argument("--stride", type=int, default=2, help="steps between evaluation windows")
-    p.add_argument("--json", help="result JSON (default out/world_model.json, with --perception "
-                                  "out/world_model_perception.json); PNG and details beside it")
+    p.add_argument("--stride", type=int, help="steps between evaluation windows (default 2; refused with "
+                                              "--perception, which scores every step)")
+    p.add_argument("--json", help="result JSON (default out/world_model.json, PNG and details beside it; with "
+                                  "--perception out/world_model_perception.json, the JSON only)")
     p.add_argument("--perception", action="store_true",
                    help="on the semantic-4D runner's output of rendered scenes (labelled surfaces grouped into "
                         "objects, as the world_model node gets them) beside the true objects' points")

@@ -83,7 +83,8 @@ def test_eval_cli_on_perception_writes_its_json(tiny_ckpt, tmp_path, capsys):
         assert {"purity", "nmi", "codes_used", "coverage", "scored_pairs"} <= set(res[path])
     assert res["ground_truth_points"]["coverage"] == 1.0 and res["steps"] == 7
     assert "codes used" in capsys.readouterr().out
-    for bad, msg in ((["--seed", "5"], ">= 1000"), (["--source", "euroc"], "tum-dynamic")):
+    for bad, msg in ((["--seed", "5"], ">= 1000"), (["--source", "euroc"], "tum-dynamic"),
+                     (["--stride", "3"], "--stride")):
         a = parser.parse_args(["world-model", "--perception", "--checkpoint", str(tiny_ckpt), *bad])
         with pytest.raises(ConfigError, match=msg):
             a.func(a)
