@@ -61,10 +61,10 @@ from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.geometry import T_inverse
 from genie4d_core.geometry.resample import resize_nearest
 from genie4d_core.semantic4d.model import PairOutput
-from genie4d_core.synth.scene import CLASS_TABLE
+from genie4d_core.synth.scene import DYNAMIC_CLASS_IDS
 
 log = logging.getLogger("genie4d.semantic4d")
-DYNAMIC_LABELS = np.array([c.class_id for c in CLASS_TABLE if c.dynamic], np.uint8)
+DYNAMIC_LABELS = np.array(DYNAMIC_CLASS_IDS, np.uint8)
 """Class ids of the dynamic classes: every pixel with one of them goes into the keyframe surface."""
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"

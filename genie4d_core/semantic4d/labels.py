@@ -25,6 +25,7 @@ from torch import nn
 
 from genie4d_core.errors import ConfigError
 from genie4d_core.semantic4d.encoders import EncoderConfig, SemanticEncoder, build_encoder
+from genie4d_core.synth.scene import DYNAMIC_CLASS_IDS
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "labels.pt"
@@ -131,13 +132,6 @@ def labels_from_logits(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     return label, conf
 
 
-def dynamic_class_ids() -> tuple[int, ...]:
-    """Class ids of the dynamic classes (objects that move: cyclist, pedestrian)."""
-    from genie4d_core.synth import CLASS_TABLE
-
-    return tuple(c.class_id for c in CLASS_TABLE if c.dynamic)
-
-
 def to_grey_rgb(image: torch.Tensor) -> torch.Tensor:
     """[B, 3, H, W] -> the same image as grey (ITU-R 601 luma) replicated to 3 channels."""
     w = torch.tensor([0.299, 0.587, 0.114], dtype=image.dtype).view(1, 3, 1, 1)
@@ -224,7 +218,7 @@ def train_probe(cfg: ProbeTrainConfig, data: LabelledFrames | None = None,
     frames_per_step = min(N, 8)
     losses = []
     weight = torch.ones(cfg.probe.n_classes)
-    weight[[c for c in dynamic_class_ids() if c < cfg.probe.n_classes]] = cfg.dynamic_weight
+    weight[[c for c in DYNAMIC_CLASS_IDS if c < cfg.probe.n_classes]] = cfg.dynamic_weight
     probe.train()
     for step in range(1, cfg.steps + 1):
         idx = torch.from_numpy(rng.choice(N, frames_per_step, replace=False))

@@ -50,6 +50,8 @@ CLASS_TABLE: tuple[SemanticClass, ...] = (
 )
 """Semantic classes (label image values). 0 = sky is also the label of every pixel without a surface."""
 CLASS_IDS = {c.name: c.class_id for c in CLASS_TABLE}
+DYNAMIC_CLASS_IDS: tuple[int, ...] = tuple(c.class_id for c in CLASS_TABLE if c.dynamic)
+"""Class ids of the dynamic classes (objects that move: cyclist, pedestrian)."""
 
 ACTION_NAMES: tuple[str, ...] = ("forward", "back", "left", "right", "turn_left", "turn_right", "stop", "jump")
 """The discrete action set (index = action id), shared by every dynamic object (at most 8 actions)."""

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from genie4d_core.errors import ConfigError
+from genie4d_core.worldmodel.data import rotate_yaw
 
 
 @dataclass(frozen=True)
@@ -27,18 +28,11 @@ class YawMotion:
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """(n, 3) -> (n, 3) points moved by this motion."""
-        return rotate_z(points, self.yaw_rad) + self.t_m
+        return rotate_yaw(points, self.yaw_rad) + self.t_m
 
     def inverse_apply(self, points: np.ndarray) -> np.ndarray:
         """(n, 3) -> (n, 3) points moved by the inverse motion."""
-        return rotate_z(points - self.t_m, -self.yaw_rad)
-
-
-def rotate_z(points: np.ndarray, yaw_rad: float) -> np.ndarray:
-    """(n, 3) points rotated by yaw_rad about the z axis."""
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    p = np.asarray(points, np.float64)
-    return np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1], p[:, 2]], axis=1)
+        return rotate_yaw(points - self.t_m, -self.yaw_rad)
 
 
 def register_yaw(src: np.ndarray, dst: np.ndarray, iterations: int = 20, keep_fraction: float = 0.8,
@@ -62,13 +56,13 @@ def register_yaw(src: np.ndarray, dst: np.ndarray, iterations: int = 20, keep_fr
     yaw, t = 0.0, shift
     rms = float("nan")
     for _ in range(iterations):
-        d, j = tree.query(rotate_z(src, yaw) + t)
+        d, j = tree.query(rotate_yaw(src, yaw) + t)
         keep = d <= np.quantile(d, keep_fraction)
         a, b = src[keep], dst[j[keep]]
         am, bm = a.mean(axis=0), b.mean(axis=0)
         h = (a[:, :2] - am[:2]).T @ (b[:, :2] - bm[:2])
         yaw_new = float(np.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1]))
-        t_new = bm - rotate_z(am[None], yaw_new)[0]
+        t_new = bm - rotate_yaw(am[None], yaw_new)[0]
         rms = float(np.sqrt(np.mean(d[keep] ** 2)))
         converged = abs(yaw_new - yaw) < 1e-5 and np.linalg.norm(t_new - t) < 1e-5
         yaw, t = yaw_new, t_new

@@ -28,12 +28,11 @@ import numpy as np
 import torch
 
 from genie4d_core.errors import ConfigError, Genie4DError
-from genie4d_core.synth.scene import CLASS_TABLE
+from genie4d_core.synth.scene import DYNAMIC_CLASS_IDS
 from genie4d_core.worldmodel.data import canonical_yaw, heading_step, motion_aligned_yaw, rotate_yaw
 from genie4d_core.worldmodel.model import pair_motion
 from genie4d_core.worldmodel.registration import register_yaw
 
-DYNAMIC_CLASS_IDS = frozenset(c.class_id for c in CLASS_TABLE if c.dynamic)
 ROLLOUT_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("t", np.float32),
                           ("label", np.uint32)])
 CLUSTER_LINK_M = 0.3

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from genie4d_core.errors import ConfigError
-from genie4d_core.worldmodel.registration import YawMotion, register_yaw, rotate_z
+from genie4d_core.worldmodel.data import rotate_yaw
+from genie4d_core.worldmodel.registration import YawMotion, register_yaw
 
 
 def _box(rng: np.random.Generator, n: int = 600) -> np.ndarray:
@@ -47,7 +48,7 @@ def test_register_yaw_refuses_bad_input():
 def test_register_yaw_keeps_the_centroid_shift_when_the_fit_turns_too_far():
     rng = np.random.default_rng(1)
     p = _box(rng, 300)
-    q = rotate_z(p, 0.4) + np.array([0.1, 0.0, 0.0])
+    q = rotate_yaw(p, 0.4) + np.array([0.1, 0.0, 0.0])
     assert register_yaw(p, q).yaw_rad == pytest.approx(0.4, abs=0.02)
     m = register_yaw(p, q, max_yaw_rad=0.2)  # more than one step may turn: taken for a bad fit
     assert m.yaw_rad == 0.0 and np.allclose(m.t_m, q.mean(0) - p.mean(0))
