@@ -26,7 +26,7 @@ def main() -> int:
     ap.add_argument("--checkpoint", help="world-model checkpoint (default: the shipped one)")
     ap.add_argument("--out", default="benchmarks/results/world_model_perception")
     a = ap.parse_args()
-    from genie4d_core.worldmodel.perception_eval import PerceptionEvalConfig, evaluate_on_perception
+    from genie4d_core.worldmodel.perception_eval import PerceptionEvalConfig, evaluate_on_perception, summary_line
 
     cfg = PerceptionEvalConfig(seeds=tuple(a.seeds), duration_s=a.duration_s, max_points=a.max_points,
                                use_depth=not a.no_depth)
@@ -34,10 +34,7 @@ def main() -> int:
     res = evaluate_on_perception(a.checkpoint, cfg, progress=True)
     res["wall_s"] = time.perf_counter() - t0
     for name in ("ground_truth_points", "perception"):
-        m = res[name]
-        print(f"{name:>20}: purity {m['purity']}, NMI {m['nmi']}, scored pairs {m['scored_pairs']} "
-              f"(coverage {m['coverage']:.3f}), inferred {m['inferred_pairs']}, matched {m['matched_pairs']}, "
-              f"median match distance {m['median_match_distance_m']} m, median step ratio {m['median_step_ratio']}")
+        print(summary_line(name, res[name]))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_wm_perception.json").write_text(json.dumps(res, indent=1))

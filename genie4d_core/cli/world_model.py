@@ -58,7 +58,7 @@ def cmd_eval_perception(args: argparse.Namespace) -> int:
     import json
 
     from genie4d_core.errors import ConfigError
-    from genie4d_core.worldmodel.perception_eval import PerceptionEvalConfig, evaluate_on_perception
+    from genie4d_core.worldmodel.perception_eval import PerceptionEvalConfig, evaluate_on_perception, summary_line
 
     if args.stride is not None:
         raise ConfigError("--stride does not apply to --perception (every step is scored)")
@@ -70,10 +70,7 @@ def cmd_eval_perception(args: argparse.Namespace) -> int:
     cfg = PerceptionEvalConfig(seeds=seeds, duration_s=args.duration_s, max_points=args.max_points)
     res = evaluate_on_perception(args.checkpoint, cfg, progress=True)
     for name in ("ground_truth_points", "perception"):
-        m = res[name]
-        print(f"{name:>20}: purity {m['purity']}, NMI {m['nmi']}, codes used {m['codes_used']}, scored pairs "
-              f"{m['scored_pairs']} (coverage {m['coverage']:.3f}), inferred {m['inferred_pairs']}, matched "
-              f"{m['matched_pairs']}, median match distance {m['median_match_distance_m']} m")
+        print(summary_line(name, res[name]))
     js = Path(args.json) if args.json else Path("out") / "world_model_perception.json"
     js.parent.mkdir(parents=True, exist_ok=True)
     js.write_text(json.dumps(res, indent=1))

@@ -17,7 +17,10 @@ Per step k (every ``step_s`` of scene time; the nearest camera frame):
 
 Result: purity / NMI over the matched pairs of each path, the codes they use, the share of the true objects' pairs
 that got at least one matched code (``coverage``), the distance of matched centroids and the perceived against the
-true centroid step (does the perceived object move as the true one does?).
+true centroid step (does the perceived object move as the true one does?). Prediction, over every object the runner
+saw three times in a row (``rollout.OneStepCheck``, matched or not): ``latent_error_k1`` against
+``copy_last_error_k1`` (and their ``one_step_improvement_vs_copy_last``), ``decoded_error_m`` against
+``hold_still_error_m``.
 """
 from __future__ import annotations
 
@@ -79,12 +82,16 @@ class _Scorer:
         self.dist_m: list[float] = []
         self.step_ratio: list[float] = []
         self.covered: set[tuple[int, int, int]] = set()
+        self.checks: list[tuple[float, float, float, float]] = []
 
     def add(self, runner: WorldModelRunner, acts: list, trajs: list, k: int, match_m: float) -> None:
         cen_gt = np.stack([o.points_m[k].mean(axis=0) for o in trajs])
         prev_gt = np.stack([o.points_m[k - 1].mean(axis=0) for o in trajs])
         for a in acts:
             self.inferred += 1
+            if a.one_step is not None:  # every object the runner predicted, matched to a true one or not
+                c1 = a.one_step
+                self.checks.append((c1.latent_error, c1.copy_last_error, c1.decoded_error_m, c1.hold_still_error_m))
             hist = runner.objects[a.object_id].history
             c = hist[-1].mean(axis=0)
             d = np.linalg.norm(cen_gt - c, axis=1)
@@ -108,6 +115,14 @@ class _Scorer:
                    "coverage": len(self.covered) / max(n_true_pairs, 1),
                    "median_match_distance_m": float(np.median(self.dist_m)) if self.dist_m else None,
                    "median_step_ratio": float(np.median(self.step_ratio)) if self.step_ratio else None}
+        if self.checks:
+            e = np.array(self.checks).mean(axis=0)
+            m.update(one_step_pairs=len(self.checks), latent_error_k1=float(e[0]), copy_last_error_k1=float(e[1]),
+                     one_step_improvement_vs_copy_last=float(1.0 - e[0] / max(e[1], 1e-12)),
+                     decoded_error_m=float(e[2]), hold_still_error_m=float(e[3]))
+        else:
+            m.update(one_step_pairs=0, latent_error_k1=None, copy_last_error_k1=None,
+                     one_step_improvement_vs_copy_last=None, decoded_error_m=None, hold_still_error_m=None)
         if self.codes:
             pur, nmi = purity_nmi(np.array(self.codes), np.array(self.actions))
             m.update(purity=pur, nmi=nmi, codes_used=len(set(self.codes)),
@@ -171,3 +186,14 @@ def evaluate_on_perception(checkpoint: str | None = None, cfg: PerceptionEvalCon
     return {name: s.metrics(n_true, n_codes) for name, s in per_path.items()} | {
         "config": asdict(cfg), "step_s": step_s, "steps": steps, "true_pure_pairs": n_true,
         "action_names": list(ACTION_NAMES)}
+
+
+def summary_line(name: str, m: dict) -> str:
+    """One printed line of a path's metrics (the CLI and the benchmark)."""
+    imp = m.get("one_step_improvement_vs_copy_last")
+    one = (f"1-step latent error {m['latent_error_k1']:.4g} vs copy-last {m['copy_last_error_k1']:.4g} "
+           f"({imp:+.1%} better) over {m['one_step_pairs']} predictions" if imp is not None else "no 1-step check")
+    return (f"{name:>20}: purity {m['purity']}, NMI {m['nmi']}, codes used {m['codes_used']}, scored pairs "
+            f"{m['scored_pairs']} (coverage {m['coverage']:.3f}), inferred {m['inferred_pairs']}, matched "
+            f"{m['matched_pairs']}, median match distance {m['median_match_distance_m']} m, median step ratio "
+            f"{m['median_step_ratio']}; {one}")

@@ -12,9 +12,18 @@ relative to the newest centroid (the translation anchor) and encoded, so the lat
 one frame. With ``register_motion`` (the default) the older set is the newest one moved back by the object's motion
 between the two observations (:func:`registration.register_yaw`): a perception stage sees different points of an
 object at each step (the visible side changes), and without correspondences the centroid and axis of the two sets
-move with that change of view, not with the object. For models with ``heading_tracking`` each object also keeps its
-tracked heading (``data.heading_step``, updated on every observation; an object that leaves the view and comes back
-starts a new track and a new heading), and the frame is rotated into it.
+move with that change of view, not with the object. The registration starts from no motion, the centroid shift and
+the object's previous step (constant velocity) and keeps the best fit.
+
+For models with ``heading_tracking`` each object also keeps its tracked heading, and the frame is rotated into it.
+The first observation reads it from the shape (``data.heading_step``). With ``register_motion`` every later one
+turns it by the registered yaw and, for ``front_from_speed_classes``, sets it to the direction of a step longer than
+``front_step_m`` (:func:`registered_heading`): the principal axis of a partial view follows the viewing direction
+as often as the object. Without registration every observation re-reads the shape. An object that leaves the view
+and comes back starts a new track and a new heading.
+
+From an object's third observation in a row, its inferred action also carries a :class:`OneStepCheck`: how well the
+predictor forecast the newest state, against holding the previous one (copy-last).
 
 Observations are expected about ``step_s`` apart (the model's time step); gaps that deviate by more than 50 % are
 accepted and counted in ``irregular_steps``.
@@ -30,8 +39,8 @@ import torch
 from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.synth.scene import DYNAMIC_CLASS_IDS
 from genie4d_core.worldmodel.data import canonical_yaw, heading_step, motion_aligned_yaw, rotate_yaw
-from genie4d_core.worldmodel.model import pair_motion
-from genie4d_core.worldmodel.registration import register_yaw
+from genie4d_core.worldmodel.model import chamfer_m, pair_motion
+from genie4d_core.worldmodel.registration import YawMotion, register_yaw
 
 ROLLOUT_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("t", np.float32),
                           ("label", np.uint32)])
@@ -49,6 +58,25 @@ class InferredAction:
     action: int
     probabilities: np.ndarray
     """(codebook_size,) softmax over negative code distances; sums to 1."""
+    one_step: OneStepCheck | None = None
+    """How well the model predicted this step from the two before it (None until an object has been seen three
+    times in a row)."""
+
+
+@dataclass(frozen=True)
+class OneStepCheck:
+    """The predictor's one-step forecast of the newest observation, from the two observations before it (in the
+    frame of the previous observation: centroid and heading), under the code inferred from the pair previous ->
+    newest, against holding the previous state (copy-last)."""
+
+    latent_error: float
+    """Mean over latent dimensions of (ẑ_t − z_t)²."""
+    copy_last_error: float
+    """The same for ẑ_t = z_{t−1}."""
+    decoded_error_m: float
+    """Symmetric Chamfer of the decoded forecast against the newest points [m]."""
+    hold_still_error_m: float
+    """The same for the previous points held still [m]."""
 
 
 @dataclass
@@ -60,6 +88,10 @@ class _Object:
     last_action: int | None = None
     yaw_rad: float | None = None
     """Tracked heading of the object frame (models with ``heading_tracking``), updated on every observation."""
+    back_motion: YawMotion | None = None
+    """``register_motion``: the motion taking the newest points back to the previous observation."""
+    frame_yaw_rad: float | None = None
+    """Heading of the latest encoding's frame: the frame of the one-step check at the next observation."""
 
 
 def _cluster(points: np.ndarray, link_m: float) -> np.ndarray:
@@ -79,6 +111,17 @@ def _cluster(points: np.ndarray, link_m: float) -> np.ndarray:
     g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
         coo_matrix((n, n))
     return connected_components(g, directed=False)[1]
+
+
+def registered_heading(prev_yaw_rad: float, back_motion: YawMotion, step_m: np.ndarray,
+                       front_step_m: float | None) -> float:
+    """Heading update from the registered motion: the previous heading turned by the object's registered yaw
+    (``back_motion`` takes the newest points back, so the object turned by −its yaw); with ``front_step_m``, a
+    horizontal step longer than that sets the heading to the step's direction (fast steps are forward)."""
+    yaw = prev_yaw_rad - back_motion.yaw_rad
+    if front_step_m is not None and float(np.hypot(step_m[0], step_m[1])) > front_step_m:
+        yaw = float(np.arctan2(step_m[1], step_m[0]))
+    return float(np.angle(np.exp(1j * yaw)))
 
 
 class WorldModelRunner:
@@ -232,10 +275,40 @@ class WorldModelRunner:
             yaw = float(canonical_yaw(hist[-1], obj.label in c.minor_axis_classes))
             if obj.label in c.motion_aligned_classes:
                 yaw = float(motion_aligned_yaw(np.float64(yaw), hist[-1].mean(axis=0) - hist[-2].mean(axis=0)))
+        obj.frame_yaw_rad = yaw
+        z, pts = self._encode_in(hist, yaw)
+        return z, anchor, yaw, pts
+
+    def _encode_in(self, hist: np.ndarray, yaw: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(C, n, 3) points relative to the anchor -> (z (C, T, d), the points rotated by −yaw (C, n, 3))."""
         if yaw:
             hist = rotate_yaw(hist, np.full(len(hist), -yaw))
         pts = torch.as_tensor(hist, dtype=torch.float32, device=self.device)
-        return self.model.encoder(pts), anchor, yaw, pts
+        return self.model.encoder(pts), pts
+
+    @torch.no_grad()
+    def _one_step(self, obj: _Object, sets: list[np.ndarray]) -> OneStepCheck:
+        """The check of :class:`OneStepCheck` on three point sets of the same points (oldest first), relative to
+        the middle one's centroid (the previous step, as training windows are anchored on their current step),
+        rotated into the previous encoding's heading."""
+        z, pts = self._encode_in(self._fixed_size(sets) - sets[1].mean(axis=0), obj.frame_yaw_rad)
+        motion = pair_motion(pts[1:2], pts[2:3]) if self.model.cfg.lam_motion else None
+        code = self.model.lam.vq.distances(self.model.lam.encode(z[1:2], z[2:3], motion)).argmin(dim=-1)
+        pred = self.model.rollout(z[None, :2], code[None])[0, 0]
+        dec, _ = self.model.decoder(pred[None])
+        return OneStepCheck(float((pred - z[2]).pow(2).mean()), float((z[1] - z[2]).pow(2).mean()),
+                            float(chamfer_m(dec, pts[2:3])[0]), float(chamfer_m(pts[1:2], pts[2:3])[0]))
+
+    @staticmethod
+    def _constant_velocity(obj: _Object, pts: np.ndarray) -> tuple[YawMotion, ...]:
+        """The object's previous step as a start of the registration of ``pts`` (empty when none is known): the same
+        yaw, and the same displacement of the centroid."""
+        m = obj.back_motion
+        if m is None:
+            return ()
+        prev = obj.history[-1].mean(axis=0)
+        c = pts.mean(axis=0)
+        return (YawMotion(m.yaw_rad, c + (m.apply(prev[None])[0] - prev) - rotate_yaw(c[None], m.yaw_rad)[0], 0.0),)
 
     def observe(self, points: np.ndarray, stamp_s: float) -> list[InferredAction]:
         """Take one observation (structured array: float x, y, z [m, odom frame], uint label, optional track_id /
@@ -259,16 +332,26 @@ class WorldModelRunner:
             obj = self.objects.get(oid) or _Object(oid, lab)
             obj.label = lab
             had_history = bool(obj.history)
+            check_sets = None
             if had_history and self.register_motion:
-                back = register_yaw(pts, obj.history[-1]).apply(pts)  # the newest points at the previous step
-                obj.history = [back, pts]
+                motion = register_yaw(pts, obj.history[-1], initial=self._constant_velocity(obj, pts))
+                back = motion.apply(pts)  # the newest points at the previous step
+                if obj.back_motion is not None and obj.frame_yaw_rad is not None:  # and once more to the one before
+                    check_sets = [obj.back_motion.apply(back), back, pts]
+                obj.history, obj.back_motion = [back, pts], motion
             else:
+                if not self.register_motion and len(obj.history) == 2 and obj.frame_yaw_rad is not None:
+                    check_sets = [*obj.history, pts]
                 obj.history = [*obj.history, pts][-2:]
+            check = self._one_step(obj, check_sets) if check_sets is not None else None
             if self.model.cfg.canonical_yaw and self.model.cfg.heading_tracking:
                 c = self.model.cfg
                 step = obj.history[-1].mean(axis=0) - obj.history[-2].mean(axis=0) if had_history else None
-                obj.yaw_rad = heading_step(obj.yaw_rad, obj.history[-1], step, lab in c.minor_axis_classes,
-                                           c.front_step_m if lab in c.front_from_speed_classes else None)
+                front = c.front_step_m if lab in c.front_from_speed_classes else None
+                if had_history and self.register_motion and obj.yaw_rad is not None:
+                    obj.yaw_rad = registered_heading(obj.yaw_rad, obj.back_motion, step, front)
+                else:
+                    obj.yaw_rad = heading_step(obj.yaw_rad, obj.history[-1], step, lab in c.minor_axis_classes, front)
             new[oid] = obj
             if had_history:
                 z, _, _, hist_pts = self._encode(obj)
@@ -282,7 +365,7 @@ class WorldModelRunner:
                 p = p / p.sum()
                 a = int(np.argmin(d.cpu().numpy()))
                 obj.last_action = a
-                out.append(InferredAction(oid, a, p))
+                out.append(InferredAction(oid, a, p, check))
         self.objects = new
         return out
 

@@ -24,6 +24,10 @@ def test_both_paths_are_scored_and_the_true_points_associate_exactly(tiny_ckpt):
     assert gt["coverage"] == pytest.approx(1.0) and gt["matched_pairs"] == gt["inferred_pairs"]
     assert gt["median_match_distance_m"] < 1e-4 and gt["median_step_ratio"] == pytest.approx(1.0, abs=1e-4)
     assert 0.0 < gt["purity"] <= 1.0 and np.array(gt["confusion_codes_x_actions"]).sum() == gt["scored_pairs"]
+    # the 1-step check: every object seen three times in a row (all but the first two steps of each object)
+    assert 0 < gt["one_step_pairs"] <= gt["inferred_pairs"] and gt["copy_last_error_k1"] >= 0.0
+    assert gt["one_step_improvement_vs_copy_last"] == pytest.approx(
+        1.0 - gt["latent_error_k1"] / gt["copy_last_error_k1"]) and gt["hold_still_error_m"] > 0.0
     # perception: whatever it finds is counted; matched pairs never exceed inferred ones
     assert 0 <= per["matched_pairs"] <= per["inferred_pairs"] and 0.0 <= per["coverage"] <= 1.0
 
@@ -80,9 +84,10 @@ def test_eval_cli_on_perception_writes_its_json(tiny_ckpt, tmp_path, capsys):
     assert args.func(args) == 0
     res = json.loads(js.read_text())
     for path in ("perception", "ground_truth_points"):
-        assert {"purity", "nmi", "codes_used", "coverage", "scored_pairs"} <= set(res[path])
+        assert {"purity", "nmi", "codes_used", "coverage", "scored_pairs", "latent_error_k1", "copy_last_error_k1",
+                "one_step_improvement_vs_copy_last"} <= set(res[path])
     assert res["ground_truth_points"]["coverage"] == 1.0 and res["steps"] == 7
-    assert "codes used" in capsys.readouterr().out
+    assert "codes used" in (out := capsys.readouterr().out) and "copy-last" in out
     for bad, msg in ((["--seed", "5"], ">= 1000"), (["--source", "euroc"], "tum-dynamic"),
                      (["--stride", "3"], "--stride")):
         a = parser.parse_args(["world-model", "--perception", "--checkpoint", str(tiny_ckpt), *bad])
