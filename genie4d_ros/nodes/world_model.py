@@ -14,7 +14,9 @@ have the wrong length is dropped with a logged, counted warning. A token that ar
 (``pending_tokens``, newest kept, older ones dropped and counted) and is answered once the first points arrive: late
 rather than never. When the last observation holds no dynamic object the answer is an empty rollout (counted in
 ``rollouts_empty``). The delay from a token's arrival to its rollout is measured (``token_delay_ms_*`` on
-/diagnostics). The process lowers its CPU priority at start-up (``nice``, default 5) so that the odometry keeps the
+/diagnostics), and so is how well the model forecasts what it then observes: ``one_step_improvement_vs_copy_last``
+(1 − Σ latent error / Σ copy-last error over the latest ``one_step_checks``, at most 500; ``rollout.OneStepCheck``).
+The process lowers its CPU priority at start-up (``nice``, default 5) so that the odometry keeps the
 CPU; readiness and counters go to ``genie4d/node_state`` (:mod:`genie4d_ros.health`).
 When ``genie4d_core.worldmodel.rollout`` is not installed the node still runs, reports it in /diagnostics (ERROR)
 and drops every token (counted).
@@ -68,6 +70,7 @@ class WorldModelNode(Node):
         self._lock = threading.Lock()
         self._waiting: deque = deque()  # (token, monotonic arrival) before the first observed state
         self.delays_ms: deque = deque(maxlen=1000)  # token arrival -> rollout published
+        self.one_step: deque = deque(maxlen=500)  # (latent error, copy-last error) of the latest one-step checks
         self.health = NodeHealth(self, self._health)  # 'loading' now, before torch
         self.runner = None
         self.unavailable = ""
@@ -133,6 +136,8 @@ class WorldModelNode(Node):
         while self._waiting:
             self._answer(*self._waiting.popleft())
         for a in actions:
+            if a.one_step is not None:
+                self.one_step.append((a.one_step.latent_error, a.one_step.copy_last_error))
             tok = ActionToken(action=int(a.action), codebook_size=int(self.runner.codebook_size),
                               probabilities=[float(x) for x in np.asarray(a.probabilities, float)],
                               source=ActionToken.SOURCE_INFERRED, horizon=0)
@@ -202,6 +207,10 @@ class WorldModelNode(Node):
             d = np.asarray(self.delays_ms)
             values.update(token_delay_ms_p50=round(float(np.median(d)), 1),
                           token_delay_ms_max=round(float(d.max()), 1))
+        if self.one_step:
+            e = np.asarray(self.one_step).sum(axis=0)
+            values.update(one_step_checks=len(self.one_step),
+                          one_step_improvement_vs_copy_last=round(float(1.0 - e[0] / max(e[1], 1e-12)), 3))
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()

@@ -120,6 +120,9 @@ def test_world_model_node(ros_env, rclpy_context, backend, tmp_path) -> None:
     diag = [d for d in got["diag"] if _value(d, "tokens_dropped") == "2"]
     assert diag and _value(diag[-1], "rollouts") in ("3", "4"), out
     assert float(_value(diag[-1], "token_delay_ms_max")) >= 250.0  # the early token waited for the first points
+    # the person was seen 4 times in a row: the 3rd and 4th observations were forecast from the two before them
+    assert _value(diag[-1], "one_step_checks") == "2"
+    assert float(_value(diag[-1], "one_step_improvement_vs_copy_last")) <= 1.0
 
 
 def _value(status, key: str) -> str | None:
