@@ -331,7 +331,7 @@ class Semantic4DRunner:
         self.counts = {"keyframes": 0, "references": 0, "points": 0, "scale_estimates": 0, "pnp_failures": 0}
 
     # --- model pieces --------------------------------------------------------------------------------------------
-    def _sources(self) -> dict[str, str]:
+    def sources(self) -> dict[str, str]:
         """Checkpoint role -> path of what this runner loaded (recorded in, and checked against, an export)."""
         src = {"semantic4d": self.checkpoint}
         if self.probe is not None and self.labels_path is not None:
@@ -348,7 +348,7 @@ class Semantic4DRunner:
 
         from genie4d_core.export.bundle import OrtDenoiser, Semantic4DOnnx, cache_dir, export_for_runner, load_bundle
 
-        src = self._sources()
+        src = self.sources()
         folder = Path(self.cfg.onnx_dir) if self.cfg.onnx_dir else cache_dir(src, hw)
         if not self.cfg.onnx_dir and not (folder / "manifest.json").is_file():
             log.info("exporting the loaded checkpoints to ONNX for %dx%d images: %s", hw[1], hw[0], folder)

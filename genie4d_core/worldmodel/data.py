@@ -4,9 +4,10 @@ Each dynamic object of a synthetic scene (``genie4d_core.synth``; preset object 
 + 3 walkers) gives one :class:`ObjectTrajectory`: ``n_points`` surface points fixed on its parts (the ground-truth
 3D point-track anchors of ``synth.tracks``, all faces but the bottom) sampled every ``step_s`` seconds in the world
 frame (z up, metres), plus the true action of every step interval. These are **ground-truth 4D points** (no
-rendering, no visibility): the CPU budget of this machine does not allow rendering and running the perception stage
-over tens of minutes of scenes. Training augments them with random subsets, one-sided (partial-view) subsets and
-noise so that the encoder also takes the partial clouds of a real perception stage.
+rendering). Training augments them with random subsets, one-sided (partial-view) subsets and noise so that the
+encoder also takes the partial clouds of a real perception stage; optionally (``DataConfig.visibility``,
+``DataConfig.perceived``) with the points the camera saw, or with what the semantic-4D runner itself showed of the
+object (:mod:`.perceived`, rendered and run once, then cached), carried along the object's true motion.
 
 Window layout (:class:`WindowSampler`): L consecutive steps of one object, step 0 = context (t−1), step 1 = the
 "current" step t whose point centroid is the window's translation anchor (all L point sets are expressed relative to
@@ -46,6 +47,9 @@ class DataConfig:
     visibility: bool = False
     """Also render each scene's camera (geometry only) and record which points it sees at each step
     (``ObjectTrajectory.visible``, for ``AugmentConfig.visible_prob``)."""
+    perceived: bool = False
+    """Also run each scene through the semantic-4D runner and keep what it shows of each object at each step
+    (``ObjectTrajectory.perceived``, for ``AugmentConfig.perceived_prob``; :mod:`.perceived`, cached)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,6 +73,10 @@ class ObjectTrajectory:
     """(S−1,) bool: the interval lies inside one action span (no action change within the step)."""
     visible: np.ndarray | None = None
     """(S, N) bool: the point is seen by the sequence's camera at that step (``DataConfig.visibility``), or None."""
+    perceived: tuple[np.ndarray | None, ...] | None = None
+    """Per step: the object's points as the perception stage showed them, (n, 3) float32 in the object's body frame
+    (relative to the centroid of ``points_m``, rotated by −``heading_rad``), or None where it was not found
+    (``DataConfig.perceived``); None without."""
 
 
 def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
@@ -89,6 +97,13 @@ def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
 
         vis = sequence_visibility(cfg.preset, int(seed), cfg.duration_s, t,
                                   [pts[:, anchors.object_index == k] for k in range(len(scene.objects))])
+    headings = np.array([[o.plan.evaluate(float(tk))[3] for tk in t] for o in scene.objects]).reshape(-1, len(t))
+    seen = None
+    if cfg.perceived and scene.objects:
+        from genie4d_core.worldmodel.perceived import perceived_views
+
+        cen = np.stack([pts[:, anchors.object_index == k].mean(axis=1) for k in range(len(scene.objects))])
+        seen = perceived_views(int(seed), cfg.duration_s, cfg.step_s, cen, headings, progress=True)
     out = []
     for k, obj in enumerate(scene.objects):
         sel = anchors.object_index == k
@@ -97,10 +112,9 @@ def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
         seg_mid = np.clip(np.searchsorted(plan.t0_s, mid, side="right") - 1, 0, len(plan.t0_s) - 1)
         seg_a = np.clip(np.searchsorted(plan.t0_s, t[:-1] + 1e-9, side="right") - 1, 0, len(plan.t0_s) - 1)
         seg_b = np.clip(np.searchsorted(plan.t0_s, t[1:] - 1e-9, side="right") - 1, 0, len(plan.t0_s) - 1)
-        heading = np.array([plan.evaluate(float(tk))[3] for tk in t])
         out.append(ObjectTrajectory(int(seed), obj.instance_id, obj.class_id, obj.kind, t, pts[:, sel],
-                                    heading, plan.action[seg_mid].astype(np.int64), seg_a == seg_b,
-                                    None if vis is None else vis[k]))
+                                    headings[k], plan.action[seg_mid].astype(np.int64), seg_a == seg_b,
+                                    None if vis is None else vis[k], None if seen is None else tuple(seen[k])))
     return out
 
 
@@ -126,6 +140,12 @@ class AugmentConfig:
     history holds them) instead of a random subset or side."""
     min_visible: int = 8
     """Fewest seen points for a visible-view window."""
+    perceived_prob: float = 0.0
+    """Probability that a window carries what perception showed of the object at its current step
+    (trajectories with ``perceived``, at least ``min_perceived`` points) along the object's true motion, instead of
+    true surface points (the same points at every step, as the runner's registered history holds them)."""
+    min_perceived: int = 16
+    """Fewest perceived points for a perceived-view window."""
 
 
 def subsample_points(points: np.ndarray, n_keep: int, rng: np.random.Generator, partial_prob: float = 0.0,
@@ -256,6 +276,24 @@ class WindowSampler:
         oi = self.rng.choice(len(self.trajs), size=batch, p=p)
         return self.windows([(int(i), int(self.rng.integers(0, self.n_windows[i]))) for i in oi])
 
+    def _perceived_windows(self, pts: np.ndarray, picks: list[tuple[int, int]], a: AugmentConfig) -> np.ndarray:
+        """Windows (B, L, n, 3) with, at probability ``a.perceived_prob``, the object's perceived view of its current
+        step (n points of it, drawn with repeats where fewer) carried along its true centroid and heading."""
+        pts = pts.copy()
+        L, n = pts.shape[1], pts.shape[2]
+        for b, (i, s) in enumerate(picks):
+            o = self.trajs[i]
+            view = o.perceived[s + 1] if o.perceived is not None else None
+            if view is None or len(view) < a.min_perceived or self.rng.random() >= a.perceived_prob:
+                continue
+            body = view[self.rng.choice(len(view), n, replace=len(view) < n)].astype(np.float64)
+            cen = o.points_m[s:s + L].mean(axis=1)  # (L, 3)
+            moved = rotate_yaw(np.broadcast_to(body, (L, n, 3)), o.heading_rad[s:s + L]) + cen[:, None]
+            if a.noise_m > 0:
+                moved = moved + self.rng.normal(0.0, a.noise_m, moved.shape)
+            pts[b] = moved
+        return pts
+
     def windows(self, picks: list[tuple[int, int]]) -> dict[str, np.ndarray]:
         """The windows (trajectory index, first step) as in :meth:`sample`."""
         L = self.length
@@ -272,6 +310,8 @@ class WindowSampler:
                     if v is not None and v[s + 1].sum() >= a.min_visible and self.rng.random() < a.visible_prob:
                         vis[b] = v[s + 1]
             pts = subsample_points(pts, n_keep, self.rng, a.partial_prob, a.noise_m, visible=vis)
+            if a.perceived_prob > 0:
+                pts = self._perceived_windows(pts, picks, a)
         anchor = pts[:, 1].mean(axis=1)  # (B, 3)
         rel = (pts - anchor[:, None, None]).astype(np.float32)
         cls = np.array([self.trajs[i].class_id for i, _ in picks])

@@ -32,7 +32,7 @@ from genie4d_core.errors import ConfigError
 from genie4d_core.synth.scene import ACTION_NAMES
 from genie4d_core.worldmodel.data import DataConfig, object_trajectories
 from genie4d_core.worldmodel.evaluate import confusion, purity_nmi
-from genie4d_core.worldmodel.observation import observed_state
+from genie4d_core.worldmodel.perceived import PerceiveConfig, perceive_steps
 from genie4d_core.worldmodel.rollout import WorldModelRunner
 
 GT_OBS_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("label", np.uint32),
@@ -139,9 +139,6 @@ def evaluate_on_perception(checkpoint: str | None = None, cfg: PerceptionEvalCon
     one); runner_cfg: a ``semantic4d.infer.RunnerConfig`` (None = the shipped semantic-4D model, refiner as
     shipped, ``cfg.max_points`` / ``cfg.reanchor_every``). Returns ``{"perception": M, "ground_truth_points": M,
     "config": ..., "step_s": ..., "steps": N}``."""
-    from genie4d_core.semantic4d.infer import KeyframeInput, RunnerConfig, Semantic4DRunner
-    from genie4d_core.synth import generate
-
     cfg = cfg or PerceptionEvalConfig()
     if not cfg.seeds or min(cfg.seeds) < 0 or cfg.duration_s <= 0 or cfg.match_m <= 0:
         raise ConfigError(f"perception evaluation: need seeds >= 0, duration_s > 0 and match_m > 0, got {cfg}")
@@ -151,32 +148,18 @@ def evaluate_on_perception(checkpoint: str | None = None, cfg: PerceptionEvalCon
     per_path = {"perception": _Scorer(), "ground_truth_points": _Scorer()}
     n_true = 0
     steps = 0
+    pcfg = PerceiveConfig(preset=cfg.preset, resolution_scale=cfg.resolution_scale, use_depth=cfg.use_depth,
+                          max_points=cfg.max_points, reanchor_every=cfg.reanchor_every, match_m=cfg.match_m)
     for seed in cfg.seeds:
-        seq = generate(cfg.preset, int(seed), cfg.duration_s, resolution_scale=cfg.resolution_scale, distort=False)
         trajs = object_trajectories(int(seed), DataConfig(preset=cfg.preset, seeds=(int(seed),),
                                                           duration_s=cfg.duration_s, step_s=step_s))
-        n_steps = len(trajs[0].t_s) if trajs else 0
-        if n_steps < 2:
+        if not trajs or len(trajs[0].t_s) < 2:
             raise ConfigError(f"perception evaluation: seed {seed} has no dynamic objects or under 2 steps")
-        frame_t = seq.t_s(seq.frame_times_ns())
-        s4d = Semantic4DRunner(runner_cfg if runner_cfg is not None else
-                               RunnerConfig(max_points=cfg.max_points, reanchor_every=cfg.reanchor_every))
         runners = {name: WorldModelRunner(loaded.model, step_s, loaded.n_points) for name in per_path}
-        bar = range(n_steps)
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(bar, desc=f"world model on perception, seed {seed}", unit="step")
-        for k in bar:
+        for k, obs_perceived in perceive_steps(int(seed), cfg.duration_s, step_s, pcfg, runner_cfg,
+                                               f"world model on perception, seed {seed}" if progress else None):
             t = k * step_s
-            idx = int(np.argmin(np.abs(frame_t - t)))
-            if abs(frame_t[idx] - t) > 0.25 * step_s:
-                continue
-            f = seq.render_frame(idx)
-            p4 = s4d.process(KeyframeInput(int(f.t_ns), k, f.image, seq.camera.K, f.T_world_cam,
-                                           f.depth_m if cfg.use_depth else None))
-            for name, obs in (("perception", observed_state(p4.to_structured())),
-                              ("ground_truth_points", _gt_observation(trajs, k))):
+            for name, obs in (("perception", obs_perceived), ("ground_truth_points", _gt_observation(trajs, k))):
                 acts = runners[name].observe(obs, t)
                 if k > 0:
                     per_path[name].add(runners[name], acts, trajs, k, cfg.match_m)

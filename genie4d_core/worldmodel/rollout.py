@@ -94,7 +94,7 @@ class _Object:
     """Heading of the latest encoding's frame: the frame of the one-step check at the next observation."""
 
 
-def _cluster(points: np.ndarray, link_m: float) -> np.ndarray:
+def cluster_points(points: np.ndarray, link_m: float) -> np.ndarray:
     """(N, 3) -> (N,) cluster index (single linkage at link_m, or at ``SPACING_LINKS`` x the median
     nearest-neighbour distance where that is larger; via a KD-tree)."""
     from scipy.sparse.csgraph import connected_components
@@ -211,7 +211,7 @@ class WorldModelRunner:
         # one cluster set over all dynamic labels (see the module docstring)
         sel = np.flatnonzero(dyn)
         if len(sel):
-            cl = _cluster(xyz[sel], self.cluster_link_m)
+            cl = cluster_points(xyz[sel], self.cluster_link_m)
             for c in np.unique(cl):
                 members = sel[cl == c]
                 out.append((None, int(np.bincount(label[members]).argmax()), xyz[members]))
