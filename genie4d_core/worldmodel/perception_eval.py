@@ -20,7 +20,9 @@ that got at least one matched code (``coverage``), the distance of matched centr
 true centroid step (does the perceived object move as the true one does?). Prediction, over every object the runner
 saw three times in a row (``rollout.OneStepCheck``, matched or not): ``latent_error_k1`` against
 ``copy_last_error_k1`` (and their ``one_step_improvement_vs_copy_last``), ``decoded_error_m`` against
-``hold_still_error_m``.
+``hold_still_error_m``; the same improvement on the medians (``one_step_improvement_median``: a few false objects,
+e.g. a patch of wall labelled a pedestrian, have latents far from anything seen in training and dominate the means)
+and over the objects matched to a true one (``one_step_improvement_matched``).
 """
 from __future__ import annotations
 
@@ -59,6 +61,10 @@ class PerceptionEvalConfig:
     """Keyframes per semantic-4D reference."""
 
 
+def _num(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
 def _gt_observation(trajs: list, k: int) -> np.ndarray:
     pts = [o.points_m[k] for o in trajs]
     out = np.zeros(sum(len(p) for p in pts), GT_OBS_DTYPE)
@@ -89,13 +95,14 @@ class _Scorer:
         prev_gt = np.stack([o.points_m[k - 1].mean(axis=0) for o in trajs])
         for a in acts:
             self.inferred += 1
-            if a.one_step is not None:  # every object the runner predicted, matched to a true one or not
-                c1 = a.one_step
-                self.checks.append((c1.latent_error, c1.copy_last_error, c1.decoded_error_m, c1.hold_still_error_m))
             hist = runner.objects[a.object_id].history
             c = hist[-1].mean(axis=0)
             d = np.linalg.norm(cen_gt - c, axis=1)
             j = int(np.argmin(d))
+            if a.one_step is not None:  # every object the runner predicted, matched to a true one or not
+                c1 = a.one_step
+                self.checks.append((c1.latent_error, c1.copy_last_error, c1.decoded_error_m, c1.hold_still_error_m,
+                                    float(d[j] <= match_m)))
             if d[j] > match_m:
                 continue
             self.matched += 1
@@ -115,14 +122,19 @@ class _Scorer:
                    "coverage": len(self.covered) / max(n_true_pairs, 1),
                    "median_match_distance_m": float(np.median(self.dist_m)) if self.dist_m else None,
                    "median_step_ratio": float(np.median(self.step_ratio)) if self.step_ratio else None}
-        if self.checks:
-            e = np.array(self.checks).mean(axis=0)
-            m.update(one_step_pairs=len(self.checks), latent_error_k1=float(e[0]), copy_last_error_k1=float(e[1]),
-                     one_step_improvement_vs_copy_last=float(1.0 - e[0] / max(e[1], 1e-12)),
-                     decoded_error_m=float(e[2]), hold_still_error_m=float(e[3]))
-        else:
-            m.update(one_step_pairs=0, latent_error_k1=None, copy_last_error_k1=None,
-                     one_step_improvement_vs_copy_last=None, decoded_error_m=None, hold_still_error_m=None)
+        ch = np.array(self.checks).reshape(-1, 5)
+        e = ch.mean(axis=0) if len(ch) else np.full(5, np.nan)
+        on = ch[ch[:, 4] > 0]  # the predictions of objects matched to a true one
+        med = np.median(ch, axis=0) if len(ch) else np.full(5, np.nan)
+
+        def improvement(lat: float, copy: float) -> float | None:
+            return float(1.0 - lat / max(copy, 1e-12)) if np.isfinite(lat) else None
+
+        m.update(one_step_pairs=len(ch), latent_error_k1=_num(e[0]), copy_last_error_k1=_num(e[1]),
+                 one_step_improvement_vs_copy_last=improvement(e[0], e[1]),
+                 decoded_error_m=_num(e[2]), hold_still_error_m=_num(e[3]),
+                 one_step_improvement_median=improvement(med[0], med[1]), one_step_pairs_matched=len(on),
+                 one_step_improvement_matched=improvement(*on[:, :2].mean(axis=0)) if len(on) else None)
         if self.codes:
             pur, nmi = purity_nmi(np.array(self.codes), np.array(self.actions))
             m.update(purity=pur, nmi=nmi, codes_used=len(set(self.codes)),
@@ -174,8 +186,13 @@ def evaluate_on_perception(checkpoint: str | None = None, cfg: PerceptionEvalCon
 def summary_line(name: str, m: dict) -> str:
     """One printed line of a path's metrics (the CLI and the benchmark)."""
     imp = m.get("one_step_improvement_vs_copy_last")
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{x:+.1%}"
+
     one = (f"1-step latent error {m['latent_error_k1']:.4g} vs copy-last {m['copy_last_error_k1']:.4g} "
-           f"({imp:+.1%} better) over {m['one_step_pairs']} predictions" if imp is not None else "no 1-step check")
+           f"({pct(imp)} better; medians {pct(m['one_step_improvement_median'])}, matched objects "
+           f"{pct(m['one_step_improvement_matched'])}) over {m['one_step_pairs']} predictions"
+           if imp is not None else "no 1-step check")
     return (f"{name:>20}: purity {m['purity']}, NMI {m['nmi']}, codes used {m['codes_used']}, scored pairs "
             f"{m['scored_pairs']} (coverage {m['coverage']:.3f}), inferred {m['inferred_pairs']}, matched "
             f"{m['matched_pairs']}, median match distance {m['median_match_distance_m']} m, median step ratio "
