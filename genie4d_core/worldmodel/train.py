@@ -89,7 +89,9 @@ class TrainConfig:
 
 
 def preset_config(name: str = "default", **overrides: object) -> TrainConfig:
-    """``tiny`` (tests: 2 short scenes, small nets, 30 steps) or ``default`` (32 scenes × 60 s, 2400 steps)."""
+    """``tiny`` (tests: 2 short scenes, small nets, 30 steps) or ``default`` (32 scenes × 60 s, 2400 steps; half
+    the windows show what the semantic-4D runner perceived of the object, ``DataConfig.perceived``: the first run
+    renders and runs the scenes once (about 25 CPU-minutes) and caches the views under ``build/wm_perceived``)."""
     if name == "tiny":
         cfg = TrainConfig(model=ModelConfig(token_dim=8, n_shape_tokens=1, point_hidden=16, mlp_hidden=32,
                                             action_dim=4, width=16, heads=2, depth=1, decoder_points=16,
@@ -104,8 +106,9 @@ def preset_config(name: str = "default", **overrides: object) -> TrainConfig:
                                             front_from_speed_classes=(ped, cyc), lam_motion=True,
                                             lam_latents="current", action_motion_head=True, motion_saturate=True,
                                             motion_head_sees_state=False),
-                          data=DataConfig(seeds=tuple(range(32))), motion_from_full=True,
-                          seed=1)  # the dev-best of training seeds 0-3 (docs/experiments/world_model_checkpoint)
+                          data=DataConfig(seeds=tuple(range(32)), perceived=True),
+                          augment=AugmentConfig(perceived_prob=0.5), motion_from_full=True,
+                          seed=0)  # the dev-best of training seeds 0-3 (docs/experiments/world_model_perception)
     else:
         raise ConfigError(f"unknown world-model config {name!r}; expected tiny or default")
     from dataclasses import replace

@@ -130,6 +130,8 @@ def test_default_config_uses_tracked_frames_and_motion_codes():
     assert cfg.model.lam_latents == "current" and cfg.motion_from_full
     assert cfg.model.motion_saturate and not cfg.model.motion_sqrt
     assert set(cfg.model.front_from_speed_classes) == {CLASS_IDS["pedestrian"], CLASS_IDS["cyclist"]}
+    # half the windows show the object as the semantic-4D runner perceived it
+    assert cfg.data.perceived and cfg.augment.perceived_prob == 0.5
 
 
 @pytest.mark.parametrize("options", ["tiny", "default"])

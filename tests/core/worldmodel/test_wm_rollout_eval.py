@@ -187,7 +187,7 @@ def test_cli_eval_world_model_writes_json(tmp_path, capsys):
                                      "--seed", "3", "--quiet"])
     assert targs.func(targs) == 0
     _, tcfg, _ = load_checkpoint(tmp_path / "t" / "checkpoint.pt")
-    assert tcfg.seed == 3 and tcfg.steps == 2 and preset_config("default").seed == 1
+    assert tcfg.seed == 3 and tcfg.steps == 2 and preset_config("default").seed == 0
     parser = argparse.ArgumentParser()
     register_eval(parser.add_subparsers(dest="stage"))
     js = tmp_path / "wm.json"
