@@ -67,7 +67,7 @@ def throughput(tmp: Path, steps: int, warmup: int, batch: int) -> dict:
 
 
 def exports(tmp: Path, repeats: int) -> dict:
-    from genie4d_core.export.bundle import ExportRequest, export_model
+    from genie4d_core.export.command import ExportRequest, export_model
 
     return {m: export_model(ExportRequest(m, str(tmp / m), repeats=repeats))
             for m in ("semantic4d", "refiner", "world-model")}

@@ -17,7 +17,7 @@ PARITY_TOLERANCE = 1e-4
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from genie4d_core.export.bundle import ExportRequest, export_model
+    from genie4d_core.export.command import ExportRequest, export_model
 
     rep = export_model(ExportRequest(model=args.model, out_dir=args.out, checkpoint=args.checkpoint,
                                      labels=args.labels, backbone=args.backbone, height=args.height,

@@ -49,7 +49,9 @@ class DataConfig:
     (``ObjectTrajectory.visible``, for ``AugmentConfig.visible_prob``)."""
     perceived: bool = False
     """Also run each scene through the semantic-4D runner and keep what it shows of each object at each step
-    (``ObjectTrajectory.perceived``, for ``AugmentConfig.perceived_prob``; :mod:`.perceived`, cached)."""
+    (``ObjectTrajectory.perceived``, for ``AugmentConfig.perceived_prob``; cached). Added by
+    :func:`.perceived.with_perceived_views`, which training applies to its data set: this module sits below the
+    perception stage and does not run it."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,12 +100,6 @@ def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
         vis = sequence_visibility(cfg.preset, int(seed), cfg.duration_s, t,
                                   [pts[:, anchors.object_index == k] for k in range(len(scene.objects))])
     headings = np.array([[o.plan.evaluate(float(tk))[3] for tk in t] for o in scene.objects]).reshape(-1, len(t))
-    seen = None
-    if cfg.perceived and scene.objects:
-        from genie4d_core.worldmodel.perceived import perceived_views
-
-        cen = np.stack([pts[:, anchors.object_index == k].mean(axis=1) for k in range(len(scene.objects))])
-        seen = perceived_views(int(seed), cfg.duration_s, cfg.step_s, cen, headings, progress=True)
     out = []
     for k, obj in enumerate(scene.objects):
         sel = anchors.object_index == k
@@ -114,7 +110,7 @@ def object_trajectories(seed: int, cfg: DataConfig) -> list[ObjectTrajectory]:
         seg_b = np.clip(np.searchsorted(plan.t0_s, t[1:] - 1e-9, side="right") - 1, 0, len(plan.t0_s) - 1)
         out.append(ObjectTrajectory(int(seed), obj.instance_id, obj.class_id, obj.kind, t, pts[:, sel],
                                     headings[k], plan.action[seg_mid].astype(np.int64), seg_a == seg_b,
-                                    None if vis is None else vis[k], None if seen is None else tuple(seen[k])))
+                                    None if vis is None else vis[k]))
     return out
 
 

@@ -7,7 +7,7 @@ RGB-D camera when ``use_depth``); the observation is what ``observation.observed
 exactly what the ``world_model`` node receives. ``perception_eval`` scores the world model on it.
 
 :func:`perceived_views` (training data, ``DataConfig.perceived``): the dynamic-class points of each observation are
-clustered as the runner clusters them (``rollout.cluster_points``), each cluster is given to the true object whose
+clustered as the runner clusters them (``clusters.cluster_points``), each cluster is given to the true object whose
 centroid is nearest (< ``match_m``), and the largest cluster of each object is stored in that object's body frame
 (relative to its true centroid, rotated by −its true heading). A training window then carries one such view along
 the object's true motion (``AugmentConfig.perceived_prob``): the encoder learns the shapes perception gives it (one
@@ -118,7 +118,7 @@ def _world_views(seed: int, duration_s: float, step_s: float, centroid_m: np.nda
                  progress: bool) -> list[list[np.ndarray | None]]:
     """The largest cluster given to each object at each step, world frame [m]."""
     from genie4d_core.synth.scene import DYNAMIC_CLASS_IDS
-    from genie4d_core.worldmodel.rollout import CLUSTER_LINK_M, MIN_OBJECT_POINTS, cluster_points
+    from genie4d_core.worldmodel.clusters import CLUSTER_LINK_M, MIN_OBJECT_POINTS, cluster_points
 
     n_obj, n_steps = centroid_m.shape[:2]
     out: list[list[np.ndarray | None]] = [[None] * n_steps for _ in range(n_obj)]
@@ -162,3 +162,27 @@ def _save(path: Path, views: list[list[np.ndarray | None]]) -> None:
                         object=np.array([o for o, _, _ in items], np.int32),
                         step=np.array([k for _, k, _ in items], np.int32), offset=off)
     tmp.replace(path)
+
+
+def with_perceived_views(trajs: list, data: object, progress: bool = True) -> list:
+    """The trajectories of ``data.seeds`` (``data.object_trajectories`` output: all objects of each scene, in the
+    scene's order) with ``perceived`` set from :func:`perceived_views`; unchanged where ``data.perceived`` is False."""
+    from dataclasses import replace
+
+    if not data.perceived:
+        return list(trajs)
+    by_seed: dict[int, list] = {}
+    for o in trajs:
+        by_seed.setdefault(int(o.seed), []).append(o)
+    seen = {}
+    for seed, objs in by_seed.items():
+        cen = np.stack([o.points_m.mean(axis=1) for o in objs])
+        head = np.stack([o.heading_rad for o in objs])
+        seen[seed] = perceived_views(seed, data.duration_s, data.step_s, cen, head, progress=progress)
+    counts: dict[int, int] = {}
+    out = []
+    for o in trajs:
+        k = counts.get(int(o.seed), 0)
+        counts[int(o.seed)] = k + 1
+        out.append(replace(o, perceived=tuple(seen[int(o.seed)][k])))
+    return out

@@ -38,16 +38,14 @@ import torch
 
 from genie4d_core.errors import ConfigError, Genie4DError
 from genie4d_core.synth.scene import DYNAMIC_CLASS_IDS
+from genie4d_core.worldmodel.clusters import CLUSTER_LINK_M, MIN_OBJECT_POINTS, cluster_points
 from genie4d_core.worldmodel.data import canonical_yaw, heading_step, motion_aligned_yaw, rotate_yaw
 from genie4d_core.worldmodel.model import chamfer_m, pair_motion
 from genie4d_core.worldmodel.registration import YawMotion, register_yaw
 
 ROLLOUT_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("t", np.float32),
                           ("label", np.uint32)])
-CLUSTER_LINK_M = 0.3
-SPACING_LINKS = 3.0
 ASSOCIATE_M = 1.5
-MIN_OBJECT_POINTS = 8
 
 
 @dataclass(frozen=True)
@@ -92,25 +90,6 @@ class _Object:
     """``register_motion``: the motion taking the newest points back to the previous observation."""
     frame_yaw_rad: float | None = None
     """Heading of the latest encoding's frame: the frame of the one-step check at the next observation."""
-
-
-def cluster_points(points: np.ndarray, link_m: float) -> np.ndarray:
-    """(N, 3) -> (N,) cluster index (single linkage at link_m, or at ``SPACING_LINKS`` x the median
-    nearest-neighbour distance where that is larger; via a KD-tree)."""
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(points)
-    if len(points) > 1:
-        nn = tree.query(points, k=2)[0][:, 1]
-        link_m = max(link_m, SPACING_LINKS * float(np.median(nn)))
-    pairs = tree.query_pairs(link_m, output_type="ndarray")
-    from scipy.sparse import coo_matrix
-
-    n = len(points)
-    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
-        coo_matrix((n, n))
-    return connected_components(g, directed=False)[1]
 
 
 def registered_heading(prev_yaw_rad: float, back_motion: YawMotion, step_m: np.ndarray,

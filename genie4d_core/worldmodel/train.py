@@ -204,6 +204,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True, device: 
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     trajs = build_dataset(cfg.data)
+    if cfg.data.perceived:
+        from genie4d_core.worldmodel.perceived import with_perceived_views
+
+        trajs = with_perceived_views(trajs, cfg.data)
     sampler = WindowSampler(trajs, cfg.window, seed=cfg.seed, augment=cfg.augment, **cfg.model.frame_kwargs())
     model = WorldModel(cfg.model).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -10,7 +10,8 @@ import pytest
 
 from genie4d_core.cli import COMMANDS, run
 from genie4d_core.errors import ConfigError
-from genie4d_core.export.bundle import ExportRequest, export_model, load_bundle
+from genie4d_core.export.bundle import load_bundle
+from genie4d_core.export.command import ExportRequest, export_model
 
 TOL = 1e-4
 

@@ -15,7 +15,7 @@ from genie4d_core.worldmodel.data import AugmentConfig, DataConfig, WindowSample
 def test_perceived_views_are_body_frame_clusters_of_the_true_objects_and_cached(tmp_path, monkeypatch):
     monkeypatch.setattr(pv, "CACHE_DIR", tmp_path)
     cfg = DataConfig(seeds=(1000,), duration_s=1.2, perceived=True)
-    trajs = object_trajectories(1000, cfg)
+    trajs = pv.with_perceived_views(object_trajectories(1000, cfg), cfg)
     assert len(list(tmp_path.glob("*.npz"))) == 1
     inside = []
     for o in trajs:
@@ -30,7 +30,7 @@ def test_perceived_views_are_body_frame_clusters_of_the_true_objects_and_cached(
             inside.append(np.all((world > lo - 0.3) & (world < hi + 0.3), axis=1).mean())
     # back in the world most views lie within their object's true extent (some spill where the labels do)
     assert len(inside) >= 5 and np.median(inside) > 0.9
-    again = object_trajectories(1000, cfg)  # from the cache: the same views
+    again = pv.with_perceived_views(object_trajectories(1000, cfg), cfg)  # from the cache: the same views
     for a, b in zip(trajs, again, strict=True):
         assert all((x is None and y is None) or np.array_equal(x, y) for x, y in zip(a.perceived, b.perceived,
                                                                                    strict=True))
