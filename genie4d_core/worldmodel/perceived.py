@@ -22,10 +22,14 @@ import json
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from genie4d_core.errors import ConfigError
+
+if TYPE_CHECKING:
+    from genie4d_core.worldmodel.data import DataConfig, ObjectTrajectory
 
 CACHE_DIR = Path(__file__).resolve().parents[2] / "build" / "wm_perceived"
 
@@ -164,7 +168,8 @@ def _save(path: Path, views: list[list[np.ndarray | None]]) -> None:
     tmp.replace(path)
 
 
-def with_perceived_views(trajs: list, data: object, progress: bool = True) -> list:
+def with_perceived_views(trajs: list[ObjectTrajectory], data: DataConfig,
+                         progress: bool = True) -> list[ObjectTrajectory]:
     """The trajectories of ``data.seeds`` (``data.object_trajectories`` output: all objects of each scene, in the
     scene's order) with ``perceived`` set from :func:`perceived_views`; unchanged where ``data.perceived`` is False."""
     from dataclasses import replace
