@@ -183,7 +183,8 @@ def with_perceived_views(trajs: list[ObjectTrajectory], data: DataConfig,
     for seed, objs in by_seed.items():
         cen = np.stack([o.points_m.mean(axis=1) for o in objs])
         head = np.stack([o.heading_rad for o in objs])
-        seen[seed] = perceived_views(seed, data.duration_s, data.step_s, cen, head, progress=progress)
+        seen[seed] = perceived_views(seed, data.duration_s, data.step_s, cen, head, PerceiveConfig(preset=data.preset),
+                                     progress=progress)
     counts: dict[int, int] = {}
     out = []
     for o in trajs:
