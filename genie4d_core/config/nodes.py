@@ -177,7 +177,9 @@ class VigsSlamSettings:
     imu_rate_odometry: bool = setting(False)
     """Also publish genie4d/odometry_imu at IMU rate."""
     imu_wait_s: float = setting(0.2, unit="s", min=0.0, max=10.0)
-    """Longest wait for IMU samples covering an image."""
+    """Longest wait for IMU samples covering an image: an image the IMU does not cover yet is processed once images
+    have kept arriving for this long (clock time) after the newest IMU sample did (the VIO then bridges the IMU
+    dropout)."""
     mount_timeout_s: float = setting(3.0, unit="s", min=0.0, max=600.0)
     """Wait this long after the first image for the camera mount on /tf_static before assuming camera = IMU frame."""
     trajectory_path: str = setting("")

@@ -86,7 +86,15 @@ class EstimatorConfig:
     max_speed_mps: float = 15.0
     """A faster estimate is a divergence (status LOST)."""
     imu_gap_velocity_sigma_mps: float = 1.0
-    """Across an IMU dropout: sigma of the velocity change between the two keyframes [m/s]."""
+    """Across an IMU dropout: sigma of the keyframe's velocity about the mean velocity its PnP pose gives (else of
+    the velocity change from the previous keyframe) [m/s]."""
+    imu_gap_pnp_min_inliers: int = 12
+    """Across an IMU dropout (and on the next keyframe, when its prediction gates out most of the observed
+    landmarks) the keyframe starts at the camera pose the landmarks give (RANSAC PnP) when at least this many
+    agree, instead of at the prediction (constant velocity and attitude across a dropout, far off after a turn)
+    [1]."""
+    imu_gap_pnp_threshold_px: float = 3.0
+    """RANSAC inlier threshold of that PnP [px]."""
     zupt_vel_sigma_mps: float = 0.01
     """Zero-velocity update: velocity prior on a keyframe flagged stationary [m/s]."""
     zupt_pose_sigma: float = 0.002
@@ -192,6 +200,7 @@ class SlidingWindowEstimator:
         self._last_vision_t_ns: int | None = None
         self._had_landmarks = False
         self._median_depth_m: float | None = None
+        self._after_imu_gap = False  # the previous keyframe bridged an IMU dropout (its velocity is a guess)
 
     def reset(self) -> None:
         self._clear()
@@ -331,11 +340,16 @@ class SlidingWindowEstimator:
         imu_gap = self._integrator.max_hold_s > cfg.imu.max_gap_s
         if imu_gap:
             # An IMU dropout inside this interval: the held-reading preintegration is wrong by much more than its
-            # covariance says. Keep velocity and bias continuous (loosely), predict at constant velocity and let
-            # the landmarks place the keyframe.
+            # covariance says. The landmarks place the keyframe (PnP); its velocity is loosely the mean velocity
+            # that gives, else the previous one (constant-velocity prediction); the bias stays continuous.
             dt_s = (t_ns - self._kf[-1][1]) * 1e-9
-            graph.add(gtsam.BetweenFactorVector(V(k_prev), V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
-                3, cfg.imu_gap_velocity_sigma_mps)))
+            if guess is None:
+                guess = self._pnp_guess(ids, norm, prev, dt_s)
+            vel_sigma = gtsam.noiseModel.Isotropic.Sigma(3, cfg.imu_gap_velocity_sigma_mps)
+            if guess is not None:
+                graph.add(gtsam.PriorFactorVector(V(k), np.asarray(guess[1], float), vel_sigma))
+            else:
+                graph.add(gtsam.BetweenFactorVector(V(k_prev), V(k), np.zeros(3), vel_sigma))
             graph.add(gtsam.BetweenFactorConstantBias(B(k_prev), B(k), gtsam.imuBias.ConstantBias(),
                                                       gtsam.noiseModel.Isotropic.Sigma(6, 1e-2)))
             pred = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(prev.T_world_body[:3, :3]),
@@ -358,12 +372,16 @@ class SlidingWindowEstimator:
         ids = np.asarray(ids, dtype=np.int64)
         norm = np.asarray(norm, dtype=float).reshape(-1, 2)
         T_world_body0, v0 = pred.pose().matrix(), pred.velocity()
+        if (guess is None and not imu_gap and self._after_imu_gap
+                and self._prediction_disagrees(ids, norm, T_world_body0 @ self.T_body_cam)):
+            guess = self._pnp_guess(ids, norm, prev, (t_ns - prev.t_ns) * 1e-9)
         if guess is not None:
             T_world_body0, v0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
         values = gtsam.Values()
         values.insert(X(k), gtsam.Pose3(T_world_body0))
         values.insert(V(k), np.asarray(v0, float))
         values.insert(B(k), prev_bias)
+        self._after_imu_gap = imu_gap
         ts = self._t_s(t_ns)
         stamps = {X(k): ts, V(k): ts, B(k): ts}
         T_world_cam_pred = T_world_body0 @ self.T_body_cam
@@ -460,6 +478,49 @@ class SlidingWindowEstimator:
         graph.add(gtsam.GenericProjectionFactorCal3_S2(
             np.asarray(n, float) * self.focal_px, self.pixel_noise, X(k), L(tid), self.cal, False, False,
             self.body_P_cam))
+
+    def _prediction_disagrees(self, ids: np.ndarray, norm: np.ndarray, T_world_cam: np.ndarray) -> bool:
+        """True when the predicted camera pose gates out most of the landmarks this frame observes (at least
+        ``imu_gap_pnp_min_inliers`` of them). Asked on the keyframe after one that bridged an IMU dropout: its
+        velocity was a guess, the prediction can be far off, and the keyframe then starts at the landmarks' PnP pose
+        instead of losing them all to the gate."""
+        known = [(self._landmarks[t], n) for t, n in zip(ids.tolist(), norm, strict=True) if t in self._landmarks]
+        if len(known) < self.config.imu_gap_pnp_min_inliers:
+            return False
+        passed = sum(self._gate(p, T_world_cam, n) for p, n in known)
+        return passed < 0.5 * len(known)
+
+    def _pnp_guess(self, ids: np.ndarray, norm: np.ndarray, prev: KeyframeState,
+                   dt_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(T_world_body (4, 4), v_world_mps (3,)) from RANSAC PnP on the landmarks this frame observes (ids (N,),
+        normalised coordinates (N, 2)), the velocity as the mean over ``dt_s`` since ``prev``; None when fewer
+        than ``imu_gap_pnp_min_inliers`` agree."""
+        import cv2
+
+        cfg = self.config
+        pairs = [(self._landmarks[t], n) for t, n in zip(ids.tolist(), norm, strict=True) if t in self._landmarks]
+        if len(pairs) < max(cfg.imu_gap_pnp_min_inliers, 6):
+            return None
+        p_world = np.array([p for p, _ in pairs], np.float64)
+        uv = np.array([n for _, n in pairs], np.float64)
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            p_world, uv, np.eye(3), None, reprojectionError=cfg.imu_gap_pnp_threshold_px / self.focal_px,
+            iterationsCount=200, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inliers is None or len(inliers) < cfg.imu_gap_pnp_min_inliers:
+            return None
+        idx = inliers[:, 0]
+        ok, rvec, tvec = cv2.solvePnP(p_world[idx], uv[idx], np.eye(3), None, rvec, tvec, True,
+                                      cv2.SOLVEPNP_ITERATIVE)
+        if not ok:
+            return None
+        R_cam_world = cv2.Rodrigues(rvec)[0]
+        T_world_cam = np.eye(4)
+        T_world_cam[:3, :3] = R_cam_world.T
+        T_world_cam[:3, 3] = -R_cam_world.T @ tvec.ravel()
+        T_world_body = T_world_cam @ np.linalg.inv(self.T_body_cam)
+        v = (T_world_body[:3, 3] - prev.T_world_body[:3, 3]) / max(dt_s, 1e-3)
+        self.counts["imu_gap_pnp"] = self.counts.get("imu_gap_pnp", 0) + 1
+        return T_world_body, v
 
     def _gate(self, p_world: np.ndarray, T_world_cam: np.ndarray, n: np.ndarray) -> bool:
         R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]

@@ -10,9 +10,12 @@ Publishes ``genie4d/odometry`` (nav_msgs/Odometry),
 rate, and ``/diagnostics`` (status INITIALISING / TRACKING / LOST with its reason, counts). Services ``~/reset``
 (std_srvs/Trigger) and ``~/save_map`` (genie4d_msgs/SaveMap: writes the trajectory and keyframe poses as TUM files,
 and ``<stem>.ply`` — the Gaussian map in the 3DGS layout — when a map exists). An image is processed once IMU samples
-up to its stamp have arrived (or after ``imu_wait_s``), so preintegration always spans the frame interval.
+up to its stamp have arrived (or once images kept coming for ``imu_wait_s`` without IMU: a stall), so
+preintegration always spans the frame interval.
 The subscription callbacks only convert and queue; a worker thread runs the VIO, so IMU samples never wait in the
-DDS reader queue behind a slow frame (when the VIO falls behind, the oldest queued images are dropped and counted).
+DDS reader queue behind a slow frame. When the VIO falls behind, the queued images are thinned (the one whose
+neighbours are closest in time is dropped, and counted: :mod:`genie4d_core.slam.backlog`), so a busy machine
+lowers the frame rate instead of cutting the tracks with long pauses.
 
 Parameters are declared from :class:`genie4d_core.config.VigsSlamSettings` (descriptions, units, ranges).
 
@@ -43,6 +46,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 from collections import deque
 from pathlib import Path
 
@@ -64,6 +68,7 @@ from genie4d_core.errors import Genie4DError
 from genie4d_core.geometry import matrix_to_quat_xyzw
 from genie4d_core.io.errors import SourceError
 from genie4d_core.io.groundtruth import write_tum_trajectory
+from genie4d_core.slam.backlog import thinning_drop_index
 from genie4d_core.slam.covariance import OdometryCovariance
 from genie4d_core.slam.vio import TrajectoryLog, VioPipeline
 from genie4d_core.types import CameraModel, ImuNoise
@@ -238,6 +243,9 @@ VIO_OUTPUTS_KEPT = 1000
 """VIO outputs kept in memory (the whole trajectory is kept compactly in ``VigsSlamNode.trajectory``)."""
 
 IMU_BACKLOG = 60_000
+IMAGE_QUEUE = 8
+"""Images kept in the inbox, and again waiting for IMU coverage; beyond it a queue is thinned
+(:func:`genie4d_core.slam.backlog.thinning_drop_index`)."""
 """IMU samples the worker may lag behind (5 min at 200 Hz) before the oldest are dropped (counted)."""
 
 
@@ -263,7 +271,7 @@ class VigsSlamNode(Node):
         self.info: CameraInfo | None = None
         self.mounts: dict[str, np.ndarray] = {}
         self.first_image_ns: int | None = None  # when the first image was processed (the mount wait starts there)
-        self.pending: deque = deque(maxlen=8)  # images waiting for IMU coverage
+        self.pending: deque = deque()  # images waiting for IMU coverage (at most IMAGE_QUEUE)
         self.early_imu: deque = deque(maxlen=4000)  # IMU before the VIO exists (no calibration yet)
         self.last_imu_ns = -1
         self.counts = {"images": 0, "imu": 0, "bad_images": 0, "odometry": 0, "keyframes": 0,
@@ -284,12 +292,18 @@ class VigsSlamNode(Node):
         self._inbox_cv = threading.Condition()
         self._stopping = False
         self._working = False  # the worker holds images taken from the inbox
+        self._last_taken_ns: int | None = None  # stamp of the newest image the worker took (thinning's left edge)
+        self._imu_arrival_s: float | None = None  # monotonic time the newest IMU sample arrived
+        self._image_arrival_s: float | None = None  # ... and the newest image
+        self._last_processed_ns: int | None = None  # stamp of the newest image given to the VIO
         self.health = NodeHealth(self, self._health)
         self._worker = threading.Thread(target=self._work, name="vigs-slam-vio", daemon=True)
         self._worker.start()
 
         imu_qos = QoSProfile(depth=1000, reliability=qos_profile_sensor_data.reliability)
-        image_qos = QoSProfile(depth=10, reliability=qos_profile_sensor_data.reliability)
+        # 1.5 s of images: a worker holding the GIL through a long solve must not let DDS overwrite them uncounted
+        # (the inbox thins what it cannot keep, evenly)
+        image_qos = QoSProfile(depth=30, reliability=qos_profile_sensor_data.reliability)
         self.create_subscription(Imu, "imu/data_raw", self.on_imu, imu_qos)
         self.create_subscription(Image, "camera/image_raw", self.on_image, image_qos)
         self.create_subscription(CameraInfo, "camera/camera_info", self.on_info, image_qos)
@@ -378,6 +392,7 @@ class VigsSlamNode(Node):
                 self._inbox_imu.popleft()
                 self.counts["imu_dropped_backlog"] += 1
             self._inbox_imu.append(sample)
+            self._imu_arrival_s = time.monotonic()
             self._inbox_cv.notify()
 
     def on_image(self, msg: Image) -> None:
@@ -388,10 +403,12 @@ class VigsSlamNode(Node):
             self.get_logger().warning(f"dropped image: {exc}", throttle_duration_sec=5.0)
             return
         with self._inbox_cv:
-            if len(self._inbox_images) >= self.pending.maxlen:  # the VIO is behind: keep the newest images
-                self._inbox_images.popleft()
+            if len(self._inbox_images) >= IMAGE_QUEUE:  # the VIO is behind: thin the queue, keep the tracks
+                queued = [f.t_ns for f in self._inbox_images]
+                del self._inbox_images[thinning_drop_index(queued, self._last_taken_ns)]
                 self.counts["images_dropped_backlog"] += 1
             self._inbox_images.append(frame)
+            self._image_arrival_s = time.monotonic()
             self._inbox_cv.notify()
 
     def _work(self) -> None:
@@ -404,6 +421,8 @@ class VigsSlamNode(Node):
                     return
                 imu, self._inbox_imu = self._inbox_imu, deque()
                 images, self._inbox_images = self._inbox_images, deque()
+                if images:
+                    self._last_taken_ns = images[-1].t_ns
                 self._working = True
             try:
                 with self._lock:
@@ -411,8 +430,10 @@ class VigsSlamNode(Node):
                         self._add_imu(sample)
                     for frame in images:
                         self.counts["images"] += 1
-                        if len(self.pending) == self.pending.maxlen:
+                        if len(self.pending) >= IMAGE_QUEUE:  # the IMU is late: thin, never run ahead of it
                             self.counts["images_dropped_waiting"] += 1
+                            del self.pending[thinning_drop_index([f.t_ns for f in self.pending],
+                                                                 self._last_processed_ns)]
                         self.pending.append(frame)
                     self._drain()
             except Exception as exc:  # keep odometry alive; the error is logged and counted
@@ -438,14 +459,19 @@ class VigsSlamNode(Node):
         self.last_imu_ns = max(self.last_imu_ns, sample.t_ns)
 
     def _drain(self) -> None:
-        """Process queued images once the IMU covers their stamp, or once a newer image is imu_wait_s younger
-        (the IMU stalled: the VIO bridges the gap itself)."""
+        """Process queued images once the IMU covers their stamp, or once the IMU stalled (the VIO bridges the gap
+        itself). A stall is images arriving for imu_wait_s (clock time) while no IMU sample does; neither the image
+        stamps nor the time since the last IMU sample alone say so on a busy machine, where the images queued behind
+        a slow frame span more than imu_wait_s and the executor delivers nothing while the worker holds the GIL: an
+        image taken before the IMU samples that are only late would make the VIO bridge a dropout that never
+        happened. While waiting, the queue is thinned (never run ahead of the IMU)."""
         while self.pending:
             frame = self.pending[0]
             covered = self.last_imu_ns >= frame.t_ns
-            if not covered and self.pending[-1].t_ns - frame.t_ns < self.imu_wait_ns:
+            if not covered and not self._imu_stalled(frame):
                 return
             self.pending.popleft()
+            self._last_processed_ns = frame.t_ns
             if not self._ensure_vio(frame.frame_id):
                 continue
             out = self.vio.add_image(frame)
@@ -457,6 +483,14 @@ class VigsSlamNode(Node):
                     except Exception as exc:  # the covariance is extra information: never lose the VIO over it
                         self.covariance.counts["marginal_failures"] += 1
                         self.get_logger().warning(f"covariance marginal: {exc}", throttle_duration_sec=5.0)
+
+    def _imu_stalled(self, frame) -> bool:
+        """An image arrived imu_wait_s (clock) after the newest IMU sample did (before any IMU sample: ``frame``
+        waited that long behind a newer image's stamp)."""
+        imu_s, image_s = self._imu_arrival_s, self._image_arrival_s  # floats written by the executor thread
+        if imu_s is None or image_s is None:
+            return self.pending[-1].t_ns - frame.t_ns >= self.imu_wait_ns
+        return image_s - imu_s >= self.imu_wait_ns * 1e-9
 
     # --- outputs -------------------------------------------------------------------------------------------------
     def _odometry(self, t_ns: int, T: np.ndarray, out) -> Odometry:

@@ -1,14 +1,19 @@
 """Bad input: NaN IMU, out-of-order stamps, an IMU gap, a camera gap — no exception, no NaN, counts reported."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from slam_helpers import assert_finite, gt_poses, run_tracks
 
 from genie4d_core.eval.trajectory import ate
-from genie4d_core.slam.estimator import Status
+from genie4d_core.io import open_source
+from genie4d_core.slam.estimator import EstimatorConfig, Status
 from genie4d_core.slam.simulation import LandmarkWorld, LandmarkWorldConfig
 from genie4d_core.slam.vio import VioConfig, VioPipeline, outputs_to_pose_samples
-from genie4d_core.types import ImuSample
+from genie4d_core.types import ImageFrame, ImuSample
+
+SAMPLE = Path(__file__).resolve().parents[3] / "bags" / "euroc_synth_10s.mcap"
 
 
 def _world(duration_s: float = 12.0) -> LandmarkWorld:
@@ -43,6 +48,38 @@ def test_imu_gap_of_half_a_second_does_not_diverge():
     assert max(np.linalg.norm(o.v_world_mps) for o in tracked) < 5.0
     assert ate(outputs_to_pose_samples(outs), gt_poses(world), "se3").rmse_m < 0.2
 
+
+def _sample_with_imu_dropout_and_thinned_images(config: VioConfig) -> tuple[VioPipeline, float]:
+    """The bundled sample as a loaded node sees it: the IMU drops out for 0.5 s (3.0-3.5 s), the images are thinned
+    to every other one around it and 0.25 s of images inside it are missing. Returns the VIO and its ATE [m]."""
+    with open_source(SAMPLE) as src:
+        vio = VioPipeline(next(iter(src.cameras.values())), src.imu_noise, config)
+        gt, outs, t0, k = src.ground_truth(), [], None, 0
+        for s in src:
+            t0 = s.t_ns if t0 is None else t0
+            rel_s = (s.t_ns - t0) * 1e-9
+            if isinstance(s, ImuSample) and not 3.0 <= rel_s < 3.5:
+                vio.add_imu(s)
+            elif isinstance(s, ImageFrame):
+                k += 1
+                if (2.5 <= rel_s < 3.0 and k % 2) or 3.28 <= rel_s < 3.53 or (3.55 <= rel_s < 3.75 and k % 2):
+                    continue
+                out = vio.add_image(s)
+                if out is not None:
+                    outs.append(out)
+    assert_finite(outs)
+    return vio, ate(outputs_to_pose_samples(outs), gt, "se3").rmse_m
+
+
+def test_keyframe_across_an_imu_dropout_is_placed_by_the_landmarks():
+    """Across the dropout the keyframe starts at the landmarks' PnP pose with the mean velocity it gives; at
+    constant velocity and attitude (PnP refused) the same input drifts further."""
+    vio, ate_m = _sample_with_imu_dropout_and_thinned_images(VioConfig())
+    assert vio.counts["imu_gaps"] == 1
+    assert vio.estimator.counts.get("imu_gap_pnp", 0) >= 1
+    no_pnp = VioConfig(estimator=EstimatorConfig(imu_gap_pnp_min_inliers=10**6))
+    _, ate_no_pnp_m = _sample_with_imu_dropout_and_thinned_images(no_pnp)
+    assert ate_m < 0.07 and ate_m < ate_no_pnp_m, (ate_m, ate_no_pnp_m)
 
 def test_imu_running_ahead_of_the_images_gives_the_same_trajectory():
     """A ROS node may receive IMU well past an image's stamp before it processes the image (a burst, a slow frame,
