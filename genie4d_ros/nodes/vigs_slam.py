@@ -243,10 +243,11 @@ VIO_OUTPUTS_KEPT = 1000
 """VIO outputs kept in memory (the whole trajectory is kept compactly in ``VigsSlamNode.trajectory``)."""
 
 IMU_BACKLOG = 60_000
+"""IMU samples the worker may lag behind (5 min at 200 Hz) before the oldest are dropped (counted)."""
+
 IMAGE_QUEUE = 8
 """Images kept in the inbox, and again waiting for IMU coverage; beyond it a queue is thinned
 (:func:`genie4d_core.slam.backlog.thinning_drop_index`)."""
-"""IMU samples the worker may lag behind (5 min at 200 Hz) before the oldest are dropped (counted)."""
 
 
 class VigsSlamNode(Node):
@@ -434,6 +435,10 @@ class VigsSlamNode(Node):
                             self.counts["images_dropped_waiting"] += 1
                             del self.pending[thinning_drop_index([f.t_ns for f in self.pending],
                                                                  self._last_processed_ns)]
+                            lag = (f"the newest IMU stamp is {(frame.t_ns - self.last_imu_ns) * 1e-9:.2f} s behind"
+                                   if self.last_imu_ns >= 0 else "no IMU sample yet")
+                            self.get_logger().warning(f"images wait for IMU coverage ({lag}): queue thinned",
+                                                      throttle_duration_sec=5.0)
                         self.pending.append(frame)
                     self._drain()
             except Exception as exc:  # keep odometry alive; the error is logged and counted
