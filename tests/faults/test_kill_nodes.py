@@ -19,12 +19,13 @@ pytestmark = pytest.mark.ros
 BAG = Path(__file__).resolve().parents[2] / "bags" / "euroc_synth_10s.mcap"
 
 
-def graph(out: Path, env: dict, recorder_restarts: int = 0) -> Launcher:
+def graph(out: Path, env: dict, recorder_restarts: int = 0, rate: float = 1.0) -> Launcher:
+    """The recorder, vigs_slam and ingest replaying the 10 s sample at ``rate``."""
     specs = [NodeSpec("recorder", "genie4d_ros.nodes.recorder", "recorder", max_restarts=recorder_restarts),
              NodeSpec("vigs_slam", "genie4d_ros.nodes.vigs_slam", "vigs_slam", max_restarts=2),
              NodeSpec("ingest", "genie4d_ros.nodes.ingest", "ingest", max_restarts=2, required=True)]
     overrides = {"recorder": [f"output:={out / 'recording.mcap'}", "chunk_size:=65536"],
-                 "ingest": [f"path:={BAG}", "rate:=1.0", "wait_for_subscribers:=2"]}
+                 "ingest": [f"path:={BAG}", f"rate:={rate}", "wait_for_subscribers:=2"]}
     return Launcher(specs, resolve_params_file("euroc"), overrides, env=env, log_dir=out / "logs")
 
 
@@ -38,7 +39,9 @@ def start(launcher: Launcher) -> threading.Thread:
 
 
 def test_kill_vio_mid_replay(ros_env, tmp_path) -> None:
-    launcher = graph(tmp_path, ros_env)
+    # Half rate: the restarted process needs 2-3 s to import and as long again to discover the latched camera mount
+    # on a busy machine, then a moving start; at full rate a 10 s sample killed 3 s in could end before that.
+    launcher = graph(tmp_path, ros_env, rate=0.5)
     thread = start(launcher)
     log_path = tmp_path / "logs" / "vigs_slam.log"
     deadline = time.monotonic() + 60
