@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 from pathlib import Path
 
 import torch
@@ -17,7 +16,6 @@ from genie4d_core.errors import ConfigError
 from genie4d_core.export.graphs import refiner_graphs, semantic4d_graphs, world_model_graphs
 from genie4d_core.export.onnx_graph import OPSET, GraphSpec, OrtGraph, compare_latency, export_graph, parity
 
-log = logging.getLogger(__name__)
 MODELS = ("semantic4d", "refiner", "world-model")
 FORMAT = "genie4d-onnx-1"
 HELD_OUT_SEED = 1000
@@ -128,31 +126,6 @@ def held_out_images(preset: str, resolution_scale: float, multiple: int, hw: tup
     return img
 
 
-def _semantic4d_sets(specs: list[GraphSpec], images: torch.Tensor) -> dict[str, list[tuple]]:
-    """Held-out input sets for each semantic-4D graph: batches of 1 and 2 built from ``images`` through the torch
-    pieces (each graph sees the inputs its predecessor gives it)."""
-    by = {s.name: s for s in specs}
-    sets: dict[str, list[tuple]] = {}
-    batches = [images[:1], images[1:3]]
-    sems = [by["semantic_encoder"].run_torch((b,))[0] if "semantic_encoder" in by else None for b in batches]
-    if "semantic_encoder" in by:
-        sets["semantic_encoder"] = [(b,) for b in batches]
-    tok_sets = [(b, s) if s is not None and len(by["frame_tokens"].input_names) == 2 else (b,)
-                for b, s in zip(batches, sems, strict=True)]
-    sets["frame_tokens"] = tok_sets
-    toks = [by["frame_tokens"].run_torch(ts)[0] for ts in tok_sets]
-    other = [by["frame_tokens"].run_torch(((images[3:4] if len(b) == 1 else images[2:4]),
-                                           *ts[1:]))[0] for b, ts in zip(batches, tok_sets, strict=True)]
-    n_dec = len(by["pair_decoder"].input_names)
-    sets["pair_decoder"] = [(t, o, b, b)[:n_dec] for t, o, b in zip(toks, other, batches, strict=True)]
-    n_bb = len(by["backbone"].input_names)
-    sets["backbone"] = [(b, b.flip(0), s, s.flip(0))[:n_bb] if s is not None else (b, b.flip(0))
-                        for b, s in zip(batches, sems, strict=True)]
-    if "label_probe" in by:
-        sets["label_probe"] = [(s, b) for b, s in zip(batches, sems, strict=True)]
-    return sets
-
-
 def semantic4d_specs(model: nn.Module, encoder: nn.Module | None, probe: nn.Module | None,
                      image_hw: tuple[int, int]) -> list[GraphSpec]:
     return semantic4d_graphs(model, encoder, probe, torch.rand(1, 3, *image_hw))
@@ -209,26 +182,6 @@ def refiner_specs(refiner, out, fused_i: torch.Tensor, fused_j: torch.Tensor) ->
     xc = torch.cat([out.X_track, out.X_recon], dim=1).float()
     return refiner_graphs(refiner.net, xc / pointmap_scale(xc), tokens_to_grid(fused_i.float(), H, W),
                           tokens_to_grid(fused_j.float(), H, W))
-
-
-def _refiner_sets(specs: list[GraphSpec], model: nn.Module, sem_fn, images: torch.Tensor) -> dict[str, list[tuple]]:
-    from genie4d_core.semantic4d.refiner import pointmap_scale, tokens_to_grid
-
-    by = {s.name: s for s in specs}
-    sets: dict[str, list[tuple]] = {"refiner_condition": [], "refiner_denoise": []}
-    gen = torch.Generator().manual_seed(HELD_OUT_SEED)
-    for a, b in ((images[:1], images[3:4]), (images[:2], images[2:4])):
-        with torch.no_grad():
-            o = model(a, b, sem_fn(a), sem_fn(b))
-        H, W = o.X_track.shape[-2:]
-        xc = torch.cat([o.X_track, o.X_recon], dim=1)
-        ins = (xc / pointmap_scale(xc), tokens_to_grid(o.F_fused_i, H, W), tokens_to_grid(o.F_fused_j, H, W))
-        sets["refiner_condition"].append(ins)
-        cond = by["refiner_condition"].run_torch(ins)
-        z = torch.randn(by["refiner_denoise"].example[0].shape[1:], generator=gen).expand(len(a), -1, -1, -1)
-        t = torch.full((len(a),), 300, dtype=torch.long)
-        sets["refiner_denoise"].append((z.contiguous(), t, *cond))
-    return sets
 
 
 # --- world model -----------------------------------------------------------------------------------------------------
