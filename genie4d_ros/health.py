@@ -2,9 +2,10 @@
 
 Every genie4d node owns a :class:`NodeHealth`. It publishes ``state = loading`` as soon as the node exists (before a
 model or torch is imported), ``state = ready`` once the node processes input, and then a new message whenever its
-counters change (checked every 0.2 s). The QoS is transient local with depth 1 per publisher, so a late subscriber
-gets each node's newest state at once. ``name`` is the node name; ``level`` is OK when ready, WARN while loading;
-``values`` hold:
+counters change (checked every 0.2 s), and at least every :data:`HEARTBEAT_S` seconds even without a change. The QoS
+is transient local with depth 1 per publisher, so a late subscriber gets each node's newest state at once; the
+heartbeat repairs a latched state that discovery missed. ``name`` is the node name; ``level`` is OK when ready,
+WARN while loading; ``values`` hold:
 
 - ``state``: ``loading`` | ``ready``
 - ``ready_after_s``: seconds from the process start to ready (empty while loading)
@@ -31,6 +32,7 @@ STATE_TOPIC = "genie4d/node_state"
 STATE_QOS = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 WATCH_QOS = QoSProfile(depth=50, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 TICK_S = 0.2
+HEARTBEAT_S = 1.0  # the state is re-published at least this often
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,7 @@ class NodeHealth:
         self._lock = threading.Lock()
         self.ready_after_s: float | None = None
         self._last: tuple | None = None
+        self._published_at = 0.0
         self._publish("loading", HealthCounts())
 
     def ready(self) -> None:
@@ -78,7 +81,8 @@ class NodeHealth:
 
     def _tick(self) -> None:
         counts = self._counts()
-        if (counts.messages_in, counts.messages_out, counts.dropped, counts.pending) != self._last:
+        if ((counts.messages_in, counts.messages_out, counts.dropped, counts.pending) != self._last
+                or time.monotonic() - self._published_at >= HEARTBEAT_S):
             self._publish("ready", counts)
 
     def _publish(self, state: str, c: HealthCounts) -> None:
@@ -91,6 +95,7 @@ class NodeHealth:
                                    name=self._node.get_name(), message=state, hardware_id=str(os.getpid()),
                                    values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
             self._pub.publish(msg)
+            self._published_at = time.monotonic()
 
 
 def state_values(msg: DiagnosticStatus) -> dict[str, str]:

@@ -1,6 +1,6 @@
 """genie4d/node_state on real DDS: a node reports loading, then ready with its counters; a watcher that joins late
-still gets each node's newest state (transient local); 'busy' holds while input is pending and for the quiet period
-after the last change; process_age_s is the age of this process."""
+still gets each node's newest state (transient local), and an unchanged state is re-published (heartbeat); 'busy'
+holds while input is pending and for the quiet period after the last change; process_age_s is this process's age."""
 from __future__ import annotations
 
 import time
@@ -55,6 +55,17 @@ def test_state_reaches_a_late_watcher_and_tracks_the_counters(ros_env, rclpy_con
     late = StateWatcher(late_node)
     spin(10, lambda: "worker_a" in late.states)
     assert late.states["worker_a"]["state"] == "ready" and late.states["worker_a"]["messages_out"] == "3"
+
+    # with nothing changing, the state is still re-published (a heartbeat repairs a latched state that was missed)
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from genie4d_ros.health import HEARTBEAT_S, STATE_TOPIC, WATCH_QOS
+    beats: list[float] = []
+    late_node.create_subscription(DiagnosticStatus, STATE_TOPIC, lambda m: beats.append(time.monotonic()), WATCH_QOS)
+    spin(1.0)
+    n0 = len(beats)
+    spin(3 * HEARTBEAT_S + 0.5)
+    assert len(beats) - n0 >= 3
     executor.shutdown()
     for n in (worker, watcher_node, late_node):
         n.destroy_node()
