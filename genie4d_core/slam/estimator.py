@@ -54,6 +54,9 @@ class EstimatorConfig:
     """iSAM2: a variable is relinearised when its update exceeds this (tangent-space norm)."""
     isam2_relinearize_skip: int = 1
     """iSAM2: check for relinearisation every N updates."""
+    isam2_extra_iterations: int = 0
+    """iSAM2: further updates without new factors after each keyframe's (each one more Gauss-Newton step on the
+    variables that moved)."""
     lm_max_iterations: int = 6
     """LM iterations per update (batch smoother)."""
     pixel_sigma_px: float = 1.0
@@ -391,10 +394,16 @@ class SlidingWindowEstimator:
 
         observed = 0
         seen = set()
-        for tid, n in zip(ids.tolist(), norm, strict=True):
+        id_list = ids.tolist()
+        known = [i for i, tid in enumerate(id_list) if tid in self._landmarks]
+        passes = np.zeros(len(id_list), bool)
+        if known:  # the gate on every known landmark at once
+            passes[known] = imu_gap or self._gate_many(
+                np.array([self._landmarks[id_list[i]] for i in known]), T_world_cam_pred, norm[known])
+        for i, (tid, n) in enumerate(zip(id_list, norm, strict=True)):
             seen.add(tid)
             if tid in self._landmarks:
-                if imu_gap or self._gate(self._landmarks[tid], T_world_cam_pred, n):  # no trusted prediction
+                if passes[i]:  # after an IMU dropout every landmark passes (no trusted prediction)
                     self._add_projection(graph, k, tid, n)
                     stamps[L(tid)] = ts
                     observed += 1
@@ -438,6 +447,9 @@ class SlidingWindowEstimator:
 
         try:
             self._smoother.update(graph, values, stamps)
+            if cfg.smoother == "isam2":
+                for _ in range(cfg.isam2_extra_iterations):
+                    self._smoother.update()
             est = self._smoother.calculateEstimate()
         except RuntimeError as exc:  # IndeterminantLinearSystem and friends
             return self._restart_after_failure(exc, t_ns, ids, norm, stationary, no_translation)
@@ -487,7 +499,8 @@ class SlidingWindowEstimator:
         known = [(self._landmarks[t], n) for t, n in zip(ids.tolist(), norm, strict=True) if t in self._landmarks]
         if len(known) < self.config.imu_gap_pnp_min_inliers:
             return False
-        passed = sum(self._gate(p, T_world_cam, n) for p, n in known)
+        passed = int(np.count_nonzero(self._gate_many(np.array([p for p, _ in known]), T_world_cam,
+                                                      np.array([n for _, n in known]))))
         return passed < 0.5 * len(known)
 
     def _pnp_guess(self, ids: np.ndarray, norm: np.ndarray, prev: KeyframeState,
@@ -522,13 +535,16 @@ class SlidingWindowEstimator:
         self.counts["imu_gap_pnp"] = self.counts.get("imu_gap_pnp", 0) + 1
         return T_world_body, v
 
-    def _gate(self, p_world: np.ndarray, T_world_cam: np.ndarray, n: np.ndarray) -> bool:
+    def _gate_many(self, p_world: np.ndarray, T_world_cam: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """(M,) bool: landmarks (M, 3) in front of the camera whose projection lies within ``gate_px`` of their
+        observations (M, 2, normalised)."""
         R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
-        pc = R.T @ (p_world - t)
-        if pc[2] < self.config.min_depth_m:
-            return False
-        err = np.linalg.norm(pc[:2] / pc[2] - n) * self.focal_px
-        return bool(err < self.config.gate_px)
+        pc = (np.asarray(p_world, float).reshape(-1, 3) - t) @ R
+        front = pc[:, 2] >= self.config.min_depth_m
+        err = np.full(len(pc), np.inf)
+        err[front] = np.linalg.norm(pc[front, :2] / pc[front, 2:3] - np.asarray(n, float).reshape(-1, 2)[front],
+                                    axis=1) * self.focal_px
+        return front & (err < self.config.gate_px)
 
     def _try_triangulate(self, obs: list[tuple[int, np.ndarray]]) -> np.ndarray | None:
         cfg = self.config
@@ -543,12 +559,13 @@ class SlidingWindowEstimator:
         p = _triangulate(Ts, ns)
         if not np.all(np.isfinite(p)):
             return None
-        for T, n in zip(Ts, ns, strict=True):
-            pc = T[:3, :3].T @ (p - T[:3, 3])
-            if not (cfg.min_depth_m <= pc[2] <= cfg.max_depth_m):
-                return None
-            if np.linalg.norm(pc[:2] / pc[2] - n) * self.focal_px > cfg.max_triangulation_error_px:
-                return None
+        T = np.array(Ts)  # every observation at once: in front, within range, within the reprojection bound
+        pc = np.einsum("kji,kj->ki", T[:, :3, :3], p - T[:, :3, 3])
+        if not np.all((pc[:, 2] >= cfg.min_depth_m) & (pc[:, 2] <= cfg.max_depth_m)):
+            return None
+        if np.any(np.linalg.norm(pc[:, :2] / pc[:, 2:3] - np.array(ns), axis=1) * self.focal_px
+                  > cfg.max_triangulation_error_px):
+            return None
         return p
 
     def _place_low_parallax(self, obs: list[tuple[int, np.ndarray]]) -> np.ndarray | None:

@@ -155,6 +155,7 @@ class FeatureTracker:
         self._prev_img: np.ndarray | None = None
         self._prev_px = np.zeros((0, 2), np.float32)
         self._prev_ids = np.zeros(0, np.int64)
+        self._prev_norm = np.zeros((0, 2))  # the previous frame's tracks undistorted (reused, not recomputed)
         self._next_id = 0
         self.keyframes.reset()
         self.stats = {"tracked": 0, "fb_rejected": 0, "ransac_rejected": 0, "detected": 0}
@@ -184,7 +185,7 @@ class FeatureTracker:
                 self.stats["detected"] += len(new_px)
         norm = undistort_points(self.camera, px)
         is_kf, parallax = self.keyframes.decide(t_ns, ids, norm)
-        self._prev_img, self._prev_px, self._prev_ids = img, px, ids
+        self._prev_img, self._prev_px, self._prev_ids, self._prev_norm = img, px, ids, norm
         return FrameFeatures(t_ns, ids.copy(), px.astype(np.float64), norm, is_kf, parallax)
 
     # --- internals -----------------------------------------------------------------------------------------------
@@ -197,7 +198,7 @@ class FeatureTracker:
         p1_init = None
         if R_prev_cur_cam is not None:
             # Rotation-only prediction: x_cur ~ R_cur_prev x_prev (depth-independent for pure rotation).
-            n0 = undistort_points(self.camera, self._prev_px)
+            n0 = self._prev_norm
             b = np.concatenate([n0, np.ones((len(n0), 1))], axis=1) @ R_prev_cur_cam  # (R^T b^T)^T
             ok = b[:, 2] > 0.1
             pred = self._prev_px.astype(np.float64).copy()
@@ -219,7 +220,7 @@ class FeatureTracker:
         good = good_klt & (fb_err < cfg.fb_threshold_px)
         self.stats["fb_rejected"] += int(np.count_nonzero(good_klt & ~good))
         if cfg.use_ransac and np.count_nonzero(good) >= 8:
-            n_prev = undistort_points(self.camera, self._prev_px[good])
+            n_prev = self._prev_norm[good]
             n_cur = undistort_points(self.camera, p1[good])
             E, mask = cv2.findEssentialMat(n_prev, n_cur, np.eye(3), method=cv2.RANSAC, prob=0.999,
                                            threshold=cfg.ransac_threshold_px / self.focal_px)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from genie4d_core.geometry import so3_batch
 from genie4d_core.geometry.so3 import make_T, matrix_to_quat_xyzw, quat_xyzw_to_wxyz, so3_exp
 from genie4d_core.slam.estimator import EstimatorConfig, SlidingWindowEstimator, Status, WindowEstimate
 from genie4d_core.slam.frontend import FeatureTracker, FrameFeatures, FrontendConfig, KeyframeSelector
@@ -208,7 +209,6 @@ class VioPipeline:
             return None
         st = self.estimator.last_state
         bg = st.gyro_bias_radps if st is not None else np.zeros(3)
-        R = np.eye(3)
         prev_t = t0
         held = None
         recent = []  # the samples after t0 and the one in force at t0, from the newest end (~10 between frames)
@@ -216,16 +216,20 @@ class VioPipeline:
             recent.append(s)
             if s.t_ns <= t0:
                 break
+        steps = []  # the held reading's rotation vector over each interval, in time order
         for s in reversed(recent):
             if s.t_ns <= t0:
                 held = s
                 continue
             if held is not None:
-                R = R @ so3_exp((held.gyro_radps - bg) * (min(s.t_ns, t_ns) - prev_t) * 1e-9)
+                steps.append((held.gyro_radps - bg) * (min(s.t_ns, t_ns) - prev_t) * 1e-9)
             prev_t = min(s.t_ns, t_ns)
             held = s
             if s.t_ns >= t_ns:
                 break
+        R = np.eye(3)
+        for dR in so3_batch.exp(np.array(steps).reshape(-1, 3)):  # one batched exponential per frame
+            R = R @ dR
         return self.R_body_cam.T @ R @ self.R_body_cam
 
     def _no_motion(self, t_ns: int, parallax_px: float) -> tuple[bool, bool]:
