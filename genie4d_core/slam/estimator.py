@@ -54,9 +54,6 @@ class EstimatorConfig:
     """iSAM2: a variable is relinearised when its update exceeds this (tangent-space norm)."""
     isam2_relinearize_skip: int = 1
     """iSAM2: check for relinearisation every N updates."""
-    isam2_extra_iterations: int = 0
-    """iSAM2: further updates without new factors after each keyframe's (each one more Gauss-Newton step on the
-    variables that moved)."""
     lm_max_iterations: int = 6
     """LM iterations per update (batch smoother)."""
     pixel_sigma_px: float = 1.0
@@ -447,9 +444,6 @@ class SlidingWindowEstimator:
 
         try:
             self._smoother.update(graph, values, stamps)
-            if cfg.smoother == "isam2":
-                for _ in range(cfg.isam2_extra_iterations):
-                    self._smoother.update()
             est = self._smoother.calculateEstimate()
         except RuntimeError as exc:  # IndeterminantLinearSystem and friends
             return self._restart_after_failure(exc, t_ns, ids, norm, stationary, no_translation)
