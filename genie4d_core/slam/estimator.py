@@ -95,6 +95,18 @@ class EstimatorConfig:
     [1]."""
     imu_gap_pnp_threshold_px: float = 3.0
     """RANSAC inlier threshold of that PnP [px]."""
+    pnp_on_disagreement: bool = True
+    """Any keyframe whose IMU prediction gates out most of the landmarks it observes starts at their PnP pose, when
+    that pose is within ``pnp_max_shift_m`` and ``pnp_max_rotation_deg`` of the prediction. A slow motion with
+    little acceleration (a hand circling a desk) lets scale and the accelerometer bias drift; when it accelerates
+    again the metric prediction and the drifted map part by more than the gate, and without this every landmark was
+    gated out and the segment lost."""
+    pnp_max_shift_m: float = 0.5
+    """Largest distance of that PnP pose from the prediction [m] (tracks re-found after a camera pause can give a
+    PnP pose metres off)."""
+    pnp_max_rotation_deg: float = 5.0
+    """Largest rotation of that PnP pose from the prediction [deg] (the gyro's rotation is good over a keyframe
+    interval, whatever the velocity)."""
     zupt_vel_sigma_mps: float = 0.01
     """Zero-velocity update: velocity prior on a keyframe flagged stationary [m/s]."""
     zupt_pose_sigma: float = 0.002
@@ -372,9 +384,14 @@ class SlidingWindowEstimator:
         ids = np.asarray(ids, dtype=np.int64)
         norm = np.asarray(norm, dtype=float).reshape(-1, 2)
         T_world_body0, v0 = pred.pose().matrix(), pred.velocity()
-        if (guess is None and not imu_gap and self._after_imu_gap
+        if (guess is None and not imu_gap and (self._after_imu_gap or cfg.pnp_on_disagreement)
                 and self._prediction_disagrees(ids, norm, T_world_body0 @ self.T_body_cam)):
             guess = self._pnp_guess(ids, norm, prev, (t_ns - prev.t_ns) * 1e-9)
+            if guess is not None and not self._after_imu_gap and not self._near(guess[0], T_world_body0):
+                self.counts["pnp_refused"] = self.counts.get("pnp_refused", 0) + 1
+                guess = None
+            elif guess is not None and not self._after_imu_gap:
+                self.counts["pnp_keyframes"] = self.counts.get("pnp_keyframes", 0) + 1
         if guess is not None:
             T_world_body0, v0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
         values = gtsam.Values()
@@ -487,15 +504,22 @@ class SlidingWindowEstimator:
 
     def _prediction_disagrees(self, ids: np.ndarray, norm: np.ndarray, T_world_cam: np.ndarray) -> bool:
         """True when the predicted camera pose gates out most of the landmarks this frame observes (at least
-        ``imu_gap_pnp_min_inliers`` of them). Asked on the keyframe after one that bridged an IMU dropout: its
-        velocity was a guess, the prediction can be far off, and the keyframe then starts at the landmarks' PnP pose
-        instead of losing them all to the gate."""
+        ``imu_gap_pnp_min_inliers`` of them). Asked on the keyframe after one that bridged an IMU dropout (its
+        velocity was a guess) and, with ``pnp_on_disagreement``, on every keyframe: the keyframe then starts at the
+        landmarks' PnP pose instead of losing them all to the gate."""
         known = [(self._landmarks[t], n) for t, n in zip(ids.tolist(), norm, strict=True) if t in self._landmarks]
         if len(known) < self.config.imu_gap_pnp_min_inliers:
             return False
         passed = int(np.count_nonzero(self._gate_many(np.array([p for p, _ in known]), T_world_cam,
                                                       np.array([n for _, n in known]))))
         return passed < 0.5 * len(known)
+
+    def _near(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
+        """Two body poses within ``pnp_max_shift_m`` and ``pnp_max_rotation_deg`` of each other."""
+        cfg = self.config
+        cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
+        return bool(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) <= cfg.pnp_max_shift_m
+                    and np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) <= cfg.pnp_max_rotation_deg)
 
     def _pnp_guess(self, ids: np.ndarray, norm: np.ndarray, prev: KeyframeState,
                    dt_s: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -526,7 +550,7 @@ class SlidingWindowEstimator:
         T_world_cam[:3, 3] = -R_cam_world.T @ tvec.ravel()
         T_world_body = T_world_cam @ np.linalg.inv(self.T_body_cam)
         v = (T_world_body[:3, 3] - prev.T_world_body[:3, 3]) / max(dt_s, 1e-3)
-        self.counts["imu_gap_pnp"] = self.counts.get("imu_gap_pnp", 0) + 1
+        self.counts["pnp_solved"] = self.counts.get("pnp_solved", 0) + 1
         return T_world_body, v
 
     def _gate_many(self, p_world: np.ndarray, T_world_cam: np.ndarray, n: np.ndarray) -> np.ndarray:

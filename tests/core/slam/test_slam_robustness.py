@@ -76,10 +76,56 @@ def test_keyframe_across_an_imu_dropout_is_placed_by_the_landmarks():
     constant velocity and attitude (PnP refused) the same input drifts further."""
     vio, ate_m = _sample_with_imu_dropout_and_thinned_images(VioConfig())
     assert vio.counts["imu_gaps"] == 1
-    assert vio.estimator.counts.get("imu_gap_pnp", 0) >= 1
+    assert vio.estimator.counts.get("pnp_solved", 0) >= 1
     no_pnp = VioConfig(estimator=EstimatorConfig(imu_gap_pnp_min_inliers=10**6))
     _, ate_no_pnp_m = _sample_with_imu_dropout_and_thinned_images(no_pnp)
     assert ate_m < 0.07 and ate_m < ate_no_pnp_m, (ate_m, ate_no_pnp_m)
+
+def _run_with_a_drifted_velocity(config: VioConfig, at_s: float = 6.0, dv_mps: float = 4.0
+                                 ) -> tuple[VioPipeline, list, int]:
+    """The landmark world with the estimator's newest velocity knocked off by ``dv_mps`` after the first keyframe
+    past ``at_s`` (as a drifted scale or accelerometer bias leaves it): the next keyframe's IMU prediction is then
+    decimetres off. Returns the pipeline, the outputs and the landmarks that next keyframe observed."""
+    from dataclasses import replace
+
+    world = _world(10.0)
+    vio = VioPipeline(world.camera, world.imu_noise, config)
+    imu, outs, i, knocked, observed_after = world.imu(), [], 0, False, -1
+    t0 = imu[0].t_ns
+    for f in world.tracks():
+        while i < len(imu) and imu[i].t_ns <= f[0]:
+            vio.add_imu(imu[i])
+            i += 1
+        o = vio.add_tracks(*f)
+        if o is None:
+            continue
+        outs.append(o)
+        est = vio.estimator
+        if knocked and observed_after < 0 and o.is_keyframe:
+            observed_after = est.last_state.landmarks_observed
+        if not knocked and o.is_keyframe and o.T_world_body is not None and (f[0] - t0) * 1e-9 > at_s:
+            est._last = replace(est._last, v_world_mps=est._last.v_world_mps + np.array([dv_mps, 0.0, 0.0]))
+            knocked = True
+    return vio, outs, observed_after
+
+
+def test_keyframe_whose_prediction_misses_its_landmarks_starts_at_their_pnp_pose():
+    """A keyframe whose prediction gates out most of its landmarks starts at their PnP pose and keeps them; with
+    the rule off the same keyframe loses them to the gate; a PnP pose farther from the prediction than
+    pnp_max_shift_m is refused."""
+    vio, outs, observed = _run_with_a_drifted_velocity(VioConfig())
+    assert vio.estimator.counts.get("pnp_keyframes", 0) >= 1
+    off = VioConfig(estimator=EstimatorConfig(pnp_on_disagreement=False))
+    vio_off, _, observed_off = _run_with_a_drifted_velocity(off)
+    assert vio_off.estimator.counts.get("pnp_keyframes", 0) == 0
+    assert observed > 2 * max(observed_off, 1), (observed, observed_off)
+    assert_finite(outs)
+    assert ate(outputs_to_pose_samples(outs), gt_poses(_world(10.0)), "se3").rmse_m < 0.05
+    tight = VioConfig(estimator=EstimatorConfig(pnp_max_shift_m=0.01))
+    vio_tight, _, _ = _run_with_a_drifted_velocity(tight)
+    assert vio_tight.estimator.counts.get("pnp_refused", 0) >= 1
+    assert vio_tight.estimator.counts.get("pnp_keyframes", 0) == 0
+
 
 def test_imu_running_ahead_of_the_images_gives_the_same_trajectory():
     """A ROS node may receive IMU well past an image's stamp before it processes the image (a burst, a slow frame,
