@@ -384,14 +384,25 @@ class SlidingWindowEstimator:
         ids = np.asarray(ids, dtype=np.int64)
         norm = np.asarray(norm, dtype=float).reshape(-1, 2)
         T_world_body0, v0 = pred.pose().matrix(), pred.velocity()
+        id_list = ids.tolist()
+        known = [i for i, tid in enumerate(id_list) if tid in self._landmarks]  # observations of landmarks
+        known_p = np.array([self._landmarks[id_list[i]] for i in known]).reshape(-1, 3)
+        gate_at_prediction = None  # kept for the observations below while the keyframe starts at the prediction
         if (guess is None and not imu_gap and (self._after_imu_gap or cfg.pnp_on_disagreement)
-                and self._prediction_disagrees(ids, norm, T_world_body0 @ self.T_body_cam)):
-            guess = self._pnp_guess(ids, norm, prev, (t_ns - prev.t_ns) * 1e-9)
-            if guess is not None and not self._after_imu_gap and not self._near(guess[0], T_world_body0):
-                self.counts["pnp_refused"] = self.counts.get("pnp_refused", 0) + 1
-                guess = None
-            elif guess is not None and not self._after_imu_gap:
-                self.counts["pnp_keyframes"] = self.counts.get("pnp_keyframes", 0) + 1
+                and len(known) >= cfg.imu_gap_pnp_min_inliers):
+            # After an IMU dropout (the velocity was a guess) and, with pnp_on_disagreement, on every keyframe: a
+            # prediction that gates out most of the observed landmarks gives way to their PnP pose instead of
+            # losing them all to the gate.
+            gate_at_prediction = self._gate_many(known_p, T_world_body0 @ self.T_body_cam, norm[known])
+            if np.count_nonzero(gate_at_prediction) < 0.5 * len(known):
+                guess = self._pnp_guess(ids, norm, prev, (t_ns - prev.t_ns) * 1e-9)
+                if guess is not None and not self._after_imu_gap and not self._near(guess[0], T_world_body0):
+                    self.counts["pnp_refused"] = self.counts.get("pnp_refused", 0) + 1
+                    guess = None
+                elif guess is not None:
+                    gate_at_prediction = None
+                    if not self._after_imu_gap:
+                        self.counts["pnp_keyframes"] = self.counts.get("pnp_keyframes", 0) + 1
         if guess is not None:
             T_world_body0, v0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
         values = gtsam.Values()
@@ -408,12 +419,10 @@ class SlidingWindowEstimator:
 
         observed = 0
         seen = set()
-        id_list = ids.tolist()
-        known = [i for i, tid in enumerate(id_list) if tid in self._landmarks]
         passes = np.zeros(len(id_list), bool)
-        if known:  # the gate on every known landmark at once
-            passes[known] = imu_gap or self._gate_many(
-                np.array([self._landmarks[id_list[i]] for i in known]), T_world_cam_pred, norm[known])
+        if known:  # the gate on every known landmark at once (computed above when the pose is the prediction)
+            passes[known] = imu_gap or (gate_at_prediction if gate_at_prediction is not None
+                                        else self._gate_many(known_p, T_world_cam_pred, norm[known]))
         for i, (tid, n) in enumerate(zip(id_list, norm, strict=True)):
             seen.add(tid)
             if tid in self._landmarks:
@@ -501,18 +510,6 @@ class SlidingWindowEstimator:
         graph.add(gtsam.GenericProjectionFactorCal3_S2(
             np.asarray(n, float) * self.focal_px, self.pixel_noise, X(k), L(tid), self.cal, False, False,
             self.body_P_cam))
-
-    def _prediction_disagrees(self, ids: np.ndarray, norm: np.ndarray, T_world_cam: np.ndarray) -> bool:
-        """True when the predicted camera pose gates out most of the landmarks this frame observes (at least
-        ``imu_gap_pnp_min_inliers`` of them). Asked on the keyframe after one that bridged an IMU dropout (its
-        velocity was a guess) and, with ``pnp_on_disagreement``, on every keyframe: the keyframe then starts at the
-        landmarks' PnP pose instead of losing them all to the gate."""
-        known = [(self._landmarks[t], n) for t, n in zip(ids.tolist(), norm, strict=True) if t in self._landmarks]
-        if len(known) < self.config.imu_gap_pnp_min_inliers:
-            return False
-        passed = int(np.count_nonzero(self._gate_many(np.array([p for p, _ in known]), T_world_cam,
-                                                      np.array([n for _, n in known]))))
-        return passed < 0.5 * len(known)
 
     def _near(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
         """Two body poses within ``pnp_max_shift_m`` and ``pnp_max_rotation_deg`` of each other."""
